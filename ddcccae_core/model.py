@@ -174,12 +174,18 @@ class MLP(nn.Module):
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(self.sizes[:-1], self.sizes[1:]))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.layers[-1](self.hidden(x))
+
+    def hidden(self, x: torch.Tensor) -> torch.Tensor:
+        """The last layer's input: every layer but the last, each followed by the activation."""
         act = torch.tanh if self.activation == "tanh" else torch.relu
-        for i, layer in enumerate(self.layers):
-            x = layer(x)
-            if i < len(self.layers) - 1:
-                x = act(x)
+        for layer in self.layers[:-1]:
+            x = act(layer(x))
         return x
+
+    def mse(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """``F.mse_loss(self(x), target)`` without forming ``self(x)`` (see :func:`linear_mse`)."""
+        return linear_mse(self.hidden(x), self.layers[-1], target)
 
 
 class Autoencoder(nn.Module):
@@ -274,6 +280,26 @@ def mlp_arrays(name: str, mlp: MLP) -> dict[str, np.ndarray]:
 
 # --------------------------------------------------------------------------------------
 # the CCA term
+
+
+def linear_mse(z: torch.Tensor, layer: nn.Linear, target: torch.Tensor) -> torch.Tensor:
+    """``F.mse_loss(layer(z), target)`` (mean over all elements) without forming ``layer(z)``.
+
+    z: ``(N, k)`` input of ``layer`` (weight W ``(D, k)``, bias b ``(D,)``); target x: ``(N, D)``.
+    Expands ``‖zWᵀ + b − x‖² = Σ z∘(z·WᵀW − 2·xW) + 2·Σz·Wᵀb + N‖b‖² − 2·b·Σx + ‖x‖²``:
+    the wide ``(N, D)`` reconstruction, its difference to x and their backward passes are
+    never materialised (two ``(N, D)×(D, k)`` products instead of three, no ``(N, D)``
+    temporaries) — about 2× faster for 3500-d windows (bench/bench_train.py). Value and
+    gradients equal the direct form up to float32 rounding; the scalar is accumulated in
+    float64 (per-row partials), because its terms are larger than the loss they cancel to.
+    """
+    w, b = layer.weight, layer.bias
+    n, d = target.shape
+    rows = ((z @ (w.T @ w) - 2 * (target @ w)) * z).sum(dim=1).double()
+    sq = torch.linalg.vector_norm(target, dim=1).double().square()  # per row: float32 dot loses 1e-5
+    total = (rows.sum() + 2 * (z.sum(dim=0) @ (w.T @ b)).double() + n * (b @ b).double()
+             - 2 * (b @ target.sum(dim=0)).double() + sq.sum())
+    return (total / (n * d)).to(z.dtype)
 
 
 def cca_correlation(h1: torch.Tensor, h2: torch.Tensor, ridge: float = 1e-3,

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from ddcccae_core.errors import ModelFileError
-from ddcccae_core.model import (AutoencoderConfig, GestureModel, ModelConfig, PostFilterConfig, mlp_arrays,
+from ddcccae_core.model import (MLP, AutoencoderConfig, GestureModel, ModelConfig, PostFilterConfig, mlp_arrays,
                                 predict_sequence)
 
 SMALL = dict(speech_ae=AutoencoderConfig(hidden=(48, 24), embed=8), motion_ae=AutoencoderConfig(hidden=(40,), embed=6),
@@ -84,3 +84,37 @@ def test_residual_post_filter_starts_as_the_identity():
     assert torch.equal(model.filter_windows(x), x)
     plain = GestureModel(ModelConfig(postfilter=PostFilterConfig(hidden=(32,), embed=8, window=12, hop=4)))
     assert not torch.allclose(plain.filter_windows(x), x)
+
+
+@pytest.mark.parametrize("sizes, activation, fit", [
+    ([8, 24, 945], "tanh", False),  # a fresh decoder: error of the order of the target
+    ([8, 24, 945], "tanh", True),  # a good fit: the loss is 1e-4 of the target's energy
+    ([6, 3500], "relu", False),  # a single linear layer (no hidden layer)
+    ([5, 16, 16, 40], "relu", True),
+])
+def test_mlp_mse_equals_the_direct_loss_and_its_gradients(sizes, activation, fit):
+    torch.manual_seed(sizes[-1])
+    mlp = MLP(sizes, activation)
+    z = torch.randn(300, sizes[0], requires_grad=True)
+    with torch.no_grad():
+        target = mlp(z) + (0.01 if fit else 1.0) * torch.randn(300, sizes[-1]) + 0.5
+    direct = torch.nn.functional.mse_loss(mlp(z), target)
+    grads = torch.autograd.grad(direct, [z, *mlp.parameters()])
+    fused = mlp.mse(z, target)
+    fused_grads = torch.autograd.grad(fused, [z, *mlp.parameters()])
+    assert fused.dtype == torch.float32 and fused.shape == ()
+    assert abs(fused.item() - direct.item()) <= 1e-5 * direct.item()
+    for a, b in zip(fused_grads, grads):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-5 * b.abs().max().item())
+
+
+def test_mlp_mse_matches_float64_better_than_a_float32_dot():
+    # The expanded form cancels terms ~1e4x the loss; its float64 accumulation must hold.
+    torch.manual_seed(7)
+    mlp = MLP([16, 64, 3500], "tanh")
+    z = torch.randn(2048, 16)
+    with torch.no_grad():
+        target = mlp(z) + 0.01 * torch.randn(2048, 3500)
+        exact = ((mlp.double()(z.double()) - target.double()) ** 2).mean().item()
+        mlp.float()
+        assert abs(mlp.mse(z, target).item() - exact) <= 1e-4 * exact
