@@ -140,14 +140,5 @@ def _bone_channels(bone, rotation: np.ndarray) -> tuple[str, np.ndarray]:
     if mode == 'QUATERNION':
         return "rotation_quaternion", quat
     if mode == 'AXIS_ANGLE':
-        return "rotation_axis_angle", _axis_angle(quat)
+        return "rotation_axis_angle", retarget.quat_to_axis_angle(quat)
     return "rotation_euler", retarget.continuous_euler(retarget.quat_to_matrix(quat), mode)
-
-
-def _axis_angle(quat: np.ndarray) -> np.ndarray:
-    """(T, 4) unit quaternions (w, x, y, z) -> (T, 4) (angle [rad], axis x, y, z), as
-    ``PoseBone.rotation_axis_angle`` stores them; the axis of no rotation is +Y."""
-    s = np.linalg.norm(quat[:, 1:], axis=1)
-    angle = 2.0 * np.arctan2(s, quat[:, 0])
-    axis = np.where(s[:, None] > 1e-12, quat[:, 1:] / np.maximum(s, 1e-300)[:, None], [0.0, 1.0, 0.0])
-    return np.column_stack([angle, axis])

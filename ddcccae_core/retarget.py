@@ -144,6 +144,15 @@ def quat_from_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     return np.concatenate([np.cos(half)[..., None], np.sin(half)[..., None] * axis], axis=-1)
 
 
+def quat_to_axis_angle(q: np.ndarray) -> np.ndarray:
+    """``(..., 4)`` unit quaternions (w, x, y, z) -> ``(..., 4)`` (angle [rad], axis x, y, z),
+    as ``PoseBone.rotation_axis_angle`` stores them; the axis of no rotation is +Y."""
+    s = np.linalg.norm(q[..., 1:], axis=-1)
+    angle = 2.0 * np.arctan2(s, q[..., 0])
+    axis = np.where(s[..., None] > 1e-12, q[..., 1:] / np.maximum(s, 1e-300)[..., None], [0.0, 1.0, 0.0])
+    return np.concatenate([angle[..., None], axis], axis=-1)
+
+
 def quat_between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Shortest-arc rotation taking unit vectors ``u`` onto ``v`` (both ``(..., 3)``)."""
     u, v = np.broadcast_arrays(u, v)
@@ -388,11 +397,7 @@ class RetargetResult:
             return "rotation_euler", self.eulers[:, b]
         q = self.quaternions[:, b]
         if mode == "AXIS_ANGLE":
-            s = np.linalg.norm(q[:, 1:], axis=-1)
-            angle = 2 * np.arctan2(s, q[:, 0])
-            axis = np.where(s[:, None] > 1e-12, q[:, 1:] / np.maximum(s, 1e-300)[:, None],
-                            np.array([0.0, 1.0, 0.0]))
-            return "rotation_axis_angle", np.concatenate([angle[:, None], axis], axis=-1)
+            return "rotation_axis_angle", quat_to_axis_angle(q)
         return "rotation_quaternion", q
 
 

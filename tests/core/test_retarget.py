@@ -339,6 +339,11 @@ def test_quaternion_matrix_round_trip_and_axis_angle_channel():
     rv = aa[:, :1] * aa[:, 1:]
     np.testing.assert_allclose(Rotation.from_rotvec(rv).as_matrix(),
                                retarget.quat_to_matrix(result.quaternions[:, rig.index("LeftArm")]), atol=1e-9)
+    # The rest pose keys as angle 0 about +Y (Blender's default axis), not a NaN axis.
+    np.testing.assert_array_equal(retarget.quat_to_axis_angle(np.array([1.0, 0, 0, 0])), [0, 0, 1, 0])
+    back = retarget.quat_from_axis_angle(aa[:, 1:], aa[:, 0])
+    np.testing.assert_allclose(np.abs(np.einsum("ti,ti->t", back, result.quaternions[:, rig.index("LeftArm")])), 1.0,
+                               atol=1e-12)
 
 
 def test_model_axes_snap_despite_a_leaning_rest_spine():
