@@ -336,8 +336,6 @@ class Generation:
             raise ValueError("chunk_frames must be >= 1")
         self.model = model
         self.speech = speech  # raw features; each chunk is standardised when it runs
-        norm = model.speech_norm
-        self._shift, self._scale = norm.mean.astype(np.float32), (1.0 / norm.std).astype(np.float32)
         self.n_frames = int(speech.shape[0])
         self.chunk_frames = int(chunk_frames)
         self._frame_out = np.empty((self.n_frames, MOTION_DIM), np.float32)
@@ -389,8 +387,8 @@ class Generation:
         b = min(T, a + self.chunk_frames)
         wa, wb = max(0, a - w), min(T, b + w)
         idx = np.clip(np.arange(wa - w, wb + w), 0, T - 1)
-        speech = (self.speech[idx] - self._shift) * self._scale  # (wb-wa+2w, Dx) float32
-        windows = m.predict_frames(np.ascontiguousarray(speech, dtype=np.float32), wb - wa)
+        speech = m.speech_norm.apply(self.speech[idx])  # (wb-wa+2w, Dx) float32
+        windows = m.predict_frames(speech, wb - wa)
         merged = features.unstack_context(windows.reshape(wb - wa, m.width, MOTION_DIM))
         self._frame_out[a:b] = merged[a - wa: b - wa]
         self._next = b
