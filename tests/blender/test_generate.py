@@ -134,6 +134,68 @@ def test_bad_input_reports_and_changes_nothing(extension, compat, rig, tmp_path)
     assert _scene_state(rig) == before
 
 
+class _Event:
+    def __init__(self, type_):
+        self.type = type_
+
+
+def _modal_driver(extension, job):
+    """The operator's modal code on a stand-in for its instance: Blender's event loop does
+    not run in background mode, so the test sends the TIMER / ESC events itself. The job's
+    model runs in 8-frame chunks, so 3 s of speech takes several steps."""
+    op = extension.module("addon.operators").DDCCCAE_OT_generate_gestures
+    job.generation = type(job.generation)(job.model, job.generation.speech, chunk_frames=8)
+
+    class Driver:
+        _timer = None
+        _job = job
+        _stop, _done, _info, modal = op._stop, op._done, op._info, op.modal
+
+        def __init__(self):
+            self.reports = []
+
+        def report(self, kind, message):
+            self.reports.append((set(kind), message))
+
+    return Driver()
+
+
+def test_modal_run_steps_on_timer_events_and_esc_changes_nothing(extension, compat, gen, rig):
+    ctx = bpy.context
+    ctx.scene.render.fps = 25
+    old = bpy.data.actions.new("hand-made")
+    rig.animation_data_create()
+    compat.assign_action(rig, old)
+    before = _scene_state(rig)
+    last_motion = extension.module("addon.operators").LAST_MOTION
+    previous_motion = last_motion.get(rig.name)
+    options = gen.GenerateOptions(keep_previous="NLA")
+
+    job = gen.GestureJob(ctx, armature=rig, audio_path=str(SPEECH), options=options, report=lambda *_: None)
+    op = _modal_driver(extension, job)
+    assert op.modal(ctx, _Event('MOUSEMOVE')) == {'PASS_THROUGH'}
+    assert op.modal(ctx, _Event('TIMER')) == {'RUNNING_MODAL'}
+    assert 0 < job.progress < 1
+    assert op.modal(ctx, _Event('ESC')) == {'CANCELLED'}
+    assert op.reports == [({'WARNING'}, "Generate Gestures cancelled: nothing was changed")]
+    assert _scene_state(rig) == before
+    assert last_motion.get(rig.name) is previous_motion
+
+    job = gen.GestureJob(ctx, armature=rig, audio_path=str(SPEECH), options=options, report=lambda *_: None)
+    op = _modal_driver(extension, job)
+    job.report = op._info
+    seen, result = [], {'RUNNING_MODAL'}
+    while result == {'RUNNING_MODAL'}:
+        result = op.modal(ctx, _Event('TIMER'))
+        seen.append(job.progress)
+    assert result == {'FINISHED'} and len(seen) > 3 and seen == sorted(seen) and seen[-1] == 1.0
+    action, keyed, _ = _keyed_bones(compat, rig)
+    assert action is not old and len(keyed) == 45
+    assert any(s.action == old for t in rig.animation_data.nla_tracks for s in t.strips)
+    assert op.reports[-1][0] == {'INFO'} and op.reports[-1][1].startswith("keyed 45 bones")
+    np.testing.assert_array_equal(last_motion[rig.name], job.positions())
+
+
 def test_no_bone_mapped_is_refused(gen):
     arm_data = bpy.data.armatures.new("odd")
     arm = bpy.data.objects.new("odd", arm_data)
