@@ -189,3 +189,30 @@ def test_a_corpus_too_short_for_a_validation_part_still_trains(tmp_path):
     ckpt = torch.load(trainer.run(), weights_only=True)
     assert ckpt["progress"]["stage"] == "done"
     assert all(np.isnan(v["valid"]) and np.isfinite(v["train"]) for v in ckpt["final_losses"].values())
+
+
+def test_paper_preset_trains_from_the_genea_2020_release_layout(tmp_path):
+    """The paper's setup unchanged but for the epochs (1 per stage): batch 4096, 2 threads,
+    the GENEA 2020 release's folders (two takes, test audio without motion alongside)."""
+    import os
+
+    root = tmp_path / "GENEA_Challenge_2020_data_release"
+    for i in (1, 2):
+        for kind, ext in (("Audio", "wav"), ("Motion", "bvh")):
+            (root / "Training_data" / kind).mkdir(parents=True, exist_ok=True)
+            os.symlink(DATA / f"2_scott_0_1_1.{ext}", root / "Training_data" / kind / f"Recording_00{i}.{ext}")
+    (root / "Test_data" / "Audio").mkdir(parents=True)
+    os.symlink(UNSEEN, root / "Test_data" / "Audio" / "TestSeq001.wav")
+    model_cfg, train_cfg = train.load_config(ROOT / "presets" / "train" / "paper.toml")
+    assert train_cfg.batch_size == 4096 and train_cfg.epochs_dcccae == 500 and not train_cfg.mirror
+    configs = (model_cfg, dataclasses.replace(train_cfg, epochs_dcccae=1, epochs_regression=1, epochs_postfilter=1))
+    with pytest.warns(UserWarning, match="TestSeq001.wav"):  # test audio: no motion to pair with
+        ckpt = train.train(configs, root, tmp_path / "run", progress=False, log=lambda m: None)
+    log = json.loads((tmp_path / "run" / "train_log.json").read_text())
+    assert log["data"]["takes"] == ["Recording_001", "Recording_002"]
+    assert log["valid_frames"] == 2 * 500 and log["train_frames"] == 2 * 775
+    assert all(np.isfinite(v["train"]) for v in log["final_losses"].values())
+    model = runtime.load_model(export.export_model(ckpt, tmp_path / "model"))
+    samples, sr = audio.load_audio(UNSEEN)
+    motion = runtime.generate(model, samples[: 3 * sr], sr)
+    assert motion.shape[1:] == (45, 3) and np.isfinite(motion).all()
