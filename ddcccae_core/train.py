@@ -216,8 +216,8 @@ def keep_freed_memory(limit: int = 1 << 30) -> bool:
 
     By default glibc gives every allocation over 32 MB its own fresh mmap() and unmaps it on
     free, so each step's 4096×3500 window batch page-faults in anew (measured: gathering a
-    batch into fresh memory 2.5× slower than into reused memory; stage-1 steps 1.12× faster
-    with this). Affects the whole process: the training process keeps its peak footprint.
+    batch into fresh memory 2.5× slower than into reused memory; stage-1 autoencoder steps
+    1.06–1.14× faster with it, bench/bench_train.py). Affects the whole process: the training process keeps its peak footprint.
     Returns False (and changes nothing) where glibc's mallopt is not available.
     """
     name = ctypes.util.find_library("c")
@@ -473,8 +473,8 @@ class Trainer:
         def loss_on(pred, motion, idx, rows):
             x = pred[idx[rows]].reshape(len(rows), -1)
             y = motion[idx[rows]].reshape(len(rows), -1)
-            pf = m.postfilter
-            return pf.decoder.mse(pf.encoder(x), y - x if self.model_cfg.postfilter.residual else y)  # = filter_windows
+            pf = m.postfilter  # MSE(filter_windows(x), y); residual: filter_windows(x) = x + AE(x)
+            return pf.decoder.mse(pf.encoder(x), y - x if self.model_cfg.postfilter.residual else y)
 
         valid_fn = (lambda: loss_on(vpred, va.motion, vidx, torch.arange(len(vidx)))) if va else None
         return list(m.postfilter.parameters()), len(idx), lambda rows: loss_on(pred, tr.motion, idx, rows), valid_fn
