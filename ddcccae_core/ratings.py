@@ -291,13 +291,18 @@ def table_markdown(rows: list[dict], alpha: float = ALPHA) -> str:
     return "\n".join(lines) + "\n"
 
 
-def table_csv(rows: list[dict]) -> str:
+def _csv(rows: list[dict], columns: list[str], digits: int) -> str:
+    """CSV text of ``columns`` of each row; floats with ``digits`` decimals."""
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=TABLE_COLUMNS, lineterminator="\n")
+    w = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
     w.writeheader()
     for row in rows:
-        w.writerow({k: (_fmt(row[k], 4) if isinstance(row[k], float) else row[k]) for k in TABLE_COLUMNS})
+        w.writerow({k: (_fmt(row[k], digits) if isinstance(row[k], float) else row[k]) for k in columns})
     return buf.getvalue()
+
+
+def table_csv(rows: list[dict]) -> str:
+    return _csv(rows, TABLE_COLUMNS, 4)
 
 
 def pairwise_markdown(rows: list[dict], alpha: float = ALPHA_PAIRWISE) -> str:
@@ -312,13 +317,7 @@ def pairwise_markdown(rows: list[dict], alpha: float = ALPHA_PAIRWISE) -> str:
 
 
 def pairwise_csv(rows: list[dict]) -> str:
-    cols = ["a", "b", "n_pairs", "median_difference", "statistic", "p", "p_holm", "significant"]
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n")
-    w.writeheader()
-    for r in rows:
-        w.writerow({k: (_fmt(r[k], 6) if isinstance(r[k], float) else r[k]) for k in cols})
-    return buf.getvalue()
+    return _csv(rows, ["a", "b", "n_pairs", "median_difference", "statistic", "p", "p_holm", "significant"], 6)
 
 
 def box_plot(r: Ratings, path, *, title: str = "") -> Path:
