@@ -161,6 +161,12 @@ def empty_scene():
 
 
 @pytest.fixture
+def compat(extension):
+    """The installed extension's ``addon.compat`` module (Blender-version differences)."""
+    return extension.module("addon.compat")
+
+
+@pytest.fixture
 def armature(extension):
     """The installed extension's ``addon.armature`` module."""
     return extension.module("addon.armature")

@@ -14,11 +14,6 @@ from tests.support import FIXTURES
 SPEECH = FIXTURES / "speech" / "arctic_a0007.wav"
 
 
-@pytest.fixture
-def compat(extension):
-    return extension.module("addon.compat")
-
-
 def test_version_facts(compat):
     version = bpy.app.version
     assert compat.SLOTTED_ACTIONS == (version >= (4, 4, 0))

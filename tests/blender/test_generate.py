@@ -5,12 +5,8 @@ import bpy
 import numpy as np
 import pytest
 
+from tests.blender.build_options import AUDASPACE, needs_audio
 from tests.support import FIXTURES, GENEA2020_FBX, ROOT
-
-AUDASPACE = bool(getattr(bpy.app.build_options, "audaspace", False))
-needs_audio = pytest.mark.skipif(
-    not AUDASPACE, reason="this bpy build has no Audaspace (the PyPI 4.2 wheel): no sound strips; "
-                          "the audio-file path is tested on it instead")
 
 SPEECH = FIXTURES / "speech" / "arctic_a0009.wav"  # real speech, 16 kHz
 UPPER = {"Spine", "Spine1", "Spine2", "Spine3", "Neck", "Neck1", "Head"}
@@ -19,11 +15,6 @@ UPPER = {"Spine", "Spine1", "Spine2", "Spine3", "Neck", "Neck1", "Head"}
 @pytest.fixture
 def gen(extension):
     return extension.module("addon.generate")
-
-
-@pytest.fixture
-def compat(extension):
-    return extension.module("addon.compat")
 
 
 @pytest.fixture

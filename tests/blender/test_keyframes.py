@@ -21,11 +21,6 @@ def keyframes(extension):
 
 
 @pytest.fixture
-def compat(extension):
-    return extension.module("addon.compat")
-
-
-@pytest.fixture
 def errors(extension):
     return extension.module("ddcccae_core.errors")
 

@@ -5,9 +5,9 @@ import bpy
 import pytest
 
 from ddcccae_core import video
+from tests.blender.build_options import AUDASPACE
 from tests.support import FIXTURES
 
-AUDASPACE = bool(getattr(bpy.app.build_options, "audaspace", False))
 SPEECH = FIXTURES / "speech" / "arctic_a0007.wav"  # 4.0 s
 
 

@@ -5,13 +5,12 @@ import json
 import subprocess
 import sys
 
-import bpy
 import pytest
 
 from ddcccae_core import stimuli, video
+from tests.blender.build_options import AUDASPACE
 from tests.support import FIXTURES, GENEA2020_FBX, ROOT
 
-AUDASPACE = bool(getattr(bpy.app.build_options, "audaspace", False))
 BATCH = ROOT / "addon" / "batch.py"
 
 PLAN = """

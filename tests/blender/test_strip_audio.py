@@ -9,12 +9,9 @@ import pytest
 import soundfile as sf
 from scipy.signal import resample_poly
 
+from tests.blender.build_options import AUDASPACE, needs_audio
 from tests.support import FIXTURES, ROOT
 
-AUDASPACE = bool(getattr(bpy.app.build_options, "audaspace", False))
-needs_audio = pytest.mark.skipif(
-    not AUDASPACE, reason="this bpy build has no Audaspace (the PyPI 4.2 wheel): it cannot hold "
-                          "sound strips at all; the 4.5 and 5.0 tiers cover this file")
 SPEECH = FIXTURES / "speech" / "arctic_a0007.wav"  # 16 kHz mono, 4.0 s
 OGG = ROOT / "examples" / "speech_librivox_kittens.ogg"  # 44.1 kHz mono, 12 s
 
@@ -22,11 +19,6 @@ OGG = ROOT / "examples" / "speech_librivox_kittens.ogg"  # 44.1 kHz mono, 12 s
 @pytest.fixture
 def sa(extension):
     return extension.module("addon.strip_audio")
-
-
-@pytest.fixture
-def compat(extension):
-    return extension.module("addon.compat")
 
 
 def _scene(fps=24, fps_base=1.0):
