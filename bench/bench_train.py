@@ -50,12 +50,8 @@ def reconstruction_steps(tiled, model_cfg, batch_size: int, rounds: int = 5) -> 
     each (loss, allocator) variant: loss "direct" (F.mse_loss of the formed reconstruction)
     or "MLP.mse"; allocator "glibc default" (allocations over 32 MB mmap()ed afresh) or
     "kept" (train.keep_freed_memory). Variants are interleaved round by round."""
-    import ctypes
-    import ctypes.util
-
     from ddcccae_core.model import GestureModel
 
-    mallopt = ctypes.CDLL(ctypes.util.find_library("c")).mallopt
     torch.manual_seed(0)
     model = GestureModel(model_cfg)
     aes = [model.speech_ae, model.motion_ae]
@@ -69,7 +65,7 @@ def reconstruction_steps(tiled, model_cfg, batch_size: int, rounds: int = 5) -> 
         if allocator == "kept":
             train.keep_freed_memory()
         else:
-            mallopt(-3, 32 << 20), mallopt(-1, 128 << 10)  # M_MMAP_THRESHOLD, M_TRIM_THRESHOLD
+            train.set_malloc_thresholds(mmap=32 << 20, trim=128 << 10)  # glibc's defaults
         t0 = time.perf_counter()
         opt.zero_grad(set_to_none=True)
         views = [streams.speech_windows(rows), streams.motion_windows(rows)]

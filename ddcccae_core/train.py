@@ -216,18 +216,24 @@ def keep_freed_memory(limit: int = 1 << 30) -> bool:
 
     By default glibc gives every allocation over 32 MB its own fresh mmap() and unmaps it on
     free, so each step's 4096×3500 window batch page-faults in anew (measured: gathering a
-    batch into fresh memory 2.5× slower than into reused memory; stage-1 autoencoder steps
-    1.06–1.14× faster with it, bench/bench_train.py). Affects the whole process: the training process keeps its peak footprint.
+    batch into fresh memory 2.5× slower than into reused memory; whole stage-1 steps 1.12×
+    faster in separate-process runs, 0.98–1.14× in bench/bench_train.py's interleaved
+    rounds, i.e. within its noise). Affects the whole process: the training process keeps
+    its peak footprint.
     Returns False (and changes nothing) where glibc's mallopt is not available.
     """
-    name = ctypes.util.find_library("c")
+    return set_malloc_thresholds(mmap=limit, trim=2 * limit)
+
+
+def set_malloc_thresholds(*, mmap: int, trim: int) -> bool:
+    """glibc's ``M_MMAP_THRESHOLD`` and ``M_TRIM_THRESHOLD`` (bytes), via mallopt; False
+    where there is no mallopt. glibc's defaults: 32 MB (its dynamic ceiling) and 128 kB."""
     try:
-        libc = ctypes.CDLL(name)
-        mallopt = libc.mallopt
+        mallopt = ctypes.CDLL(ctypes.util.find_library("c")).mallopt
     except (OSError, AttributeError, TypeError):
         return False
     m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
-    return bool(mallopt(m_mmap_threshold, limit)) and bool(mallopt(m_trim_threshold, 2 * limit))
+    return bool(mallopt(m_mmap_threshold, mmap)) and bool(mallopt(m_trim_threshold, trim))
 
 
 def batches(n: int, batch_size: int, seed: int, stage: int, epoch: int) -> list[torch.Tensor]:
