@@ -40,3 +40,12 @@ class BoneMapError(GestureError):
 
 class StudyError(GestureError):
     """A study plan, key or results file that cannot be used (names the file and the entry)."""
+
+
+class OutputError(GestureError):
+    """An output path that cannot be written: missing or unwritable folder, a folder given
+    for a file, the same path as an input, a suffix the writer does not produce."""
+
+
+class LibraryError(GestureError):
+    """A motion library (``.npz`` + manifest) or a library source that cannot be used."""

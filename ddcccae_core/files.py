@@ -1,0 +1,130 @@
+"""Writing outputs without damaging what was there.
+
+Every output the project writes (``.npy``, ``.bvh``, ``.blend``, ``.mp4``, study files,
+tables, libraries) goes through :func:`atomic_path`: the writer fills a temporary file in the
+destination's own folder (same file system, so the final rename is atomic), and only a
+complete file is moved onto the destination with :func:`os.replace`. A failed or interrupted
+write (an exception, Ctrl-C, a full disk, a file-size limit) removes the temporary file and
+leaves whatever was at the destination byte for byte as it was.
+
+:func:`check_output_path` validates a destination before any work starts (folder exists and
+is writable, the path is not a folder, it is none of the inputs, its suffix is one the writer
+produces), so that a run that would fail at its end fails at its start instead.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterable, Iterator
+
+from .errors import OutputError
+
+
+def _temporary_name(path: Path) -> Path:
+    # Hidden, unique per process and call, and with the destination's suffix so that writers
+    # which pick the format from the name (numpy, Blender's movie writer) still do.
+    return path.with_name(f".{path.stem}.{os.getpid()}.{secrets.token_hex(4)}.tmp{path.suffix}")
+
+
+@contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; on a normal exit move it onto ``path``.
+
+    On any exception (KeyboardInterrupt included) the temporary file is removed and the
+    exception propagates; ``path`` is untouched. The writer must create the temporary file
+    itself (it does not exist when yielded).
+    """
+    path = Path(path)
+    tmp = _temporary_name(path)
+    try:
+        yield tmp
+        if not tmp.exists():
+            raise OutputError(f"{path}: nothing was written")
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (see :func:`atomic_path`); returns the path."""
+    path = Path(path)
+    try:
+        with atomic_path(path) as tmp:
+            tmp.write_bytes(data)
+    except OSError as err:
+        raise OutputError(f"cannot write {path}: {err.strerror or err}") from None
+    return path
+
+
+def write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write UTF-8 ``text`` to ``path`` atomically; returns the path."""
+    return write_bytes(path, text.encode("utf-8"))
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return a.resolve() == b.resolve() or (a.exists() and b.exists() and os.path.samefile(a, b))
+    except OSError:
+        return False
+
+
+def check_output_path(path: str | os.PathLike, *, what: str = "output",
+                      suffixes: Iterable[str] | None = None,
+                      inputs: Iterable[str | os.PathLike | None] = (),
+                      create_parent: bool = False) -> Path:
+    """Check a destination before anything is computed or written; return it as a Path.
+
+    what: how the message names it (``--out``, ``-o`` ...). suffixes: the allowed suffixes
+    (lower case, with the dot), None for any. inputs: paths the run reads, which the output
+    must not be. create_parent: make a missing parent folder (``mkdir -p``) instead of failing.
+    Raises OutputError with one line naming the path and the reason.
+    """
+    if path is None or str(path) == "":
+        raise OutputError(f"{what}: no path given")
+    path = Path(path)
+    if suffixes is not None:
+        allowed = tuple(suffixes)
+        if path.suffix.lower() not in allowed:
+            raise OutputError(f"{what} {path}: the file name must end in {' or '.join(allowed)}")
+    if path.is_dir():
+        raise OutputError(f"{what} {path} is a directory")
+    if path.exists() and not path.is_file():
+        raise OutputError(f"{what} {path} is not a regular file")
+    for other in inputs:
+        if other is not None and _same_file(path, Path(other)):
+            raise OutputError(f"{what} {path} is also an input; choose another output path")
+    parent = path.parent
+    if not parent.exists():
+        if not create_parent:
+            raise OutputError(f"{what} {path}: the folder {parent} does not exist")
+        try:
+            parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise OutputError(f"{what} {path}: cannot create the folder {parent} ({err.strerror or err})") from None
+    if not parent.is_dir():
+        raise OutputError(f"{what} {path}: {parent} is not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputError(f"{what} {path}: the folder {parent} is not writable")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise OutputError(f"{what} {path} exists and is not writable")
+    return path
+
+
+def check_output_dir(path: str | os.PathLike, *, what: str = "--out") -> Path:
+    """Check (and create) an output folder before any work; return it as a Path."""
+    if path is None or str(path) == "":
+        raise OutputError(f"{what}: no folder given")
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{what} {path} is a file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise OutputError(f"{what} {path}: cannot create the folder ({err.strerror or err})") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise OutputError(f"{what} {path}: the folder is not writable")
+    return path
