@@ -1,0 +1,607 @@
+"""Motion libraries: real captured motion in the model's space, for motion matching.
+
+Runs inside Blender too (the add-on builds libraries from BVH files and actions), so it uses
+numpy and the standard library only.
+
+A library is ``positions (N, 45, 3)`` float32 at 20 fps in model space (``skeleton.JOINTS``,
+Hips-relative, BVH axes, Y up, centimetres) cut into clips (``clip_starts``), a joint mask
+(joints the sources really carry; the others are filled in and the search ignores them),
+the reference bone lengths every clip was re-proportioned to, and a JSON manifest (sources,
+frame counts, licence per source, format version). Decisions (``docs/matching.md``,
+"Motion library"):
+
+* **Units.** A clip whose arm chain (upper arm + forearm, mean of both sides) is shorter
+  than 5 units is taken to be in metres and scaled by 100; anything else is taken as
+  centimetres (the BEAT, Trinity and ZEGGS captures are).
+* **Filled joints.** Processed parent first. A joint the source lacks that lies between two
+  joints it has along the primary chain (Spine1-3, Neck, Neck1 between Spine and Head; a
+  Shoulder between Spine3 and Arm) takes its place on the Trinity rest chain between them,
+  turned (smallest rotation) and scaled so that the chain's ends land on the two carried
+  joints. A joint with nothing carried below
+  it (fingers, a missing Head) takes its Trinity rest offset, turned by the smallest
+  rotation that carries the Trinity rest direction of the nearest bone above it onto that
+  bone's direction in the frame, and scaled by that bone's length ratio. Twist is unknown
+  from positions, so filled fingers only follow the forearm; they are masked out.
+* **Proportions.** Every clip is re-proportioned to one reference skeleton, the first
+  clip's own bone lengths (median over its frames, after unit scaling and filling): each
+  bone vector ``p[j] - p[parent]`` is scaled by ``reference / clip median`` and the chain
+  rebuilt from the Hips outwards, so directions are kept and the lengths become the
+  reference's. A clip whose lengths already are the reference's is stored unchanged, so a
+  library of one source holds exactly that source's positions.
+* **Mirroring.** A mirrored copy (``skeleton.mirror_positions`` of the re-proportioned clip)
+  is its own clip, right after its original. Its left and right bone lengths are the
+  reference's swapped.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import zipfile
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+
+from . import skeleton
+from .errors import GestureError, LibraryError
+from .skeleton import JOINTS, N_JOINTS, PARENTS
+
+FORMAT = "ddcccae-gestures-library"
+FORMAT_VERSION = 1
+FPS = 20.0
+#: The bundled library: the BEAT take 2_scott_0_1_1 and its mirror image (CC BY-NC 4.0).
+BUNDLED_LIBRARY = Path(__file__).resolve().parent / "models" / "default" / "library.npz"
+
+#: Joints every library source must carry: without both arm chains there is nothing to match.
+REQUIRED_JOINTS = tuple(f"{s}{j}" for s in ("Right", "Left") for j in ("Arm", "ForeArm", "Hand"))
+#: An arm chain (upper arm + forearm) shorter than this many units means the clip is in metres.
+METRES_BELOW = 5.0
+#: Most frames a library may hold (12 h at 20 fps, 467 MB of float32 positions): bounds what
+#: a file or a folder of sources can make the loader or builder allocate.
+MAX_FRAMES = int(12 * 3600 * FPS)
+#: Largest manifest member accepted (bytes of JSON).
+MAX_MANIFEST_BYTES = 16 * 1024 * 1024
+#: Longest licence text kept per source (characters).
+MAX_LICENCE_CHARS = 4000
+
+_ARRAYS = ("positions", "clip_starts", "joint_mask", "bone_lengths", "manifest")
+
+
+class LibraryCancelled(LibraryError):
+    """The build was cancelled (``cancel()`` returned True); nothing was written."""
+
+
+def _bone_vectors(p: np.ndarray) -> np.ndarray:
+    """``(..., 45, 3)`` vector of each joint from its parent (from the Hips origin for Spine)."""
+    parent = np.where(PARENTS[:, None] >= 0, p[..., np.maximum(PARENTS, 0), :], 0.0)
+    return p - parent
+
+
+def bone_lengths(positions: np.ndarray) -> np.ndarray:
+    """``(45,)`` float64 median over frames of each joint's distance to its parent (Spine: to
+    the Hips origin). positions: ``(T, 45, 3)`` model space."""
+    return np.median(np.linalg.norm(_bone_vectors(np.asarray(positions, dtype=np.float64)), axis=-1),
+                     axis=0)
+
+
+@dataclass(frozen=True, eq=False)  # arrays inside: compare fields explicitly
+class MotionLibrary:
+    """Captured motion in model space, cut into clips.
+
+    positions: ``(N, 45, 3)`` float32, 20 fps, Hips-relative, BVH axes (Y up), cm, one
+        skeleton (every clip re-proportioned to ``bone_lengths``).
+    clip_starts: ``(C+1,)`` int64 ascending, ``clip_starts[0] == 0``, ``clip_starts[-1] == N``;
+        clip ``c`` is frames ``[clip_starts[c], clip_starts[c+1])``, at least one frame each.
+        A mirrored copy is its own clip; continuation never crosses a boundary.
+    joint_mask: ``(45,)`` bool, joints every clip really carries; the others are filled in
+        and the search must ignore them.
+    manifest: JSON-able dict (format, format_version, fps, joints, frames, clips, seconds,
+        sources: one entry per clip ``{name, frames, seconds, mirrored, licence, ...}``).
+    bone_lengths: ``(45,)`` float32 reference length (cm) of each joint's bone from its
+        parent (Spine: from the Hips); None = measured from the first clip.
+    """
+
+    positions: np.ndarray
+    clip_starts: np.ndarray
+    joint_mask: np.ndarray
+    manifest: dict
+    bone_lengths: np.ndarray | None = field(default=None)
+
+    def __post_init__(self):
+        p = np.asarray(self.positions)
+        if p.dtype != np.float32 or p.ndim != 3 or p.shape[1:] != (N_JOINTS, 3):
+            raise LibraryError(f"library positions must be (N, {N_JOINTS}, 3) float32, "
+                               f"got {p.shape} {p.dtype}")
+        if p.shape[0] == 0:
+            raise LibraryError("the library has no frames")
+        if p.shape[0] > MAX_FRAMES:
+            raise LibraryError(f"the library has {p.shape[0]} frames, more than the "
+                               f"{MAX_FRAMES} ({MAX_FRAMES / FPS / 3600:.0f} h) a library may hold")
+        if not np.all(np.isfinite(p)):
+            raise LibraryError("library positions contain NaN or infinite values")
+        starts = np.asarray(self.clip_starts)
+        if starts.dtype != np.int64 or starts.ndim != 1 or len(starts) < 2 or starts[0] != 0 \
+                or starts[-1] != p.shape[0] or np.any(np.diff(starts) < 1):
+            raise LibraryError(f"clip_starts must be (C+1,) int64 from 0 to {p.shape[0]}, strictly "
+                               f"ascending; got {starts.shape} {starts.dtype}")
+        mask = np.asarray(self.joint_mask)
+        if mask.dtype != np.bool_ or mask.shape != (N_JOINTS,):
+            raise LibraryError(f"joint_mask must be ({N_JOINTS},) bool, got {mask.shape} {mask.dtype}")
+        lacking = [j for j in REQUIRED_JOINTS if not mask[skeleton.JOINT_INDEX[j]]]
+        if lacking:
+            raise LibraryError(f"the library's skeleton lacks the arm joints {', '.join(lacking)}")
+        if self.bone_lengths is None:
+            lengths = bone_lengths(p[starts[0]:starts[1]]).astype(np.float32)
+        else:
+            lengths = np.asarray(self.bone_lengths)
+            if lengths.dtype != np.float32 or lengths.shape != (N_JOINTS,) or \
+                    not np.all(np.isfinite(lengths)) or np.any(lengths < 0):
+                raise LibraryError(f"bone_lengths must be ({N_JOINTS},) finite float32 >= 0, "
+                                   f"got {lengths.shape} {lengths.dtype}")
+        if not isinstance(self.manifest, dict):
+            raise LibraryError("the library manifest must be a dict")
+        for name, value in (("positions", p), ("clip_starts", starts), ("joint_mask", mask),
+                            ("bone_lengths", lengths)):
+            value = np.ascontiguousarray(value)
+            value.flags.writeable = False  # frozen means frozen: shared arrays stay intact
+            object.__setattr__(self, name, value)
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.positions.shape[0])
+
+    @property
+    def n_clips(self) -> int:
+        return int(len(self.clip_starts) - 1)
+
+    @property
+    def seconds(self) -> float:
+        return self.n_frames / FPS
+
+    def clip(self, c: int) -> np.ndarray:
+        """``(T_c, 45, 3)`` positions of clip ``c`` (a read-only view)."""
+        if not 0 <= c < self.n_clips:
+            raise LibraryError(f"clip {c} out of range (the library has {self.n_clips})")
+        return self.positions[self.clip_starts[c]:self.clip_starts[c + 1]]
+
+    def clip_index(self) -> np.ndarray:
+        """``(N,)`` int64: the clip each frame belongs to."""
+        return np.repeat(np.arange(self.n_clips, dtype=np.int64), np.diff(self.clip_starts))
+
+
+# ---------------------------------------------------------------------------------------
+# Filling, units and proportions
+
+
+def _children() -> list[list[int]]:
+    kids: list[list[int]] = [[] for _ in range(N_JOINTS)]
+    for j, p in enumerate(PARENTS):
+        if p >= 0:
+            kids[int(p)].append(j)
+    return kids
+
+
+_CHILDREN = _children()
+
+
+def _trinity_rest_positions() -> np.ndarray:
+    """``(45, 3)`` float64 rest positions of the model joints on the Trinity skeleton (cm,
+    Hips-relative)."""
+    from . import bvh
+
+    rest = bvh.trinity_rest()
+    pos = bvh.forward_kinematics(rest)[0]
+    idx = skeleton.joint_indices(rest.names)
+    return pos[idx] - pos[rest.root_index()]
+
+
+_REST_CACHE: list[np.ndarray] = []
+
+
+def _rest() -> np.ndarray:
+    if not _REST_CACHE:
+        _REST_CACHE.append(_trinity_rest_positions())
+    return _REST_CACHE[0]
+
+
+def _swing(u: np.ndarray, v: np.ndarray, o: np.ndarray) -> np.ndarray:
+    """Rotate the fixed vector ``o (3,)`` by the smallest rotation taking the unit vector
+    ``u (3,)`` onto each unit vector ``v (T, 3)``; returns ``(T, 3)``."""
+    c = v @ u
+    w = np.cross(np.broadcast_to(u, v.shape), v)
+    out = o * c[:, None] + np.cross(w, o) + w * ((w @ o) / np.maximum(1.0 + c, 1e-12))[:, None]
+    opposite = c < -1.0 + 1e-9
+    if np.any(opposite):  # half a turn about any axis perpendicular to u
+        a = np.cross(u, [1.0, 0.0, 0.0] if abs(u[0]) < 0.9 else [0.0, 1.0, 0.0])
+        a /= np.linalg.norm(a)
+        out[opposite] = 2.0 * (a @ o) * a - o
+    return out
+
+
+def fill_missing(positions: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Fill in the joints a source lacks (module docstring, "Filled joints").
+
+    positions: ``(T, 45, 3)`` model space; rows of joints outside ``mask (45,) bool`` are
+    ignored (may be NaN). Returns ``(T, 45, 3)`` float64 with every joint finite; carried
+    joints are unchanged.
+    """
+    out = np.array(positions, dtype=np.float64)
+    rest = _rest()
+    rest_bone = _bone_vectors(rest)
+    rest_len = np.linalg.norm(rest_bone, axis=-1)
+    present = np.array(mask, dtype=bool)
+    done = present.copy()
+    n = out.shape[0]
+    for j in range(N_JOINTS):  # parents come before their children in JOINTS
+        if present[j]:
+            continue
+        parent = int(PARENTS[j])
+        # Down the primary chain (first child) to the nearest carried joint.
+        k, target = j, None
+        while _CHILDREN[k]:
+            k = _CHILDREN[k][0]
+            if present[k]:
+                target = k
+                break
+        if target is not None:
+            out[:, j] = _between(out, present, rest, j, target)
+        else:
+            start = out[:, parent] if parent >= 0 else np.zeros((n, 3))
+            out[:, j] = start + _turned_rest_offset(out, done, rest, rest_bone, rest_len, j)
+        done[j] = True
+    return out
+
+
+def _between(out, present, rest, j, target) -> np.ndarray:
+    """``(T, 3)``: joint ``j`` between its nearest carried ancestor A (or the Hips origin) and
+    the carried joint ``target`` below it: the Trinity rest chain from A to ``target``, turned
+    (smallest rotation) and scaled so that its ends land on A and ``target``."""
+    a = int(PARENTS[j])
+    while a >= 0 and not present[a]:
+        a = int(PARENTS[a])
+    start = out[:, a] if a >= 0 else np.zeros((out.shape[0], 3))
+    rest_start = rest[a] if a >= 0 else np.zeros(3)
+    rest_span = rest[target] - rest_start
+    rest_norm = np.linalg.norm(rest_span)
+    span = out[:, target] - start
+    norm = np.linalg.norm(span, axis=-1)
+    if rest_norm < 1e-9:  # degenerate rest chain: halfway
+        return start + 0.5 * span
+    v = span / np.maximum(norm, 1e-12)[:, None]
+    turned = _swing(rest_span / rest_norm, v, rest[j] - rest_start)
+    return start + turned * (norm / rest_norm)[:, None]
+
+
+def _turned_rest_offset(out, done, rest, rest_bone, rest_len, j) -> np.ndarray:
+    """``(T, 3)``: joint ``j``'s Trinity rest offset turned and scaled like the nearest bone
+    above it that has a length both in the rest pose and in the clip."""
+    a = int(PARENTS[j])
+    while a >= 0:
+        p = int(PARENTS[a])
+        bone = out[:, a] - (out[:, p] if p >= 0 else 0.0)
+        length = np.linalg.norm(bone, axis=-1)
+        if rest_len[a] > 1e-6 and np.median(length) > 1e-6:
+            v = bone / np.maximum(length, 1e-12)[:, None]
+            u = rest_bone[a] / rest_len[a]
+            scale = (length / rest_len[a])[:, None]
+            return _swing(u, v, rest_bone[j]) * scale
+        a = p
+    return np.broadcast_to(rest_bone[j], (out.shape[0], 3)).copy()
+
+
+def unit_scale(positions: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """100.0 if the clip's arm chain (upper arm + forearm, mean of both sides, median over
+    frames) is shorter than 5 units (metres), else 1.0 (centimetres)."""
+    lengths = bone_lengths(positions)
+    chain = np.mean([lengths[skeleton.JOINT_INDEX[f"{s}{j}"]] for s in ("Right", "Left")
+                     for j in ("ForeArm", "Hand")]) * 2.0
+    if not chain > 0:
+        raise LibraryError("the arm joints do not move apart (zero-length arms)")
+    return 100.0 if chain < METRES_BELOW else 1.0
+
+
+def reproportion(positions: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Re-proportion ``(T, 45, 3)`` positions to the ``(45,)`` reference bone lengths: each
+    bone vector is scaled by ``reference / clip median length`` (bones of zero length stay
+    zero) and the chain rebuilt from the Hips outwards. Directions are kept. Returns
+    float64; a clip whose lengths already equal the reference comes back unchanged."""
+    p = np.asarray(positions, dtype=np.float64)
+    src = bone_lengths(p)
+    scale = np.where(src > 1e-9, np.asarray(reference, dtype=np.float64) / np.maximum(src, 1e-9), 1.0)
+    if np.all(scale == 1.0):
+        return p.copy()
+    bones = _bone_vectors(p)
+    out = np.empty_like(p)
+    for j in range(N_JOINTS):
+        parent = int(PARENTS[j])
+        out[:, j] = (out[:, parent] if parent >= 0 else 0.0) + scale[j] * bones[:, j]
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# Building
+
+
+def _as_list(value, n: int, what: str) -> list:
+    if isinstance(value, str) or value is None:
+        return [value or ""] * n
+    value = list(value)
+    if len(value) != n:
+        raise LibraryError(f"{what}: {len(value)} given for {n} clips")
+    return value
+
+
+def _licence_text(text) -> str:
+    if not isinstance(text, str):
+        raise LibraryError(f"a licence must be text, got {type(text).__name__}")
+    return text.strip()[:MAX_LICENCE_CHARS]
+
+
+def from_clips(clips: Sequence[np.ndarray], *, names: Sequence[str], licences="",
+               joint_mask=None, mirror: bool = False, details: Sequence[dict] | None = None,
+               cancel: Callable[[], bool] | None = None) -> MotionLibrary:
+    """A library from clips already in model space at 20 fps.
+
+    clips: sequence of ``(T_i, 45, 3)`` positions (any float dtype, any units/proportions;
+        Hips-relative, BVH axes). Joints outside the mask are ignored (may be NaN) and
+        filled in (module docstring).
+    names: one label per clip (file name, action name). licences: one text for all clips
+        or one per clip. joint_mask: ``(45,)`` bool for all clips, or ``(C, 45)`` one per
+        clip; None = every joint carried. mirror: add each clip's left/right mirror image as
+        its own clip, right after it. details: optional extra manifest fields per clip
+        (JSON-able dicts, e.g. the path, source frame rate, joint map).
+    Raises LibraryError: no clips, an empty clip, a mask without the arm joints, NaN/Inf in
+    carried joints, wrong shapes, more than MAX_FRAMES frames.
+    """
+    clips = list(clips)
+    if not clips:
+        raise LibraryError("no clips: a library needs at least one clip with frames")
+    n = len(clips)
+    names = _as_list(names, n, "names")
+    licences = [_licence_text(t) for t in _as_list(licences, n, "licences")]
+    details = [{}] * n if details is None else _as_list(details, n, "details")
+    if joint_mask is None:
+        masks = np.ones((n, N_JOINTS), dtype=bool)
+    else:
+        masks = np.asarray(joint_mask)
+        if masks.dtype != np.bool_ or masks.shape not in ((N_JOINTS,), (n, N_JOINTS)):
+            raise LibraryError(f"joint_mask must be ({N_JOINTS},) or ({n}, {N_JOINTS}) bool, "
+                               f"got {masks.shape} {masks.dtype}")
+        masks = np.broadcast_to(masks, (n, N_JOINTS))
+    total = 0
+    for c, clip in enumerate(clips):
+        shape = np.shape(clip)
+        if len(shape) != 3 or shape[1:] != (N_JOINTS, 3):
+            raise LibraryError(f"{names[c]}: clip must be (T, {N_JOINTS}, 3), got {shape}")
+        if shape[0] < 1:
+            raise LibraryError(f"{names[c]}: no frames at {FPS:g} fps")
+        total += shape[0] * (2 if mirror else 1)
+        lacking = [j for j in REQUIRED_JOINTS if not masks[c][skeleton.JOINT_INDEX[j]]]
+        if lacking:
+            raise LibraryError(f"{names[c]}: the skeleton lacks the arm joints {', '.join(lacking)}")
+    if total > MAX_FRAMES:
+        raise LibraryError(f"the sources give {total} frames, more than the {MAX_FRAMES} "
+                           f"({MAX_FRAMES / FPS / 3600:.0f} h) a library may hold")
+
+    positions = np.empty((total, N_JOINTS, 3), dtype=np.float32)
+    starts = [0]
+    sources = []
+    reference = None
+    library_mask = np.ones(N_JOINTS, dtype=bool)
+    for c, clip in enumerate(clips):
+        if cancel is not None and cancel():
+            raise LibraryCancelled("cancelled")
+        mask = np.array(masks[c], dtype=bool)
+        clip = np.asarray(clip)
+        if not np.issubdtype(clip.dtype, np.number):
+            raise LibraryError(f"{names[c]}: positions must be numeric, got {clip.dtype}")
+        if not np.all(np.isfinite(clip[:, mask])):
+            raise LibraryError(f"{names[c]}: positions contain NaN or infinite values")
+        scale = unit_scale(np.where(mask[None, :, None], clip, 0.0).astype(np.float64))
+        filled = fill_missing(clip * scale if scale != 1.0 else clip, mask)
+        if reference is None:
+            reference = bone_lengths(filled)
+        body = reproportion(filled, reference)
+        variants = [(body, mask, False)]
+        if mirror:
+            variants.append((skeleton.mirror_positions(body), mask[skeleton.MIRROR], True))
+        for data, m, mirrored in variants:
+            t0 = starts[-1]
+            positions[t0:t0 + len(data)] = data
+            starts.append(t0 + len(data))
+            library_mask &= m
+            entry = {"name": str(names[c]), "frames": int(len(data)),
+                     "seconds": round(len(data) / FPS, 3), "mirrored": mirrored,
+                     "licence": licences[c], "joints_carried": int(m.sum()),
+                     "unit_scale": scale}
+            entry.update({k: v for k, v in dict(details[c]).items() if k not in entry})
+            sources.append(entry)
+    if not np.all(np.isfinite(positions)):
+        raise LibraryError("positions contain values too large for float32")
+    manifest = {
+        "format": FORMAT, "format_version": FORMAT_VERSION, "fps": FPS,
+        "joints": list(JOINTS), "frames": int(total), "clips": len(sources),
+        "seconds": round(total / FPS, 3),
+        "joints_carried": [j for j, m in zip(JOINTS, library_mask) if m],
+        "reference": {"source": sources[0]["name"], "units": "cm",
+                      "note": "every clip re-proportioned to the first clip's bone lengths"},
+        "sources": sources,
+    }
+    try:
+        json.dumps(manifest)
+    except (TypeError, ValueError) as err:
+        raise LibraryError(f"library details are not JSON-able: {err}") from None
+    return MotionLibrary(positions, np.asarray(starts, dtype=np.int64), library_mask, manifest,
+                         reference.astype(np.float32))
+
+
+# ---------------------------------------------------------------------------------------
+# Files
+
+
+def _npy_bytes(array: np.ndarray) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    np.lib.format.write_array(buf, np.ascontiguousarray(array), allow_pickle=False)
+    return buf.getvalue()
+
+
+def save(library: MotionLibrary, path) -> Path:
+    """Write ``library`` to ``path`` (``.npz``): plain arrays ``positions`` float32,
+    ``clip_starts`` int64, ``joint_mask`` bool, ``bone_lengths`` float32 and ``manifest``
+    (UTF-8 JSON as uint8). Atomic: a failed write leaves an existing file as it was.
+    OutputError for a path that cannot be written."""
+    from .files import atomic_path, check_output_path
+    from .errors import OutputError
+
+    path = check_output_path(path, what="library", suffixes=(".npz",))
+    manifest = json.dumps(library.manifest, ensure_ascii=False, indent=1).encode("utf-8")
+    members = {"manifest": np.frombuffer(manifest, dtype=np.uint8),
+               "positions": library.positions, "clip_starts": library.clip_starts,
+               "joint_mask": library.joint_mask, "bone_lengths": library.bone_lengths}
+    try:
+        with atomic_path(path) as tmp:
+            # Stored, not deflated: the positions barely compress and loading stays a plain read.
+            with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as zf:
+                for name, array in members.items():
+                    zf.writestr(f"{name}.npy", _npy_bytes(array))
+    except OSError as err:
+        raise OutputError(f"cannot write {path}: {err.strerror or err}") from None
+    return path
+
+
+def _member_header(zf: zipfile.ZipFile, name: str, where: str):
+    """(shape, dtype) of ``name.npy`` from its header alone, without reading the data."""
+    try:
+        info = zf.getinfo(f"{name}.npy")
+    except KeyError:
+        raise LibraryError(f"{where}: not a motion library (no {name!r} array)") from None
+    with zf.open(info) as fh:
+        version = np.lib.format.read_magic(fh)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
+        elif version in ((2, 0), (3, 0)):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
+        else:
+            raise LibraryError(f"{where}: array {name!r} has an unknown .npy version {version}")
+        header_size = fh.tell()
+    if fortran or dtype.hasobject:
+        raise LibraryError(f"{where}: array {name!r} is not a plain C-ordered array")
+    expected = header_size + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    if info.file_size != expected:
+        raise LibraryError(f"{where}: array {name!r} is truncated or padded "
+                           f"({info.file_size} bytes for {shape} {dtype})")
+    return tuple(shape), dtype
+
+
+def _read_member(zf: zipfile.ZipFile, name: str) -> np.ndarray:
+    with zf.open(f"{name}.npy") as fh:
+        return np.lib.format.read_array(fh, allow_pickle=False)
+
+
+def load(path=None) -> MotionLibrary:
+    """Read a library written by :func:`save`; None = the bundled library.
+
+    Never unpickles. Checks the format name and version, the joint set, and every array's
+    shape and dtype against the manifest before reading it (a file cannot make the loader
+    allocate more than its manifest's frame count, itself at most MAX_FRAMES). LibraryError
+    naming the file for anything missing, corrupt, truncated or mismatched.
+    """
+    path = BUNDLED_LIBRARY if path is None else Path(path)
+    where = str(path)
+    if path.is_dir():
+        raise LibraryError(f"{where} is a folder, not a library file (.npz)")
+    if not path.exists():
+        raise LibraryError(f"{where}: no such library file")
+    try:
+        with zipfile.ZipFile(path) as zf:
+            return _load_zip(zf, where)
+    except LibraryError:
+        raise
+    except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, OSError) as err:
+        raise LibraryError(f"{where}: not a readable motion library (corrupt or truncated .npz: "
+                           f"{err})") from None
+
+
+def _load_zip(zf: zipfile.ZipFile, where: str) -> MotionLibrary:
+    shape, dtype = _member_header(zf, "manifest", where)
+    if dtype != np.uint8 or len(shape) != 1 or shape[0] > MAX_MANIFEST_BYTES:
+        raise LibraryError(f"{where}: the manifest must be at most {MAX_MANIFEST_BYTES} bytes of "
+                           f"uint8 JSON, got {shape} {dtype}")
+    try:
+        manifest = json.loads(_read_member(zf, "manifest").tobytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise LibraryError(f"{where}: the manifest is not valid JSON ({err})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
+        raise LibraryError(f"{where}: not a motion library (format {found!r}, expected {FORMAT!r})")
+    version = manifest.get("format_version")
+    if version != FORMAT_VERSION:
+        raise LibraryError(f"{where}: library format version {version!r}; this version of the "
+                           f"add-on reads version {FORMAT_VERSION} (rebuild the library)")
+    if manifest.get("joints") != list(JOINTS):
+        joints = manifest.get("joints")
+        count = len(joints) if isinstance(joints, list) else "?"
+        raise LibraryError(f"{where}: built for another joint set ({count} joints); this model "
+                           f"uses the {N_JOINTS} Trinity upper-body joints (rebuild the library)")
+    if manifest.get("fps") != FPS:
+        raise LibraryError(f"{where}: library at {manifest.get('fps')!r} fps, expected {FPS:g}")
+    frames, clips, sources = manifest.get("frames"), manifest.get("clips"), manifest.get("sources")
+    if not (isinstance(frames, int) and 0 < frames <= MAX_FRAMES and isinstance(clips, int)
+            and 0 < clips <= frames and isinstance(sources, list) and len(sources) == clips):
+        raise LibraryError(f"{where}: the manifest's frame/clip counts are missing or out of range "
+                           f"(frames {frames!r}, clips {clips!r}, at most {MAX_FRAMES} frames)")
+    expected = {"positions": ((frames, N_JOINTS, 3), np.float32),
+                "clip_starts": ((clips + 1,), np.int64),
+                "joint_mask": ((N_JOINTS,), np.bool_),
+                "bone_lengths": ((N_JOINTS,), np.float32)}
+    for name, (shape, dtype) in expected.items():
+        got_shape, got_dtype = _member_header(zf, name, where)
+        if got_shape != shape or got_dtype != np.dtype(dtype).newbyteorder("="):
+            raise LibraryError(f"{where}: array {name!r} is {got_shape} {got_dtype}, the manifest "
+                               f"says {shape} {np.dtype(dtype)}")
+    arrays = {name: _read_member(zf, name) for name in expected}
+    try:
+        library = MotionLibrary(arrays["positions"], arrays["clip_starts"], arrays["joint_mask"],
+                                manifest, arrays["bone_lengths"])
+    except LibraryError as err:
+        raise LibraryError(f"{where}: {err}") from None
+    lengths = np.diff(library.clip_starts)
+    for c, source in enumerate(sources):
+        if not isinstance(source, dict) or source.get("frames") != int(lengths[c]):
+            raise LibraryError(f"{where}: manifest entry {c} does not match clip {c} "
+                               f"({int(lengths[c])} frames)")
+    return library
+
+
+# ---------------------------------------------------------------------------------------
+# Text
+
+
+def describe(library: MotionLibrary) -> str:
+    """What ``library info`` prints: size, clips, joints carried, reference, sources."""
+    m = library.manifest
+    carried = int(library.joint_mask.sum())
+    missing = [j for j, c in zip(JOINTS, library.joint_mask) if not c]
+    lengths = library.bone_lengths
+    arm = float(sum(lengths[skeleton.JOINT_INDEX[f"Left{j}"]] for j in ("ForeArm", "Hand")))
+    lines = [
+        f"motion library ({m.get('format')} version {m.get('format_version')})",
+        f"  {library.n_frames} frames at {FPS:g} fps = {library.seconds:.1f} s in {library.n_clips} clips "
+        f"({sum(bool(s.get('mirrored')) for s in m['sources'])} mirrored)",
+        f"  joints carried: {carried} of {N_JOINTS}"
+        + (f" (filled in, ignored by the search: {', '.join(missing)})" if missing else ""),
+        f"  reference skeleton: {m.get('reference', {}).get('source', '?')} "
+        f"(left upper arm + forearm {arm:.1f} cm)",
+        "  sources:",
+    ]
+    for c, s in enumerate(m["sources"]):
+        flag = " (mirror)" if s.get("mirrored") else ""
+        lines.append(f"    {c:3d}  {s.get('name')}{flag}: {s.get('frames')} frames, "
+                     f"{s.get('seconds')} s, joint map {s.get('joint_map', '-')}, "
+                     f"licence: {s.get('licence') or 'not given'}")
+    return "\n".join(lines)
