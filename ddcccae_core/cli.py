@@ -11,6 +11,9 @@
                                                   the paper's Table 2, GENEA metrics, Table 1's embedding rows
     plan PLAN.toml --out DIR                      a perceptual study: jobs.json, key.json/csv, HEMVIP configs, rating page
     ratings RESULTS.json... --out DIR [--key KEY] Table 3 (median/mean with 0.01 CIs), pairwise Wilcoxon tests, box plot
+    library build BVH_OR_DIR... --out LIB.npz [--mirror] [--joint-map NAME] [--licence TEXT]
+                                                  a motion library (20 fps model space) for matched generation
+    library info [LIB.npz]                        a library's frames, clips, joints and sources (default: bundled)
 
 Errors from bad input print one line (``error: ...``) on stderr and exit with status 2.
 """
@@ -137,6 +140,23 @@ def cmd_ratings(args) -> int:
     return 0
 
 
+def cmd_library(args) -> int:
+    from . import library
+
+    if args.action == "info":
+        print(library.describe(library.load(args.library)))
+        return 0
+    from .files import check_output_path
+
+    files = library.find_sources(args.sources)
+    out = check_output_path(args.out, what="--out", suffixes=(".npz",), inputs=files)
+    lib = library.build(files, mirror=args.mirror, joint_map=args.joint_map, licence=args.licence)
+    library.save(lib, out)
+    print(f"wrote {out} ({lib.n_frames} frames = {lib.seconds:.1f} s at 20 fps, {lib.n_clips} clips, "
+          f"{int(lib.joint_mask.sum())} of 45 joints carried)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m ddcccae_core", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -207,6 +227,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--alpha-pairwise", type=float, default=0.05,
                    help="family-wise level of the Holm-corrected tests (default 0.05)")
     p.set_defaults(func=cmd_ratings)
+
+    p = sub.add_parser("library", help="motion libraries for matched generation: build from BVH, info")
+    lib_sub = p.add_subparsers(dest="action", required=True)
+    q = lib_sub.add_parser("build", help="build a library (.npz) from BVH files and/or folders")
+    q.add_argument("sources", nargs="+", metavar="BVH_OR_DIR", help="BVH files, or folders searched recursively")
+    q.add_argument("--out", required=True, help="library file to write (.npz)")
+    q.add_argument("--mirror", action="store_true", help="add each source's left/right mirror image")
+    q.add_argument("--joint-map", help="bone-map preset name or .json file for the BVH joint names "
+                                       "(default: detect from presets/bonemaps)")
+    q.add_argument("--licence", default="", help="licence text stored for every source (default: the "
+                                                 "first line of a LICENSE file beside the BVH, if any)")
+    q.set_defaults(func=cmd_library)
+    q = lib_sub.add_parser("info", help="print a library's size, joints and sources")
+    q.add_argument("library", nargs="?", help="library file (.npz; default: the bundled library)")
+    q.set_defaults(func=cmd_library)
     return parser
 
 

@@ -22,6 +22,9 @@ frame counts, licence per source, format version). Decisions (``docs/matching.md
   rotation that carries the Trinity rest direction of the nearest bone above it onto that
   bone's direction in the frame, and scaled by that bone's length ratio. Twist is unknown
   from positions, so filled fingers only follow the forearm; they are masked out.
+* **Joints on their parent.** A mapped joint whose bone is shorter than 1 % of the arm
+  chain (PyMO's HandThumb1 sits exactly on the Hand) carries no direction: it is filled in
+  and masked out as if the source lacked it (``joints_on_parent`` in the manifest).
 * **Proportions.** Every clip is re-proportioned to one reference skeleton, the first
   clip's own bone lengths (median over its frames, after unit scaling and filling): each
   bone vector ``p[j] - p[parent]`` is scaled by ``reference / clip median`` and the chain
@@ -59,6 +62,9 @@ BUNDLED_LIBRARY = Path(__file__).resolve().parent / "models" / "default" / "libr
 REQUIRED_JOINTS = tuple(f"{s}{j}" for s in ("Right", "Left") for j in ("Arm", "ForeArm", "Hand"))
 #: An arm chain (upper arm + forearm) shorter than this many units means the clip is in metres.
 METRES_BELOW = 5.0
+#: A carried joint whose bone is shorter than this fraction of the arm chain (upper arm +
+#: forearm) sits on its parent: it is filled in and masked out like a joint the source lacks.
+ON_PARENT_FRACTION = 0.01
 #: Most frames a library may hold (12 h at 20 fps, 467 MB of float32 positions): bounds what
 #: a file or a folder of sources can make the loader or builder allocate.
 MAX_FRAMES = int(12 * 3600 * FPS)
@@ -400,7 +406,15 @@ def from_clips(clips: Sequence[np.ndarray], *, names: Sequence[str], licences=""
             raise LibraryError(f"{names[c]}: positions must be numeric, got {clip.dtype}")
         if not np.all(np.isfinite(clip[:, mask])):
             raise LibraryError(f"{names[c]}: positions contain NaN or infinite values")
-        scale = unit_scale(np.where(mask[None, :, None], clip, 0.0).astype(np.float64))
+        carried = np.where(mask[None, :, None], clip, 0.0).astype(np.float64)
+        scale = unit_scale(carried)
+        # A mapped joint that sits on its parent (PyMO's HandThumb1 is the Hand) says nothing
+        # about where that bone points: treat it as lacking, fill it in and mask it out.
+        lengths = bone_lengths(carried * scale)
+        arm = lengths[[skeleton.JOINT_INDEX[j] for j in REQUIRED_JOINTS]].sum() / 2.0
+        on_parent = mask & (lengths < ON_PARENT_FRACTION * arm)
+        on_parent[[skeleton.JOINT_INDEX[j] for j in REQUIRED_JOINTS]] = False
+        mask &= ~on_parent
         filled = fill_missing(clip * scale if scale != 1.0 else clip, mask)
         if reference is None:
             reference = bone_lengths(filled)
@@ -417,6 +431,9 @@ def from_clips(clips: Sequence[np.ndarray], *, names: Sequence[str], licences=""
                      "seconds": round(len(data) / FPS, 3), "mirrored": mirrored,
                      "licence": licences[c], "joints_carried": int(m.sum()),
                      "unit_scale": scale}
+            if on_parent.any():
+                entry["joints_on_parent"] = [JOINTS[k] for k in np.flatnonzero(
+                    on_parent[skeleton.MIRROR] if mirrored else on_parent)]
             entry.update({k: v for k, v in dict(details[c]).items() if k not in entry})
             sources.append(entry)
     if not np.all(np.isfinite(positions)):
@@ -436,6 +453,168 @@ def from_clips(clips: Sequence[np.ndarray], *, names: Sequence[str], licences=""
         raise LibraryError(f"library details are not JSON-able: {err}") from None
     return MotionLibrary(positions, np.asarray(starts, dtype=np.int64), library_mask, manifest,
                          reference.astype(np.float32))
+
+
+def find_sources(sources: Iterable) -> list[Path]:
+    """The BVH files of ``sources`` (files and/or folders, folders searched recursively for
+    ``*.bvh`` in any case, sorted), in the order given. LibraryError for a missing path, a
+    file that is not ``.bvh``, a folder without BVH files, or no sources at all."""
+    if isinstance(sources, (str, Path)):
+        sources = [sources]
+    files: list[Path] = []
+    for source in sources:
+        path = Path(source)
+        if path.is_dir():
+            found = sorted(p for p in path.rglob("*") if p.suffix.lower() == ".bvh" and p.is_file())
+            if not found:
+                raise LibraryError(f"{path}: no BVH files in this folder (searched recursively)")
+            files += found
+        elif path.is_file():
+            if path.suffix.lower() != ".bvh":
+                raise LibraryError(f"{path}: not a BVH file (a library source must end in .bvh)")
+            files.append(path)
+        elif path.exists():
+            raise LibraryError(f"{path}: not a regular file or folder")
+        else:
+            raise LibraryError(f"{path}: no such BVH file or folder")
+    if not files:
+        raise LibraryError("no library sources given (BVH files or folders)")
+    return files
+
+
+def _preset(joint_map: str):
+    from . import bonemap
+
+    try:
+        if str(joint_map).lower().endswith(".json"):
+            return bonemap.load_preset(joint_map, user=True)
+        presets = bonemap.load_presets()
+    except GestureError as err:
+        raise LibraryError(f"joint map {joint_map!r}: {err}") from None
+    for p in presets:
+        if p.name.casefold() == str(joint_map).casefold() or \
+                (p.source is not None and p.source.stem.casefold() == str(joint_map).casefold()):
+            return p
+    names = ", ".join(repr(p.name) for p in presets)
+    raise LibraryError(f"no joint map named {joint_map!r} (bundled: {names}; or a .json bone map file)")
+
+
+def map_joints(names: Sequence[str], joint_map=None, *, source: str = "") -> tuple[dict[str, str], str]:
+    """Which joint of a BVH skeleton plays which model joint.
+
+    names: the BVH's joint names. joint_map: a bone-map preset name (``presets/bonemaps``,
+    e.g. ``"Mixamo"`` or its file stem ``"mixamo"``), a bone-map ``.json`` file, or None to
+    detect the preset that maps the most joints (Trinity names match BEAT, ZEGGS and many
+    other captures directly). Returns (model joint -> BVH joint name, in model order; the
+    preset's name). May cover only part of the 45 joints.
+    """
+    from . import bonemap
+
+    where = f"{source}: " if source else ""
+    if joint_map is None:
+        try:
+            best, _ = bonemap.detect(names, bonemap.load_presets())
+        except GestureError as err:
+            raise LibraryError(f"{where}{err}") from None
+        return dict(best.mapping), best.preset
+    preset = _preset(joint_map)
+    return dict(bonemap.resolve(preset, names).mapping), preset.name
+
+
+def _licence_beside(path: Path) -> tuple[str, str | None]:
+    """(first line of a LICENSE/LICENCE/COPYING file in the BVH's folder, that file) or ("", None)."""
+    for pattern in ("LICENSE*", "LICENCE*", "COPYING*"):
+        for candidate in sorted(path.parent.glob(pattern)):
+            if candidate.is_file():
+                try:
+                    with open(candidate, encoding="utf-8", errors="replace") as fh:
+                        head = fh.read(4096)
+                except OSError:
+                    continue
+                first = next((line.strip() for line in head.splitlines() if line.strip()), "")
+                return first[:200], str(candidate)
+    return "", None
+
+
+def source_positions(path, *, joint_map=None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """One BVH source in model space at 20 fps.
+
+    Returns ``positions (T, 45, 3)`` float64 (Hips-relative, BVH axes, the file's units;
+    NaN for joints the skeleton lacks), ``mask (45,)`` bool of the joints it carries, and
+    manifest details (path, source fps and frames, joint map, mapped bones).
+    LibraryError naming the file if it cannot be read or has no frames.
+    """
+    from . import bvh
+
+    path = Path(path)
+    try:
+        motion = bvh.read_bvh(path)
+    except GestureError as err:
+        raise LibraryError(str(err)) from None
+    if motion.n_frames == 0:
+        raise LibraryError(f"{path}: no motion frames (shorter than one frame at {FPS:g} fps)")
+    mapping, preset = map_joints(motion.names, joint_map, source=str(path))
+    mask = np.array([j in mapping for j in JOINTS], dtype=bool)
+    lacking = [j for j in REQUIRED_JOINTS if j not in mapping]
+    if lacking:
+        raise LibraryError(f"{path}: the skeleton lacks the arm joints {', '.join(lacking)} "
+                           f"(joint map {preset!r}; give another with --joint-map)")
+    idx = np.array([motion.names.index(mapping[j]) for j in JOINTS if j in mapping], dtype=np.int64)
+    try:
+        glob = bvh.forward_kinematics(motion)
+        rel = glob[:, idx] - glob[:, motion.root_index()][:, None, :]
+        rel = bvh.resample_positions(rel, motion.fps, FPS)
+    except GestureError as err:
+        raise LibraryError(f"{path}: {err}") from None
+    out = np.full((rel.shape[0], N_JOINTS, 3), np.nan)
+    out[:, mask] = rel
+    details = {"path": str(path), "source_fps": round(motion.fps, 6),
+               "source_frames": motion.n_frames, "joint_map": preset,
+               "bones": {j: mapping[j] for j in JOINTS if j in mapping}}
+    return out, mask, details
+
+
+def build(sources, *, mirror: bool = False, joint_map=None, licence: str = "",
+          progress: Callable[[float], None] | None = None,
+          cancel: Callable[[], bool] | None = None) -> MotionLibrary:
+    """A library from BVH files and/or folders (searched recursively for ``*.bvh``).
+
+    Each file: forward kinematics, the mapped joints relative to the Hips (or the root),
+    resampled from the file's rate to 20 fps (``bvh.resample_positions``), then
+    :func:`from_clips` (units, filled joints, re-proportioning to the first file, mirror).
+    joint_map: see :func:`map_joints` (None = detect per file). licence: the text stored for
+    every source; empty = the first line of a LICENSE/LICENCE/COPYING file beside the BVH,
+    if any. progress(fraction in 0..1) after each file; cancel() -> True raises
+    LibraryCancelled before anything is returned. LibraryError naming the file otherwise.
+    """
+    files = find_sources(sources)
+    licence = _licence_text(licence)
+    clips, masks, names, licences, details = [], [], [], [], []
+    total = 0
+    for i, path in enumerate(files):
+        if cancel is not None and cancel():
+            raise LibraryCancelled("cancelled")
+        positions, mask, info = source_positions(path, joint_map=joint_map)
+        total += len(positions) * (2 if mirror else 1)
+        if total > MAX_FRAMES:
+            raise LibraryError(f"{path}: the sources exceed the {MAX_FRAMES} frames "
+                               f"({MAX_FRAMES / FPS / 3600:.0f} h) a library may hold")
+        text = licence
+        if not text:
+            text, licence_file = _licence_beside(path)
+            if licence_file:
+                info["licence_file"] = licence_file
+        clips.append(positions)
+        masks.append(mask)
+        names.append(path.name)
+        licences.append(text)
+        details.append(info)
+        if progress is not None:
+            progress((i + 1) / len(files))
+    if cancel is not None and cancel():
+        raise LibraryCancelled("cancelled")
+    return from_clips(clips, names=names, licences=licences, joint_mask=np.stack(masks),
+                      mirror=mirror, details=details, cancel=cancel)
 
 
 # ---------------------------------------------------------------------------------------
@@ -468,7 +647,9 @@ def save(library: MotionLibrary, path) -> Path:
             # Stored, not deflated: the positions barely compress and loading stays a plain read.
             with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as zf:
                 for name, array in members.items():
-                    zf.writestr(f"{name}.npy", _npy_bytes(array))
+                    # A fixed time stamp: the same library gives the same bytes.
+                    info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+                    zf.writestr(info, _npy_bytes(array))
     except OSError as err:
         raise OutputError(f"cannot write {path}: {err.strerror or err}") from None
     return path
