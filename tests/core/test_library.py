@@ -1,0 +1,463 @@
+"""Motion libraries on real captures: the BEAT take (Trinity joint names, 15 fps) and the
+PyMO capture (another skeleton, 23 joints, 120 fps, inches)."""
+
+import json
+import shutil
+import zipfile
+
+import numpy as np
+import pytest
+
+from ddcccae_core import bvh, cli, library, skeleton
+from ddcccae_core.errors import GestureError, LibraryError, OutputError
+from ddcccae_core.skeleton import JOINT_INDEX, JOINTS
+from tests.support import FIXTURES
+
+BEAT = FIXTURES / "beat_scott" / "2_scott_0_1_1.bvh"
+PYMO = FIXTURES / "pymo" / "AV_8Walk_Meredith_HVHA_Rep1.bvh"
+BEAT_LICENCE = "CC BY-NC 4.0 (BEAT, Liu et al. 2022): non-commercial use only, with attribution"
+PYMO_CARRIED = ["Spine", "Head"] + [f"{s}{j}" for s in ("Right", "Left")
+                                    for j in ("Shoulder", "Arm", "ForeArm", "Hand")]
+
+
+@pytest.fixture(scope="module")
+def beat_positions():
+    return bvh.upper_body_positions(bvh.read_bvh(BEAT))
+
+
+@pytest.fixture(scope="module")
+def mixed():
+    """BEAT first (the reference body), then the PyMO capture; both mirrored."""
+    return library.build([BEAT, PYMO], mirror=True, licence="test licence")
+
+
+def _idx(names):
+    return [JOINT_INDEX[j] for j in names]
+
+
+def _rewrite(src, dst, *, manifest=None, arrays=None, drop=()):
+    """Copy a library file, replacing its manifest (a dict) or some arrays, or dropping members."""
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
+        for info in zin.infolist():
+            name = info.filename[:-4]
+            if name in drop:
+                continue
+            if name == "manifest" and manifest is not None:
+                data = library._npy_bytes(np.frombuffer(json.dumps(manifest).encode(), dtype=np.uint8))
+            elif arrays and name in arrays:
+                data = library._npy_bytes(arrays[name])
+            else:
+                data = zin.read(info)
+            zout.writestr(info.filename, data)
+    return dst
+
+
+# ---------------------------------------------------------------------------------------
+# The bundled library
+
+
+def test_bundled_library_is_the_beat_take_and_its_mirror_and_matches_a_fresh_build(beat_positions):
+    bundled = library.load()
+    fresh = library.build([BEAT], mirror=True, licence=BEAT_LICENCE)
+    assert library.BUNDLED_LIBRARY.stat().st_size < 5 * 1024 * 1024
+    for name in ("positions", "clip_starts", "joint_mask", "bone_lengths"):
+        assert np.array_equal(getattr(bundled, name), getattr(fresh, name)), name
+    assert [s["name"] for s in bundled.manifest["sources"]] == ["2_scott_0_1_1.bvh"] * 2
+    assert [s["licence"] for s in bundled.manifest["sources"]] == [BEAT_LICENCE] * 2
+    assert "CC BY-NC 4.0" in library.describe(bundled)
+    # One source: it is the reference body, so its positions are stored exactly.
+    assert bundled.n_clips == 2 and bundled.joint_mask.all()
+    assert np.array_equal(bundled.clip(0), beat_positions)
+    assert np.array_equal(bundled.clip(1), skeleton.mirror_positions(beat_positions))
+
+
+def test_model_card_names_the_bundled_library_and_its_command():
+    card = (library.BUNDLED_LIBRARY.parent / "MODEL_CARD.md").read_text(encoding="utf-8")
+    assert "library.npz" in card and "library build tests/fixtures/beat_scott/2_scott_0_1_1.bvh --mirror" in card
+
+
+# ---------------------------------------------------------------------------------------
+# Files
+
+
+def test_save_load_round_trip_is_exact_and_deterministic(mixed, tmp_path):
+    a = library.save(mixed, tmp_path / "a.npz")
+    b = library.save(mixed, tmp_path / "b.npz")
+    assert a.read_bytes() == b.read_bytes()
+    back = library.load(a)
+    for name in ("positions", "clip_starts", "joint_mask", "bone_lengths"):
+        got, want = getattr(back, name), getattr(mixed, name)
+        assert got.dtype == want.dtype and np.array_equal(got, want), name
+    assert back.manifest == mixed.manifest
+    with zipfile.ZipFile(a) as zf:
+        assert sorted(zf.namelist()) == sorted(f"{n}.npy" for n in library._ARRAYS)
+    with np.load(a, allow_pickle=False) as npz:  # plain arrays any numpy reads
+        assert npz["positions"].dtype == np.float32 and npz["manifest"].dtype == np.uint8
+        assert json.loads(npz["manifest"].tobytes())["format"] == library.FORMAT
+
+
+def test_manifest_describes_every_clip(mixed):
+    m = mixed.manifest
+    assert (m["format"], m["format_version"], m["fps"]) == (library.FORMAT, 1, 20.0)
+    assert m["joints"] == list(JOINTS)
+    assert m["frames"] == mixed.n_frames == 2 * 1275 + 2 * 178  # 957 @ 15 fps, 1064 @ 120 fps
+    assert m["clips"] == mixed.n_clips == 4
+    assert m["seconds"] == pytest.approx(mixed.seconds)
+    names = [s["name"] for s in m["sources"]]
+    assert names == [BEAT.name, BEAT.name, PYMO.name, PYMO.name]
+    assert [s["mirrored"] for s in m["sources"]] == [False, True, False, True]
+    assert [s["frames"] for s in m["sources"]] == np.diff(mixed.clip_starts).tolist()
+    assert all(s["licence"] == "test licence" for s in m["sources"])
+    beat, pymo = m["sources"][0], m["sources"][2]
+    assert (beat["source_fps"], beat["source_frames"], beat["path"]) == (15.0, 957, str(BEAT))
+    assert (pymo["source_fps"], pymo["source_frames"]) == (120.0, 1064)
+    assert beat["joints_carried"] == 45 and pymo["joints_carried"] == len(PYMO_CARRIED)
+    assert sorted(pymo["bones"]) == sorted(PYMO_CARRIED + ["RightHandThumb1", "LeftHandThumb1"])
+    assert pymo["joints_on_parent"] == ["RightHandThumb1", "LeftHandThumb1"]
+    assert m["reference"]["source"] == BEAT.name
+    assert m["joints_carried"] == PYMO_CARRIED  # the joints every clip carries, in model order
+    text = library.describe(mixed)
+    assert "4 clips (2 mirrored)" in text and PYMO.name in text and "Spine1" in text
+
+
+# ---------------------------------------------------------------------------------------
+# Mirroring, proportions, filled joints
+
+
+def test_mirror_doubles_the_clips_and_really_mirrors(mixed):
+    plain = library.build([BEAT, PYMO], licence="test licence")
+    assert plain.n_clips * 2 == mixed.n_clips and plain.n_frames * 2 == mixed.n_frames
+    for c in range(plain.n_clips):
+        original, mirrored = mixed.clip(2 * c), mixed.clip(2 * c + 1)
+        assert np.array_equal(original, plain.clip(c))
+        assert np.array_equal(mirrored, skeleton.mirror_positions(original))
+        # really a mirror image: the right wrist's X is the left wrist's, negated
+        r, l = JOINT_INDEX["RightHand"], JOINT_INDEX["LeftHand"]
+        assert np.allclose(mirrored[:, r, 0], -original[:, l, 0]) and not np.allclose(mirrored, original)
+
+
+def test_reproportioning_keeps_directions_and_sets_the_reference_lengths(mixed):
+    beat_lengths = library.bone_lengths(bvh.upper_body_positions(bvh.read_bvh(BEAT)))
+    assert np.allclose(mixed.bone_lengths, beat_lengths, rtol=1e-6)
+    raw, mask, _ = library.source_positions(PYMO)
+    clip = mixed.clip(2).astype(np.float64)
+    carried = _idx(PYMO_CARRIED)
+    got = library.bone_lengths(clip)[carried]
+    assert np.allclose(got, mixed.bone_lengths[carried], rtol=1e-4)
+    # PyMO is in inches with a short arm: its forearm really changed length
+    pymo_forearm = library.bone_lengths(np.nan_to_num(raw))[JOINT_INDEX["LeftHand"]]
+    assert abs(pymo_forearm - mixed.bone_lengths[JOINT_INDEX["LeftHand"]]) > 10
+    # bone directions of the carried chain (Spine, arms) are the source's
+    for j in _idx(["Spine"] + [f"{s}{k}" for s in ("Right", "Left") for k in ("Arm", "ForeArm", "Hand")]):
+        parent = skeleton.PARENTS[j]
+        src = raw[:, j] - (raw[:, parent] if parent >= 0 else 0)
+        out = clip[:, j] - (clip[:, parent] if parent >= 0 else 0)
+        cos = np.sum(src * out, axis=1) / np.linalg.norm(src, axis=1) / np.linalg.norm(out, axis=1)
+        assert cos.min() > 1 - 1e-6, JOINTS[j]
+
+
+def test_pymo_alone_keeps_its_own_body_and_masks_what_it_lacks():
+    lib = library.build([PYMO])
+    raw, mask, _ = library.source_positions(PYMO)
+    assert lib.n_frames == 178 and lib.manifest["sources"][0]["unit_scale"] == 1.0
+    assert [j for j, m in zip(JOINTS, lib.joint_mask) if m] == PYMO_CARRIED
+    carried = _idx(PYMO_CARRIED)
+    assert np.allclose(lib.positions[:, carried], raw[:, carried], atol=1e-4)  # its own body: unchanged
+    assert np.all(np.isfinite(lib.positions))
+    # filled spine and neck lie between the carried Spine and Head; fingers near the hand
+    p = lib.positions.astype(np.float64)
+    spine, head = p[:, JOINT_INDEX["Spine"]], p[:, JOINT_INDEX["Head"]]
+    span = np.linalg.norm(head - spine, axis=1)
+    for j in ("Spine1", "Spine2", "Spine3", "Neck", "Neck1"):
+        x = p[:, JOINT_INDEX[j]]
+        assert np.all(np.linalg.norm(x - spine, axis=1) < span) and np.all(np.linalg.norm(x - head, axis=1) < span)
+    for side in ("Right", "Left"):
+        hand = p[:, JOINT_INDEX[f"{side}Hand"]]
+        forearm = np.linalg.norm(hand - p[:, JOINT_INDEX[f"{side}ForeArm"]], axis=1)
+        for f in ("Thumb", "Index", "Pinky"):
+            tip = p[:, JOINT_INDEX[f"{side}Hand{f}3"]]
+            assert np.all(np.linalg.norm(tip - hand, axis=1) < forearm)
+
+
+def test_filled_joints_follow_the_body_on_the_beat_take(beat_positions):
+    """Drop what PyMO lacks from the BEAT take: carried joints stay exact, filled ones stay
+    within a hand's length of the capture, and the mask says which are which."""
+    mask = np.zeros(45, dtype=bool)
+    mask[_idx(PYMO_CARRIED)] = True
+    holed = beat_positions.copy()
+    holed[:, ~mask] = np.nan
+    lib = library.from_clips([holed], names=["holed"], joint_mask=mask)
+    assert np.array_equal(lib.joint_mask, mask)
+    assert np.array_equal(lib.positions[:, mask], beat_positions[:, mask])
+    err = np.linalg.norm(lib.positions - beat_positions, axis=-1)[:, ~mask]
+    # cm: the Trinity rest spine and fingers on BEAT's body (measured: median <= 11.7, max 20.6;
+    # the fingers' curl and the hand's twist are unknown from positions)
+    assert np.median(err, axis=0).max() < 13.0 and err.max() < 25.0
+    assert err.max(axis=0).min() > 0.0  # really filled, not copied
+
+
+def test_metres_are_taken_to_centimetres(beat_positions):
+    lib = library.from_clips([beat_positions / 100.0], names=["metres"])
+    assert lib.manifest["sources"][0]["unit_scale"] == 100.0
+    assert np.allclose(lib.positions, beat_positions, atol=1e-3)
+
+
+def test_mixed_libraries_share_one_body_whatever_the_order():
+    lib = library.build([PYMO, BEAT])
+    pymo_lengths = library.bone_lengths(np.nan_to_num(library.source_positions(PYMO)[0]))
+    arm = _idx(["LeftArm", "LeftForeArm", "LeftHand"])
+    assert np.allclose(lib.bone_lengths[arm], pymo_lengths[arm], rtol=1e-5)
+    beat_in_lib = lib.clip(1).astype(np.float64)
+    assert np.allclose(library.bone_lengths(beat_in_lib)[arm], lib.bone_lengths[arm], rtol=1e-4)
+
+
+def test_joint_map_by_name_and_unknown_name():
+    lib = library.build([PYMO], joint_map="trinity")
+    assert lib.manifest["sources"][0]["joint_map"] == "Trinity / GENEA 2020"
+    with pytest.raises(LibraryError, match="no joint map named 'nope'.*Mixamo"):
+        library.build([PYMO], joint_map="nope")
+
+
+def test_progress_and_cancel(tmp_path):
+    seen = []
+    library.build([BEAT, PYMO], progress=seen.append)
+    assert seen == [0.5, 1.0]
+    calls = []
+
+    def cancel():
+        calls.append(1)
+        return len(calls) > 1
+
+    with pytest.raises(library.LibraryCancelled):
+        library.build([BEAT, PYMO], cancel=cancel)
+
+
+def test_folders_are_searched_recursively_and_a_licence_file_beside_is_noted(tmp_path):
+    (tmp_path / "a" / "b").mkdir(parents=True)
+    shutil.copy(PYMO, tmp_path / "a" / "b" / "walk.BVH")
+    shutil.copy(PYMO, tmp_path / "a" / "walk.bvh")
+    (tmp_path / "a" / "b" / "LICENSE").write_text("\nMIT License\n\nCopyright ...\n")
+    lib = library.build([tmp_path])
+    sources = lib.manifest["sources"]
+    assert [s["path"] for s in sources] == [str(tmp_path / "a" / "b" / "walk.BVH"), str(tmp_path / "a" / "walk.bvh")]
+    assert sources[0]["licence"] == "MIT License" and sources[0]["licence_file"].endswith("LICENSE")
+    assert sources[1]["licence"] == ""
+
+
+# ---------------------------------------------------------------------------------------
+# Bad input
+
+
+def test_empty_library_is_refused(beat_positions):
+    with pytest.raises(LibraryError, match="no clips"):
+        library.from_clips([], names=[])
+    with pytest.raises(LibraryError, match="no frames"):
+        library.from_clips([beat_positions[:0]], names=["empty"])
+
+
+def test_a_source_without_the_arm_joints_is_refused(tmp_path, beat_positions):
+    mask = np.ones(45, dtype=bool)
+    mask[JOINT_INDEX["LeftForeArm"]] = False
+    with pytest.raises(LibraryError, match="empty-arm: the skeleton lacks the arm joints LeftForeArm"):
+        library.from_clips([beat_positions], names=["empty-arm"], joint_mask=mask)
+    text = PYMO.read_text().replace("LeftHand\n", "LeftPaw\n").replace("LeftForeArm\n", "LeftElbow\n")
+    armless = tmp_path / "armless.bvh"
+    armless.write_text(text)
+    with pytest.raises(LibraryError, match=r"armless\.bvh: the skeleton lacks the arm joints LeftForeArm, LeftHand"):
+        library.build([armless])
+
+
+def test_non_finite_positions_are_refused(beat_positions, tmp_path):
+    bad = beat_positions.copy()
+    bad[10, JOINT_INDEX["RightHand"], 1] = np.inf
+    with pytest.raises(LibraryError, match="bad: positions contain NaN or infinite"):
+        library.from_clips([bad], names=["bad"])
+    # NaN in a joint the mask leaves out is fine: it is filled in
+    mask = np.ones(45, dtype=bool)
+    mask[JOINT_INDEX["RightHandPinky3"]] = False
+    bad[:, JOINT_INDEX["RightHandPinky3"]] = np.nan
+    bad[10, JOINT_INDEX["RightHand"], 1] = 0.0
+    assert np.all(np.isfinite(library.from_clips([bad], names=["ok"], joint_mask=mask).positions))
+    # and in a file
+    good = library.save(library.from_clips([beat_positions], names=["x"]), tmp_path / "good.npz")
+    nan = beat_positions.copy()
+    nan[3, 3, 0] = np.nan
+    path = _rewrite(good, tmp_path / "nan.npz", arrays={"positions": nan})
+    with pytest.raises(LibraryError, match=f"{path}: library positions contain NaN"):
+        library.load(path)
+
+
+def test_a_source_shorter_than_one_frame_is_refused(tmp_path):
+    text = PYMO.read_text()
+    head = text[: text.index("Frames:")]
+    empty = tmp_path / "empty.bvh"
+    empty.write_text(head + "Frames: 0\nFrame Time: 0.008333\n")
+    with pytest.raises(LibraryError, match=r"empty\.bvh: no motion frames"):
+        library.build([empty])
+
+
+def test_other_format_version_joint_set_and_format_name_are_refused(mixed, tmp_path):
+    good = library.save(mixed, tmp_path / "good.npz")
+    cases = {
+        "version": (dict(mixed.manifest, format_version=2), "library format version 2"),
+        "joints": (dict(mixed.manifest, joints=list(JOINTS) + ["Hips"]), "another joint set \\(46 joints\\)"),
+        "format": (dict(mixed.manifest, format="something-else"), "not a motion library"),
+        "fps": (dict(mixed.manifest, fps=30.0), "30.0 fps"),
+    }
+    for name, (manifest, message) in cases.items():
+        path = _rewrite(good, tmp_path / f"{name}.npz", manifest=manifest)
+        with pytest.raises(LibraryError, match=f"{path}: .*{message}"):
+            library.load(path)
+
+
+def test_a_library_of_another_joint_set_shape_is_refused(mixed, tmp_path):
+    """Arrays that disagree with the manifest are refused from their headers, before reading."""
+    good = library.save(mixed, tmp_path / "good.npz")
+    path = _rewrite(good, tmp_path / "57.npz", arrays={"positions": np.zeros((mixed.n_frames, 57, 3), np.float32)})
+    with pytest.raises(LibraryError, match=r"array 'positions' is \(\d+, 57, 3\)"):
+        library.load(path)
+    path = _rewrite(good, tmp_path / "f64.npz", arrays={"positions": mixed.positions.astype(np.float64)})
+    with pytest.raises(LibraryError, match="'positions' is .* float64"):
+        library.load(path)
+    path = _rewrite(good, tmp_path / "nomask.npz", drop=("joint_mask",))
+    with pytest.raises(LibraryError, match="no 'joint_mask' array"):
+        library.load(path)
+
+
+def test_a_file_cannot_make_the_loader_allocate_what_its_manifest_does_not_say(mixed, tmp_path, monkeypatch):
+    good = library.save(mixed, tmp_path / "good.npz")
+    huge = dict(mixed.manifest, frames=library.MAX_FRAMES + 1)
+    path = _rewrite(good, tmp_path / "huge.npz", manifest=huge)
+    with pytest.raises(LibraryError, match="out of range"):
+        library.load(path)
+    # a positions header claiming a billion frames is refused without reading (or allocating) it
+    with zipfile.ZipFile(good) as zf:
+        raw = zf.read("positions.npy")
+    header = np.lib.format.header_data_from_array_1_0(mixed.positions)
+    header["shape"] = (10**9, 45, 3)
+    import io
+
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, header)
+    forged = buf.getvalue() + raw[len(buf.getvalue()):]
+    path = tmp_path / "forged.npz"
+    with zipfile.ZipFile(good) as zin, zipfile.ZipFile(path, "w") as zout:
+        for info in zin.infolist():
+            zout.writestr(info.filename, forged if info.filename == "positions.npy" else zin.read(info))
+    read = []
+    real = library._read_member
+    monkeypatch.setattr(library, "_read_member", lambda zf, name: read.append(name) or real(zf, name))
+    with pytest.raises(LibraryError, match=f"{path}: array 'positions' .*\\(1000000000, 45, 3\\)"):
+        library.load(path)
+    assert read == ["manifest"]
+
+
+def test_truncated_and_garbage_files_are_refused(mixed, tmp_path):
+    good = library.save(mixed, tmp_path / "good.npz").read_bytes()
+    for cut in (len(good) // 2, len(good) - 10, 30):
+        path = tmp_path / f"cut{cut}.npz"
+        path.write_bytes(good[:cut])
+        with pytest.raises(LibraryError, match=f"{path}: "):
+            library.load(path)
+    garbage = tmp_path / "garbage.npz"
+    garbage.write_bytes(b"PK\x03\x04" + bytes(range(256)) * 10)
+    with pytest.raises(LibraryError, match=f"{garbage}: not a readable motion library"):
+        library.load(garbage)
+    weights = library.BUNDLED_LIBRARY.parent / "weights.npz"  # an .npz that is not a library
+    with pytest.raises(LibraryError, match=f"{weights}: not a motion library"):
+        library.load(weights)
+
+
+def test_missing_paths_folders_and_non_bvh_sources_are_refused(tmp_path):
+    with pytest.raises(LibraryError, match=f"{tmp_path} is a folder"):
+        library.load(tmp_path)
+    with pytest.raises(LibraryError, match="nope.npz: no such library file"):
+        library.load(tmp_path / "nope.npz")
+    with pytest.raises(LibraryError, match="nope.bvh: no such BVH file or folder"):
+        library.build([tmp_path / "nope.bvh"])
+    with pytest.raises(LibraryError, match=f"{tmp_path}: no BVH files in this folder"):
+        library.build([tmp_path])
+    (tmp_path / "notes.txt").write_text("x")
+    with pytest.raises(LibraryError, match="notes.txt: not a BVH file"):
+        library.build([tmp_path / "notes.txt"])
+    with pytest.raises(LibraryError, match="no library sources"):
+        library.build([])
+
+
+def test_a_failed_save_leaves_the_old_file_as_it_was(mixed, tmp_path, monkeypatch):
+    out = tmp_path / "lib.npz"
+    out.write_bytes(b"the user's old library")
+
+    def boom(array):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(library, "_npy_bytes", boom)
+    with pytest.raises(OutputError, match="No space left"):
+        library.save(mixed, out)
+    assert out.read_bytes() == b"the user's old library"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lib.npz"]  # no temporary left
+
+
+# ---------------------------------------------------------------------------------------
+# Command line
+
+
+def test_cli_build_and_info(tmp_path, capsys):
+    out = tmp_path / "lib.npz"
+    assert cli.main(["library", "build", str(BEAT), str(PYMO.parent), "--out", str(out), "--mirror",
+                     "--licence", "CC BY-NC 4.0 / MIT"]) == 0
+    assert f"wrote {out} (2906 frames" in capsys.readouterr().out
+    lib = library.load(out)
+    assert lib.n_clips == 4 and lib.manifest["sources"][2]["licence"] == "CC BY-NC 4.0 / MIT"
+    assert cli.main(["library", "info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "2906 frames at 20 fps = 145.3 s in 4 clips (2 mirrored)" in text
+    assert "joints carried: 10 of 45" in text and "CC BY-NC 4.0 / MIT" in text
+    assert cli.main(["library", "info"]) == 0  # the bundled library
+    assert "2550 frames" in capsys.readouterr().out
+    assert cli.main(["library", "build", str(PYMO), "--out", str(out), "--joint-map", "Mixamo"]) == 0
+    assert library.load(out).manifest["sources"][0]["joint_map"] == "Mixamo"
+
+
+@pytest.mark.parametrize("case", ["no_bvh", "missing", "out_is_input", "out_folder_missing", "out_parent_is_file",
+                                  "out_is_folder", "out_suffix", "armless", "bad_map"])
+def test_cli_bad_input_is_one_line_exit_2_and_the_old_output_stays(tmp_path, capsys, case):
+    out = tmp_path / "lib.npz"
+    out.write_bytes(b"old library")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (tmp_path / "file").write_text("x")
+    armless = tmp_path / "armless.bvh"
+    armless.write_text(PYMO.read_text().replace("RightArm\n", "RightWing\n"))
+    copy = tmp_path / "take.bvh"
+    shutil.copy(BEAT, copy)
+    args = {
+        "no_bvh": [str(empty), "--out", str(out)],
+        "missing": [str(tmp_path / "gone.bvh"), "--out", str(out)],
+        "out_is_input": [str(copy), "--out", str(copy)],
+        "out_folder_missing": [str(BEAT), "--out", str(tmp_path / "no" / "lib.npz")],
+        "out_parent_is_file": [str(BEAT), "--out", str(tmp_path / "file" / "lib.npz")],
+        "out_is_folder": [str(BEAT), "--out", str(empty)],
+        "out_suffix": [str(BEAT), "--out", str(tmp_path / "lib.json")],
+        "armless": [str(armless), "--out", str(out)],
+        "bad_map": [str(BEAT), "--out", str(out), "--joint-map", "nope"],
+    }[case]
+    before = copy.read_bytes()
+    assert cli.main(["library", "build", *args]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1
+    assert out.read_bytes() == b"old library" and copy.read_bytes() == before
+    assert not (tmp_path / "no").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["armless.bvh", "empty", "file", "lib.npz", "take.bvh"]
+
+
+def test_cli_info_on_a_bad_file_is_one_line(tmp_path, capsys):
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip")
+    assert cli.main(["library", "info", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {bad}: ") and err.count("\n") == 1
+
+
+def test_library_error_is_a_gesture_error():
+    assert issubclass(library.LibraryCancelled, LibraryError) and issubclass(LibraryError, GestureError)
