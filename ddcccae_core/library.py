@@ -82,15 +82,17 @@ class LibraryCancelled(LibraryError):
 
 def _bone_vectors(p: np.ndarray) -> np.ndarray:
     """``(..., 45, 3)`` vector of each joint from its parent (from the Hips origin for Spine)."""
-    parent = np.where(PARENTS[:, None] >= 0, p[..., np.maximum(PARENTS, 0), :], 0.0)
-    return p - parent
+    out = p - p[..., np.maximum(PARENTS, 0), :]
+    out[..., PARENTS < 0, :] = p[..., PARENTS < 0, :]
+    return out
 
 
 def bone_lengths(positions: np.ndarray) -> np.ndarray:
     """``(45,)`` float64 median over frames of each joint's distance to its parent (Spine: to
     the Hips origin). positions: ``(T, 45, 3)`` model space."""
-    return np.median(np.linalg.norm(_bone_vectors(np.asarray(positions, dtype=np.float64)), axis=-1),
-                     axis=0)
+    bones = _bone_vectors(np.asarray(positions, dtype=np.float64))
+    norms = np.sqrt(np.einsum("...i,...i->...", bones, bones))
+    return np.median(np.ascontiguousarray(norms.T), axis=1)  # joint-major: ~3x faster
 
 
 @dataclass(frozen=True, eq=False)  # arrays inside: compare fields explicitly
@@ -298,10 +300,9 @@ def _turned_rest_offset(out, done, rest, rest_bone, rest_len, j) -> np.ndarray:
     return np.broadcast_to(rest_bone[j], (out.shape[0], 3)).copy()
 
 
-def unit_scale(positions: np.ndarray, mask: np.ndarray | None = None) -> float:
-    """100.0 if the clip's arm chain (upper arm + forearm, mean of both sides, median over
-    frames) is shorter than 5 units (metres), else 1.0 (centimetres)."""
-    lengths = bone_lengths(positions)
+def unit_scale(lengths: np.ndarray) -> float:
+    """100.0 if a clip's arm chain (upper arm + forearm, mean of both sides) is shorter than
+    5 units (metres), else 1.0 (centimetres). lengths: ``(45,)`` its :func:`bone_lengths`."""
     chain = np.mean([lengths[skeleton.JOINT_INDEX[f"{s}{j}"]] for s in ("Right", "Left")
                      for j in ("ForeArm", "Hand")]) * 2.0
     if not chain > 0:
@@ -309,13 +310,14 @@ def unit_scale(positions: np.ndarray, mask: np.ndarray | None = None) -> float:
     return 100.0 if chain < METRES_BELOW else 1.0
 
 
-def reproportion(positions: np.ndarray, reference: np.ndarray) -> np.ndarray:
+def reproportion(positions: np.ndarray, reference: np.ndarray, lengths: np.ndarray | None = None) -> np.ndarray:
     """Re-proportion ``(T, 45, 3)`` positions to the ``(45,)`` reference bone lengths: each
     bone vector is scaled by ``reference / clip median length`` (bones of zero length stay
     zero) and the chain rebuilt from the Hips outwards. Directions are kept. Returns
-    float64; a clip whose lengths already equal the reference comes back unchanged."""
+    float64; a clip whose lengths already equal the reference comes back unchanged.
+    lengths: the clip's own :func:`bone_lengths` if already known."""
     p = np.asarray(positions, dtype=np.float64)
-    src = bone_lengths(p)
+    src = bone_lengths(p) if lengths is None else lengths
     scale = np.where(src > 1e-9, np.asarray(reference, dtype=np.float64) / np.maximum(src, 1e-9), 1.0)
     if np.all(scale == 1.0):
         return p.copy()
@@ -407,18 +409,21 @@ def from_clips(clips: Sequence[np.ndarray], *, names: Sequence[str], licences=""
         if not np.all(np.isfinite(clip[:, mask])):
             raise LibraryError(f"{names[c]}: positions contain NaN or infinite values")
         carried = np.where(mask[None, :, None], clip, 0.0).astype(np.float64)
-        scale = unit_scale(carried)
+        lengths = bone_lengths(carried)
+        scale = unit_scale(lengths)
+        lengths *= scale
         # A mapped joint that sits on its parent (PyMO's HandThumb1 is the Hand) says nothing
         # about where that bone points: treat it as lacking, fill it in and mask it out.
-        lengths = bone_lengths(carried * scale)
         arm = lengths[[skeleton.JOINT_INDEX[j] for j in REQUIRED_JOINTS]].sum() / 2.0
         on_parent = mask & (lengths < ON_PARENT_FRACTION * arm)
         on_parent[[skeleton.JOINT_INDEX[j] for j in REQUIRED_JOINTS]] = False
         mask &= ~on_parent
-        filled = fill_missing(clip * scale if scale != 1.0 else clip, mask)
+        filled = fill_missing(carried * scale if scale != 1.0 else carried, mask) \
+            if not mask.all() else (carried * scale if scale != 1.0 else carried)
+        filled_lengths = bone_lengths(filled)
         if reference is None:
-            reference = bone_lengths(filled)
-        body = reproportion(filled, reference)
+            reference = filled_lengths
+        body = reproportion(filled, reference, filled_lengths)
         variants = [(body, mask, False)]
         if mirror:
             variants.append((skeleton.mirror_positions(body), mask[skeleton.MIRROR], True))
