@@ -626,11 +626,16 @@ def build(sources, *, mirror: bool = False, joint_map=None, licence: str = "",
 # Files
 
 
+def _write_npy(fh, array: np.ndarray) -> None:
+    np.lib.format.write_array(fh, np.ascontiguousarray(array), allow_pickle=False)
+
+
 def _npy_bytes(array: np.ndarray) -> bytes:
+    """One array as the bytes of a ``.npy`` file."""
     import io
 
     buf = io.BytesIO()
-    np.lib.format.write_array(buf, np.ascontiguousarray(array), allow_pickle=False)
+    _write_npy(buf, array)
     return buf.getvalue()
 
 
@@ -654,7 +659,9 @@ def save(library: MotionLibrary, path) -> Path:
                 for name, array in members.items():
                     # A fixed time stamp: the same library gives the same bytes.
                     info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-                    zf.writestr(info, _npy_bytes(array))
+                    # Streamed into the archive: no second copy of the positions in memory.
+                    with zf.open(info, "w", force_zip64=array.nbytes > 2**31 - 2**24) as fh:
+                        _write_npy(fh, array)
     except OSError as err:
         raise OutputError(f"cannot write {path}: {err.strerror or err}") from None
     return path

@@ -391,7 +391,7 @@ def test_a_failed_save_leaves_the_old_file_as_it_was(mixed, tmp_path, monkeypatc
     def boom(array):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(library, "_npy_bytes", boom)
+    monkeypatch.setattr(library, "_write_npy", lambda fh, array: boom(array))
     with pytest.raises(OutputError, match="No space left"):
         library.save(mixed, out)
     assert out.read_bytes() == b"the user's old library"
