@@ -153,8 +153,8 @@ class MotionLibrary:
             raise LibraryError("the library manifest must be a dict")
         for name, value in (("positions", p), ("clip_starts", starts), ("joint_mask", mask),
                             ("bone_lengths", lengths)):
-            value = np.ascontiguousarray(value)
-            value.flags.writeable = False  # frozen means frozen: shared arrays stay intact
+            value = np.ascontiguousarray(value).view()  # a view: the caller's array keeps its flags
+            value.flags.writeable = False  # frozen means frozen: clips handed out stay intact
             object.__setattr__(self, name, value)
 
     @property
@@ -345,7 +345,10 @@ def _as_list(value, n: int, what: str) -> list:
 def _licence_text(text) -> str:
     if not isinstance(text, str):
         raise LibraryError(f"a licence must be text, got {type(text).__name__}")
-    return text.strip()[:MAX_LICENCE_CHARS]
+    if len(text) > MAX_LICENCE_CHARS:
+        raise LibraryError(f"a licence text is {len(text)} characters long, more than the "
+                           f"{MAX_LICENCE_CHARS} stored per source (give its name and a URL)")
+    return text.strip()
 
 
 def from_clips(clips: Sequence[np.ndarray], *, names: Sequence[str], licences="",
@@ -508,7 +511,8 @@ def map_joints(names: Sequence[str], joint_map=None, *, source: str = "") -> tup
     """Which joint of a BVH skeleton plays which model joint.
 
     names: the BVH's joint names. joint_map: a bone-map preset name (``presets/bonemaps``,
-    e.g. ``"Mixamo"`` or its file stem ``"mixamo"``), a bone-map ``.json`` file, or None to
+    e.g. ``"Mixamo"`` or its file stem ``"mixamo"``), a bone-map ``.json`` file, a parsed
+    ``bonemap.BoneMapPreset``, or None to
     detect the preset that maps the most joints (Trinity names match BEAT, ZEGGS and many
     other captures directly). Returns (model joint -> BVH joint name, in model order; the
     preset's name). May cover only part of the 45 joints.
@@ -516,6 +520,8 @@ def map_joints(names: Sequence[str], joint_map=None, *, source: str = "") -> tup
     from . import bonemap
 
     where = f"{source}: " if source else ""
+    if isinstance(joint_map, bonemap.BoneMapPreset):
+        return dict(bonemap.resolve(joint_map, names).mapping), joint_map.name
     if joint_map is None:
         try:
             best, _ = bonemap.detect(names, bonemap.load_presets())
@@ -594,6 +600,8 @@ def build(sources, *, mirror: bool = False, joint_map=None, licence: str = "",
     """
     files = find_sources(sources)
     licence = _licence_text(licence)
+    if joint_map is not None:  # an unknown name fails before any file is read
+        joint_map = _preset(joint_map)
     clips, masks, names, licences, details = [], [], [], [], []
     total = 0
     for i, path in enumerate(files):

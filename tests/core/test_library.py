@@ -459,5 +459,26 @@ def test_cli_info_on_a_bad_file_is_one_line(tmp_path, capsys):
     assert err.startswith(f"error: {bad}: ") and err.count("\n") == 1
 
 
+def test_options_are_checked_before_any_file_is_read(monkeypatch, beat_positions):
+    monkeypatch.setattr(library, "source_positions", lambda *a, **k: pytest.fail("read a source"))
+    with pytest.raises(LibraryError, match="no joint map named"):
+        library.build([BEAT], joint_map="nope")
+    with pytest.raises(LibraryError, match="more than the 4000"):
+        library.build([BEAT], licence="x" * 4001)
+    with pytest.raises(LibraryError, match="a licence must be text"):
+        library.from_clips([beat_positions], names=["a"], licences=[3])
+
+
+def test_the_library_does_not_change_the_callers_arrays(beat_positions):
+    clip = beat_positions.copy()
+    lib = library.MotionLibrary(clip, np.array([0, len(clip)]), np.ones(45, dtype=bool), {})
+    assert clip.flags.writeable and not lib.positions.flags.writeable
+    assert np.allclose(lib.bone_lengths, library.bone_lengths(clip))
+    with pytest.raises(LibraryError, match="int64"):
+        library.MotionLibrary(clip, np.array([0, len(clip)], dtype=np.int32), np.ones(45, dtype=bool), {})
+    with pytest.raises(LibraryError, match="strictly"):
+        library.MotionLibrary(clip, np.array([0, 0, len(clip)]), np.ones(45, dtype=bool), {})
+
+
 def test_library_error_is_a_gesture_error():
     assert issubclass(library.LibraryCancelled, LibraryError) and issubclass(LibraryError, GestureError)
