@@ -526,7 +526,8 @@ def map_joints(names: Sequence[str], joint_map=None, *, source: str = "") -> tup
         try:
             best, _ = bonemap.detect(names, bonemap.load_presets())
         except GestureError as err:
-            raise LibraryError(f"{where}{err}") from None
+            raise LibraryError(f"{where}{err} (for a BVH source: a joint map, i.e. a bone-map "
+                               f"preset name or .json file)") from None
         return dict(best.mapping), best.preset
     preset = _preset(joint_map)
     return dict(bonemap.resolve(preset, names).mapping), preset.name

@@ -218,6 +218,51 @@ def test_joint_map_by_name_and_unknown_name():
         library.build([PYMO], joint_map="nope")
 
 
+def _renamed_pymo(tmp_path, rename, name="renamed.bvh"):
+    import re
+
+    text = PYMO.read_text()
+    text = re.sub(r"^(\s*(?:ROOT|JOINT)\s+)(\S+)", lambda m: m.group(1) + rename(m.group(2)), text, flags=re.M)
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def test_a_mixamo_named_skeleton_is_detected_through_its_preset(tmp_path):
+    path = _renamed_pymo(tmp_path, lambda n: f"mixamorig:{n}")
+    lib = library.build([path])
+    source = lib.manifest["sources"][0]
+    assert source["joint_map"] == "Mixamo" and source["bones"]["LeftForeArm"] == "mixamorig:LeftForeArm"
+    plain = library.build([PYMO])
+    assert np.array_equal(lib.positions, plain.positions)  # same motion, other names
+
+
+def test_a_users_bone_map_file_maps_other_names(tmp_path):
+    names = {"Spine": "chest", "Head": "head"}
+    for side, s in (("Left", "l"), ("Right", "r")):
+        names.update({f"{side}Shoulder": f"clavicle_{s}", f"{side}Arm": f"upperarm_{s}",
+                      f"{side}ForeArm": f"lowerarm_{s}", f"{side}Hand": f"hand_{s}"})
+    path = _renamed_pymo(tmp_path, lambda n: names.get(n, n))
+    # Unreal-style names: the bundled Unreal preset maps all but "chest" (its spine is spine_01..)
+    detected = library.build([path])
+    assert detected.manifest["sources"][0]["joint_map"] == "Unreal mannequin"
+    assert not detected.joint_mask[JOINT_INDEX["Spine"]] and detected.joint_mask[JOINT_INDEX["Head"]]
+    bone_map = tmp_path / "my_rig.json"
+    bone_map.write_text(json.dumps({"format": 1, "name": "My rig", "joints": {k: [v] for k, v in names.items()}}))
+    lib = library.build([path], joint_map=str(bone_map))
+    assert lib.manifest["sources"][0]["joint_map"] == "My rig"
+    assert [j for j, m in zip(JOINTS, lib.joint_mask) if m] == PYMO_CARRIED
+    assert np.array_equal(lib.positions[:, lib.joint_mask], library.build([PYMO]).positions[:, lib.joint_mask])
+
+
+def test_a_skeleton_no_preset_knows_is_refused_with_a_hint(tmp_path, capsys):
+    path = _renamed_pymo(tmp_path, lambda n: "bone_" + n[::-1], name="odd.bvh")
+    with pytest.raises(LibraryError, match=r"odd\.bvh: no bone map preset matches .*a joint map"):
+        library.build([path])
+    assert cli.main(["library", "build", str(path), "--out", str(tmp_path / "lib.npz")]) == 2
+    assert capsys.readouterr().err.startswith(f"error: {path}: no bone map preset matches")
+
+
 def test_progress_and_cancel(tmp_path):
     seen = []
     library.build([BEAT, PYMO], progress=seen.append)
