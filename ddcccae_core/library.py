@@ -17,11 +17,11 @@ frame counts, licence per source, format version). Decisions (``docs/matching.md
   joints it has along the primary chain (Spine1-3, Neck, Neck1 between Spine and Head; a
   Shoulder between Spine3 and Arm) takes its place on the Trinity rest chain between them,
   turned (smallest rotation) and scaled so that the chain's ends land on the two carried
-  joints. A joint with nothing carried below
-  it (fingers, a missing Head) takes its Trinity rest offset, turned by the smallest
+  joints. A joint with nothing carried below it (fingers, a missing Head) takes its Trinity rest offset, turned by the smallest
   rotation that carries the Trinity rest direction of the nearest bone above it onto that
-  bone's direction in the frame, and scaled by that bone's length ratio. Twist is unknown
-  from positions, so filled fingers only follow the forearm; they are masked out.
+  bone's direction in the frame, and scaled by that bone's length ratio; "that bone" is the
+  nearest one whose both ends are carried, so a filled hand keeps its rest shape. Twist is
+  unknown from positions, so filled fingers only follow the forearm; they are masked out.
 * **Joints on their parent.** A mapped joint whose bone is shorter than 1 % of the arm
   chain (PyMO's HandThumb1 sits exactly on the Hand) carries no direction: it is filled in
   and masked out as if the source lacked it (``joints_on_parent`` in the manifest).
@@ -39,10 +39,10 @@ frame counts, licence per source, format version). Decisions (``docs/matching.md
 from __future__ import annotations
 
 import json
-import math
 import zipfile
 import zlib
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
@@ -195,24 +195,17 @@ def _children() -> list[list[int]]:
 _CHILDREN = _children()
 
 
-def _trinity_rest_positions() -> np.ndarray:
-    """``(45, 3)`` float64 rest positions of the model joints on the Trinity skeleton (cm,
-    Hips-relative)."""
+@lru_cache(maxsize=1)
+def _rest() -> np.ndarray:
+    """``(45, 3)`` float64 rest positions of the model joints on the Trinity skeleton
+    (``bvh.trinity_rest()``, cm, Hips-relative); read-only, parsed once."""
     from . import bvh
 
     rest = bvh.trinity_rest()
     pos = bvh.forward_kinematics(rest)[0]
-    idx = skeleton.joint_indices(rest.names)
-    return pos[idx] - pos[rest.root_index()]
-
-
-_REST_CACHE: list[np.ndarray] = []
-
-
-def _rest() -> np.ndarray:
-    if not _REST_CACHE:
-        _REST_CACHE.append(_trinity_rest_positions())
-    return _REST_CACHE[0]
+    out = pos[skeleton.joint_indices(rest.names)] - pos[rest.root_index()]
+    out.flags.writeable = False
+    return out
 
 
 def _swing(u: np.ndarray, v: np.ndarray, o: np.ndarray) -> np.ndarray:
@@ -241,7 +234,6 @@ def fill_missing(positions: np.ndarray, mask: np.ndarray) -> np.ndarray:
     rest_bone = _bone_vectors(rest)
     rest_len = np.linalg.norm(rest_bone, axis=-1)
     present = np.array(mask, dtype=bool)
-    done = present.copy()
     n = out.shape[0]
     for j in range(N_JOINTS):  # parents come before their children in JOINTS
         if present[j]:
@@ -258,8 +250,7 @@ def fill_missing(positions: np.ndarray, mask: np.ndarray) -> np.ndarray:
             out[:, j] = _between(out, present, rest, j, target)
         else:
             start = out[:, parent] if parent >= 0 else np.zeros((n, 3))
-            out[:, j] = start + _turned_rest_offset(out, done, rest, rest_bone, rest_len, j)
-        done[j] = True
+            out[:, j] = start + _turned_rest_offset(out, present, rest_bone, rest_len, j)
     return out
 
 
@@ -283,12 +274,16 @@ def _between(out, present, rest, j, target) -> np.ndarray:
     return start + turned * (norm / rest_norm)[:, None]
 
 
-def _turned_rest_offset(out, done, rest, rest_bone, rest_len, j) -> np.ndarray:
-    """``(T, 3)``: joint ``j``'s Trinity rest offset turned and scaled like the nearest bone
-    above it that has a length both in the rest pose and in the clip."""
+def _turned_rest_offset(out, present, rest_bone, rest_len, j) -> np.ndarray:
+    """``(T, 3)``: joint ``j``'s Trinity rest offset turned and scaled like the nearest
+    carried bone above it (both ends carried) that has a length in the rest pose and in the
+    clip. One rotation for a whole filled subtree (a hand's fingers), so it keeps its shape."""
     a = int(PARENTS[j])
     while a >= 0:
         p = int(PARENTS[a])
+        if not (present[a] and (p < 0 or present[p])):
+            a = p
+            continue
         bone = out[:, a] - (out[:, p] if p >= 0 else 0.0)
         length = np.linalg.norm(bone, axis=-1)
         if rest_len[a] > 1e-6 and np.median(length) > 1e-6:

@@ -190,7 +190,7 @@ def test_filled_joints_follow_the_body_on_the_beat_take(beat_positions):
     assert np.array_equal(lib.joint_mask, mask)
     assert np.array_equal(lib.positions[:, mask], beat_positions[:, mask])
     err = np.linalg.norm(lib.positions - beat_positions, axis=-1)[:, ~mask]
-    # cm: the Trinity rest spine and fingers on BEAT's body (measured: median <= 11.7, max 20.6;
+    # cm: the Trinity rest spine and fingers on BEAT's body (measured: median <= 11.6, max 20.6;
     # the fingers' curl and the hand's twist are unknown from positions)
     assert np.median(err, axis=0).max() < 13.0 and err.max() < 25.0
     assert err.max(axis=0).min() > 0.0  # really filled, not copied
