@@ -152,7 +152,7 @@ def cmd_library(args) -> int:
     out = check_output_path(args.out, what="--out", suffixes=(".npz",), inputs=files)
     lib = library.build(files, mirror=args.mirror, joint_map=args.joint_map, licence=args.licence)
     library.save(lib, out)
-    print(f"wrote {out} ({lib.n_frames} frames = {lib.seconds:.1f} s at 20 fps, {lib.n_clips} clips, "
+    print(f"wrote {out} ({lib.n_frames} frames = {lib.seconds:.1f} s at 20 fps, {lib.n_clips} clip(s), "
           f"{int(lib.joint_mask.sum())} of 45 joints carried)")
     return 0
 

@@ -65,6 +65,8 @@ METRES_BELOW = 5.0
 #: A carried joint whose bone is shorter than this fraction of the arm chain (upper arm +
 #: forearm) sits on its parent: it is filled in and masked out like a joint the source lacks.
 ON_PARENT_FRACTION = 0.01
+#: Upper arm + forearm lengths (cm) that ``describe`` accepts without a units warning.
+PLAUSIBLE_ARM_CM = (30.0, 100.0)
 #: Most frames a library may hold (12 h at 20 fps, 467 MB of float32 positions): bounds what
 #: a file or a folder of sources can make the loader or builder allocate.
 MAX_FRAMES = int(12 * 3600 * FPS)
@@ -784,16 +786,25 @@ def describe(library: MotionLibrary) -> str:
     m = library.manifest
     carried = int(library.joint_mask.sum())
     missing = [j for j, c in zip(JOINTS, library.joint_mask) if not c]
+    for side in ("Right", "Left"):  # "RightHand fingers" for all 15 of a hand
+        fingers = [j for j in JOINTS if j.startswith(f"{side}Hand") and j != f"{side}Hand"]
+        if all(f in missing for f in fingers):
+            at = missing.index(fingers[0])
+            missing = missing[:at] + [f"{side}Hand fingers (15)"] + [j for j in missing[at:] if j not in fingers]
     lengths = library.bone_lengths
     arm = float(sum(lengths[skeleton.JOINT_INDEX[f"Left{j}"]] for j in ("ForeArm", "Hand")))
+    plausible = PLAUSIBLE_ARM_CM[0] <= arm <= PLAUSIBLE_ARM_CM[1]
+    clips = library.n_clips
     lines = [
         f"motion library ({m.get('format')} version {m.get('format_version')})",
-        f"  {library.n_frames} frames at {FPS:g} fps = {library.seconds:.1f} s in {library.n_clips} clips "
-        f"({sum(bool(s.get('mirrored')) for s in m['sources'])} mirrored)",
+        f"  {library.n_frames} frames at {FPS:g} fps = {library.seconds:.1f} s in {clips} "
+        f"clip{'s' if clips != 1 else ''} ({sum(bool(s.get('mirrored')) for s in m['sources'])} mirrored)",
         f"  joints carried: {carried} of {N_JOINTS}"
         + (f" (filled in, ignored by the search: {', '.join(missing)})" if missing else ""),
         f"  reference skeleton: {m.get('reference', {}).get('source', '?')} "
-        f"(left upper arm + forearm {arm:.1f} cm)",
+        f"(left upper arm + forearm {arm:.1f} cm"
+        + (")" if plausible else f"; an adult's is 45-70 cm: the first source is probably not in "
+                                 f"centimetres or metres)"),
         "  sources:",
     ]
     for c, s in enumerate(m["sources"]):

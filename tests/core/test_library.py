@@ -160,6 +160,10 @@ def test_pymo_alone_keeps_its_own_body_and_masks_what_it_lacks():
     lib = library.build([PYMO])
     raw, mask, _ = library.source_positions(PYMO)
     assert lib.n_frames == 178 and lib.manifest["sources"][0]["unit_scale"] == 1.0
+    # inches are not detected; `library info` says the body is implausible for centimetres
+    text = library.describe(lib)
+    assert "19.2 cm; an adult's is 45-70 cm" in text and "RightHand fingers (15)" in text
+    assert "an adult's" not in library.describe(library.load())
     assert [j for j, m in zip(JOINTS, lib.joint_mask) if m] == PYMO_CARRIED
     carried = _idx(PYMO_CARRIED)
     assert np.allclose(lib.positions[:, carried], raw[:, carried], atol=1e-4)  # its own body: unchanged
