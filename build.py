@@ -128,6 +128,11 @@ def cmd_test(args) -> int:
     env = dict(os.environ, PYTHONDONTWRITEBYTECODE="1")
     for tier in tiers:
         venv, paths = TIERS[tier]
+        # Test files or folders given after `--` replace the tier's default folder, so that
+        # `build.py test --tier core -- tests/core/test_x.py` runs that file only.
+        chosen = [a for a in args.pytest_args if not a.startswith("-") and (ROOT / a.split("::")[0]).exists()]
+        if chosen:
+            paths = []
         t0 = time.monotonic()
         log(f"tier {tier}: {venv}")
         status = subprocess.run(
