@@ -97,16 +97,7 @@ def analysis_streams(model: runtime.GestureModel):
 
 def _encoder(model: runtime.GestureModel, name: str) -> runtime.Dense | None:
     """A network that the runtime does not load (motion_encoder), read from weights.npz."""
-    spec = model.meta.get("networks", {}).get(name)
-    if spec is None:
-        return None
-    arrays = runtime.read_weights(model.path / runtime.WEIGHTS_NPZ)
-    n = len(spec["sizes"]) - 1
-    try:
-        return runtime.Dense(tuple(arrays[f"{name}.{i}.kernel"] for i in range(n)),
-                             tuple(arrays[f"{name}.{i}.bias"] for i in range(n)), spec["activation"])
-    except KeyError as err:
-        raise ModelFileError(f"{model.path / runtime.WEIGHTS_NPZ}: array {err} missing") from None
+    return runtime.read_network(model, name)
 
 
 def evaluate(models: list[runtime.GestureModel], takes: dict[str, list[dataset.Take]], *,

@@ -135,15 +135,17 @@ class GestureModel:
             x = self.nets[name](x)
         return x
 
-    def predict_frames(self, speech: np.ndarray, n: int) -> np.ndarray:
+    def predict_frames(self, speech: np.ndarray, n: int, *, chain: tuple[str, ...] | None = None) -> np.ndarray:
         """Motion windows for ``n`` frames from their padded speech: ``(n + 2w, Dx)`` -> ``(n, 7·135)``.
 
         ``speech`` (standardised, float32) holds the ``w = context`` frames before and after
         the ``n`` frames (edge-padded at the file's ends). Equals :meth:`predict_windows` on
         ``stack_context`` windows, but the first layer is applied as a 7-tap convolution,
         ``Σ_j speech[t + j] @ kernel_j``, so the ``(n, 7·Dx)`` stacked copy never exists.
+        chain: the networks to run (default: the system's whole chain); e.g.
+        ``("speech_encoder", "regression")`` gives the predicted motion embedding ``(n, embed)``.
         """
-        chain = CHAINS[self.system]
+        chain = CHAINS[self.system] if chain is None else tuple(chain)
         first = self.nets[chain[0]]
         w0, dx = first.kernels[0], speech.shape[1]
         h = np.empty((n, w0.shape[1]), np.float32)
@@ -309,6 +311,30 @@ def read_weights(path: Path) -> dict[str, np.ndarray]:
             return {k: npz[k] for k in npz.files}
     except (zipfile.BadZipFile, ValueError, OSError, EOFError) as err:
         raise _fail(path, f"not a readable .npz of plain arrays ({err})") from None
+
+
+def read_network(model: GestureModel, name: str) -> Dense | None:
+    """A network the runtime does not load (``motion_encoder`` g), read from ``weights.npz``.
+
+    None when ``model.json`` lists no such network; ModelFileError naming the file when its
+    arrays are missing or misshaped.
+    """
+    spec = model.meta.get("networks", {}).get(name)
+    if not isinstance(spec, dict) or "sizes" not in spec:
+        return None
+    path = model.path / WEIGHTS_NPZ
+    arrays = read_weights(path)
+    sizes = [int(s) for s in spec["sizes"]]
+    kernels, biases = [], []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        for suffix, shape, bucket in (("kernel", (a, b), kernels), ("bias", (b,), biases)):
+            key = f"{name}.{i}.{suffix}"
+            if key not in arrays:
+                raise _fail(path, f"array {key!r} missing")
+            if arrays[key].shape != shape or not np.isfinite(arrays[key]).all():
+                raise _fail(path, f"array {key!r} has shape {arrays[key].shape} (expected {shape}) or non-finite values")
+            bucket.append(np.ascontiguousarray(arrays[key], dtype=np.float32))
+    return Dense(tuple(kernels), tuple(biases), spec.get("activation", "tanh"))
 
 
 # --------------------------------------------------------------------------------------
