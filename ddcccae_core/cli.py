@@ -6,7 +6,8 @@
     train --config TOML --data DIR --out DIR      train a system (resumes OUT/checkpoint.pt); [--system mfcc|dcccae|d-dcccae]
     export CKPT --out DIR [--metrics JSON] [--card TOML]
                                                   checkpoint -> model.json + weights.npz for the numpy runtime
-    generate AUDIO [--model DIR] -o OUT.npy|.bvh  positions (T, 45, 3) at 20 fps, or a Trinity-skeleton BVH
+    generate AUDIO [--model DIR] [--style matched|model] [--library LIB] [--variety 0..1] [--seed N] -o OUT.npy|.bvh
+                                                  positions (T, 45, 3) at 20 fps, or a Trinity-skeleton BVH
     evaluate --model DIR [--model DIR ...] --data DIR [--out DIR]
                                                   the paper's Table 2, GENEA metrics, Table 1's embedding rows
     plan PLAN.toml --out DIR                      a perceptual study: jobs.json, key.json/csv, HEMVIP configs, rating page
@@ -100,19 +101,48 @@ def cmd_export(args) -> int:
     return 0
 
 
+def _ranged(value: str, option: str, kind, low, high):
+    """``value`` parsed as ``kind`` (float or int) in [low, high]; GestureError naming ``option``."""
+    try:
+        number = kind(value)
+    except (TypeError, ValueError):
+        number = None
+    if number is None or not (low <= number <= high):  # also refuses NaN
+        what, span = ("a number", f"{low:g} to {high:g}") if kind is float else ("a whole number", f"{low} to {high}")
+        raise GestureError(f"{option} must be {what} from {span}, got {value!r}")
+    return number
+
+
 def cmd_generate(args) -> int:
-    from . import audio, runtime
+    from . import audio, files, matching, runtime
 
+    # every option and the output path are checked before anything is loaded or computed
+    if args.style not in matching.STYLES:
+        raise GestureError(f"--style must be {' or '.join(matching.STYLES)}, got {args.style!r}")
+    variety = _ranged(args.variety, "--variety", float, 0.0, 1.0)
+    seed = _ranged(args.seed, "--seed", int, 0, 2**32 - 1)
+    out = files.check_output_path(args.output, what="-o", suffixes=(".npy", ".bvh"),
+                                  inputs=[args.audio, args.library])
     model = runtime.load_model(args.model)
-    samples, sr = audio.load_audio(args.audio)
-    positions = runtime.generate(model, samples, sr)
-    if str(args.output).lower().endswith(".bvh"):
-        from .bvh_export import write_positions_bvh
+    lib = None
+    if args.style == "matched":
+        from . import library
 
-        path = write_positions_bvh(args.output, positions, fps=runtime.FPS)
-        print(f"wrote {path} ({len(positions)} frames at 20 fps, Trinity skeleton)")
+        lib = library.load(args.library)  # None: the bundled library; LibraryError names the file
+    samples, sr = audio.load_audio(args.audio)
+    options = matching.MatchOptions(variety=variety, seed=seed)
+    positions = matching.generate(model, samples, sr, style=args.style, library=lib, options=options)
+    if out.suffix.lower() == ".bvh":
+        from .bvh_export import positions_to_bvh
+        from .bvh import write_bvh
+
+        with files.atomic_path(out) as tmp:
+            write_bvh(tmp, positions_to_bvh(positions, runtime.FPS))
+        print(f"wrote {out} ({len(positions)} frames at 20 fps, Trinity skeleton, style {args.style})")
     else:
-        _save_npy(args.output, positions)
+        with files.atomic_path(out) as tmp:
+            np.save(tmp, np.ascontiguousarray(positions, dtype=np.float32), allow_pickle=False)
+        print(f"wrote {out} {tuple(positions.shape)} float32 (style {args.style})")
     return 0
 
 
@@ -202,6 +232,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("generate", help="speech -> upper-body motion")
     p.add_argument("audio", help="WAV/FLAC/OGG, any rate and channel count")
     p.add_argument("--model", help="model folder (default: the bundled model)")
+    p.add_argument("--style", default="matched",
+                   help="matched (default: motion matching on the model's prediction, real capture's "
+                        "amplitude) or model (the model's output as it is)")
+    p.add_argument("--library", help="motion library .npz for --style matched (default: the bundled BEAT library)")
+    p.add_argument("--variety", default="0.5",
+                   help="0..1: 0 favours long continuous clips, 1 frequent cuts (default 0.5)")
+    p.add_argument("--seed", default="0", help="0..4294967295: the same seed gives the same motion (default 0)")
     p.add_argument("-o", "--output", required=True, help="OUT.npy (positions (T, 45, 3)) or OUT.bvh")
     p.set_defaults(func=cmd_generate)
 

@@ -83,6 +83,10 @@ class MatchOptions:
     reuse_cost, reuse_seconds: the cost of playing a window again within that time.
     jitter: standard deviation of the seeded noise on the candidates' match costs.
     blend_halflife: seconds for the inertialisation offset to halve.
+    shape: 0..1, how far the match cost compares the *shape* of a window rather than its size:
+        each query and library window feature is divided by its length to the power ``shape``
+        (1: unit length, the cost is 2 − 2·cosine; 0: plain distances, where, when the query
+        says little, the windows nearest the library's mean, the still ones, win).
     """
 
     variety: float = 0.5
@@ -100,6 +104,7 @@ class MatchOptions:
     reuse_seconds: float = 4.0
     jitter: float = 0.1
     blend_halflife: float = 0.15
+    shape: float = 0.65
 
     @property
     def cut_cost(self) -> float:
@@ -121,7 +126,7 @@ class MatchOptions:
             x = getattr(self, name)
             if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or not lo <= x <= hi:
                 raise GestureError(f"{name} must be a whole number from {lo} to {hi}, got {x!r}")
-        reals = {"embedding_weight": (0.0, 1.0), "transition_weight": (0.0, 1e3), "cut_cost_min": (0.0, 1e3),
+        reals = {"embedding_weight": (0.0, 1.0), "shape": (0.0, 1.0), "transition_weight": (0.0, 1e3), "cut_cost_min": (0.0, 1e3),
                  "cut_cost_max": (0.0, 1e3), "reuse_cost": (0.0, 1e3), "reuse_seconds": (0.0, 60.0),
                  "jitter": (0.0, 10.0), "blend_halflife": (0.01, 5.0)}
         for name, (lo, hi) in reals.items():
@@ -375,7 +380,10 @@ class _Search:
     def __init__(self, lib: _Library, query_win: np.ndarray, lib_win: np.ndarray, lib_frames: np.ndarray,
                  n_frames: int, opts: MatchOptions):
         self.lib, self.opts = lib, opts
-        self.q, self.L, self.F = query_win, lib_win, lib_frames
+        self.q, self.L = query_win, lib_win
+        self.F = np.ascontiguousarray(lib_frames / np.sqrt(lib_frames.shape[1]), dtype=np.float32)
+        self.F_sq = np.einsum("nd,nd->n", self.F, self.F)
+        self._mark = np.zeros(lib.n, bool)
         self.T = n_frames
         self.hop = opts.hop
         self.S = -(-n_frames // opts.hop)                       # decisions
@@ -399,7 +407,7 @@ class _Search:
         self._frames: list[np.ndarray] = []
         self._back: list[np.ndarray] = []
         self.cost = np.zeros(0)
-        self.hist = np.zeros((0, self.memory), np.int64)
+        self.hist = np.zeros((0, self.memory), np.int32)
         self.state = np.zeros(0, np.int64)
 
     @property
@@ -435,39 +443,45 @@ class _Search:
                 order = np.argsort(mc, kind="stable")[:o.beam]
                 self.state = idx[order]
                 self.cost = mc[order].astype(np.float64)
-                self.hist = np.full((len(self.state), self.memory), -10**9, np.int64)
-                self.hist[:, -1] = self.state
+                self.hist = np.full((len(self.state), self.memory), -10**9, np.int32)
+                self.hist[:, 0] = self.state
                 self._frames.append(self.state.copy())
                 self._back.append(np.zeros(len(self.state), np.int64))
                 continue
             # continuations of the kept states join the candidates with their exact match cost
-            cont = self.state[self.cont_ok[self.state]] + self.hop
-            if len(cont):
-                qs = self.q[s]
-                cd = np.maximum(self.L_sq[cont] - 2.0 * (self.L[cont] @ qs) + qs @ qs, 0.0)
-                idx = np.concatenate([idx, cont])
-                mc = np.concatenate([mc, cd])
-            idx, first = np.unique(idx, return_index=True)
-            mc = mc[first]
+            # (a top-K entry equal to a continuation is dropped: the states stay distinct)
             st = self.state
+            ok = self.cont_ok[st]
+            cont = st[ok] + self.hop
+            mark = self._mark
+            mark[cont] = True
+            keep = ~mark[idx]
+            mark[cont] = False
+            qs = self.q[s]
+            cd = np.maximum(self.L_sq[cont] - 2.0 * (self.L[cont] @ qs) + qs @ qs, 0.0)
+            idx = np.concatenate([idx[keep], cont])
+            mc = np.concatenate([mc[keep], cd])
+            first_cont = len(idx) - len(cont)
             # transition cost: the frame a cut leaves vs the frame it enters (pose + velocity)
-            fl = self.F[self.leave[st]]                          # (B, Df)
-            fc = self.F[idx]                                      # (C, Df)
-            tr = (np.einsum("bd,bd->b", fl, fl)[:, None] + np.einsum("cd,cd->c", fc, fc)[None, :]
-                  - 2.0 * fl @ fc.T) / fl.shape[1]
-            is_cont = (idx[None, :] == (st + self.hop)[:, None]) & self.cont_ok[st][:, None]
-            step_cost = np.where(is_cont, 0.0, o.transition_weight * np.maximum(tr, 0.0) + self.cut)
+            leave = self.leave[st]
+            tr = self.F_sq[leave][:, None] + self.F_sq[idx][None, :] - 2.0 * (self.F[leave] @ self.F[idx].T)
+            step_cost = o.transition_weight * np.maximum(tr, 0.0) + self.cut
             if o.reuse_cost > 0:
-                near = (np.abs(idx[None, :, None] - self.hist[:, None, :]) < self.hop).any(axis=2)
-                step_cost = step_cost + np.where(near & ~is_cont, o.reuse_cost, 0.0)
+                # |c - h| < hop as one unsigned comparison: (c + hop - 1 - h) as uint32 < 2·hop - 1
+                d = ((idx + (self.hop - 1)).astype(np.int32)[None, :, None] - self.hist[:, None, :]).view(np.uint32)
+                near = np.logical_or.reduce(d < 2 * self.hop - 1, axis=2)
+                step_cost += o.reuse_cost * near
+            # continuing a clip costs nothing
+            step_cost[np.nonzero(ok)[0], first_cont + np.arange(len(cont))] = 0.0
             total = self.cost[:, None] + step_cost                # (B, C)
             best = np.argmin(total, axis=0)                       # best predecessor per candidate
             new_cost = total[best, np.arange(len(idx))] + mc
             order = np.argsort(new_cost, kind="stable")[:o.beam]
             self.state = idx[order]
             self.cost = new_cost[order]
-            self.hist = np.concatenate([self.hist[best[order], 1:], self.state[:, None]], axis=1)
-            self._frames.append(self.state.copy())
+            self.hist = self.hist[best[order]]                    # a ring buffer of recent starts
+            self.hist[:, s % self.memory] = self.state
+            self._frames.append(self.state)
             self._back.append(best[order])
         self.next_step = s1
 
@@ -581,6 +595,9 @@ class MatchedGeneration:
             frames_l = _motion_frames(lib.positions, lib_starts, lib)
         q = np.ascontiguousarray(np.concatenate(parts_q, axis=1), dtype=np.float32)
         L = np.ascontiguousarray(np.concatenate(parts_l, axis=1), dtype=np.float32)
+        if o.shape > 0:
+            q /= np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-6) ** o.shape
+            L /= np.maximum(np.linalg.norm(L, axis=1, keepdims=True), 1e-6) ** o.shape
         self._search = _Search(lib, q, L, frames_l, T, o)
 
     def _finish(self) -> None:
@@ -668,7 +685,7 @@ def apply_amplitude(positions: np.ndarray, mean_pose: np.ndarray, amplitude: flo
 
 #: Frames per window of the random-selection control: the matched default's mean run length
 #: on the BEAT validation part (docs/matching.md), so both controls cut about as often.
-RANDOM_SEGMENT = 20
+RANDOM_SEGMENT = 30
 
 
 def _check_n(n_frames) -> int:

@@ -14,6 +14,8 @@ numpy only. Definitions, with the choices made where the sources are silent, are
   ``calk_jerk_or_acceleration.py``).
 - :func:`speed_values`, :func:`acceleration_values`, :func:`histogram`, :func:`shared_edges`,
   :func:`hellinger`: the GENEA "histogram of moving distance" comparison.
+- :func:`wrist_amplitude`: per-axis standard deviation of the wrists over the shoulder width
+  (compared as a ratio to natural motion's by the evaluation).
 """
 
 from __future__ import annotations
@@ -333,3 +335,31 @@ def hellinger(hist_a, hist_b) -> float:
     bc = np.sum(np.sqrt((a / a.sum()) * (b / b.sum())))
     return float(np.sqrt(max(0.0, 1.0 - bc)))
 
+
+
+#: Joints whose per-axis spread :func:`wrist_amplitude` measures, and the two that give the
+#: shoulder width (the upper-arm joints: Trinity's ``*Shoulder`` joints are the clavicles'
+#: roots and sit together on the spine).
+WRIST_JOINTS = ("RightHand", "LeftHand")
+SHOULDER_JOINTS = ("RightArm", "LeftArm")
+
+
+def wrist_amplitude(positions) -> float:
+    """Wrist amplitude: mean over both wrists and the 3 axes of the wrist position's standard
+    deviation over the frames, divided by the mean shoulder width. Dimensionless.
+
+    positions: ``(T, 45, 3)`` model-space positions (Hips-relative, any units), T >= 2.
+    Dividing by the shoulder width makes bodies of any size (and any units) comparable;
+    the evaluation reports it as a ratio to natural motion's (1 = the capture's amplitude).
+    """
+    from .skeleton import JOINT_INDEX, N_JOINTS
+
+    p = _as_positions("wrist_amplitude", positions, min_frames=2)
+    if p.shape[1] != N_JOINTS:
+        raise FeatureError(f"wrist_amplitude: expected the {N_JOINTS} model joints, got {p.shape[1]}")
+    wrists = p[:, [JOINT_INDEX[j] for j in WRIST_JOINTS]]
+    a, b = (JOINT_INDEX[j] for j in SHOULDER_JOINTS)
+    width = float(np.linalg.norm(p[:, a] - p[:, b], axis=-1).mean())
+    if not width > 0:
+        raise FeatureError("wrist_amplitude: the shoulders coincide (shoulder width 0)")
+    return float(wrists.std(axis=0).mean() / width)
