@@ -328,9 +328,9 @@ def _limit_speed(out: np.ndarray, vmax: np.ndarray) -> np.ndarray:
     Where a step is too long the joint follows the target at the largest allowed step until
     it has caught up (no jumps, no lasting drift). In place on ``out`` (T, 45, 3) float64.
     """
-    lim = vmax * (1.0 - 1e-4)                                  # margin for the float32 cast
+    lim = vmax  # the library's own frames never trip it; float32 rounding later is ~1e-5 cm
     step = np.linalg.norm(np.diff(out, axis=0), axis=-1)
-    bad = np.nonzero((step > lim).any(axis=1))[0]
+    bad = np.nonzero((step > lim * (1.0 + 1e-6)).any(axis=1))[0]
     if len(bad) == 0:
         return out
     target = out.copy()

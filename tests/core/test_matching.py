@@ -1,0 +1,298 @@
+"""Motion matching on real files: the bundled model and library, the BEAT take, real speech."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from ddcccae_core import audio, cli, dataset, evaluate, library, matching, metrics, runtime
+from ddcccae_core.errors import GestureError, LibraryError
+from ddcccae_core.skeleton import JOINT_INDEX, N_JOINTS
+from tests.support import FIXTURES, ROOT
+
+BEAT = FIXTURES / "beat_scott"
+UNSEEN = FIXTURES / "speech" / "arctic_a0007.wav"  # 4 s of speech the model never heard
+KITTENS = ROOT / "examples" / "speech_librivox_kittens.ogg"
+
+
+@pytest.fixture(scope="module")
+def model():
+    return runtime.load_model()
+
+
+@pytest.fixture(scope="module")
+def bundled():
+    return library.load()
+
+
+@pytest.fixture(scope="module")
+def split():
+    takes = dataset.load_corpus(BEAT, kind="wave")
+    return dataset.split_validation(takes, dataset.VALID_SECONDS)
+
+
+@pytest.fixture(scope="module")
+def kittens(model):
+    samples, sr = audio.load_audio(KITTENS)
+    return model.speech_features(samples, sr)  # 12 s
+
+
+def _speeds(pos):
+    return np.linalg.norm(np.diff(pos.astype(np.float64), axis=0), axis=-1)  # (T-1, 45) cm/frame
+
+
+def _library_vmax(lib):
+    step = np.linalg.norm(np.diff(lib.positions.astype(np.float64), axis=0), axis=-1)
+    step[lib.clip_starts[1:-1] - 1] = 0.0  # no speed across a clip boundary
+    return step.max(axis=0)
+
+
+def test_matched_motion_is_real_capture_amplitude_and_deterministic_per_seed(model, bundled, kittens):
+    a = matching.run(matching.make_generation(model, kittens, options=matching.MatchOptions(seed=3)))
+    b = matching.run(matching.make_generation(model, kittens, library=bundled,
+                                              options=matching.MatchOptions(seed=3)))
+    c = matching.run(matching.make_generation(model, kittens, library=bundled,
+                                              options=matching.MatchOptions(seed=4)))
+    assert a.shape == (len(kittens), N_JOINTS, 3) and a.dtype == np.float32 and np.isfinite(a).all()
+    assert np.array_equal(a, b)                  # library=None is the bundled library; same seed, same motion
+    assert np.abs(a - c).max() > 5.0             # another seed plays other capture (cm)
+    plain = runtime.generate_from_features(model, kittens)
+    assert metrics.wrist_amplitude(a) > 4 * metrics.wrist_amplitude(plain)
+
+
+def test_chunked_matching_equals_one_pass(model, bundled, kittens):
+    # The model stage is chunked (1-2 float32 ulps apart, docs/model.md); the search works in
+    # fixed blocks of decisions whatever the chunk, so the whole result is the same.
+    one = matching.run(matching.make_generation(model, kittens, library=bundled, chunk_frames=100_000))
+    for chunk in (16, 333):
+        job = matching.make_generation(model, kittens, library=bundled, chunk_frames=chunk)
+        assert np.array_equal(matching.run(job), one)
+
+
+def test_progress_is_monotone_and_cancel_stops_between_steps(model, bundled, kittens):
+    seen = []
+    matching.generate(model, *audio.load_audio(KITTENS), library=bundled, chunk_frames=64, progress=seen.append)
+    assert len(seen) > 5 and seen == sorted(seen) and seen[-1] == 1.0 and seen[0] > 0
+    calls = []
+
+    def cancel():
+        calls.append(1)
+        return len(calls) > 3
+
+    with pytest.raises(runtime.GenerationCancelled, match="cancelled after 3 of"):
+        matching.generate(model, *audio.load_audio(KITTENS), library=bundled, chunk_frames=64, cancel=cancel)
+    job = matching.make_generation(model, kittens, library=bundled, chunk_frames=64)
+    steps = 0
+    while not job.step():
+        steps += 1
+        assert not job.done and job.result is None and 0 < job.progress < 1
+    assert job.done and job.steps_done == job.total_steps == steps + 1 and job.progress == 1.0
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 6])
+def test_audio_shorter_than_one_window_works(model, bundled, kittens, n):
+    out = matching.run(matching.make_generation(model, kittens[200:200 + n], library=bundled))
+    assert out.shape == (n, N_JOINTS, 3) and np.isfinite(out).all()
+    # from audio itself, too: 100 ms of speech is one feature frame
+    samples, sr = audio.load_audio(UNSEEN)
+    got = matching.generate(model, samples[sr: sr + sr // 10 + (n - 1) * sr // 20], sr, library=bundled)
+    assert len(got) == n and np.isfinite(got).all()
+
+
+@pytest.mark.parametrize("variety", [0.0, 1.0])
+def test_no_joint_ever_moves_faster_than_in_the_library(model, bundled, kittens, variety):
+    opts = matching.MatchOptions(variety=variety, blend_halflife=0.05, seed=1)
+    vmax = _library_vmax(bundled)
+    outs = [matching.run(matching.make_generation(model, kittens, library=bundled, options=opts)),
+            matching.random_selection(bundled, 400, seed=2, segment_frames=3),
+            matching.library_loop(bundled, 3 * bundled.n_frames // 2)]
+    for out in outs:
+        assert (_speeds(out) <= vmax[None, :] + 1e-4).all()
+
+
+def test_the_limiter_catches_a_jump_without_lasting_drift():
+    target = np.zeros((40, N_JOINTS, 3))
+    target[20:] = 50.0                                        # a 50 cm pop
+    vmax = np.full(N_JOINTS, 10.0)
+    out = matching._limit_speed(target.copy(), vmax)
+    assert (_speeds(out) <= 10.0 + 1e-9).all()
+    assert np.allclose(out[30:], 50.0) and np.allclose(out[:20], 0.0)
+
+
+def test_continuation_never_crosses_a_clip_boundary(model, kittens, split):
+    # two clips that join seamlessly in the capture: the search must still treat the seam as a cut
+    take = dataset.load_corpus(BEAT, kind="wave")[0].motion
+    lib = library.from_clips([take[:300], take[300:600], take[600:]], names=["a", "b", "c"])
+    job = matching.make_generation(model, kittens, library=lib, options=matching.MatchOptions(variety=0.0))
+    out = matching.run(job)
+    clip = lib.clip_index()
+    hop = job.options.hop
+    lengths = np.minimum(hop, len(out) - np.arange(len(job.path)) * hop)
+    ends = job.path + lengths - 1
+    assert (clip[job.path] == clip[ends]).all()              # no decision plays across a boundary
+    runs = matching._cut_runs(job._lib, job.path, lengths)
+    assert all(clip[s] == clip[s + n - 1] for s, n in runs)
+    assert sum(n for _, n in runs) == len(out)
+    # and the library loop blends at every seam instead of playing on
+    loop = matching.library_loop(lib, 700)
+    assert (_speeds(loop) <= _library_vmax(lib)[None, :] + 1e-4).all()
+
+
+def test_masked_joints_take_no_part_in_the_search(model, kittens):
+    take = dataset.load_corpus(BEAT, kind="wave")[0].motion
+    mask = np.ones(N_JOINTS, bool)
+    mask[JOINT_INDEX["Head"]] = False
+    mask[JOINT_INDEX["LeftHandIndex1"]] = False
+    wild = take.copy()
+    rng = np.random.default_rng(0)
+    wild[:, ~mask] += rng.normal(0, 30, (len(take), int((~mask).sum()), 3)).astype(np.float32)
+
+    def run(positions, joint_mask):
+        lib = library.MotionLibrary(positions=positions, clip_starts=np.array([0, len(positions)], np.int64),
+                                    joint_mask=joint_mask, manifest={})
+        job = matching.make_generation(model, kittens, library=lib)
+        matching.run(job)
+        return job.path
+
+    assert np.array_equal(run(take, mask), run(wild, mask))        # what masked joints hold is ignored
+    assert not np.array_equal(run(take, np.ones(N_JOINTS, bool)), run(wild, np.ones(N_JOINTS, bool)))
+
+
+def test_the_training_library_holds_no_validation_frame(split):
+    train, valid = split
+    lib = evaluate.training_library(train)
+    assert lib.n_frames == 2 * sum(p.n_frames for p in train)      # the training parts and their mirrors
+    assert np.array_equal(lib.clip(0), train[0].motion)            # exactly the capture
+
+    def nearest(lib, part):  # smallest squared distance (cm^2) of a validation pose to a library pose
+        frames = lib.positions.reshape(lib.n_frames, -1).astype(np.float64)
+        v = part.motion.reshape(part.n_frames, -1).astype(np.float64)
+        return ((frames ** 2).sum(1)[:, None] + (v ** 2).sum(1)[None, :] - 2 * frames @ v.T).min()
+
+    for part in valid:
+        assert nearest(lib, part) > 1.0                            # not one validation pose in it
+    # the check can fail: a library that did include the validation part
+    leaky = library.from_clips([train[0].motion, valid[0].motion], names=["a", "v"])
+    assert nearest(leaky, valid[0]) < 0.05                        # (re-proportioned: 0.04 cm off)
+
+
+def test_amplitude_speed_and_jerk_of_the_default_on_the_validation_part(model, split):
+    # the targets of docs/matching.md on the held-out 25 s, library from the training part only
+    train, valid = split
+    lib = evaluate.training_library(train)
+    part = valid[0]
+    natural = part.motion
+    ratios, hs, jerks = [], [], []
+    for seed in range(3):
+        out = matching.run(matching.make_generation(model, part.speech, library=lib,
+                                                    options=matching.MatchOptions(seed=seed)))
+        ratios.append(metrics.wrist_amplitude(out) / metrics.wrist_amplitude(natural))
+        g, n = metrics.speed_values(out).ravel(), metrics.speed_values(natural).ravel()
+        edges = metrics.shared_edges(g, n)
+        hs.append(metrics.hellinger(metrics.histogram(g, edges), metrics.histogram(n, edges)))
+        jerks.append(metrics.average_jerk(out) / metrics.average_jerk(natural))
+    assert 0.8 <= np.mean(ratios) <= 1.2, ratios
+    assert np.mean(hs) <= 0.15, hs
+    assert 0.7 <= np.mean(jerks) <= 1.3, jerks
+
+
+def test_model_style_is_the_runtime_output_and_amplitude_has_one_rule(model, kittens, bundled):
+    job = matching.make_generation(model, kittens, style="model")
+    out = matching.run(job)
+    assert np.array_equal(out, runtime.generate_from_features(model, kittens))
+    assert np.allclose(job.mean_pose, model.motion_norm.mean.reshape(N_JOINTS, 3))
+    matched = matching.make_generation(model, kittens, library=bundled)
+    assert np.allclose(matched.mean_pose, bundled.positions.mean(axis=0), atol=1e-3)
+    pos = matching.run(matched)
+    assert np.array_equal(matching.apply_amplitude(pos, matched.mean_pose, 1.0), pos)
+    assert np.allclose(matching.apply_amplitude(pos, matched.mean_pose, 0.0), matched.mean_pose[None], atol=1e-4)
+    half = matching.apply_amplitude(pos, matched.mean_pose, 0.5)
+    assert np.allclose(half - matched.mean_pose, 0.5 * (pos - matched.mean_pose), atol=1e-3)
+    with pytest.raises(GestureError, match="amplitude"):
+        matching.apply_amplitude(pos, matched.mean_pose, -1)
+
+
+def test_library_controls_are_real_capture_and_seeded(bundled):
+    a = matching.random_selection(bundled, 300, seed=0)
+    assert np.array_equal(a, matching.random_selection(bundled, 300, seed=0))
+    assert not np.array_equal(a, matching.random_selection(bundled, 300, seed=1))
+    loop = matching.library_loop(bundled, 300)
+    assert np.allclose(loop[:200], bundled.positions[:200])   # the library in order, untouched inside a clip
+    assert a.shape == loop.shape == (300, N_JOINTS, 3)
+
+
+def _duck(positions, starts, mask):
+    return dataclasses.make_dataclass("Lib", ["positions", "clip_starts", "joint_mask"])(positions, starts, mask)
+
+
+def test_bad_inputs_give_one_clear_error(model, kittens, bundled, tmp_path):
+    empty = _duck(np.zeros((0, N_JOINTS, 3), np.float32), np.array([0]), np.ones(N_JOINTS, bool))
+    with pytest.raises(LibraryError, match="empty"):
+        matching.make_generation(model, kittens, library=empty)
+    no_arms = np.ones(N_JOINTS, bool)
+    no_arms[[JOINT_INDEX["RightHand"], JOINT_INDEX["LeftForeArm"]]] = False
+    with pytest.raises(LibraryError, match="lacks the arm joints RightHand, LeftForeArm"):
+        matching.make_generation(model, kittens, library=_duck(bundled.positions, bundled.clip_starts, no_arms))
+    with pytest.raises(LibraryError, match="lacks the arm joints"):
+        library.from_clips([bundled.positions[:50]], names=["x"], joint_mask=no_arms)
+    with pytest.raises(GestureError, match="unknown style 'paper'"):
+        matching.make_generation(model, kittens, style="paper")
+    for bad in (-0.1, 1.5, float("nan"), "0.5", True):
+        with pytest.raises(GestureError, match="variety must be a number from 0 to 1"):
+            matching.make_generation(model, kittens, options=matching.MatchOptions(variety=bad))
+    for bad in (1.5, "3", True, -1, 2**40):
+        with pytest.raises(GestureError, match="seed must be a whole number"):
+            matching.make_generation(model, kittens, options=matching.MatchOptions(seed=bad))
+    with pytest.raises(GestureError, match="seed"):
+        matching.random_selection(bundled, 10, seed=0.5)
+    with pytest.raises(LibraryError, match="shorter than 5 frames"):
+        matching.make_generation(model, kittens, library=library.from_clips(
+            [bundled.positions[:3], bundled.positions[10:14]], names=["a", "b"]))
+    with pytest.raises(LibraryError, match=str(tmp_path / "none.npz")):
+        matching.make_generation(model, kittens, library=tmp_path / "none.npz")
+    with pytest.raises(GestureError, match="n_frames"):
+        matching.library_loop(bundled, 0)
+
+
+def _one_error_line(capsys, *words):
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    for w in words:
+        assert w in err[0], err
+
+
+def test_cli_generate_styles_and_libraries(tmp_path, capsys, bundled):
+    npy = tmp_path / "m.npy"
+    assert cli.main(["generate", str(UNSEEN), "-o", str(npy)]) == 0               # matched is the default
+    matched = np.load(npy)
+    model = runtime.load_model()
+    samples, sr = audio.load_audio(UNSEEN)
+    assert np.array_equal(matched, matching.generate(model, samples, sr))
+    assert cli.main(["generate", str(UNSEEN), "--style", "model", "-o", str(tmp_path / "p.npy")]) == 0
+    assert np.array_equal(np.load(tmp_path / "p.npy"), runtime.generate(model, samples, sr))
+    lib_path = library.save(library.from_clips([bundled.clip(1)], names=["mirror only"]), tmp_path / "lib.npz")
+    bvh = tmp_path / "m.bvh"
+    assert cli.main(["generate", str(UNSEEN), "--library", str(lib_path), "--variety", "1", "--seed", "7",
+                     "-o", str(bvh)]) == 0
+    assert bvh.read_text().startswith("HIERARCHY") and "Frames:\t" + str(len(matched)) in bvh.read_text() \
+        or f"Frames: {len(matched)}" in bvh.read_text()
+    assert not list(tmp_path.glob(".*.tmp*"))                                      # no temporary left behind
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--style", "paper"], ["--style", "matched or model", "'paper'"]),
+    (["--variety", "1.5"], ["--variety", "from 0 to 1"]),
+    (["--variety", "lots"], ["--variety", "from 0 to 1"]),
+    (["--seed", "2.5"], ["--seed", "whole number", "4294967295"]),
+    (["--seed", "-3"], ["--seed", "from 0 to"]),
+    (["--library", "{tmp}/missing.npz"], ["missing.npz"]),
+    (["--library", "{tmp}/broken.npz"], ["broken.npz"]),
+])
+def test_cli_generate_bad_options_leave_the_output_alone(tmp_path, capsys, args, words):
+    (tmp_path / "broken.npz").write_bytes(b"PK\x03\x04 truncated")
+    out = tmp_path / "out.npy"
+    out.write_bytes(b"previous")
+    args = [a.replace("{tmp}", str(tmp_path)) for a in args]
+    assert cli.main(["generate", str(UNSEEN), *args, "-o", str(out)]) == 2
+    _one_error_line(capsys, *words)
+    assert out.read_bytes() == b"previous"
