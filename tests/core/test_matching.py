@@ -221,6 +221,23 @@ def test_library_controls_are_real_capture_and_seeded(bundled):
     assert a.shape == loop.shape == (300, N_JOINTS, 3)
 
 
+def test_evaluation_reports_matched_and_library_controls_with_their_spread(model):
+    takes = {"wave": dataset.load_corpus(BEAT, kind="wave")}
+    results, _ = evaluate.evaluate([model], takes, seeds=3)
+    rows = {r.label: r for r in results}
+    assert list(rows) == ["M_D-DCCCAE", "matched (M_D-DCCCAE)", "random library", "library loop",
+                          "mean pose", "natural motion"]
+    matched, rnd, loop = rows["matched (M_D-DCCCAE)"], rows["random library"], rows["library loop"]
+    assert matched.extra["seeds"] == rnd.extra["seeds"] == 3 and matched.extra["sd"]["wrist_amplitude"] > 0
+    assert 0.8 <= matched.wrist_amplitude <= 1.2 and rows["M_D-DCCCAE"].wrist_amplitude < 0.3
+    assert rows["natural motion"].wrist_amplitude == 1.0 and np.isnan(matched.train_cca)
+    assert "sd" not in loop.extra and np.isfinite(loop.valid_cca)
+    text = evaluate.format_tables(results, [])
+    assert "| matched (M_D-DCCCAE) | - | n/a | n/a | " in text and " ± " in text and "Wrist amplitude" in text
+    flat = evaluate.as_dict(results, [])["table2"]
+    assert flat[1]["wrist_amplitude_sd"] == matched.extra["sd"]["wrist_amplitude"]
+
+
 def _duck(positions, starts, mask):
     return dataclasses.make_dataclass("Lib", ["positions", "clip_starts", "joint_mask"])(positions, starts, mask)
 

@@ -6,6 +6,7 @@ from sklearn.cross_decomposition import CCA
 
 from ddcccae_core import metrics
 from ddcccae_core.errors import FeatureError, GestureError
+from tests.support import FIXTURES
 
 FPS = 20.0
 
@@ -236,3 +237,17 @@ def test_measures_on_real_capture():
     slow = _genea(np.apply_along_axis(lambda c: np.convolve(c, kernel, mode="same"), 0, motion), motion, std)
     assert slow["jerk"] < 0.2 * same["jerk"]
     assert slow["hellinger_speed"] > late["hellinger_speed"]
+
+
+def test_wrist_amplitude_is_size_free_and_scales_with_the_motion():
+    from ddcccae_core import bvh as bvh_io
+
+    take = bvh_io.upper_body_positions(bvh_io.read_bvh(FIXTURES / "beat_scott" / "2_scott_0_1_1.bvh")).astype(np.float64)
+    a = metrics.wrist_amplitude(take)
+    assert 0.05 < a < 1.0                                               # the capture: a fraction of shoulder width
+    assert np.isclose(metrics.wrist_amplitude(take / 100.0), a)         # metres or cm: the same number
+    mean = take.mean(axis=0)
+    assert np.isclose(metrics.wrist_amplitude(mean + 2.0 * (take - mean)), 2.0 * a, rtol=0.02)
+    assert metrics.wrist_amplitude(np.repeat(take[:1], 10, axis=0)) == 0.0
+    with pytest.raises(FeatureError, match="wrist_amplitude"):
+        metrics.wrist_amplitude(take[:1])

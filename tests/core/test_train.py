@@ -147,7 +147,9 @@ def test_command_line_export_generate_evaluate(tiny_run, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "| M_D-DCCCAE | 7to7 |" in printed and "| mean pose |" in printed and "f(X) : g(Y)" in printed
     rows = (tmp_path / "eval" / "evaluation.csv").read_text().splitlines()
-    assert rows[0].startswith("label,train_mse,train_cca,valid_mse,valid_cca") and len(rows) == 4
+    assert rows[0].startswith("label,train_mse,train_cca,valid_mse,valid_cca") and len(rows) == 7
+    assert [r.split(",")[0] for r in rows[1:]] == ["M_D-DCCCAE", "matched (M_D-DCCCAE)", "random library",
+                                                   "library loop", "mean pose", "natural motion"]
 
 
 def test_command_line_errors_are_one_line(tmp_path, capsys):
