@@ -62,6 +62,9 @@ FEATURE_JOINTS: dict[str, float] = {
 REQUIRED_JOINTS = ("RightForeArm", "RightHand", "LeftForeArm", "LeftHand")
 #: Query-window frames compared, as offsets from the decision frame (the window looks ahead).
 _BLOCK = 64  # decisions per distance block: fixed, so chunking never changes a result
+#: At most this many library frames are cut targets per decision (a larger library uses every
+#: n-th valid start; its continuations stay exact). 24,000 frames = 20 minutes at 20 fps.
+CUT_TARGETS = 24_000
 _SEED_MAX = 2**32 - 1
 
 
@@ -104,7 +107,7 @@ class MatchOptions:
     reuse_seconds: float = 4.0
     jitter: float = 0.1
     blend_halflife: float = 0.15
-    shape: float = 0.65
+    shape: float = 0.6
 
     @property
     def cut_cost(self) -> float:
@@ -193,7 +196,8 @@ def _check_library(library) -> _Library:
     pos = np.ascontiguousarray(pos, dtype=np.float32)
     lengths = np.diff(starts)
     clip = np.repeat(np.arange(len(lengths)), lengths)
-    step = np.linalg.norm(np.diff(pos, axis=0), axis=-1)          # (N-1, 45) cm/frame
+    diff = np.diff(pos, axis=0)
+    step = np.sqrt(np.einsum("njk,njk->nj", diff, diff))          # (N-1, 45) cm/frame
     step[starts[1:-1] - 1] = 0.0                                  # no speed across clip boundaries
     vmax = step.max(axis=0) if n > 1 else np.zeros(N_JOINTS, np.float32)
     joints = np.array([JOINT_INDEX[j] for j in FEATURE_JOINTS if mask[JOINT_INDEX[j]]], dtype=np.int64)
@@ -329,7 +333,8 @@ def _limit_speed(out: np.ndarray, vmax: np.ndarray) -> np.ndarray:
     it has caught up (no jumps, no lasting drift). In place on ``out`` (T, 45, 3) float64.
     """
     lim = vmax  # the library's own frames never trip it; float32 rounding later is ~1e-5 cm
-    step = np.linalg.norm(np.diff(out, axis=0), axis=-1)
+    diff = np.diff(out, axis=0)
+    step = np.sqrt(np.einsum("tjk,tjk->tj", diff, diff))
     bad = np.nonzero((step > lim * (1.0 + 1e-6)).any(axis=1))[0]
     if len(bad) == 0:
         return out
@@ -397,9 +402,14 @@ class _Search:
         # the frame a cut leaves from: the one that would have been played next (held at the clip's end)
         self.leave = np.minimum(np.arange(n) + self.hop, lib.end - 1)
         self.L_sq = np.einsum("nd,nd->n", self.L, self.L)
-        self.L_sq[~self.valid] = np.inf
-        self.k = int(min(opts.candidates, int(self.valid.sum())))
-        self.k2 = int(min(2 * self.k, int(self.valid.sum())))
+        # cut targets: every valid start, or every few for a large library (frames 0.05 s apart
+        # are near duplicates); continuations are always exact
+        cols = np.nonzero(self.valid)[0]
+        self.cols = cols[::max(1, -(-len(cols) // CUT_TARGETS))]
+        self.L_cols = np.ascontiguousarray(self.L[self.cols])
+        self.L_cols_sq = self.L_sq[self.cols]
+        self.k = int(min(opts.candidates, len(self.cols)))
+        self.k2 = int(min(2 * self.k, len(self.cols)))
         self.memory = max(1, int(round(opts.reuse_seconds * FPS / self.hop)))
         self.cut = opts.cut_cost
         self.next_step = 0
@@ -417,14 +427,16 @@ class _Search:
     def _candidates(self, s0: int, s1: int):
         """Top-K library windows by (jittered) match cost for decisions [s0, s1): indices, costs."""
         q = self.q[s0:s1]
-        d = self.L_sq[None, :] - 2.0 * (q @ self.L.T)          # + |q|^2, the same for every candidate
-        d += np.einsum("sd,sd->s", q, q)[:, None]
+        d = q @ self.L_cols.T                                    # (block, cut targets), in place from here
+        d *= -2.0
+        d += self.L_cols_sq[None, :]                             # |q|^2 is added to the chosen few only
         if self.k2 < d.shape[1]:
             idx = np.argpartition(d, self.k2 - 1, axis=1)[:, :self.k2]
         else:
             idx = np.broadcast_to(np.arange(d.shape[1]), d.shape).copy()
         idx.sort(axis=1)
-        cost = np.take_along_axis(d, idx, axis=1)
+        cost = np.take_along_axis(d, idx, axis=1) + np.einsum("sd,sd->s", q, q)[:, None]
+        idx = self.cols[idx]
         block = s0 // _BLOCK
         rng = np.random.default_rng([int(self.opts.seed), block])
         cost = cost + self.opts.jitter * rng.standard_normal(cost.shape)
@@ -464,18 +476,24 @@ class _Search:
             first_cont = len(idx) - len(cont)
             # transition cost: the frame a cut leaves vs the frame it enters (pose + velocity)
             leave = self.leave[st]
-            tr = self.F_sq[leave][:, None] + self.F_sq[idx][None, :] - 2.0 * (self.F[leave] @ self.F[idx].T)
-            step_cost = o.transition_weight * np.maximum(tr, 0.0) + self.cut
+            fc = self.F[idx]
+            tr = self.F_sq[leave][:, None] + self.F_sq[idx][None, :] - 2.0 * (self.F[leave] @ fc.T)
+            np.maximum(tr, 0.0, out=tr)
+            tr *= o.transition_weight
+            tr += self.cut
+            rows = np.nonzero(ok)[0]
+            cols = first_cont + np.arange(len(cont))
+            tr[rows, cols] = 0.0                                  # continuing a clip costs nothing
+            tr += self.cost[:, None]                              # (B, C) path cost so far + this step
+            best = np.argmin(tr, axis=0)                          # best predecessor per candidate
+            new_cost = tr[best, np.arange(len(idx))] + mc
             if o.reuse_cost > 0:
-                # |c - h| < hop as one unsigned comparison: (c + hop - 1 - h) as uint32 < 2·hop - 1
-                d = ((idx + (self.hop - 1)).astype(np.int32)[None, :, None] - self.hist[:, None, :]).view(np.uint32)
-                near = np.logical_or.reduce(d < 2 * self.hop - 1, axis=2)
-                step_cost += o.reuse_cost * near
-            # continuing a clip costs nothing
-            step_cost[np.nonzero(ok)[0], first_cont + np.arange(len(cont))] = 0.0
-            total = self.cost[:, None] + step_cost                # (B, C)
-            best = np.argmin(total, axis=0)                       # best predecessor per candidate
-            new_cost = total[best, np.arange(len(idx))] + mc
+                # reuse along the chosen predecessor's path: |c - h| < hop for a recent start h,
+                # as one unsigned comparison, (c + hop - 1 - h) as uint32 < 2·hop - 1
+                d = ((idx + (self.hop - 1)).astype(np.int32)[:, None] - self.hist[best]).view(np.uint32)
+                near = np.logical_or.reduce(d < 2 * self.hop - 1, axis=1)
+                near[cols[best[cols] == rows]] = False            # a continuation replays nothing
+                new_cost += o.reuse_cost * near
             order = np.argsort(new_cost, kind="stable")[:o.beam]
             self.state = idx[order]
             self.cost = new_cost[order]
@@ -596,8 +614,8 @@ class MatchedGeneration:
         q = np.ascontiguousarray(np.concatenate(parts_q, axis=1), dtype=np.float32)
         L = np.ascontiguousarray(np.concatenate(parts_l, axis=1), dtype=np.float32)
         if o.shape > 0:
-            q /= np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-6) ** o.shape
-            L /= np.maximum(np.linalg.norm(L, axis=1, keepdims=True), 1e-6) ** o.shape
+            for w in (q, L):
+                w /= np.maximum(np.sqrt(np.einsum("nd,nd->n", w, w)), 1e-6)[:, None] ** o.shape
         self._search = _Search(lib, q, L, frames_l, T, o)
 
     def _finish(self) -> None:
