@@ -17,11 +17,11 @@ frame counts, licence per source, format version). Decisions (``docs/matching.md
   joints it has along the primary chain (Spine1-3, Neck, Neck1 between Spine and Head; a
   Shoulder between Spine3 and Arm) takes its place on the Trinity rest chain between them,
   turned (smallest rotation) and scaled so that the chain's ends land on the two carried
-  joints. A joint with nothing carried below
-  it (fingers, a missing Head) takes its Trinity rest offset, turned by the smallest
+  joints. A joint with nothing carried below it (fingers, a missing Head) takes its Trinity rest offset, turned by the smallest
   rotation that carries the Trinity rest direction of the nearest bone above it onto that
-  bone's direction in the frame, and scaled by that bone's length ratio. Twist is unknown
-  from positions, so filled fingers only follow the forearm; they are masked out.
+  bone's direction in the frame, and scaled by that bone's length ratio; "that bone" is the
+  nearest one whose both ends are carried, so a filled hand keeps its rest shape. Twist is
+  unknown from positions, so filled fingers only follow the forearm; they are masked out.
 * **Joints on their parent.** A mapped joint whose bone is shorter than 1 % of the arm
   chain (PyMO's HandThumb1 sits exactly on the Hand) carries no direction: it is filled in
   and masked out as if the source lacked it (``joints_on_parent`` in the manifest).
@@ -39,10 +39,10 @@ frame counts, licence per source, format version). Decisions (``docs/matching.md
 from __future__ import annotations
 
 import json
-import math
 import zipfile
 import zlib
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
@@ -65,6 +65,8 @@ METRES_BELOW = 5.0
 #: A carried joint whose bone is shorter than this fraction of the arm chain (upper arm +
 #: forearm) sits on its parent: it is filled in and masked out like a joint the source lacks.
 ON_PARENT_FRACTION = 0.01
+#: Upper arm + forearm lengths (cm) that ``describe`` accepts without a units warning.
+PLAUSIBLE_ARM_CM = (30.0, 100.0)
 #: Most frames a library may hold (12 h at 20 fps, 467 MB of float32 positions): bounds what
 #: a file or a folder of sources can make the loader or builder allocate.
 MAX_FRAMES = int(12 * 3600 * FPS)
@@ -153,8 +155,8 @@ class MotionLibrary:
             raise LibraryError("the library manifest must be a dict")
         for name, value in (("positions", p), ("clip_starts", starts), ("joint_mask", mask),
                             ("bone_lengths", lengths)):
-            value = np.ascontiguousarray(value)
-            value.flags.writeable = False  # frozen means frozen: shared arrays stay intact
+            value = np.ascontiguousarray(value).view()  # a view: the caller's array keeps its flags
+            value.flags.writeable = False  # frozen means frozen: clips handed out stay intact
             object.__setattr__(self, name, value)
 
     @property
@@ -195,24 +197,17 @@ def _children() -> list[list[int]]:
 _CHILDREN = _children()
 
 
-def _trinity_rest_positions() -> np.ndarray:
-    """``(45, 3)`` float64 rest positions of the model joints on the Trinity skeleton (cm,
-    Hips-relative)."""
+@lru_cache(maxsize=1)
+def _rest() -> np.ndarray:
+    """``(45, 3)`` float64 rest positions of the model joints on the Trinity skeleton
+    (``bvh.trinity_rest()``, cm, Hips-relative); read-only, parsed once."""
     from . import bvh
 
     rest = bvh.trinity_rest()
     pos = bvh.forward_kinematics(rest)[0]
-    idx = skeleton.joint_indices(rest.names)
-    return pos[idx] - pos[rest.root_index()]
-
-
-_REST_CACHE: list[np.ndarray] = []
-
-
-def _rest() -> np.ndarray:
-    if not _REST_CACHE:
-        _REST_CACHE.append(_trinity_rest_positions())
-    return _REST_CACHE[0]
+    out = pos[skeleton.joint_indices(rest.names)] - pos[rest.root_index()]
+    out.flags.writeable = False
+    return out
 
 
 def _swing(u: np.ndarray, v: np.ndarray, o: np.ndarray) -> np.ndarray:
@@ -241,7 +236,6 @@ def fill_missing(positions: np.ndarray, mask: np.ndarray) -> np.ndarray:
     rest_bone = _bone_vectors(rest)
     rest_len = np.linalg.norm(rest_bone, axis=-1)
     present = np.array(mask, dtype=bool)
-    done = present.copy()
     n = out.shape[0]
     for j in range(N_JOINTS):  # parents come before their children in JOINTS
         if present[j]:
@@ -258,8 +252,7 @@ def fill_missing(positions: np.ndarray, mask: np.ndarray) -> np.ndarray:
             out[:, j] = _between(out, present, rest, j, target)
         else:
             start = out[:, parent] if parent >= 0 else np.zeros((n, 3))
-            out[:, j] = start + _turned_rest_offset(out, done, rest, rest_bone, rest_len, j)
-        done[j] = True
+            out[:, j] = start + _turned_rest_offset(out, present, rest_bone, rest_len, j)
     return out
 
 
@@ -283,12 +276,16 @@ def _between(out, present, rest, j, target) -> np.ndarray:
     return start + turned * (norm / rest_norm)[:, None]
 
 
-def _turned_rest_offset(out, done, rest, rest_bone, rest_len, j) -> np.ndarray:
-    """``(T, 3)``: joint ``j``'s Trinity rest offset turned and scaled like the nearest bone
-    above it that has a length both in the rest pose and in the clip."""
+def _turned_rest_offset(out, present, rest_bone, rest_len, j) -> np.ndarray:
+    """``(T, 3)``: joint ``j``'s Trinity rest offset turned and scaled like the nearest
+    carried bone above it (both ends carried) that has a length in the rest pose and in the
+    clip. One rotation for a whole filled subtree (a hand's fingers), so it keeps its shape."""
     a = int(PARENTS[j])
     while a >= 0:
         p = int(PARENTS[a])
+        if not (present[a] and (p < 0 or present[p])):
+            a = p
+            continue
         bone = out[:, a] - (out[:, p] if p >= 0 else 0.0)
         length = np.linalg.norm(bone, axis=-1)
         if rest_len[a] > 1e-6 and np.median(length) > 1e-6:
@@ -345,7 +342,10 @@ def _as_list(value, n: int, what: str) -> list:
 def _licence_text(text) -> str:
     if not isinstance(text, str):
         raise LibraryError(f"a licence must be text, got {type(text).__name__}")
-    return text.strip()[:MAX_LICENCE_CHARS]
+    if len(text) > MAX_LICENCE_CHARS:
+        raise LibraryError(f"a licence text is {len(text)} characters long, more than the "
+                           f"{MAX_LICENCE_CHARS} stored per source (give its name and a URL)")
+    return text.strip()
 
 
 def from_clips(clips: Sequence[np.ndarray], *, names: Sequence[str], licences="",
@@ -508,7 +508,8 @@ def map_joints(names: Sequence[str], joint_map=None, *, source: str = "") -> tup
     """Which joint of a BVH skeleton plays which model joint.
 
     names: the BVH's joint names. joint_map: a bone-map preset name (``presets/bonemaps``,
-    e.g. ``"Mixamo"`` or its file stem ``"mixamo"``), a bone-map ``.json`` file, or None to
+    e.g. ``"Mixamo"`` or its file stem ``"mixamo"``), a bone-map ``.json`` file, a parsed
+    ``bonemap.BoneMapPreset``, or None to
     detect the preset that maps the most joints (Trinity names match BEAT, ZEGGS and many
     other captures directly). Returns (model joint -> BVH joint name, in model order; the
     preset's name). May cover only part of the 45 joints.
@@ -516,11 +517,14 @@ def map_joints(names: Sequence[str], joint_map=None, *, source: str = "") -> tup
     from . import bonemap
 
     where = f"{source}: " if source else ""
+    if isinstance(joint_map, bonemap.BoneMapPreset):
+        return dict(bonemap.resolve(joint_map, names).mapping), joint_map.name
     if joint_map is None:
         try:
             best, _ = bonemap.detect(names, bonemap.load_presets())
         except GestureError as err:
-            raise LibraryError(f"{where}{err}") from None
+            raise LibraryError(f"{where}{err} (for a BVH source: a joint map, i.e. a bone-map "
+                               f"preset name or .json file)") from None
         return dict(best.mapping), best.preset
     preset = _preset(joint_map)
     return dict(bonemap.resolve(preset, names).mapping), preset.name
@@ -594,6 +598,8 @@ def build(sources, *, mirror: bool = False, joint_map=None, licence: str = "",
     """
     files = find_sources(sources)
     licence = _licence_text(licence)
+    if joint_map is not None:  # an unknown name fails before any file is read
+        joint_map = _preset(joint_map)
     clips, masks, names, licences, details = [], [], [], [], []
     total = 0
     for i, path in enumerate(files):
@@ -626,11 +632,16 @@ def build(sources, *, mirror: bool = False, joint_map=None, licence: str = "",
 # Files
 
 
+def _write_npy(fh, array: np.ndarray) -> None:
+    np.lib.format.write_array(fh, np.ascontiguousarray(array), allow_pickle=False)
+
+
 def _npy_bytes(array: np.ndarray) -> bytes:
+    """One array as the bytes of a ``.npy`` file."""
     import io
 
     buf = io.BytesIO()
-    np.lib.format.write_array(buf, np.ascontiguousarray(array), allow_pickle=False)
+    _write_npy(buf, array)
     return buf.getvalue()
 
 
@@ -654,7 +665,9 @@ def save(library: MotionLibrary, path) -> Path:
                 for name, array in members.items():
                     # A fixed time stamp: the same library gives the same bytes.
                     info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-                    zf.writestr(info, _npy_bytes(array))
+                    # Streamed into the archive: no second copy of the positions in memory.
+                    with zf.open(info, "w", force_zip64=array.nbytes > 2**31 - 2**24) as fh:
+                        _write_npy(fh, array)
     except OSError as err:
         raise OutputError(f"cannot write {path}: {err.strerror or err}") from None
     return path
@@ -773,16 +786,25 @@ def describe(library: MotionLibrary) -> str:
     m = library.manifest
     carried = int(library.joint_mask.sum())
     missing = [j for j, c in zip(JOINTS, library.joint_mask) if not c]
+    for side in ("Right", "Left"):  # "RightHand fingers" for all 15 of a hand
+        fingers = [j for j in JOINTS if j.startswith(f"{side}Hand") and j != f"{side}Hand"]
+        if all(f in missing for f in fingers):
+            at = missing.index(fingers[0])
+            missing = missing[:at] + [f"{side}Hand fingers (15)"] + [j for j in missing[at:] if j not in fingers]
     lengths = library.bone_lengths
     arm = float(sum(lengths[skeleton.JOINT_INDEX[f"Left{j}"]] for j in ("ForeArm", "Hand")))
+    plausible = PLAUSIBLE_ARM_CM[0] <= arm <= PLAUSIBLE_ARM_CM[1]
+    clips = library.n_clips
     lines = [
         f"motion library ({m.get('format')} version {m.get('format_version')})",
-        f"  {library.n_frames} frames at {FPS:g} fps = {library.seconds:.1f} s in {library.n_clips} clips "
-        f"({sum(bool(s.get('mirrored')) for s in m['sources'])} mirrored)",
+        f"  {library.n_frames} frames at {FPS:g} fps = {library.seconds:.1f} s in {clips} "
+        f"clip{'s' if clips != 1 else ''} ({sum(bool(s.get('mirrored')) for s in m['sources'])} mirrored)",
         f"  joints carried: {carried} of {N_JOINTS}"
         + (f" (filled in, ignored by the search: {', '.join(missing)})" if missing else ""),
         f"  reference skeleton: {m.get('reference', {}).get('source', '?')} "
-        f"(left upper arm + forearm {arm:.1f} cm)",
+        f"(left upper arm + forearm {arm:.1f} cm"
+        + (")" if plausible else f"; an adult's is 45-70 cm: the first source is probably not in "
+                                 f"centimetres or metres)"),
         "  sources:",
     ]
     for c, s in enumerate(m["sources"]):

@@ -160,6 +160,10 @@ def test_pymo_alone_keeps_its_own_body_and_masks_what_it_lacks():
     lib = library.build([PYMO])
     raw, mask, _ = library.source_positions(PYMO)
     assert lib.n_frames == 178 and lib.manifest["sources"][0]["unit_scale"] == 1.0
+    # inches are not detected; `library info` says the body is implausible for centimetres
+    text = library.describe(lib)
+    assert "19.2 cm; an adult's is 45-70 cm" in text and "RightHand fingers (15)" in text
+    assert "an adult's" not in library.describe(library.load())
     assert [j for j, m in zip(JOINTS, lib.joint_mask) if m] == PYMO_CARRIED
     carried = _idx(PYMO_CARRIED)
     assert np.allclose(lib.positions[:, carried], raw[:, carried], atol=1e-4)  # its own body: unchanged
@@ -190,7 +194,7 @@ def test_filled_joints_follow_the_body_on_the_beat_take(beat_positions):
     assert np.array_equal(lib.joint_mask, mask)
     assert np.array_equal(lib.positions[:, mask], beat_positions[:, mask])
     err = np.linalg.norm(lib.positions - beat_positions, axis=-1)[:, ~mask]
-    # cm: the Trinity rest spine and fingers on BEAT's body (measured: median <= 11.7, max 20.6;
+    # cm: the Trinity rest spine and fingers on BEAT's body (measured: median <= 11.6, max 20.6;
     # the fingers' curl and the hand's twist are unknown from positions)
     assert np.median(err, axis=0).max() < 13.0 and err.max() < 25.0
     assert err.max(axis=0).min() > 0.0  # really filled, not copied
@@ -216,6 +220,51 @@ def test_joint_map_by_name_and_unknown_name():
     assert lib.manifest["sources"][0]["joint_map"] == "Trinity / GENEA 2020"
     with pytest.raises(LibraryError, match="no joint map named 'nope'.*Mixamo"):
         library.build([PYMO], joint_map="nope")
+
+
+def _renamed_pymo(tmp_path, rename, name="renamed.bvh"):
+    import re
+
+    text = PYMO.read_text()
+    text = re.sub(r"^(\s*(?:ROOT|JOINT)\s+)(\S+)", lambda m: m.group(1) + rename(m.group(2)), text, flags=re.M)
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def test_a_mixamo_named_skeleton_is_detected_through_its_preset(tmp_path):
+    path = _renamed_pymo(tmp_path, lambda n: f"mixamorig:{n}")
+    lib = library.build([path])
+    source = lib.manifest["sources"][0]
+    assert source["joint_map"] == "Mixamo" and source["bones"]["LeftForeArm"] == "mixamorig:LeftForeArm"
+    plain = library.build([PYMO])
+    assert np.array_equal(lib.positions, plain.positions)  # same motion, other names
+
+
+def test_a_users_bone_map_file_maps_other_names(tmp_path):
+    names = {"Spine": "chest", "Head": "head"}
+    for side, s in (("Left", "l"), ("Right", "r")):
+        names.update({f"{side}Shoulder": f"clavicle_{s}", f"{side}Arm": f"upperarm_{s}",
+                      f"{side}ForeArm": f"lowerarm_{s}", f"{side}Hand": f"hand_{s}"})
+    path = _renamed_pymo(tmp_path, lambda n: names.get(n, n))
+    # Unreal-style names: the bundled Unreal preset maps all but "chest" (its spine is spine_01..)
+    detected = library.build([path])
+    assert detected.manifest["sources"][0]["joint_map"] == "Unreal mannequin"
+    assert not detected.joint_mask[JOINT_INDEX["Spine"]] and detected.joint_mask[JOINT_INDEX["Head"]]
+    bone_map = tmp_path / "my_rig.json"
+    bone_map.write_text(json.dumps({"format": 1, "name": "My rig", "joints": {k: [v] for k, v in names.items()}}))
+    lib = library.build([path], joint_map=str(bone_map))
+    assert lib.manifest["sources"][0]["joint_map"] == "My rig"
+    assert [j for j, m in zip(JOINTS, lib.joint_mask) if m] == PYMO_CARRIED
+    assert np.array_equal(lib.positions[:, lib.joint_mask], library.build([PYMO]).positions[:, lib.joint_mask])
+
+
+def test_a_skeleton_no_preset_knows_is_refused_with_a_hint(tmp_path, capsys):
+    path = _renamed_pymo(tmp_path, lambda n: "bone_" + n[::-1], name="odd.bvh")
+    with pytest.raises(LibraryError, match=r"odd\.bvh: no bone map preset matches .*a joint map"):
+        library.build([path])
+    assert cli.main(["library", "build", str(path), "--out", str(tmp_path / "lib.npz")]) == 2
+    assert capsys.readouterr().err.startswith(f"error: {path}: no bone map preset matches")
 
 
 def test_progress_and_cancel(tmp_path):
@@ -391,7 +440,7 @@ def test_a_failed_save_leaves_the_old_file_as_it_was(mixed, tmp_path, monkeypatc
     def boom(array):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(library, "_npy_bytes", boom)
+    monkeypatch.setattr(library, "_write_npy", lambda fh, array: boom(array))
     with pytest.raises(OutputError, match="No space left"):
         library.save(mixed, out)
     assert out.read_bytes() == b"the user's old library"
@@ -457,6 +506,27 @@ def test_cli_info_on_a_bad_file_is_one_line(tmp_path, capsys):
     assert cli.main(["library", "info", str(bad)]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"error: {bad}: ") and err.count("\n") == 1
+
+
+def test_options_are_checked_before_any_file_is_read(monkeypatch, beat_positions):
+    monkeypatch.setattr(library, "source_positions", lambda *a, **k: pytest.fail("read a source"))
+    with pytest.raises(LibraryError, match="no joint map named"):
+        library.build([BEAT], joint_map="nope")
+    with pytest.raises(LibraryError, match="more than the 4000"):
+        library.build([BEAT], licence="x" * 4001)
+    with pytest.raises(LibraryError, match="a licence must be text"):
+        library.from_clips([beat_positions], names=["a"], licences=[3])
+
+
+def test_the_library_does_not_change_the_callers_arrays(beat_positions):
+    clip = beat_positions.copy()
+    lib = library.MotionLibrary(clip, np.array([0, len(clip)]), np.ones(45, dtype=bool), {})
+    assert clip.flags.writeable and not lib.positions.flags.writeable
+    assert np.allclose(lib.bone_lengths, library.bone_lengths(clip))
+    with pytest.raises(LibraryError, match="int64"):
+        library.MotionLibrary(clip, np.array([0, len(clip)], dtype=np.int32), np.ones(45, dtype=bool), {})
+    with pytest.raises(LibraryError, match="strictly"):
+        library.MotionLibrary(clip, np.array([0, 0, len(clip)]), np.ones(45, dtype=bool), {})
 
 
 def test_library_error_is_a_gesture_error():
