@@ -388,6 +388,8 @@ class _Search:
         self.q, self.L = query_win, lib_win
         self.F = np.ascontiguousarray(lib_frames / np.sqrt(lib_frames.shape[1]), dtype=np.float32)
         self.F_sq = np.einsum("nd,nd->n", self.F, self.F)
+        self._shifted = (np.arange(lib.n) + (opts.hop - 1)).astype(np.int32)      # for the reuse test
+        self._arange = np.arange(opts.candidates + opts.beam)
         self._mark = np.zeros(lib.n, bool)
         self.T = n_frames
         self.hop = opts.hop
@@ -401,6 +403,7 @@ class _Search:
         self.cont_ok[inside] = self.valid[nxt[inside]] & (lib.clip[nxt[inside]] == lib.clip[np.arange(n)[inside]])
         # the frame a cut leaves from: the one that would have been played next (held at the clip's end)
         self.leave = np.minimum(np.arange(n) + self.hop, lib.end - 1)
+        self.F_leave, self.F_sq_leave = self.F[self.leave], self.F_sq[self.leave]   # per state, gathered once
         self.L_sq = np.einsum("nd,nd->n", self.L, self.L)
         # cut targets: every valid start, or every few for a large library (frames 0.05 s apart
         # are near duplicates); continuations are always exact
@@ -475,9 +478,7 @@ class _Search:
             mc = np.concatenate([mc[keep], cd])
             first_cont = len(idx) - len(cont)
             # transition cost: the frame a cut leaves vs the frame it enters (pose + velocity)
-            leave = self.leave[st]
-            fc = self.F[idx]
-            tr = self.F_sq[leave][:, None] + self.F_sq[idx][None, :] - 2.0 * (self.F[leave] @ fc.T)
+            tr = self.F_sq_leave[st][:, None] + self.F_sq[idx][None, :] - 2.0 * (self.F_leave[st] @ self.F[idx].T)
             np.maximum(tr, 0.0, out=tr)
             tr *= o.transition_weight
             tr += self.cut
@@ -486,11 +487,11 @@ class _Search:
             tr[rows, cols] = 0.0                                  # continuing a clip costs nothing
             tr += self.cost[:, None]                              # (B, C) path cost so far + this step
             best = np.argmin(tr, axis=0)                          # best predecessor per candidate
-            new_cost = tr[best, np.arange(len(idx))] + mc
+            new_cost = tr[best, self._arange[:len(idx)]] + mc
             if o.reuse_cost > 0:
                 # reuse along the chosen predecessor's path: |c - h| < hop for a recent start h,
                 # as one unsigned comparison, (c + hop - 1 - h) as uint32 < 2·hop - 1
-                d = ((idx + (self.hop - 1)).astype(np.int32)[:, None] - self.hist[best]).view(np.uint32)
+                d = (self._shifted[idx][:, None] - self.hist[best]).view(np.uint32)
                 near = np.logical_or.reduce(d < 2 * self.hop - 1, axis=1)
                 near[cols[best[cols] == rows]] = False            # a continuation replays nothing
                 new_cost += o.reuse_cost * near
