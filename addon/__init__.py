@@ -6,13 +6,14 @@ in this order and unregistered in reverse. To add a module, import it and add it
 tuple (properties first: panels and operators read ``Scene.ddcccae``).
 """
 
-from . import bonemap_ui, operators, panels, preferences, properties
+from . import bonemap_ui, library_ui, operators, panels, preferences, properties
 
 SUBMODULES = (
     properties,
     preferences,
     operators,
     panels,
+    library_ui,  # after panels: its panels are sub-panels of the Gestures panels
     bonemap_ui,
 )
 

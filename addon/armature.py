@@ -22,6 +22,7 @@ import numpy as np
 
 from ..ddcccae_core import bonemap, retarget
 from ..ddcccae_core.errors import BoneMapError
+from . import preferences
 
 #: Sub-folder of the extension's user folder that holds the user's bone-map presets.
 USER_BONEMAP_DIR = "bonemaps"
@@ -30,17 +31,7 @@ USER_BONEMAP_DIR = "bonemaps"
 def user_bonemap_dir(create: bool = False) -> Path:
     """The user's bone-map folder: ``extension_path_user(<this extension>, "bonemaps")``,
     outside the extension's own (replaceable) folder."""
-    package = __package__.rpartition(".")[0]  # the extension's package, not ".addon"
-    try:
-        return Path(bpy.utils.extension_path_user(package, path=USER_BONEMAP_DIR, create=create))
-    except ValueError:
-        # Run from a source checkout (addon/batch.py), not installed as an extension: the
-        # same place Blender would use for an extension of this id in the user repository.
-        folder = Path(bpy.utils.user_resource("EXTENSIONS", path=".user")) / "user_default" / \
-            package.rpartition(".")[2] / USER_BONEMAP_DIR
-        if create:
-            folder.mkdir(parents=True, exist_ok=True)
-        return folder
+    return preferences.user_folder(USER_BONEMAP_DIR, create=create)
 
 
 def check_armature(obj) -> None:

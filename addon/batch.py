@@ -77,6 +77,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--amplitude", type=float, default=1.0, help="motion scale around the mean pose")
     g.add_argument("--no-smoothing", action="store_true", help="skip the post-filter")
     g.add_argument("--bones", choices=["ALL", "ARMS", "NO_HEAD"], default="ALL")
+    g.add_argument("--style", default="matched",
+                   help="matched (default: motion matching on a library) or model (the model's output as it is)")
+    g.add_argument("--library", default="",
+                   help="motion library for --style matched: a .npz or the name of one of your libraries "
+                        "(default: the bundled one)")
+    g.add_argument("--variety", type=float, default=0.5, help="0..1: long continuous clips (0) to frequent cuts (1)")
+    g.add_argument("--seed", type=int, default=0, help="seed of the library search (same seed, same motion)")
     g.add_argument("--resolution", type=_resolution, default=(640, 360), help="preview size, e.g. 640x360")
     g.add_argument("--engine", choices=["WORKBENCH", "EEVEE", "CYCLES"], default="WORKBENCH")
     st = sub.add_parser("stimuli", help="render every stimulus of a study plan (MUSHRA-style test)")
@@ -128,6 +135,13 @@ def cmd_generate(args) -> int:
     compat = import_module(f"{PACKAGE}.addon.compat")
     strip_audio = import_module(f"{PACKAGE}.addon.strip_audio")
     t0 = time.monotonic()
+    options = generate.GenerateOptions(
+        amplitude=args.amplitude, smoothing=not args.no_smoothing, bones=args.bones,
+        bone_map=args.bone_map, model_dir=args.model, start_frame=args.start_frame,
+        style=args.style, library=args.library, variety=args.variety, seed=args.seed)
+    options.check()  # every option's type and range, before the scene is touched
+    if options.style == "matched":  # a missing or corrupt library, too (kept loaded for the run)
+        generate.library_files.load_library(options.library)
     if args.blend:
         bpy.ops.wm.open_mainfile(filepath=str(Path(args.blend).resolve()))
     scene = bpy.context.scene
@@ -139,9 +153,6 @@ def cmd_generate(args) -> int:
         render = import_module(f"{PACKAGE}.addon.render")
         scene.render.fps, scene.render.fps_base = render.fps_fraction(args.fps)
     start = int(args.start_frame) if args.start_frame is not None else scene.frame_start
-    options = generate.GenerateOptions(
-        amplitude=args.amplitude, smoothing=not args.no_smoothing, bones=args.bones,
-        bone_map=args.bone_map, model_dir=args.model, start_frame=args.start_frame)
 
     def progress(fraction):
         print(f"\rgenerating: {100 * fraction:5.1f} %", end="", flush=True)

@@ -71,13 +71,22 @@ def assign_action(obj: bpy.types.ID, action: bpy.types.Action):
         action.id_root = 'OBJECT'
         anim.action = action
         return None
-    usable = [s for s in action.slots if s.target_id_type in {'OBJECT', 'UNSPECIFIED'}]
-    slot = next((s for s in usable if s.name_display == obj.name), usable[0] if usable else None)
+    slot = slot_for(obj, action)
     if slot is None:
         slot = action.slots.new(id_type='OBJECT', name=obj.name)
     anim.action = action
     anim.action_slot = slot
     return slot
+
+
+def slot_for(obj: bpy.types.ID, action: bpy.types.Action):
+    """The slot :func:`assign_action` would animate ``obj`` through (the one named after
+    it, else the first for objects), without assigning anything; None before 4.4 or when
+    the action has no such slot."""
+    if not SLOTTED_ACTIONS:
+        return None
+    usable = [s for s in action.slots if s.target_id_type in {'OBJECT', 'UNSPECIFIED'}]
+    return next((s for s in usable if s.name_display == obj.name), usable[0] if usable else None)
 
 
 def active_slot(obj: bpy.types.ID):

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,11 +25,11 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from ..ddcccae_core import bonemap, bvh, runtime, skeleton
+from ..ddcccae_core import bonemap, bvh, matching, runtime, skeleton
 from ..ddcccae_core.errors import AudioError, BoneMapError, GestureError
 from ..ddcccae_core.retarget import model_to_armature, solve
 from . import armature as rig_io
-from . import keyframes, strip_audio
+from . import keyframes, library_files, strip_audio
 
 #: Frames the retarget solver handles at once (bounded memory for long audio).
 SOLVE_CHUNK = 4096
@@ -41,16 +42,29 @@ BONE_SETS = {
 }
 
 
+#: Choices of ``GenerateOptions.keep_previous`` (what keyframes.write_rotation_keys accepts).
+KEEP_PREVIOUS = ("NLA", "FAKE_USER")
+#: Seeds are numpy seeds: unsigned 32-bit.
+MAX_SEED = 2 ** 32 - 1
+
+
 @dataclass(frozen=True)
 class GenerateOptions:
     """What a user can choose (the panel's settings, the batch command's flags).
 
-    amplitude: scale of the motion around the model's mean pose (1 = as generated).
-    smoothing: run the model's post-filter autoencoder. start_frame: first keyed frame
-    (None: the strip's first audible frame). bones: 'ALL', 'ARMS' or 'NO_HEAD'.
+    style: 'matched' (default: the model's output rendered from captured motion of a
+    library, ``ddcccae_core.matching``) or 'model' (the paper's D-DCCCAE output as it is).
+    library: the motion library 'matched' draws from: '' = the bundled BEAT library, else a
+    ``.npz`` path (``//`` = next to the .blend) or the name of one of the user's libraries
+    (``library_files.user_library_dir()``). variety: 0..1, 0 favours long continuous clips,
+    1 frequent cuts ('matched' only). amplitude: scale of the motion around the
+    generation's mean pose (the model's mean for 'model', the library's for 'matched'; 1 = as
+    generated). smoothing: 'model': run the model's post-filter autoencoder; 'matched': the
+    post-filtered output is the search's query (docs/matching.md). start_frame: first keyed
+    frame (None: the strip's first audible frame). bones: 'ALL', 'ARMS' or 'NO_HEAD'.
     bone_map: a preset name ('' = auto-detect). model_dir: a model folder ('' = bundled).
-    keep_previous: 'NLA' or 'FAKE_USER'. seed: for stochastic models (the bundled model is
-    deterministic, so it has no effect there).
+    keep_previous: 'NLA' or 'FAKE_USER'. seed: 0..2**32-1, makes the library search
+    deterministic (and seeds stochastic models; the bundled model is deterministic).
     """
 
     amplitude: float = 1.0
@@ -62,6 +76,44 @@ class GenerateOptions:
     keep_previous: str = "NLA"
     seed: int = 0
     action_name: str = ""
+    style: str = matching.DEFAULT_STYLE
+    library: str = ""
+    variety: float = 0.5
+
+    def check(self) -> None:
+        """GestureError naming the first option of the wrong type or out of range (called
+        before anything is read or changed)."""
+        def number(name, lo, hi=None):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise GestureError(f"{name} must be a finite number, got {value!r}")
+            if value < lo or (hi is not None and value > hi):
+                span = f"between {lo:g} and {hi:g}" if hi is not None else f"≥ {lo:g}"
+                raise GestureError(f"{name} must be {span}, got {value:g}")
+
+        def text(name):
+            if not isinstance(getattr(self, name), str):
+                raise GestureError(f"{name} must be a string, got {getattr(self, name)!r}")
+
+        if self.style not in matching.STYLES:
+            raise GestureError(f"style must be one of {', '.join(matching.STYLES)}, not {self.style!r}")
+        number("amplitude", 0.0)
+        number("variety", 0.0, 1.0)
+        if self.start_frame is not None:
+            number("start_frame", -1048574, 1048574)  # Blender's frame range (MINAFRAME/MAXFRAME)
+        if not isinstance(self.smoothing, bool):
+            raise GestureError(f"smoothing must be true or false, got {self.smoothing!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:
+            raise GestureError(f"seed must be an integer from 0 to {MAX_SEED}, got {self.seed!r}")
+        if self.bones not in BONE_SETS:
+            raise GestureError(f"bones must be one of {', '.join(BONE_SETS)}, not {self.bones!r}")
+        if self.keep_previous not in KEEP_PREVIOUS:
+            raise GestureError(f"keep_previous must be one of {', '.join(KEEP_PREVIOUS)}, "
+                               f"not {self.keep_previous!r}")
+        for name in ("bone_map", "model_dir", "action_name", "library"):
+            text(name)
+        if self.library and self.style != "matched":
+            raise GestureError(f"a library is used by style 'matched' only, not by {self.style!r}")
 
 
 def _edited_map(obj) -> bonemap.Resolution | None:
@@ -216,14 +268,19 @@ class GestureJob:
     """
 
     def __init__(self, context, *, armature, strip=None, audio_path=None, options=GenerateOptions(),
-                 report=print):
+                 report=print, chunk_frames: int = 2048):
+        if not isinstance(options, GenerateOptions):
+            raise GestureError(f"options must be GenerateOptions, got {type(options).__name__}")
+        options.check()
         self.scene = context.scene
         self.options = options
         self.report = report
         self.target = RigTarget.prepare(armature, bone_map=options.bone_map, bones=options.bones)
         self.armature = armature
-        if not options.amplitude >= 0:
-            raise GestureError(f"amplitude must be ≥ 0, got {options.amplitude}")
+        # The library file is read (and checked) before the audio and the model: a missing
+        # or corrupt library is refused before anything else is done.
+        self.library = (library_files.load_library(options.library)
+                        if options.style == "matched" else None)
         self.fps = strip_audio.scene_fps(self.scene)
 
         if strip is not None:
@@ -243,8 +300,11 @@ class GestureJob:
         if not options.smoothing:
             model = dataclasses.replace(model, postfilter_window=0)
         self.model = model
-        speech = model.speech_features(samples, sr)
-        self.generation = runtime.Generation(model, speech)
+        self.speech = model.speech_features(samples, sr)
+        self.generation = matching.make_generation(
+            model, self.speech, style=options.style, library=self.library,
+            options=matching.MatchOptions(variety=float(options.variety), seed=int(options.seed)),
+            chunk_frames=chunk_frames)
         self.duration = len(samples) / sr
 
     @property
@@ -256,14 +316,12 @@ class GestureJob:
         return self.generation.step()
 
     def positions(self) -> np.ndarray:
-        """Generated positions ``(T, 45, 3)`` at 20 fps, model space, amplitude applied."""
+        """Generated positions ``(T, 45, 3)`` at 20 fps, model space, amplitude applied
+        about the generation's mean pose (``matching.apply_amplitude``, the one rule)."""
         pos = self.generation.result
         if pos is None:
             raise GestureError("the generation has not finished")
-        if self.options.amplitude != 1.0:
-            mean = self.model.motion_norm.mean.reshape(skeleton.N_JOINTS, 3)
-            pos = mean + self.options.amplitude * (pos - mean)
-        return pos
+        return matching.apply_amplitude(pos, self.generation.mean_pose, self.options.amplitude)
 
     def finish(self) -> bpy.types.Action:
         """Retarget onto the armature and write the keys into a new Action."""
@@ -273,8 +331,10 @@ class GestureJob:
         bones = self.target.bone_map
         frames = action.frame_range
         resolution = self.target.resolution
+        style = (f"matched from {library_files.library_label(self.options.library)}"
+                 if self.options.style == "matched" else "model output")
         self.report(f"keyed {len(bones)} bones, frames {frames[0]:g}–{frames[1]:g} of "
-                    f"'{self.armature.name}' into action '{action.name}' (bone map "
+                    f"'{self.armature.name}' into action '{action.name}' ({style}; bone map "
                     f"{resolution.preset}, {len(resolution.unmapped)} joints unmapped)")
         self.action = action
         return action

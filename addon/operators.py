@@ -58,7 +58,8 @@ def options_from_scene(context) -> generate.GenerateOptions:
         start_frame=float(props.start_frame) if props.use_start_frame else None,
         bones=props.bones, bone_map=getattr(props, "bone_map", "") or "",
         model_dir=os.path.dirname(bpy.path.abspath(model_file)) if model_file else "",
-        keep_previous=props.keep_previous, seed=props.seed)
+        keep_previous=props.keep_previous, seed=props.seed, style=props.style.lower(),
+        library=properties.library_option(props), variety=props.variety)
 
 
 class DDCCCAE_OT_generate_gestures(bpy.types.Operator):

@@ -9,11 +9,44 @@ come back when the extension is enabled again).
 
 import bpy
 
-from . import compat
+from . import compat, library_files
 
 
 def _is_armature(_settings, obj) -> bool:
     return obj.type == 'ARMATURE'
+
+
+# Blender keeps only pointers to the strings of dynamic enum items: hold them here.
+_library_items_cache: list[tuple] = []
+_BUNDLED = 0
+
+
+def _library_items(_settings, _context):
+    """Bundled library (0), then the user's libraries (1, 2, ...), then a stored name whose
+    file is gone (so the panel shows it instead of silently falling back)."""
+    items = [("BUNDLED", "Bundled (BEAT)", "The library shipped with the model: one BEAT "
+              "speaker's captured motion and its mirror (CC BY-NC 4.0)", 'PACKAGE', _BUNDLED)]
+    for i, entry in enumerate(library_files.user_libraries(), 1):
+        items.append((entry.name, entry.name, f"Your library {entry.path}", 'FILE', i))
+    name = getattr(_settings, "library", "") if _settings is not None else ""
+    if name and name not in {it[0] for it in items}:
+        items.append((name, f"{name} (missing)", "No such library in your library folder", 'ERROR', len(items)))
+    _library_items_cache[:] = items
+    return _library_items_cache
+
+
+def _get_library_choice(self) -> int:
+    for ident, _n, _d, _i, number in _library_items(self, None):
+        if ident == (self.library or "BUNDLED"):
+            return number
+    return _BUNDLED
+
+
+def _set_library_choice(self, value: int) -> None:
+    for ident, _n, _d, _i, number in _library_items(self, None):
+        if number == value:
+            self.library = "" if number == _BUNDLED else ident
+            return
 
 
 class DDCCCAE_PG_settings(bpy.types.PropertyGroup):
@@ -64,14 +97,55 @@ class DDCCCAE_PG_settings(bpy.types.PropertyGroup):
         default='ALL',
     )
     seed: bpy.props.IntProperty(
-        name="Seed", description="Random seed of any stochastic part of the model",
+        name="Seed", description="Seed of the library search (the same seed gives the same motion) "
+                                 "and of any stochastic part of the model",
         default=0, min=0,
+    )
+    style: bpy.props.EnumProperty(
+        name="Style", description="How the gestures are made",
+        items=(
+            ('MATCHED', "Matched", "The model's output rendered from captured motion of a library "
+                                   "(motion matching): moves like real capture"),
+            ('MODEL', "Model Only", "The D-DCCCAE model's output as it is (the paper's method)"),
+        ),
+        default='MATCHED',
+    )
+    library: bpy.props.StringProperty(
+        name="Library Name", options={'HIDDEN'},
+        description="The library Matched draws from: empty for the bundled one, else the name "
+                    "of one of your libraries (Gestures > Motion Library)",
+    )
+    library_choice: bpy.props.EnumProperty(
+        name="Library", description="Motion library the Matched style draws its motion from",
+        items=_library_items, get=_get_library_choice, set=_set_library_choice,
+    )
+    library_file: bpy.props.StringProperty(
+        name="Library File", subtype='FILE_PATH',
+        description="A library .npz to use instead of the one chosen above (empty: the choice above)",
+    )
+    library_new_name: bpy.props.StringProperty(
+        name="Name", default="My motion",
+        description="Name of the next library built in Gestures > Motion Library (its file name)",
+    )
+    library_mirror: bpy.props.BoolProperty(
+        name="Mirror", default=True,
+        description="Also add every clip of a new library mirrored left to right (twice the motion)",
+    )
+    variety: bpy.props.FloatProperty(
+        name="Variety", subtype='FACTOR', default=0.5, min=0.0, max=1.0,
+        description="0: long continuous stretches of captured motion, 1: frequent cuts",
     )
 
 
 def settings(scene: bpy.types.Scene) -> DDCCCAE_PG_settings:
     """The extension's settings of ``scene`` (``scene.ddcccae``)."""
     return scene.ddcccae
+
+
+def library_option(props) -> str:
+    """The ``GenerateOptions.library`` value the settings choose: the file if one is given,
+    else the chosen library's name ('' = bundled)."""
+    return props.library_file or props.library
 
 
 def draw_settings(layout: bpy.types.UILayout, scene: bpy.types.Scene) -> None:
@@ -86,6 +160,12 @@ def draw_settings(layout: bpy.types.UILayout, scene: bpy.types.Scene) -> None:
         layout.prop(props, "sound_strip", icon='SOUND')
     layout.prop(props, "armature", icon='ARMATURE_DATA')
     col = layout.column(heading="Options")
+    col.prop(props, "style")
+    sub = col.column()
+    sub.active = props.style == 'MATCHED'
+    sub.prop(props, "library_choice")
+    sub.prop(props, "library_file")
+    sub.prop(props, "variety")
     col.prop(props, "bones")
     col.prop(props, "amplitude")
     col.prop(props, "smoothing")
