@@ -21,7 +21,7 @@ _library_items_cache: list[tuple] = []
 _BUNDLED = 0
 
 
-def _library_items(_settings, _context):
+def library_items(_settings, _context):
     """Bundled library (0), then the user's libraries (1, 2, ...), then a stored name whose
     file is gone (so the panel shows it instead of silently falling back)."""
     items = [("BUNDLED", "Bundled (BEAT)", "The library shipped with the model: one BEAT "
@@ -36,14 +36,14 @@ def _library_items(_settings, _context):
 
 
 def _get_library_choice(self) -> int:
-    for ident, _n, _d, _i, number in _library_items(self, None):
+    for ident, _n, _d, _i, number in library_items(self, None):
         if ident == (self.library or "BUNDLED"):
             return number
     return _BUNDLED
 
 
 def _set_library_choice(self, value: int) -> None:
-    for ident, _n, _d, _i, number in _library_items(self, None):
+    for ident, _n, _d, _i, number in library_items(self, None):
         if number == value:
             self.library = "" if number == _BUNDLED else ident
             return
@@ -117,10 +117,10 @@ class DDCCCAE_PG_settings(bpy.types.PropertyGroup):
     )
     library_choice: bpy.props.EnumProperty(
         name="Library", description="Motion library the Matched style draws its motion from",
-        items=_library_items, get=_get_library_choice, set=_set_library_choice,
+        items=library_items, get=_get_library_choice, set=_set_library_choice,
     )
     library_file: bpy.props.StringProperty(
-        name="Library File", subtype='FILE_PATH',
+        name="Library File", subtype='FILE_PATH', options={'PATH_SUPPORTS_BLEND_RELATIVE'},
         description="A library .npz to use instead of the one chosen above (empty: the choice above)",
     )
     library_new_name: bpy.props.StringProperty(

@@ -87,6 +87,71 @@ def test_function_path_from_an_audio_file(gen, rig, compat):
     assert len(fcurves[0].keyframe_points) == pytest.approx(len(pos) * 30 / 20, abs=2)
 
 
+def _other_state(rig):
+    """Everything but the armature's animation: objects and their transforms, the frame."""
+    scene = bpy.context.scene
+    return (scene.frame_current, scene.frame_start, scene.frame_end,
+            sorted((o.name, tuple(round(v, 9) for v in o.matrix_world.col[3])) for o in bpy.data.objects),
+            len(bpy.data.meshes), len(bpy.data.materials))
+
+
+def test_matched_style_keys_the_rig_and_changes_nothing_else(gen, rig, compat):
+    """The default style (matched, bundled library) through the plain function: keys on the
+    mapped bones in a new action, the previous one in the NLA, nothing else touched; the
+    same seed gives the same motion, and it is not the model-only output."""
+    scene = bpy.context.scene
+    scene.render.fps = 20
+    old = bpy.data.actions.new("hand-made")
+    rig.animation_data_create()
+    compat.assign_action(rig, old)
+    others = _other_state(rig)
+    legs = {pb.name: tuple(pb.rotation_quaternion) for pb in rig.pose.bones if "Leg" in pb.name}
+
+    assert gen.GenerateOptions().style == "matched"
+    job = gen.generate_gestures(bpy.context, armature=rig, audio_path=str(SPEECH),
+                                options=gen.GenerateOptions(seed=3), report=lambda *_: None)
+    action, keyed, fcurves = _keyed_bones(compat, rig)
+    assert action is not old and len(keyed) == 45
+    assert not any("Leg" in n or "Foot" in n or n == "Hips" for n in keyed)
+    assert any(s.action == old for t in rig.animation_data.nla_tracks for s in t.strips)
+    assert _other_state(rig) == others
+    scene.frame_set(10)
+    assert {pb.name: tuple(pb.rotation_quaternion) for pb in rig.pose.bones if pb.name in legs} == legs
+    matched = job.positions()
+    assert len(fcurves[0].keyframe_points) == len(matched)
+
+    again = gen.GestureJob(bpy.context, armature=rig, audio_path=str(SPEECH),
+                           options=gen.GenerateOptions(seed=3), report=lambda *_: None)
+    while not again.step():
+        pass
+    np.testing.assert_array_equal(again.positions(), matched)
+    model = gen.GestureJob(bpy.context, armature=rig, audio_path=str(SPEECH),
+                           options=gen.GenerateOptions(style="model"), report=lambda *_: None)
+    while not model.step():
+        pass
+    assert model.positions().shape == matched.shape
+    assert np.abs(model.positions() - matched).max() > 1.0  # centimetres: a different motion
+    # Amplitude scales about the generation's mean pose (the library's for matched).
+    half = gen.GestureJob(bpy.context, armature=rig, audio_path=str(SPEECH),
+                          options=gen.GenerateOptions(seed=3, amplitude=0.5), report=lambda *_: None)
+    while not half.step():
+        pass
+    mean = half.generation.mean_pose
+    np.testing.assert_allclose(half.positions() - mean, 0.5 * (matched - mean), atol=1e-4)
+
+
+def test_panel_settings_become_the_options(extension, rig):
+    props = extension.module("addon.properties").settings(bpy.context.scene)
+    operators = extension.module("addon.operators")
+    options = operators.options_from_scene(bpy.context)
+    assert (options.style, options.library, options.variety) == ("matched", "", 0.5)
+    props.style, props.variety, props.seed = 'MODEL', 0.25, 7
+    options = operators.options_from_scene(bpy.context)
+    assert (options.style, options.variety, options.seed) == ("model", 0.25, 7)
+    props.style, props.library_file = 'MATCHED', "//libs/mine.npz"
+    assert operators.options_from_scene(bpy.context).library == "//libs/mine.npz"
+
+
 def test_poll_explains_what_is_missing(extension, rig):
     assert not bpy.ops.ddcccae.generate_gestures.poll()
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -132,10 +197,9 @@ class _Event:
 
 def _modal_driver(extension, job):
     """The operator's modal code on a stand-in for its instance: Blender's event loop does
-    not run in background mode, so the test sends the TIMER / ESC events itself. The job's
-    model runs in 8-frame chunks, so 3 s of speech takes several steps."""
+    not run in background mode, so the test sends the TIMER / ESC events itself. The jobs
+    run in 8-frame chunks (``chunk_frames=8``), so 3 s of speech takes several steps."""
     op = extension.module("addon.operators").DDCCCAE_OT_generate_gestures
-    job.generation = type(job.generation)(job.model, job.generation.speech, chunk_frames=8)
 
     class Driver:
         _timer = None
@@ -162,7 +226,8 @@ def test_modal_run_steps_on_timer_events_and_esc_changes_nothing(extension, comp
     previous_motion = last_motion.get(rig.name)
     options = gen.GenerateOptions(keep_previous="NLA")
 
-    job = gen.GestureJob(ctx, armature=rig, audio_path=str(SPEECH), options=options, report=lambda *_: None)
+    job = gen.GestureJob(ctx, armature=rig, audio_path=str(SPEECH), options=options, report=lambda *_: None,
+                         chunk_frames=8)
     op = _modal_driver(extension, job)
     assert op.modal(ctx, _Event('MOUSEMOVE')) == {'PASS_THROUGH'}
     assert op.modal(ctx, _Event('TIMER')) == {'RUNNING_MODAL'}
@@ -172,7 +237,8 @@ def test_modal_run_steps_on_timer_events_and_esc_changes_nothing(extension, comp
     assert _scene_state(rig) == before
     assert last_motion.get(rig.name) is previous_motion
 
-    job = gen.GestureJob(ctx, armature=rig, audio_path=str(SPEECH), options=options, report=lambda *_: None)
+    job = gen.GestureJob(ctx, armature=rig, audio_path=str(SPEECH), options=options, report=lambda *_: None,
+                         chunk_frames=8)
     op = _modal_driver(extension, job)
     job.report = op._info
     seen, result = [], {'RUNNING_MODAL'}

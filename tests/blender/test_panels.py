@@ -1,6 +1,8 @@
 """The Gestures panels' content (panels do not draw in background mode, so their draw
 functions run against a recording layout)."""
 
+import types
+
 import bpy
 import pytest
 
@@ -21,6 +23,7 @@ class Layout:
 
     def operator(self, idname, **k):
         self.log.append(("operator", idname))
+        return types.SimpleNamespace()  # operator properties the panel sets
 
     def prop(self, data, name, **k):
         self.log.append(("prop", name))
@@ -50,7 +53,8 @@ def test_panel_shows_settings_bone_map_model_and_buttons(panels, which, genea202
     ops = [x for k, x in log if k == "operator"]
     assert ops == ["ddcccae.generate_gestures", "ddcccae.export_bvh", "ddcccae.render_preview"]
     props = {x for k, x in log if k == "prop"}
-    assert {"sound_strip", "armature", "bones", "amplitude", "smoothing", "keep_previous"} <= props
+    assert {"sound_strip", "armature", "bones", "amplitude", "smoothing", "keep_previous",
+            "style", "library_choice", "library_file", "variety"} <= props
     labels = [x for k, x in log if k == "label"]
     assert "Bone map: Trinity / GENEA 2020, 45/45 joints (unmapped: none)" in labels
     assert any(t.startswith("Model: bundled") for t in labels)
@@ -67,3 +71,24 @@ def test_panel_reports_a_rig_no_preset_maps(panels):
     bpy.ops.object.mode_set(mode="OBJECT")
     labels = [x for k, x in _draw(panels.DDCCCAE_PT_gestures_view3d) if k == "label"]
     assert any(t.startswith("Bone map: ") and "no" in t.lower() for t in labels)
+
+
+@pytest.mark.parametrize("which", ["DDCCCAE_PT_library_view3d", "DDCCCAE_PT_library_sequencer"])
+def test_motion_library_panel_lists_libraries_and_builds(extension, which):
+    ui = extension.module("addon.library_ui")
+    files = extension.module("addon.library_files")
+    core = extension.module("ddcccae_core.library")
+    folder = files.user_library_dir(create=True)
+    path = folder / "studio take.npz"
+    path.write_bytes(core.BUNDLED_LIBRARY.read_bytes())
+    try:
+        panel = getattr(ui, which)
+        assert panel.bl_parent_id.startswith("DDCCCAE_PT_gestures_") and panel.bl_category == "Gestures"
+        log = _draw(panel)
+    finally:
+        path.unlink()
+    ops = [x for k, x in log if k == "operator"]
+    assert ops == ["ddcccae.library_use", "ddcccae.library_use", "ddcccae.library_remove",
+                   "ddcccae.library_from_files", "ddcccae.library_from_actions"]
+    assert {"library_new_name", "library_mirror"} <= {x for k, x in log if k == "prop"}
+    assert any(t == f"Folder: {folder}" for k, t in log if k == "label")
