@@ -47,7 +47,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import StudyError
+from .errors import GestureError, StudyError
+from .matching import DEFAULT_STYLE, STYLES  # a model condition's style; the product's default
 
 JOBS_FORMAT = "ddcccae-stimulus-jobs"
 KEY_FORMAT = "ddcccae-stimulus-key"
@@ -73,8 +74,10 @@ JOB_FIELDS = {
 MOTION_KINDS = {
     "bvh": "{'bvh': absolute path, 'start_s', 'end_s'}: natural motion from the BVH's own timeline "
            "(used for both N and the mismatched anchor M, so the job list does not reveal which)",
-    "model": "{'model': absolute model folder, 'context_s'}: generate from the job's audio; run the "
-             "model on up to context_s extra seconds either side, then cut to the audio range",
+    "model": "{'model': absolute model folder, 'context_s', 'style', 'library'}: generate from the "
+             "job's audio; run on up to context_s extra seconds either side, then cut to the audio "
+             "range. style: 'matched' (motion matching on 'library', an absolute .npz path or null "
+             "for the bundled one) or 'model' (the model's output; also what a job without style is)",
     "mean_pose": "{'bvh': path} or {'model': folder}: one static pose held for the whole video, the "
                  "mean upper-body joint positions of that BVH or the model's training motion mean",
 }
@@ -84,7 +87,7 @@ _STUDY_KEYS = {"name", "seed", "with_audio", "question", "instructions"}
 _RENDER_KEYS = {"character", "bonemap", "camera", "resolution", "fps", "engine", "lead_in_s"}
 _CAMERA_KEYS = {"framing", "margin", "location", "look_at", "lens_mm"}
 _SEGMENT_KEYS = {"audio", "bvh", "bvh_offset_s", "start_s", "end_s", "split_s", "first_s", "max_segments"}
-_CONDITION_KEYS = {"name", "kind", "bvh", "model", "context_s"}
+_CONDITION_KEYS = {"name", "kind", "bvh", "model", "context_s", "style", "library"}
 _PARTICIPANT_KEYS = {"count", "pages", "prefix"}
 _ATTENTION_KEYS = {"per_participant", "pool", "tolerance", "text"}
 
@@ -118,6 +121,8 @@ class Condition:
     bvh: Path | None = None
     model: Path | None = None
     context_s: float = 2.0
+    style: str | None = None  # model conditions: "matched" | "model"
+    library: Path | None = None  # matched conditions: a library .npz (None: the bundled one)
 
 
 @dataclass
@@ -358,9 +363,26 @@ def _parse_conditions(items, base: Path, source: str) -> list[Condition]:
         if kind not in KINDS:
             raise _fail(source, f"{where} ({name})", f"unknown condition kind {kind!r} "
                                                      f"(one of {', '.join(KINDS)})")
+        style = c.get("style", DEFAULT_STYLE if kind == "model" else None)
+        if "style" in c and kind != "model":
+            raise _fail(source, f"{where} ({name})", f"style applies to model conditions only, not {kind}")
+        if kind == "model" and style not in STYLES:
+            raise _fail(source, f"{where} ({name})", f"unknown style {style!r} (one of {', '.join(STYLES)})")
+        if "library" in c and style != "matched":
+            raise _fail(source, f"{where} ({name})", "library applies to style = \"matched\" only")
         cond = Condition(name=name, kind=kind, bvh=_path(c, "bvh", base, source, where),
                          model=_path(c, "model", base, source, where, directory=True),
-                         context_s=_number(c, "context_s", source, where, 2.0, minimum=0.0))
+                         context_s=_number(c, "context_s", source, where, 2.0, minimum=0.0),
+                         style=style, library=_path(c, "library", base, source, where))
+        if cond.library is not None:
+            from . import library  # checks the library file now, not at render time
+
+            try:
+                library.load(cond.library)
+            except StudyError:
+                raise
+            except GestureError as err:
+                raise _fail(source, f"{where} ({name})", f"library: {err}") from None
         if kind == "model" and cond.model is None:
             raise _fail(source, f"{where} ({name})", "a model condition needs model = <model folder>")
         if kind == "model" and cond.bvh:
@@ -516,7 +538,8 @@ def _motion(plan: Plan, seg: Segment, cond: Condition, donor: Segment | None) ->
         lo, hi = _donor_range(plan, seg, donor)
         return {"kind": "bvh", "bvh": str(donor.bvh), "start_s": round(lo, 6), "end_s": round(hi, 6)}
     if cond.kind == "model":
-        return {"kind": "model", "model": str(cond.model), "context_s": cond.context_s}
+        return {"kind": "model", "model": str(cond.model), "context_s": cond.context_s, "style": cond.style,
+                "library": str(cond.library) if cond.library else None}
     if cond.model:
         return {"kind": "mean_pose", "model": str(cond.model)}
     return {"kind": "mean_pose", "bvh": str(cond.bvh or seg.bvh)}
@@ -655,7 +678,10 @@ def job_positions(job: dict, *, samples=None, sr: int | None = None, fps: float 
         start, end = job["audio"]["start_s"], job["audio"]["end_s"]
         lo = max(0.0, start - motion.get("context_s", 0.0))  # context: no edge effects at the cut
         hi = min(len(samples) / sr, end + motion.get("context_s", 0.0))
-        pos = runtime.generate(model, np.asarray(samples[int(round(lo * sr)):int(round(hi * sr))]), sr)
+        from . import matching
+
+        pos = matching.generate(model, np.asarray(samples[int(round(lo * sr)):int(round(hi * sr))]), sr,
+                                style=motion.get("style", "model"), library=motion.get("library") or None)
         if fps != runtime.FPS:
             pos = bvh.resample_positions(pos, runtime.FPS, fps)
         out = pos[int(round((start - lo) * fps)):][:n]

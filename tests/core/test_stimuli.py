@@ -299,9 +299,10 @@ def test_example_plan_runs_on_the_repository_data():
     assert plan.conditions[2].model == (ROOT / "ddcccae_core" / "models" / "default").resolve()
     assert [(s.start_s, s.end_s) for s in plan.segments] == [(10.0, 18.0), (40.0, 48.0)]
     assert {s.audio for s in plan.segments} == {WAV.resolve()} and {s.bvh for s in plan.segments} == {BVH.resolve()}
-    assert [(c.name, c.kind) for c in plan.conditions] == [("N", "natural"), ("M", "mismatched"), ("SB", "model"),
-                                                          ("MP", "mean_pose")]
-    assert len(study.jobs) == 2 * 4 + 2 and plan.render["character"] == str(RIG.resolve())
+    assert [(c.name, c.kind, c.style) for c in plan.conditions] == [
+        ("N", "natural", None), ("M", "mismatched", None), ("SB", "model", "model"), ("SM", "model", "matched"),
+        ("MP", "mean_pose", None)]
+    assert len(study.jobs) == 2 * 5 + 2 and plan.render["character"] == str(RIG.resolve())
     assert plan.with_audio and plan.participants == 4 and all(j["duration_s"] == 8.5 for j in study.jobs)
 
 
