@@ -1,11 +1,11 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""Generate Gestures: speech -> model -> retarget -> keys in a new Action (the plain function).
+"""Generate Gestures: speech -> model (-> motion matching) -> retarget -> keys in a new Action.
 
 The operator, the batch command line and the tests all call this module (STYLE.md: thin
 operators, the work in functions with keyword options and ``report=`` / ``progress=``).
 
-Everything that can fail is checked before the scene is touched (audio, model, armature,
-bone map); the only change to the scene is the final :func:`keyframes.write_rotation_keys`
+Everything that can fail is checked before the scene is touched (options, armature, bone
+map, motion library, audio, model); the only change to the scene is the final :func:`keyframes.write_rotation_keys`
 call, so a cancelled or failed generation leaves the scene exactly as it was.
 
 Timing: the model's frame ``t`` (20 fps) is the motion at ``t / 20`` s after the first
