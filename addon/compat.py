@@ -11,6 +11,9 @@ Measured on the bpy wheels 4.2.23 and 5.0.1 (see docs/blender.md):
   (5.0 has only these); ``sequences`` / ``sequences_all`` before.
 - The EEVEE render engine id: ``BLENDER_EEVEE_NEXT`` in 4.2-4.5, ``BLENDER_EEVEE`` in 5.0.
 - Video output: 5.0 wants ``image_settings.media_type = 'VIDEO'`` before ``file_format = 'FFMPEG'``.
+- File-path properties of add-on property groups take ``//`` (relative to the .blend) only
+  with the option ``PATH_SUPPORTS_BLEND_RELATIVE`` from 4.5 (else a warning on every set);
+  4.2 has no such option and refuses to register a property that names it.
 
 Everything else in the add-on calls these functions instead of testing versions itself.
 """
@@ -21,6 +24,9 @@ import bpy
 
 #: Slotted (layered) actions: 4.4 and newer.
 SLOTTED_ACTIONS: bool = bpy.app.version >= (4, 4, 0)
+#: ``options=`` of a StringProperty(subtype='FILE_PATH') that may hold a ``//`` path.
+BLEND_RELATIVE_PATH_OPTIONS: set[str] = (
+    {'PATH_SUPPORTS_BLEND_RELATIVE'} if bpy.app.version >= (4, 5, 0) else set())
 
 
 # ---------------------------------------------------------------------------------------------

@@ -120,7 +120,7 @@ class DDCCCAE_PG_settings(bpy.types.PropertyGroup):
         items=library_items, get=_get_library_choice, set=_set_library_choice,
     )
     library_file: bpy.props.StringProperty(
-        name="Library File", subtype='FILE_PATH', options={'PATH_SUPPORTS_BLEND_RELATIVE'},
+        name="Library File", subtype='FILE_PATH', options=compat.BLEND_RELATIVE_PATH_OPTIONS,
         description="A library .npz to use instead of the one chosen above (empty: the choice above)",
     )
     library_new_name: bpy.props.StringProperty(
