@@ -135,6 +135,9 @@ class ActionSampler:
 
     def __init__(self, context, armature, actions, *, bone_map: str = "", frames_per_step: int = 16):
         rig_io.check_armature(armature)
+        if armature.animation_data is not None and armature.animation_data.use_tweak_mode:
+            raise LibraryError(f"'{armature.name}' is in NLA tweak mode: leave it (Tab in the NLA "
+                               "editor) before sampling its actions")
         actions = list(actions)
         if not actions:
             raise LibraryError(f"choose at least one action of '{armature.name}' to build a library from")

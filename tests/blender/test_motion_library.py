@@ -27,6 +27,7 @@ def lib(extension):
         keyframes = extension.module("addon.keyframes")
         properties = extension.module("addon.properties")
         operators = extension.module("addon.operators")
+        retarget = extension.module("ddcccae_core.retarget")
     folder = Lib.files.user_library_dir()
     shutil.rmtree(folder, ignore_errors=True)
     yield Lib
@@ -153,6 +154,31 @@ def test_generate_gestures_draws_from_the_users_library(lib, genea2020_rig, comp
         return np.sqrt(((frames[:, None] - library[None]) ** 2).sum(-1)).min(axis=1)
 
     assert np.median(nearest(pos, own)) < 0.5 * np.median(nearest(pos, bundled))
+
+
+def test_an_action_from_generate_gestures_becomes_a_library_with_the_same_motion(lib, genea2020_rig):
+    """Generate Gestures keys the rig; sampling that action gives back the generated motion:
+    the round trip positions -> rotations (retarget) -> posed bones -> positions."""
+    rig, scene = genea2020_rig, bpy.context.scene
+    scene.render.fps = 20
+    gen = lib.generate
+    job = gen.generate_gestures(bpy.context, armature=rig, audio_path=str(SPEECH),
+                                options=gen.GenerateOptions(start_frame=1), report=lambda *_: None)
+    path = lib.build.build_from_actions(bpy.context, armature=rig, actions=[job.action], name="round trip",
+                                        mirror=False, report=lambda *_: None)
+    library = lib.core.load(path)
+    generated = job.positions()
+    assert library.n_frames == len(generated)
+    joints, parents = lib.core.JOINTS, lib.core.PARENTS
+    chain = lib.retarget.CHAIN_CHILDREN
+    # The directions the retargeting reproduces exactly: each bone towards the next joint of
+    # its chain (a branch off it, e.g. the thumb from the hand, follows only the twist).
+    pairs = [(int(parents[j]), j) for j in range(45)
+             if parents[j] >= 0 and chain[joints[parents[j]]][:1] == (joints[j],)]
+    assert len(pairs) == 34  # docs/retarget.md: 34 such pairs on this character
+    angles = np.array([[_angle(generated[t, b] - generated[t, a], library.positions[t, b] - library.positions[t, a])
+                        for a, b in pairs] for t in range(0, len(generated), 5)])
+    assert angles.max() < 0.1, angles.max()
 
 
 def test_libraries_are_listed_chosen_and_removed(lib, genea2020_rig):
