@@ -82,6 +82,10 @@ class _Build:
             self._stop(context)
             self.report({'ERROR'}, str(err))
             return {'CANCELLED'}
+        except BaseException:  # a bug: still leave no timer, progress bar or played action behind
+            self._cancel_work()
+            self._stop(context)
+            raise
         self._stop(context)
         self.report({'INFO'}, f"Built motion library '{path.stem}' ({path})")
         _after_build(context, path)
