@@ -28,7 +28,7 @@ RIG = ROOT / "examples" / "genea2020_gesturer.fbx"
 SPEECH = ROOT / "tests" / "fixtures" / "beat_scott" / "2_scott_0_1_1.wav"
 SECONDS = 600.0
 FPS = 30
-REPEATS = 2
+REPEATS = 3
 TARGET_RATIO = 1.5
 
 
