@@ -10,9 +10,10 @@ library is complete: a cancelled or failed build leaves no file behind.
 From actions: each chosen action is played on the armature frame by frame
 (``scene.frame_set``) and the mapped bones' heads are read from the depsgraph-evaluated pose
 (constraints, drivers and IK included). The positions, in armature space, become model
-space (BVH axes: X left, Y up, Z forward; centimetres; relative to the Hips) through the
-inverse of the rotation the retargeting uses (``retarget.model_to_armature``) and the
-object's scale and the scene's unit scale; they are resampled from the scene rate to 20 fps
+space (BVH axes: X left, Y up, Z forward; relative to the Hips) through the inverse of the
+rotation the retargeting uses (``retarget.model_to_armature``) and the object's scale and
+the scene's unit scale (so in metres for a rig of real size; ``library.from_clips`` stores
+centimetres, taking arm chains under 5 units as metres); they are resampled from the scene rate to 20 fps
 (``bvh.resample_positions``). Joints the bone map leaves unmapped (fingers on a rig without
 finger bones, extra spine joints) are marked absent in the library's ``joint_mask``, so the
 search ignores them. Sampling restores the scene after each action: the frame, the
@@ -183,9 +184,11 @@ class ActionSampler:
         self._hips = self._hips_bone(armature, mapping, index)
         self._n_bones = len(names)
         # Armature space -> model space (row vectors): undo the axes, then the object's scale
-        # and the scene's unit scale, in centimetres (the library's unit).
+        # and the scene's unit scale: metres for a rig of real size, which the library turns
+        # into centimetres (arm chains under 5 units are metres); a rig imported 100 times
+        # too large (a centimetre BVH read at scale 1) is taken as centimetres the same way.
         scale = float(np.mean(armature.matrix_world.to_scale()))
-        self._to_model = axes * (scale * self.scene.unit_settings.scale_length * 100.0)
+        self._to_model = axes * (scale * self.scene.unit_settings.scale_length)
         self.total_frames = total
         self.frames_done = 0
         self.clips: list[np.ndarray] = []

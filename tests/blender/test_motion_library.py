@@ -181,6 +181,24 @@ def test_an_action_from_generate_gestures_becomes_a_library_with_the_same_motion
     assert angles.max() < 0.1, angles.max()
 
 
+def test_a_bvh_imported_by_blender_gives_the_library_built_from_the_file(lib):
+    """The BEAT take through Blender's BVH importer (a centimetre capture read at scale 1:
+    an armature about 180 units tall, keyed at the file's 15 fps) sampled from its action
+    equals the library ``library.build`` makes from the file itself."""
+    bpy.ops.import_anim.bvh(filepath=str(BEAT_BVH), update_scene_fps=True, update_scene_duration=True)
+    rig = next(o for o in bpy.data.objects if o.type == 'ARMATURE')
+    scene = bpy.context.scene
+    assert scene.render.fps / scene.render.fps_base == pytest.approx(15.0)
+    path = lib.build.build_from_actions(bpy.context, armature=rig, actions=[rig.animation_data.action],
+                                        name="imported", mirror=False, report=lambda *_: None)
+    sampled = lib.core.load(path)
+    direct = lib.core.build([BEAT_BVH])
+    assert abs(sampled.n_frames - direct.n_frames) <= 1
+    n = min(sampled.n_frames, direct.n_frames)
+    error = np.linalg.norm(sampled.positions[:n] - direct.positions[:n], axis=-1)
+    assert np.median(error) < 0.05 and error.max() < 0.5, (np.median(error), error.max())  # centimetres
+
+
 def test_libraries_are_listed_chosen_and_removed(lib, genea2020_rig):
     rig, scene = genea2020_rig, bpy.context.scene
     scene.render.fps = 20
