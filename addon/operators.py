@@ -59,7 +59,9 @@ def options_from_scene(context) -> generate.GenerateOptions:
         bones=props.bones, bone_map=getattr(props, "bone_map", "") or "",
         model_dir=os.path.dirname(bpy.path.abspath(model_file)) if model_file else "",
         keep_previous=props.keep_previous, seed=props.seed, style=props.style.lower(),
-        library=properties.library_option(props), variety=props.variety)
+        # The library choice stays in the panel (greyed) while Model Only is chosen.
+        library=properties.library_option(props) if props.style == 'MATCHED' else "",
+        variety=props.variety)
 
 
 class DDCCCAE_OT_generate_gestures(bpy.types.Operator):

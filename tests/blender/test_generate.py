@@ -145,9 +145,10 @@ def test_panel_settings_become_the_options(extension, rig):
     operators = extension.module("addon.operators")
     options = operators.options_from_scene(bpy.context)
     assert (options.style, options.library, options.variety) == ("matched", "", 0.5)
-    props.style, props.variety, props.seed = 'MODEL', 0.25, 7
+    props.style, props.variety, props.seed, props.library_file = 'MODEL', 0.25, 7, "/some/lib.npz"
     options = operators.options_from_scene(bpy.context)
-    assert (options.style, options.variety, options.seed) == ("model", 0.25, 7)
+    assert (options.style, options.variety, options.seed, options.library) == ("model", 0.25, 7, "")
+    options.check()  # a library chosen in the panel does not stop Model Only
     props.style, props.library_file = 'MATCHED', "//libs/mine.npz"
     assert operators.options_from_scene(bpy.context).library == "//libs/mine.npz"
 
