@@ -11,6 +11,9 @@ Measured on the bpy wheels 4.2.23 and 5.0.1 (see docs/blender.md):
   (5.0 has only these); ``sequences`` / ``sequences_all`` before.
 - The EEVEE render engine id: ``BLENDER_EEVEE_NEXT`` in 4.2-4.5, ``BLENDER_EEVEE`` in 5.0.
 - Video output: 5.0 wants ``image_settings.media_type = 'VIDEO'`` before ``file_format = 'FFMPEG'``.
+- File-path properties of add-on property groups take ``//`` (relative to the .blend) only
+  with the option ``PATH_SUPPORTS_BLEND_RELATIVE`` from 4.5 (else a warning on every set);
+  4.2 has no such option and refuses to register a property that names it.
 
 Everything else in the add-on calls these functions instead of testing versions itself.
 """
@@ -21,6 +24,9 @@ import bpy
 
 #: Slotted (layered) actions: 4.4 and newer.
 SLOTTED_ACTIONS: bool = bpy.app.version >= (4, 4, 0)
+#: ``options=`` of a StringProperty(subtype='FILE_PATH') that may hold a ``//`` path.
+BLEND_RELATIVE_PATH_OPTIONS: set[str] = (
+    {'PATH_SUPPORTS_BLEND_RELATIVE'} if bpy.app.version >= (4, 5, 0) else set())
 
 
 # ---------------------------------------------------------------------------------------------
@@ -71,13 +77,22 @@ def assign_action(obj: bpy.types.ID, action: bpy.types.Action):
         action.id_root = 'OBJECT'
         anim.action = action
         return None
-    usable = [s for s in action.slots if s.target_id_type in {'OBJECT', 'UNSPECIFIED'}]
-    slot = next((s for s in usable if s.name_display == obj.name), usable[0] if usable else None)
+    slot = slot_for(obj, action)
     if slot is None:
         slot = action.slots.new(id_type='OBJECT', name=obj.name)
     anim.action = action
     anim.action_slot = slot
     return slot
+
+
+def slot_for(obj: bpy.types.ID, action: bpy.types.Action):
+    """The slot :func:`assign_action` would animate ``obj`` through (the one named after
+    it, else the first for objects), without assigning anything; None before 4.4 or when
+    the action has no such slot."""
+    if not SLOTTED_ACTIONS:
+        return None
+    usable = [s for s in action.slots if s.target_id_type in {'OBJECT', 'UNSPECIFIED'}]
+    return next((s for s in usable if s.name_display == obj.name), usable[0] if usable else None)
 
 
 def active_slot(obj: bpy.types.ID):
