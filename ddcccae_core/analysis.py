@@ -16,6 +16,7 @@ embeddings of a trained model) become extra rows through ``run_analyse(..., extr
 from __future__ import annotations
 
 import csv
+import io
 import math
 import sys
 from dataclasses import dataclass, field
@@ -27,6 +28,7 @@ import numpy as np
 from . import dataset, features, metrics
 from .dataset import Take
 from .errors import DatasetError
+from .files import check_output_dir, write_text
 
 #: Stacking widths of Table 1, in frames (width W = frames t - (W-1)/2 .. t + (W-1)/2).
 WIDTHS = (1, 3, 5, 7)
@@ -164,12 +166,13 @@ def format_table(rows: Sequence[Row]) -> str:
 
 def write_csv(path: Path, rows: Sequence[Row]) -> None:
     """One line per row: feature, width, cca_train, cca_valid, cca_chance, train_segments, valid_segments."""
-    with open(path, "w", newline="", encoding="utf-8") as f:
-        w = csv.writer(f)
-        w.writerow(["feature", "width", "cca_train", "cca_valid", "cca_chance", "train_segments", "valid_segments"])
-        for r in rows:
-            w.writerow([r.label, r.width, f"{r.train:.6f}", f"{r.valid:.6f}", f"{r.chance:.6f}",
-                        r.train_segments, r.valid_segments])
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["feature", "width", "cca_train", "cca_valid", "cca_chance", "train_segments", "valid_segments"])
+    for r in rows:
+        w.writerow([r.label, r.width, f"{r.train:.6f}", f"{r.valid:.6f}", f"{r.chance:.6f}",
+                    r.train_segments, r.valid_segments])
+    write_text(path, buf.getvalue())
 
 
 def _describe(data: Path, takes: list[Take], train: list[Take], valid: list[Take], options: dict) -> str:
@@ -198,6 +201,8 @@ def run_analyse(data: Path, out: Path | None = None, progress: bool = True, *,
     DatasetError (one line from the command line) for an empty or unusable folder.
     """
     data = Path(data)
+    if out is not None:
+        out = check_output_dir(out)  # before the work, not after it
     note = report or (lambda msg: print(msg, file=sys.stderr))
     pairs = dataset.find_pairs(data, report=note)
     kinds = list(KIND_LABELS) + sorted({s.kind for s in extra} - set(KIND_LABELS))
@@ -236,11 +241,8 @@ def run_analyse(data: Path, out: Path | None = None, progress: bool = True, *,
     print(table)
     print("\n" + description)
     if out is not None:
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "table1.md").write_text(
-            "# Table 1: local CCA between stacked speech features and body motion\n\n"
-            f"{table}\n\n{description}\n", encoding="utf-8")
+        write_text(out / "table1.md", "# Table 1: local CCA between stacked speech features and body motion\n\n"
+                                      f"{table}\n\n{description}\n")
         write_csv(out / "table1.csv", rows)
         print(f"wrote {out / 'table1.md'} and {out / 'table1.csv'}")
     return rows

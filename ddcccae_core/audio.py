@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import limits
 from .errors import AudioError
 
 #: Kaiser window beta and filter half-length factor of the anti-aliasing filter, as in
@@ -32,23 +33,35 @@ def load_audio(path, *, mono: bool = True) -> tuple[np.ndarray, int]:
 
     Returns ``(samples, sr)``: float32 samples at full scale ±1, shape ``(n,)`` when
     ``mono`` (channels averaged), else ``(n, channels)``; ``sr`` in Hz.
-    Raises :class:`AudioError` naming the file if it is missing, not audio, empty, or has
-    NaN/Inf samples.
+    Raises :class:`AudioError` naming the file if it is missing, a folder, not audio, empty,
+    has NaN/Inf samples, a sample rate outside 4-384 kHz or a peak above 16 (+24 dBFS;
+    ``docs/limits.md``).
     """
     path = Path(path)
+    if path.is_dir():
+        raise AudioError(f"{path} is a directory, not an audio file")
     if not path.exists():
         raise AudioError(f"audio file not found: {path}")
     if not path.is_file():
-        raise AudioError(f"{path} is not an audio file (it is a folder or a device)")
+        raise AudioError(f"{path} is not an audio file (it is a device or a pipe)")
     try:
         import soundfile
     except ImportError as err:  # inside Blender: the add-on reads sound through aud instead
         raise AudioError(f"cannot read {path}: reading audio files needs the soundfile package") from err
     try:
+        # the header first: its rate is checked before the samples are read
+        rate = soundfile.info(str(path)).samplerate
+        if not limits.SAMPLE_RATE_MIN <= rate <= limits.SAMPLE_RATE_MAX:
+            raise AudioError(f"{path}: sample rate {rate} Hz is outside {limits.SAMPLE_RATE_MIN}-"
+                             f"{limits.SAMPLE_RATE_MAX} Hz (docs/limits.md)")
         samples, sr = soundfile.read(str(path), dtype="float32", always_2d=True)
     except (RuntimeError, soundfile.LibsndfileError, TypeError, ValueError) as err:
         raise AudioError(f"{path}: not a readable audio file ({err})") from None
     samples = validate_audio(samples, sr, source=str(path))
+    peak = float(np.abs(samples).max())
+    if peak > limits.AUDIO_MAX_PEAK:
+        raise AudioError(f"{path}: peak sample {peak:.3g} is far beyond full scale (±1; at most "
+                         f"{limits.AUDIO_MAX_PEAK:g} is accepted): not audio at full scale")
     return (to_mono(samples) if mono else samples), int(sr)
 
 

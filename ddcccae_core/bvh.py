@@ -31,8 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import skeleton
+from . import limits, skeleton
 from .errors import BVHError, FeatureError, SkeletonError
+from .files import writing
 
 #: Channel names as written by the standard (matched case-insensitively when reading).
 CHANNEL_NAMES = ("Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation")
@@ -312,6 +313,9 @@ def _parse_motion(lines: _Lines, names: list[str], channels: list[list[str]]):
         raise lines.error(f"frame count {match.group(1)!r} is not an integer") from None
     if n_frames < 0:
         raise lines.error(f"negative frame count {n_frames}")
+    if n_frames > limits.MAX_FRAMES:
+        raise lines.error(f"'Frames: {n_frames}' is more than the {limits.MAX_FRAMES} frames this program "
+                          "reads (docs/limits.md)")
 
     lines.next_tokens("the 'Frame Time:' line")
     text = lines.lines[lines.i - 1]
@@ -324,6 +328,10 @@ def _parse_motion(lines: _Lines, names: list[str], channels: list[list[str]]):
         raise lines.error(f"frame time {match.group(1)!r} is not a number") from None
     if not math.isfinite(frame_time) or frame_time <= 0:
         raise lines.error(f"frame time must be a positive number of seconds, found {match.group(1)}")
+    # The rate decides how much resampling allocates: refuse what no capture system writes.
+    if not limits.FPS_MIN <= snap_frame_rate(1.0 / frame_time) <= limits.FPS_MAX:
+        raise lines.error(f"'Frame Time: {match.group(1)}' is {1.0 / frame_time:.6g} fps; the frame rate must be "
+                          f"from {limits.FPS_MIN:g} to {limits.FPS_MAX:g} fps (docs/limits.md)")
 
     n_channels = sum(len(c) for c in channels)
     first = lines.i  # 0-based index of the first motion row
@@ -485,13 +493,11 @@ def write_bvh(path, bvh: BVH) -> Path:
 
     joint(0, 0)
     out += ["MOTION", f"Frames: {bvh.n_frames}", f"Frame Time: {bvh.frame_time:.8f}"]
-    try:
-        with open(path, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write("\n".join(out) + "\n")
-            if bvh.n_frames:
-                np.savetxt(fh, np.asarray(bvh.motion, dtype=np.float64), fmt="%.6f", delimiter=" ")
-    except OSError as err:
-        raise BVHError(f"{path}: cannot write the BVH file ({err.strerror or err})") from None
+    # Atomic (files.writing): a failed write (disk full, Ctrl-C) leaves an existing file intact.
+    with writing(path) as tmp, open(tmp, "x", encoding="utf-8", newline="\n") as fh:
+        fh.write("\n".join(out) + "\n")
+        if bvh.n_frames:
+            np.savetxt(fh, np.asarray(bvh.motion, dtype=np.float64), fmt="%.6f", delimiter=" ")
     return path
 
 
@@ -681,6 +687,8 @@ def upper_body_positions(bvh: BVH, fps: float = 20.0) -> np.ndarray:
         raise SkeletonError(f"{bvh.source}: {err}") from None
     if bvh.n_frames == 0:
         raise BVHError(f"{bvh.source}: no motion frames")
+    limits.check_number(fps, "fps", limits.FPS_MIN, limits.FPS_MAX)
+    limits.check_frames(resampled_length(bvh.n_frames, bvh.fps, fps), f"{bvh.source} at {fps:g} fps")
     positions = forward_kinematics(bvh)
     rel = positions[:, idx] - positions[:, bvh.root_index()][:, None, :]
     return resample_positions(rel, bvh.fps, fps).astype(np.float32)

@@ -12,7 +12,12 @@
     plan PLAN.toml --out DIR                      a perceptual study: jobs.json, key.json/csv, HEMVIP configs, rating page
     ratings RESULTS.json... --out DIR [--key KEY] Table 3 (median/mean with 0.01 CIs), pairwise Wilcoxon tests, box plot
 
-Errors from bad input print one line (``error: ...``) on stderr and exit with status 2.
+Bad input and failures (README, docs/limits.md): every user mistake - a bad option, a
+missing or malformed file, a number out of its range, an output that cannot be written -
+prints one line ``error: ...`` on stderr and exits with status 2, before any output is
+touched; Ctrl-C prints ``interrupted`` and exits with status 130. Outputs are written to a
+temporary file and moved into place only when complete, so nothing that was there is
+damaged by a failed or interrupted run.
 """
 
 from __future__ import annotations
@@ -23,19 +28,34 @@ from pathlib import Path
 
 import numpy as np
 
+from . import limits
 from .errors import GestureError
+from .files import check_output_dir, check_output_path, write_npy
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with the project's contract: a usage mistake is one ``error:`` line, exit 2
+    (the default prints the whole usage text first)."""
+
+    def error(self, message: str):
+        command = self.prog.removeprefix("python -m ddcccae_core").strip()
+        self.exit(2, f"error: {command + ': ' if command else ''}{message} (see --help)\n")
+
+
+def _output(path: str, *inputs, suffixes=(".npy",)) -> Path:
+    """-o checked before any work: writable, not a folder or device, none of the inputs."""
+    return check_output_path(path, what="-o", suffixes=suffixes, inputs=inputs, create_parent=True)
 
 
 def _save_npy(path: str, array: np.ndarray) -> None:
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    np.save(out, np.ascontiguousarray(array, dtype=np.float32), allow_pickle=False)
+    out = write_npy(path, np.ascontiguousarray(array, dtype=np.float32))
     print(f"wrote {out} {tuple(array.shape)} float32")
 
 
 def cmd_features(args) -> int:
     from . import audio, features
 
+    _output(args.output, args.audio)
     samples, sr = audio.load_audio(args.audio)
     if args.kind == "mfcc":
         out = features.mfcc(samples, sr)
@@ -48,6 +68,7 @@ def cmd_features(args) -> int:
 def cmd_positions(args) -> int:
     from . import bvh
 
+    _output(args.output, args.motion)
     motion = bvh.read_bvh(args.motion)
     _save_npy(args.output, bvh.upper_body_positions(motion, fps=args.fps))
     return 0
@@ -56,6 +77,8 @@ def cmd_positions(args) -> int:
 def cmd_analyse(args) -> int:
     from . import analysis
 
+    if args.out:
+        check_output_dir(args.out)
     extra = []
     if args.model:
         from . import evaluate, runtime
@@ -70,6 +93,7 @@ def cmd_analyse(args) -> int:
 def cmd_train(args) -> int:
     from . import train
 
+    check_output_dir(args.out)
     ckpt = train.train(args.config, args.data, args.out, system=args.system, resume=not args.restart,
                        progress=not args.quiet)
     print(f"wrote {ckpt}\nexport it with: python -m ddcccae_core export {ckpt} --out {Path(args.out) / 'model'}")
@@ -79,6 +103,7 @@ def cmd_train(args) -> int:
 def cmd_export(args) -> int:
     from . import export
 
+    check_output_dir(args.out)
     metrics = None
     if args.metrics:
         import json
@@ -87,6 +112,9 @@ def cmd_export(args) -> int:
             metrics = json.loads(Path(args.metrics).read_text(encoding="utf-8"))
         except (OSError, ValueError) as err:
             raise GestureError(f"{args.metrics}: cannot read metrics JSON ({err})") from None
+        if not isinstance(metrics, dict):
+            raise GestureError(f"{args.metrics}: metrics must be a JSON object (evaluate --out's "
+                               f"evaluation.json), got {type(metrics).__name__}")
     card = None
     if args.card:
         from .train import load_card
@@ -100,6 +128,7 @@ def cmd_export(args) -> int:
 def cmd_generate(args) -> int:
     from . import audio, runtime
 
+    _output(args.output, args.audio, suffixes=(".npy", ".bvh"))
     model = runtime.load_model(args.model)
     samples, sr = audio.load_audio(args.audio)
     positions = runtime.generate(model, samples, sr)
@@ -116,6 +145,8 @@ def cmd_generate(args) -> int:
 def cmd_evaluate(args) -> int:
     from . import evaluate
 
+    if args.out:
+        check_output_dir(args.out)
     evaluate.run_evaluate([Path(m) for m in args.model], Path(args.data),
                           out=Path(args.out) if args.out else None, progress=not args.quiet)
     return 0
@@ -138,9 +169,9 @@ def cmd_ratings(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m ddcccae_core", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = Parser(prog="python -m ddcccae_core", description=__doc__,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
 
     p = sub.add_parser("features", help="speech features at 20 fps")
     p.add_argument("--kind", choices=["mfcc", "wave"], default="mfcc")
@@ -151,7 +182,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("positions", help="upper-body joint positions from a BVH at 20 fps")
     p.add_argument("motion", help="BVH file with the Trinity/BEAT/ZEGGS joint names")
     p.add_argument("-o", "--output", required=True, help="output .npy")
-    p.add_argument("--fps", type=float, default=20.0, help="output frame rate (default 20)")
+    p.add_argument("--fps", type=limits.option("--fps", limits.FPS_MIN, limits.FPS_MAX), default=20.0,
+                   help=f"output frame rate, {limits.FPS_MIN:g} to {limits.FPS_MAX:g} (default 20)")
     p.set_defaults(func=cmd_positions)
 
     p = sub.add_parser("analyse", help="Table 1: local CCA between speech features and motion")
@@ -203,20 +235,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("results", nargs="+", help="results JSON from the rating page or HEMVIP-style sessions")
     p.add_argument("--key", help="the study's key.json (default: key.json beside the first results file)")
     p.add_argument("--out", required=True, help="folder for table.md, table.csv, pairwise.md/.csv, boxplot.png")
-    p.add_argument("--alpha", type=float, default=0.01, help="confidence level of the CIs (default 0.01)")
-    p.add_argument("--alpha-pairwise", type=float, default=0.05,
+    p.add_argument("--alpha", type=limits.option("--alpha", limits.ALPHA_MIN, limits.ALPHA_MAX), default=0.01,
+                   help="confidence level of the CIs (default 0.01)")
+    p.add_argument("--alpha-pairwise", type=limits.option("--alpha-pairwise", limits.ALPHA_MIN, limits.ALPHA_MAX),
+                   default=0.05,
                    help="family-wise level of the Holm-corrected tests (default 0.05)")
     p.set_defaults(func=cmd_ratings)
     return parser
 
 
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split()) or "unknown error"
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """Run one command; returns the exit status (0, 2 for bad input, 130 for Ctrl-C)."""
     try:
+        args = build_parser().parse_args(argv)  # option types raise RangeError (a GestureError)
         return args.func(args)
     except GestureError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        print(f"error: {_one_line(err)}", file=sys.stderr)
+    except OSError as err:  # a file the checks could not foresee (vanished, I/O error, disk full)
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"error: {where}{_one_line(err.strerror or err)}", file=sys.stderr)
+    except MemoryError:
+        print("error: out of memory (the input is too large for this machine; see docs/limits.md)",
+              file=sys.stderr)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    return 2
 
 
 if __name__ == "__main__":

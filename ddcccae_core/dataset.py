@@ -123,6 +123,8 @@ def find_pairs(root, *, report: Report | None = None) -> list[Pair]:
     when two files claim the same take, or when there is no pair at all.
     """
     root = Path(root)
+    if root.exists() and not root.is_dir():
+        raise DatasetError(f"{root} is a file; --data takes a corpus folder")
     if not root.is_dir():
         raise DatasetError(f"corpus folder not found: {root}")
     audio_files: dict[tuple[str, str], Path] = {}

@@ -49,3 +49,8 @@ class OutputError(GestureError):
 
 class LibraryError(GestureError):
     """A motion library (``.npz`` + manifest) or a library source that cannot be used."""
+
+
+class RangeError(GestureError):
+    """A number outside its allowed range (:mod:`ddcccae_core.limits`); the message names the
+    option or file field and the range."""

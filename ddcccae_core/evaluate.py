@@ -20,6 +20,7 @@ Everything numpy; nothing here needs torch (the models are the exported folders)
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import sys
@@ -30,6 +31,7 @@ import numpy as np
 
 from . import dataset, features, metrics, runtime
 from .errors import DatasetError, ModelFileError
+from .files import check_output_dir, write_text
 
 LABELS = {"mfcc": "M_MFCC", "dcccae": "M_DCCCAE", "d-dcccae": "M_D-DCCCAE"}
 MEAN_POSE = "mean pose"
@@ -214,6 +216,8 @@ def run_evaluate(model_dirs: list[Path], data: Path, out: Path | None = None, *,
     (all of it, for ``export --metrics``) into ``out``."""
     if not model_dirs:
         raise DatasetError("no model folders given")
+    if out is not None:
+        out = check_output_dir(out)  # before the work, not after it
     models = [runtime.load_model(d) for d in model_dirs]
     seconds = float(models[0].meta.get("training", {}).get("config", {}).get("validation_seconds",
                                                                               dataset.VALID_SECONDS))
@@ -227,15 +231,15 @@ def run_evaluate(model_dirs: list[Path], data: Path, out: Path | None = None, *,
     print(text + note)
     summary = as_dict(results, table1)
     if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "evaluation.md").write_text(text + "\n" + note + "\n", encoding="utf-8")
-        (out / "evaluation.json").write_text(json.dumps(dict(summary, data=str(data), validation_seconds=seconds),
-                                                        indent=1) + "\n", encoding="utf-8")
+        write_text(out / "evaluation.md", text + "\n" + note + "\n")
+        write_text(out / "evaluation.json", json.dumps(dict(summary, data=str(data), validation_seconds=seconds),
+                                                       indent=1) + "\n")
         for name, rows in (("evaluation.csv", summary["table2"]), ("table1_embeddings.csv", summary["table1"])):
             if not rows:
                 continue
-            with open(out / name, "w", newline="", encoding="utf-8") as fh:
-                writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-                writer.writeheader()
-                writer.writerows(rows)
+            buf = io.StringIO()
+            writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+            write_text(out / name, buf.getvalue())
     return summary

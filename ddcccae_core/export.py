@@ -22,12 +22,14 @@
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from .errors import ModelFileError
+from .files import check_output_dir, writing
 from .model import MOTION_DIM, GestureModel, ModelConfig, json_ready, mlp_arrays
 from .runtime import CHAINS, FORMAT, FORMAT_VERSION, MODEL_JSON, WEIGHTS_NPZ, read_model_json, read_weights
 from .skeleton import JOINTS
@@ -43,18 +45,34 @@ def load_checkpoint(path: str | Path) -> dict:
     anything but tensors and plain types, or is not a D-DCCCAE checkpoint.
     """
     path = Path(path)
+    if path.is_dir():
+        raise ModelFileError(f"{path} is a folder, not a checkpoint file")
     if not path.is_file():
         raise ModelFileError(f"{path}: checkpoint missing")
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch warns about foreign pickle protocols before refusing them
+            warnings.simplefilter("ignore")
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises RuntimeError/UnpicklingError/EOFError/zip errors
-        raise ModelFileError(f"{path}: not a readable checkpoint ({type(err).__name__}: {err})") from None
+        raise ModelFileError(f"{path}: {_load_failure(err)}") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ModelFileError(f"{path}: not a D-DCCCAE checkpoint")
     if ckpt.get("version") != CHECKPOINT_VERSION:
         raise ModelFileError(f"{path}: checkpoint version {ckpt.get('version')!r} is not supported "
                              f"(this version reads {CHECKPOINT_VERSION})")
     return ckpt
+
+
+def _load_failure(err: Exception) -> str:
+    """One line for a failed ``torch.load``. Torch's own text runs over several lines and
+    suggests ``weights_only=False``, which would run whatever code the file holds: never
+    pass that on."""
+    text = str(err)
+    if "weights_only" in text or "Unsupported global" in text or "Weights only load failed" in text:
+        return ("refused: the file holds Python objects other than tensors and plain types, and loading "
+                "them could run code (not a checkpoint written by train)")
+    first = (text.strip().splitlines() or [""])[0][:120]
+    return f"not a readable checkpoint ({type(err).__name__}{': ' + first if first else ''})"
 
 
 def model_from_checkpoint(ckpt: dict, path: str | Path = "checkpoint") -> GestureModel:
@@ -104,6 +122,9 @@ def export_model(checkpoint: str | Path, out_dir: str | Path, *, card: dict | No
     the checkpoint's (its card comes from the preset's ``[card]`` table). Returns ``out_dir``.
     """
     ckpt = load_checkpoint(checkpoint)
+    progress = ckpt.get("progress")
+    if not isinstance(progress, dict) or not isinstance(ckpt.get("normalisation"), dict):
+        raise ModelFileError(f"{checkpoint}: not a complete checkpoint (no 'progress' or 'normalisation')")
     if ckpt.get("progress", {}).get("stage") != "done":
         raise ModelFileError(f"{checkpoint}: training has not finished (stage "
                              f"{ckpt.get('progress', {}).get('stage')!r}); resume it before exporting")
@@ -124,10 +145,12 @@ def write_model(model: GestureModel, ckpt: dict, out_dir: str | Path, *, card: d
     nets = model.networks()
     for name in meta["networks"]:
         arrays.update(mlp_arrays(name, nets[name]))
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(out / WEIGHTS_NPZ, **arrays)
-    (out / MODEL_JSON).write_text(json.dumps(meta, indent=1) + "\n", encoding="utf-8")
+    out = check_output_dir(out_dir)
+    # Both files complete in temporaries before either replaces what was there.
+    with writing(out / WEIGHTS_NPZ) as weights_tmp, writing(out / MODEL_JSON) as meta_tmp:
+        with open(weights_tmp, "xb") as fh:
+            np.savez_compressed(fh, **arrays)
+        meta_tmp.write_text(json.dumps(meta, indent=1) + "\n", encoding="utf-8")
     return out
 
 

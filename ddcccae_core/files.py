@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 import secrets
+import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -65,6 +66,49 @@ def write_text(path: str | os.PathLike, text: str) -> Path:
     return write_bytes(path, text.encode("utf-8"))
 
 
+def write_npy(path: str | os.PathLike, array) -> Path:
+    """Write one array as ``.npy`` to exactly ``path``, atomically; returns the path.
+
+    Through an open file: given a name, ``np.save`` appends ``.npy`` to one that lacks it
+    (``out.txt`` became ``out.txt.npy``). No pickles (``allow_pickle=False``).
+    """
+    import numpy as np  # here, so that this module stays standard-library at import
+
+    path = Path(path)
+    try:
+        with atomic_path(path) as tmp, open(tmp, "xb") as fh:
+            np.save(fh, np.asarray(array), allow_pickle=False)
+    except OSError as err:
+        # numpy reports a short write without an errno ("N requested and M written")
+        reason = err.strerror or f"the write stopped short, disk full or a file-size limit ({err})"
+        raise OutputError(f"cannot write {path}: {reason}") from None
+    return path
+
+
+@contextmanager
+def writing(path: str | os.PathLike) -> Iterator[Path]:
+    """:func:`atomic_path` for writers that raise OSError: yields the temporary path and
+    turns a failed write (disk full, file-size limit, a folder that vanished) into one
+    OutputError naming ``path``."""
+    path = Path(path)
+    try:
+        with atomic_path(path) as tmp:
+            yield tmp
+    except OSError as err:
+        raise OutputError(f"cannot write {path}: {err.strerror or err}") from None
+
+
+def _probe(folder: Path, what: str, shown: Path) -> None:
+    # os.access says yes to root everywhere, even in /proc or on a read-only mount: only
+    # creating a file proves that the outputs can be written.
+    try:
+        fd, name = tempfile.mkstemp(dir=folder, prefix=".ddcccae-probe-")
+    except OSError as err:
+        raise OutputError(f"{what} {shown}: cannot write in {folder} ({err.strerror or err})") from None
+    os.close(fd)
+    os.unlink(name)
+
+
 def _same_file(a: Path, b: Path) -> bool:
     try:
         return a.resolve() == b.resolve() or (a.exists() and b.exists() and os.path.samefile(a, b))
@@ -111,6 +155,7 @@ def check_output_path(path: str | os.PathLike, *, what: str = "output",
         raise OutputError(f"{what} {path}: the folder {parent} is not writable")
     if path.exists() and not os.access(path, os.W_OK):
         raise OutputError(f"{what} {path} exists and is not writable")
+    _probe(parent, what, path)
     return path
 
 
@@ -127,4 +172,5 @@ def check_output_dir(path: str | os.PathLike, *, what: str = "--out") -> Path:
         raise OutputError(f"{what} {path}: cannot create the folder ({err.strerror or err})") from None
     if not os.access(path, os.W_OK | os.X_OK):
         raise OutputError(f"{what} {path}: the folder is not writable")
+    _probe(path, what, path)
     return path

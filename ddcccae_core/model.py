@@ -30,8 +30,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from . import features
-from .errors import ModelFileError
+from . import features, limits
+from .errors import ModelFileError, RangeError
 
 SYSTEMS = ("mfcc", "dcccae", "d-dcccae")
 SPEECH_DIMS = {"mfcc": 39, "wave": 500}  # features.mfcc / features.waveform_frames widths
@@ -98,6 +98,12 @@ class ModelConfig:
         return SPEECH_DIMS[self.speech_kind]
 
     def validate(self) -> "ModelConfig":
+        try:
+            limits.check_fields(self, {"context": (0, limits.MAX_CONTEXT_FRAMES)}, "[model]")
+            for name in ("speech_ae", "motion_ae", "regression", "postfilter"):
+                limits.check_fields(getattr(self, name), _PART_RANGES, f"[model.{name}]")
+        except RangeError as err:
+            raise ModelFileError(str(err)) from None
         if self.system not in SYSTEMS:
             raise ModelFileError(f"unknown system {self.system!r}; expected one of {', '.join(SYSTEMS)}")
         if self.speech_kind not in SPEECH_DIMS:
@@ -110,8 +116,6 @@ class ModelConfig:
             part = getattr(self, name)
             if part.activation not in ACTIVATIONS:
                 raise ModelFileError(f"{name}.activation {part.activation!r} is not one of {ACTIVATIONS}")
-            if any(int(h) <= 0 for h in part.hidden):
-                raise ModelFileError(f"{name}.hidden widths must be positive, got {list(part.hidden)}")
         if self.postfilter.window < 1 or not 1 <= self.postfilter.hop <= self.postfilter.window:
             raise ModelFileError(f"postfilter needs 1 <= hop <= window, got hop {self.postfilter.hop}, "
                                  f"window {self.postfilter.window}")
@@ -126,8 +130,10 @@ class ModelConfig:
         """Inverse of :meth:`to_dict`; unknown keys raise ModelFileError naming them."""
         parts = {"speech_ae": AutoencoderConfig, "motion_ae": AutoencoderConfig,
                  "regression": RegressionConfig, "postfilter": PostFilterConfig}
+        if not isinstance(d, dict):
+            raise ModelFileError(f"[model] must be a table, got {d!r}")
         kwargs: dict[str, Any] = {}
-        for key, value in dict(d).items():
+        for key, value in d.items():
             if key in parts:
                 kwargs[key] = _dataclass_from(parts[key], value, f"model.{key}")
             elif key in {f.name for f in dataclasses.fields(cls)}:
@@ -137,7 +143,15 @@ class ModelConfig:
         return cls(**kwargs).validate()
 
 
+#: Allowed ranges of the numeric settings of the model's parts (docs/limits.md).
+_PART_RANGES = {"embed": (1, limits.MAX_LAYER_WIDTH), "cca_target_dim": (1, limits.MAX_LAYER_WIDTH),
+                "cca_weight": (0, 1e6), "cca_ridge": (0, 1e3), "embed_weight": (0, 1e6),
+                "window": (1, limits.MAX_POSTFILTER_WINDOW), "hop": (1, limits.MAX_POSTFILTER_WINDOW)}
+
+
 def _dataclass_from(kind, values: dict[str, Any], where: str):
+    if not isinstance(values, dict):
+        raise ModelFileError(f"[{where}] must be a table, got {values!r}")
     names = {f.name for f in dataclasses.fields(kind)}
     unknown = sorted(set(values) - names)
     if unknown:

@@ -1,6 +1,7 @@
 """The offline rating page: one self-contained HTML file for a MUSHRA-style video test.
 
-:func:`page_config` turns an expanded study (:class:`~.stimuli.Study`) into the page's
+:func:`page_config` turns a study's participant pages (plain data: names and blinded ids,
+from :mod:`ddcccae_core.stimuli`, which this module never imports) into the page's
 configuration; :func:`write_page` embeds it into ``data/rating_page.html`` and writes the
 result. The page needs no network and no server: open it from a folder holding
 ``videos/<id>.mp4`` (opened as ``file://``; tested in headless Chromium).
@@ -26,23 +27,29 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .stimuli import LABELS, Study, StudyError, write_text_atomic
+from .errors import StudyError
+from .files import write_text
 
 PAGE_FORMAT = "ddcccae-rating-page"
+LABELS = ("Bad", "Poor", "Fair", "Good", "Excellent")  # 20-point bands from 0 to 100, as in GENEA 2020
 TEMPLATE = Path(__file__).resolve().parent / "data" / "rating_page.html"
 _PLACEHOLDER = "__STUDY_CONFIG__"
 
 
-def page_config(study: Study, *, video_url: str = "videos/{id}.mp4") -> dict:
-    """The page's configuration: participants -> pages -> ``{"id", "src"}`` videos."""
-    plan = study.plan
+def page_config(study: str, *, question: str, instructions: str, with_audio: bool,
+                pages: dict[str, list[dict]], video_url: str = "videos/{id}.mp4") -> dict:
+    """The page's configuration: participants -> pages -> ``{"id", "src"}`` videos.
+
+    study: the study's name; pages: participant id -> ``[{"id": "page-01", "videos": [ids]}]``
+    in viewing order (:attr:`stimuli.Study.pages`); video_url: formatted with ``id``.
+    """
     return {
-        "format": PAGE_FORMAT, "version": 1, "study": plan.name, "question": plan.question,
-        "instructions": plan.instructions, "with_audio": plan.with_audio, "labels": list(LABELS),
+        "format": PAGE_FORMAT, "version": 1, "study": study, "question": question,
+        "instructions": instructions, "with_audio": with_audio, "labels": list(LABELS),
         "participants": {
             pid: [{"id": page["id"], "videos": [{"id": v, "src": video_url.format(id=v)} for v in page["videos"]]}
-                  for page in pages]
-            for pid, pages in study.pages.items()
+                  for page in pages_]
+            for pid, pages_ in pages.items()
         },
     }
 
@@ -60,7 +67,4 @@ def render_page(config: dict) -> str:
 
 def write_page(path, config: dict) -> Path:
     """Write the self-contained page to ``path`` (UTF-8); returns the path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(path, render_page(config))
-    return path
+    return write_text(path, render_page(config))

@@ -43,7 +43,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .stimuli import KEY_FORMAT, StudyError, read_json
+from . import limits
+from .errors import StudyError
+from .files import check_output_dir, write_text, writing
+from .stimuli import KEY_FORMAT, read_json
 
 ALPHA = 0.01           # Table 3's confidence level
 ALPHA_PAIRWISE = 0.05  # family-wise level of the Holm-Bonferroni corrected tests
@@ -75,6 +78,29 @@ def load_key(path) -> dict:
     key = read_json(path, "key file (pass the key.json written by `plan` with --key)")
     if not isinstance(key, dict) or key.get("format") != KEY_FORMAT or not isinstance(key.get("stimuli"), dict):
         raise StudyError(f"{path}: not a study key (format {KEY_FORMAT!r} expected)")
+    for vid, info in key["stimuli"].items():
+        where = f"{path}: stimulus {vid!r}"
+        if not isinstance(info, dict):
+            raise StudyError(f"{where}: expected an object with 'condition', got {type(info).__name__}")
+        if not isinstance(info.get("condition"), str) or not info["condition"]:
+            raise StudyError(f"{where}: 'condition' must be a condition name, got {info.get('condition')!r}")
+        check = info.get("attention_check")
+        if check is not None:
+            if not isinstance(check, dict):
+                raise StudyError(f"{where}: 'attention_check' must be null or an object, got {check!r}")
+            for field_ in ("expected", "tolerance"):
+                if field_ in check:
+                    limits.check_number(check[field_], f"{where}: attention_check.{field_}", 0, 100)
+    conditions = key.get("conditions")
+    if conditions is not None:
+        if not isinstance(conditions, list) or not all(isinstance(c, str) and c for c in conditions):
+            raise StudyError(f"{path}: 'conditions' must be a list of condition names, got {conditions!r}")
+        twice = sorted({c for c in conditions if conditions.count(c) > 1})
+        if twice:
+            raise StudyError(f"{path}: condition {twice[0]!r} is listed twice in 'conditions'")
+        unknown = sorted({s["condition"] for s in key["stimuli"].values()} - set(conditions))
+        if unknown:
+            raise StudyError(f"{path}: stimuli of condition {unknown[0]!r}, which 'conditions' does not list")
     return key
 
 
@@ -129,6 +155,8 @@ def collect(result_paths, key: dict) -> Ratings:
                 for entry in entries:
                     vid = entry.get("video", entry.get("stimulus")) if isinstance(entry, dict) else None
                     where = f"{path}: participant {pid}, trial {ti}, video {vid!r}"
+                    if not isinstance(vid, str):
+                        raise StudyError(f"{where}: the video id must be a string (the blinded id)")
                     if vid == "at":
                         continue  # HEMVIP's own attention check: checked (and failed) by HEMVIP at run time
                     if vid not in stimuli:
@@ -341,7 +369,8 @@ def box_plot(r: Ratings, path, *, title: str = "") -> Path:
         ax.set_title(title or f"{len(r.participants_kept)} participants")
         fig.tight_layout()
         path = Path(path)
-        fig.savefig(path)
+        with writing(path) as tmp:
+            fig.savefig(tmp, format="png")
     finally:
         plt.close(fig)
     return path
@@ -363,8 +392,8 @@ def run_ratings(result_paths, *, key_path, out, alpha: float = ALPHA,
     """``python -m ddcccae_core ratings``: write ``table.md``, ``table.csv``, ``pairwise.md``,
     ``pairwise.csv``, ``boxplot.png`` and ``summary.json`` into ``out``; returns the summary."""
     for name, a in (("alpha", alpha), ("alpha_pairwise", alpha_pairwise)):
-        if not 0 < a < 1:
-            raise StudyError(f"{name} must be between 0 and 1, got {a!r}")
+        limits.check_number(a, name, limits.ALPHA_MIN, limits.ALPHA_MAX)
+    out = check_output_dir(out)  # before the work, not after it
     key = load_key(key_path)
     r = collect(result_paths, key)
     if not r.score:
@@ -372,17 +401,15 @@ def run_ratings(result_paths, *, key_path, out, alpha: float = ALPHA,
                          f"({len(r.participants_dropped)} dropped)")
     table = summary_table(r, alpha)
     tests = pairwise_tests(r, alpha_pairwise)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "table.md").write_text(table_markdown(table, alpha), encoding="utf-8")
-    (out / "table.csv").write_text(table_csv(table), encoding="utf-8")
-    (out / "pairwise.md").write_text(pairwise_markdown(tests, alpha_pairwise), encoding="utf-8")
-    (out / "pairwise.csv").write_text(pairwise_csv(tests), encoding="utf-8")
+    write_text(out / "table.md", table_markdown(table, alpha))
+    write_text(out / "table.csv", table_csv(table))
+    write_text(out / "pairwise.md", pairwise_markdown(tests, alpha_pairwise))
+    write_text(out / "pairwise.csv", pairwise_csv(tests))
     box_plot(r, out / "boxplot.png", title=f"{key.get('study', 'study')}: {len(r.participants_kept)} participants")
     summary = {"study": key.get("study"), "participants_kept": r.participants_kept,
                "participants_dropped": r.participants_dropped, "alpha": alpha, "alpha_pairwise": alpha_pairwise,
                "table": table, "pairwise": tests}
-    (out / "summary.json").write_text(json.dumps(_no_nan(summary), indent=2) + "\n", encoding="utf-8")
+    write_text(out / "summary.json", json.dumps(_no_nan(summary), indent=2) + "\n")
     report(table_markdown(table, alpha).rstrip())
     report(f"{len(r.participants_kept)} participants kept, {len(r.participants_dropped)} dropped; "
            f"wrote {out}/table.md, table.csv, pairwise.md, pairwise.csv, boxplot.png, summary.json")

@@ -33,7 +33,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import features
+from . import features, limits
 from .errors import FeatureError, ModelFileError
 from .skeleton import JOINTS, N_JOINTS
 
@@ -183,6 +183,8 @@ def read_model_json(model_dir: str | Path) -> dict:
         meta = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise _fail(path, "missing") from None
+    except OSError as err:
+        raise _fail(path, f"cannot read ({err.strerror or err})") from None
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise _fail(path, f"not valid JSON ({err})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
@@ -191,6 +193,21 @@ def read_model_json(model_dir: str | Path) -> dict:
         raise _fail(path, f"format_version {meta.get('format_version')!r} is not supported "
                           f"(this version reads {FORMAT_VERSION})")
     return meta
+
+
+def _section(meta_path: Path, meta: dict, name: str) -> dict:
+    value = meta.get(name)
+    if not isinstance(value, dict):
+        raise _fail(meta_path, f"{name!r} must be an object, got "
+                               f"{'nothing' if value is None else type(value).__name__}")
+    return value
+
+
+def _int_field(meta_path: Path, d: dict, key: str, what: str, lo: int, hi: int) -> int:
+    value = d.get(key)
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise _fail(meta_path, f"{what} must be an integer from {lo} to {hi}, got {value!r}")
+    return value
 
 
 def _vector(meta_path: Path, d: dict, key: str, dim: int) -> np.ndarray:
@@ -222,20 +239,16 @@ def load_model(model_dir: str | Path | None = None) -> GestureModel:
     model_dir = Path(model_dir) if model_dir is not None else DEFAULT_MODEL_DIR
     meta = read_model_json(model_dir)
     meta_path = model_dir / MODEL_JSON
-    try:
-        system = meta["system"]
-        speech = meta["speech"]
-        motion = meta["motion"]
-        nets_meta = meta["networks"]
-        context = int(meta["config"]["context"])
-    except (KeyError, TypeError, ValueError) as err:
-        raise _fail(meta_path, f"missing field {err}") from None
+    system = meta.get("system")
+    speech, motion, nets_meta, config = (_section(meta_path, meta, name)
+                                         for name in ("speech", "motion", "networks", "config"))
+    context = _int_field(meta_path, config, "context", "config.context", 0, limits.MAX_CONTEXT_FRAMES)
     if system not in CHAINS:
         raise _fail(meta_path, f"unknown system {system!r}")
     kind = speech.get("kind")
     if kind not in SPEECH_DIMS:
         raise _fail(meta_path, f"unknown speech kind {kind!r}")
-    if list(motion.get("joints", [])) != list(JOINTS):
+    if motion.get("joints") != list(JOINTS):
         raise _fail(meta_path, "motion joints differ from the 45 Trinity upper-body joints")
     dx = SPEECH_DIMS[kind]
     width = 2 * context + 1
@@ -250,7 +263,12 @@ def load_model(model_dir: str | Path | None = None) -> GestureModel:
         spec = nets_meta.get(name)
         if not isinstance(spec, dict) or "sizes" not in spec:
             raise _fail(meta_path, f"network {name!r} missing from 'networks'")
-        sizes = [int(s) for s in spec["sizes"]]
+        sizes = spec["sizes"]
+        if (not isinstance(sizes, list) or len(sizes) < 2
+                or not all(isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= limits.MAX_LAYER_WIDTH
+                           for v in sizes)):
+            raise _fail(meta_path, f"network {name!r}: sizes must be a list of at least two layer widths, "
+                                   f"integers from 1 to {limits.MAX_LAYER_WIDTH}, got {sizes!r}")
         kernels, biases = [], []
         for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
             for suffix, shape, bucket in (("kernel", (a, b), kernels), ("bias", (b,), biases)):
@@ -281,9 +299,14 @@ def load_model(model_dir: str | Path | None = None) -> GestureModel:
     pf_window = pf_hop = 0
     pf_residual = False
     if "postfilter_encoder" in nets:
-        pf = meta["config"].get("postfilter", {})
-        pf_window, pf_hop = int(pf.get("window", 0)), int(pf.get("hop", 0))
-        pf_residual = bool(pf.get("residual", False))
+        pf = config.get("postfilter", {})
+        if not isinstance(pf, dict):
+            raise _fail(meta_path, f"config.postfilter must be an object, got {type(pf).__name__}")
+        pf_window = _int_field(meta_path, pf, "window", "config.postfilter.window", 1, limits.MAX_POSTFILTER_WINDOW)
+        pf_hop = _int_field(meta_path, pf, "hop", "config.postfilter.hop", 1, limits.MAX_POSTFILTER_WINDOW)
+        pf_residual = pf.get("residual", False)
+        if not isinstance(pf_residual, bool):
+            raise _fail(meta_path, f"config.postfilter.residual must be true or false, got {pf_residual!r}")
         if not 1 <= pf_hop <= pf_window:
             raise _fail(meta_path, f"postfilter needs 1 <= hop <= window, got {pf_hop}, {pf_window}")
         for name in ("postfilter_encoder", "postfilter_decoder"):

@@ -38,7 +38,6 @@ import hmac
 import io
 import json
 import math
-import os
 import random
 import struct
 import tomllib
@@ -47,7 +46,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import StudyError
+from . import limits, rating_page
+from .errors import RangeError, StudyError
+from .files import check_output_dir, write_text
 
 JOBS_FORMAT = "ddcccae-stimulus-jobs"
 KEY_FORMAT = "ddcccae-stimulus-key"
@@ -56,7 +57,7 @@ FORMAT_VERSION = 1
 #: Condition kinds a plan may use (paper §4: N, M, systems, simple anchors).
 KINDS = ("natural", "mismatched", "model", "mean_pose")
 ENGINES = ("WORKBENCH", "EEVEE", "CYCLES")
-LABELS = ("Bad", "Poor", "Fair", "Good", "Excellent")  # 20-point bands from 0 to 100
+LABELS = rating_page.LABELS  # the rating scale's bands, shown by the page
 HEMVIP_MAX_VIDEOS = 8  # HEMVIP's video page refuses more stimuli than this
 
 #: The fields of one job in ``jobs.json`` (the renderer's contract), for docs and tests.
@@ -173,11 +174,30 @@ def _number(d: dict, key: str, source: str, where: str, default=None, *, positiv
     return float(value)
 
 
-def _integer(d: dict, key: str, source: str, where: str, default: int, minimum: int) -> int:
+def _integer(d: dict, key: str, source: str, where: str, default: int, minimum: int,
+             maximum: int | None = None) -> int:
     value = d.get(key, default)
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise _fail(source, where, f"{key} must be an integer >= {minimum}, got {value!r}")
+    if maximum is not None and value > maximum:
+        raise _fail(source, where, f"{key} must be an integer from {minimum} to {maximum} "
+                                   f"(docs/limits.md), got {value!r}")
     return value
+
+
+def _bounded(d: dict, key: str, source: str, where: str, default, lo: float, hi: float, *,
+             lo_open: bool = False) -> float:
+    """A number in its allowed range (:mod:`limits`); the message names the plan entry."""
+    value = d.get(key, default)
+    if value is None:
+        raise _fail(source, where, f"{key} is required")
+    try:
+        return float(limits.check_number(value, key, lo, hi, lo_open=lo_open))
+    except RangeError as err:
+        raise _fail(source, where, f"{err} (docs/limits.md)") from None
+
+
+_PREFIX_CHARS = set("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_-")
 
 
 def _string(d: dict, key: str, source: str, where: str, default=None) -> str:
@@ -252,6 +272,10 @@ def load_plan(path) -> Plan:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise StudyError(f"{path}: no such plan file") from None
+    except IsADirectoryError:
+        raise StudyError(f"{path} is a folder, not a plan file (TOML)") from None
+    except OSError as err:
+        raise StudyError(f"{path}: cannot read the plan ({err.strerror or err})") from None
     except UnicodeDecodeError as err:
         raise StudyError(f"{path}: not a UTF-8 text file ({err})") from None
     except tomllib.TOMLDecodeError as err:
@@ -281,16 +305,20 @@ def parse_plan(data: dict, *, base: Path, source: str = "<plan>") -> Plan:
     _check_conditions_fit(plan)
 
     people = _table(data.get("participants", {}), source, "[participants]", _PARTICIPANT_KEYS)
-    plan.participants = _integer(people, "count", source, "[participants]", 1, 1)
+    plan.participants = _integer(people, "count", source, "[participants]", 1, 1, limits.MAX_PARTICIPANTS)
     plan.pages_per_participant = _integer(people, "pages", source, "[participants]", 0, 0)
     if plan.pages_per_participant > len(plan.segments):
         raise _fail(source, "[participants]", f"pages = {plan.pages_per_participant} but the plan has "
                                               f"only {len(plan.segments)} segments")
     plan.participant_prefix = _string(people, "prefix", source, "[participants]", "P")
+    if not set(plan.participant_prefix) <= _PREFIX_CHARS or len(plan.participant_prefix) > 32:
+        # the prefix names files (hemvip/<prefix>01.json): no folders, no way out of --out
+        raise _fail(source, "[participants]", f"prefix must be up to 32 letters, digits, '_' or '-', "
+                                              f"got {plan.participant_prefix!r}")
 
     att = _table(data.get("attention", {}), source, "[attention]", _ATTENTION_KEYS)
     plan.attention_per_participant = _integer(att, "per_participant", source, "[attention]", 1, 0)
-    plan.attention_pool = _integer(att, "pool", source, "[attention]", 0, 0)
+    plan.attention_pool = _integer(att, "pool", source, "[attention]", 0, 0, limits.MAX_ATTENTION_POOL)
     plan.attention_tolerance = _number(att, "tolerance", source, "[attention]", 3.0, minimum=0.0)
     plan.attention_text = _string(att, "text", source, "[attention]", DEFAULT_ATTENTION_TEXT)
     if "{score}" not in plan.attention_text:
@@ -310,8 +338,10 @@ def _parse_render(r: dict, base: Path, source: str) -> dict:
     bonemap = _path(r, "bonemap", base, source, where)
     res = r.get("resolution", [640, 360])
     if (not isinstance(res, list) or len(res) != 2
-            or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 16 and v % 2 == 0 for v in res)):
-        raise _fail(source, where, f"resolution must be [width, height], even integers >= 16, got {res!r}")
+            or not all(isinstance(v, int) and not isinstance(v, bool) and 16 <= v <= limits.MAX_RESOLUTION
+                       and v % 2 == 0 for v in res)):
+        raise _fail(source, where, f"resolution must be [width, height], even integers from 16 to "
+                                   f"{limits.MAX_RESOLUTION}, got {res!r}")
     engine = r.get("engine", "WORKBENCH")
     if engine not in ENGINES:
         raise _fail(source, where, f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
@@ -338,8 +368,8 @@ def _parse_render(r: dict, base: Path, source: str) -> dict:
     return {
         "character": str(character), "bonemap": str(bonemap) if bonemap else None, "camera": camera,
         "resolution": [int(res[0]), int(res[1])],
-        "fps": _number(r, "fps", source, where, 20.0, positive=True), "engine": engine,
-        "lead_in_s": _number(r, "lead_in_s", source, where, 0.5, minimum=0.0),
+        "fps": _bounded(r, "fps", source, where, 20.0, limits.FPS_MIN, limits.FPS_MAX), "engine": engine,
+        "lead_in_s": _bounded(r, "lead_in_s", source, where, 0.5, 0.0, limits.MAX_LEAD_IN_S),
     }
 
 
@@ -360,7 +390,7 @@ def _parse_conditions(items, base: Path, source: str) -> list[Condition]:
                                                      f"(one of {', '.join(KINDS)})")
         cond = Condition(name=name, kind=kind, bvh=_path(c, "bvh", base, source, where),
                          model=_path(c, "model", base, source, where, directory=True),
-                         context_s=_number(c, "context_s", source, where, 2.0, minimum=0.0))
+                         context_s=_bounded(c, "context_s", source, where, 2.0, 0.0, limits.MAX_CONTEXT_S))
         if kind == "model" and cond.model is None:
             raise _fail(source, f"{where} ({name})", "a model condition needs model = <model folder>")
         if kind == "model" and cond.bvh:
@@ -396,12 +426,15 @@ def _parse_segments(items, base: Path, source: str, plan: Plan) -> list[Segment]
         if "split_s" in s:
             if "start_s" in s or "end_s" in s:
                 raise _fail(source, where, "give either start_s/end_s or split_s, not both")
-            step = _number(s, "split_s", source, where, positive=True)
+            step = _bounded(s, "split_s", source, where, None, limits.MIN_SEGMENT_S, math.inf)
             t = _number(s, "first_s", source, where, lead, minimum=0.0)
             limit = _integer(s, "max_segments", source, where, 0, 0)
             end_limit = audio_len if bvh_len is None else min(audio_len, bvh_len - offset)
             ranges = []
             while t + step <= end_limit + 1e-9 and (limit == 0 or len(ranges) < limit):
+                if len(segments) + len(ranges) >= limits.MAX_SEGMENTS:
+                    raise _fail(source, where, f"split_s = {step:g} s makes more than {limits.MAX_SEGMENTS} "
+                                               "segments (docs/limits.md)")
                 ranges.append((t, t + step))
                 t += step
             if not ranges:
@@ -416,6 +449,11 @@ def _parse_segments(items, base: Path, source: str, plan: Plan) -> list[Segment]
             label = f"segment {len(segments) + 1} ({audio.name} {start:.2f}-{end:.2f} s)"
             if end <= start:
                 raise _fail(source, where, f"end_s ({end:g}) must be after start_s ({start:g})")
+            if end - start < limits.MIN_SEGMENT_S - 1e-9:
+                raise _fail(source, where, f"a segment must last at least {limits.MIN_SEGMENT_S:g} s, "
+                                           f"got {end - start:g} s")
+            if len(segments) >= limits.MAX_SEGMENTS:
+                raise _fail(source, where, f"more than {limits.MAX_SEGMENTS} segments (docs/limits.md)")
             if start - lead < -1e-9:
                 raise _fail(source, where, f"start_s = {start:g} s leaves no room for the {lead:g} s "
                                            f"lead-in (start_s must be >= lead_in_s)")
@@ -744,16 +782,10 @@ def key_csv(key: dict) -> str:
     return buf.getvalue()
 
 
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write via a temporary file and rename: shards of one study on several machines all
-    write the same study files into one shared folder, and no reader may see half a file."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{random.getrandbits(32):08x}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
-
-
 def _write_json(path: Path, data) -> None:
-    write_text_atomic(path, json.dumps(data, indent=2, ensure_ascii=False) + "\n")
+    # Atomic (files.write_text): shards of one study on several machines all write the same
+    # study files into one shared folder, and no reader may see half a file.
+    write_text(path, json.dumps(data, indent=2, ensure_ascii=False) + "\n")
 
 
 def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", report=print) -> Study:
@@ -763,20 +795,19 @@ def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", repor
     ``hemvip/<participant>.json`` and ``rating_page.html`` (offline page; the renderer puts the
     videos in ``videos/`` beside it). Participants get only ``rating_page.html`` + ``videos/``.
     """
-    from . import rating_page
-
     check_video_url(video_url)
     plan = load_plan(plan_path)
     study = expand(plan)
-    out = Path(out_dir)
-    (out / "hemvip").mkdir(parents=True, exist_ok=True)
+    out = check_output_dir(out_dir)
+    check_output_dir(out / "hemvip", what="--out")
     _write_json(out / "jobs.json", {"format": JOBS_FORMAT, "version": FORMAT_VERSION, "study": plan.name,
                                     "jobs": study.jobs})
     _write_json(out / "key.json", study.key)
-    write_text_atomic(out / "key.csv", key_csv(study.key))
+    write_text(out / "key.csv", key_csv(study.key))
     for pid in study.pages:
         _write_json(out / "hemvip" / f"{pid}.json", hemvip_config(study, pid, video_url=video_url))
-    page_config = rating_page.page_config(study, video_url=video_url)
+    page_config = rating_page.page_config(plan.name, question=plan.question, instructions=plan.instructions,
+                                          with_audio=plan.with_audio, pages=study.pages, video_url=video_url)
     _write_json(out / "rating_page.json", page_config)
     rating_page.write_page(out / "rating_page.html", page_config)
     n_att = sum(1 for s in study.key["stimuli"].values() if s["attention_check"])
@@ -791,6 +822,10 @@ def read_json(path: Path, what: str):
         return json.loads(Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise StudyError(f"{path}: no such {what}") from None
+    except IsADirectoryError:
+        raise StudyError(f"{path} is a folder; expected a {what}") from None
+    except OSError as err:
+        raise StudyError(f"{path}: cannot read the {what} ({err.strerror or err})") from None
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise StudyError(f"{path}: not valid JSON ({err})") from None
 

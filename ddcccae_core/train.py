@@ -46,8 +46,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from . import dataset, features
-from .errors import DatasetError, ModelFileError
+from . import dataset, features, limits
+from .errors import DatasetError, ModelFileError, RangeError
+from .files import write_text, writing
 from .export import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, load_checkpoint, model_from_checkpoint
 from .model import MOTION_DIM, GestureModel, ModelConfig, cca_correlation, json_ready, predict_sequence
 
@@ -76,6 +77,20 @@ class TrainConfig:
     def epochs(self, stage: str) -> int:
         return int(getattr(self, f"epochs_{stage}"))
 
+    def validate(self) -> "TrainConfig":
+        """Type and range of every setting (docs/limits.md); ModelFileError naming it."""
+        epochs = (0, limits.MAX_EPOCHS)
+        try:
+            limits.check_fields(self, {
+                "seed": (0, 2**63 - 1), "threads": (1, limits.MAX_THREADS), "batch_size": (1, limits.MAX_BATCH),
+                "epochs_dcccae": epochs, "epochs_regression": epochs, "epochs_postfilter": epochs,
+                "postfilter_stride": (1, limits.MAX_POSTFILTER_WINDOW), "validation_seconds": (0, 1e6),
+                "checkpoint_every": (1, limits.MAX_EPOCHS), "max_pca_rows": (1, 10_000_000),
+                "lr": (1e-9, 1.0)}, "[train]")
+        except RangeError as err:
+            raise ModelFileError(str(err)) from None
+        return self
+
 
 def load_config(path: str | Path) -> tuple[ModelConfig, TrainConfig]:
     """Read a TOML preset (``[model]``, ``[model.speech_ae]`` …, ``[train]``).
@@ -87,6 +102,10 @@ def load_config(path: str | Path) -> tuple[ModelConfig, TrainConfig]:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ModelFileError(f"{path}: training config missing") from None
+    except IsADirectoryError:
+        raise ModelFileError(f"{path} is a folder, not a training config (TOML)") from None
+    except OSError as err:
+        raise ModelFileError(f"{path}: cannot read the training config ({err.strerror or err})") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ModelFileError(f"{path}: not valid TOML ({err})") from None
     return configs_from_dict(data, source=str(path))
@@ -110,7 +129,9 @@ def configs_from_dict(data: dict, source: str = "config") -> tuple[ModelConfig, 
         bad = sorted(set(data.get("train", {})) - fields)
         if bad:
             raise ModelFileError(f"unknown setting(s) in [train]: {', '.join(bad)}")
-        train_cfg = TrainConfig(**data.get("train", {}))
+        if not isinstance(data.get("train", {}), dict):
+            raise ModelFileError(f"[train] must be a table, got {data['train']!r}")
+        train_cfg = TrainConfig(**data.get("train", {})).validate()
     except (ModelFileError, TypeError) as err:
         raise ModelFileError(f"{source}: {err}") from None
     return model_cfg, train_cfg
@@ -490,7 +511,7 @@ class Trainer:
                "epochs": {s: len(self.history[s]) for s in STAGES}, "data": self.data_info,
                "train_frames": int(len(self.train.motion)),
                "valid_frames": int(len(self.valid.motion)) if self.valid else 0}
-        (self.out / "train_log.json").write_text(json.dumps(json_ready(log), indent=1) + "\n")
+        write_text(self.out / "train_log.json", json.dumps(json_ready(log), indent=1) + "\n")
 
 
 def _bar(it, enabled: bool, desc: str, total: int, initial: int):
@@ -518,8 +539,11 @@ def plot_losses(history: list[list[float]], stage: str, system: str, path: Path)
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    try:
+        with writing(path) as tmp:
+            fig.savefig(tmp, format="png")
+    finally:
+        plt.close(fig)
 
 
 # --------------------------------------------------------------------------------------

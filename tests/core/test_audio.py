@@ -174,7 +174,7 @@ def test_non_finite_samples_in_a_float_wav(tmp_path, speech, bad):
 
 
 def test_directory_is_not_an_audio_file(tmp_path):
-    with pytest.raises(AudioError, match="is not an audio file"):
+    with pytest.raises(AudioError, match="is a directory"):
         audio.load_audio(tmp_path)
 
 

@@ -54,7 +54,7 @@ def test_config_round_trips_through_plain_dicts():
     ({"system": "lstm"}, "unknown system 'lstm'"),
     ({"system": "mfcc", "speech_kind": "wave"}, "needs speech_kind = 'mfcc'"),
     ({"speech_kind": "spectrogram"}, "unknown speech_kind"),
-    ({"speech_ae": {"hidden": [0]}}, "hidden widths must be positive"),
+    ({"speech_ae": {"hidden": [0]}}, r"\[model.speech_ae\] hidden must be a list of layer widths, integers from 1"),
     ({"speech_ae": {"activation": "gelu"}}, "activation 'gelu'"),
     ({"postfilter": {"hop": 40}}, "1 <= hop <= window"),
     ({"speech_ae": {"layers": 3}}, r"unknown setting\(s\) in \[model.speech_ae\]: layers"),

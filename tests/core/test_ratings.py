@@ -257,7 +257,7 @@ def test_bad_files_on_the_command_line(tmp_path):
              ([str(good), str(twice), "--key", str(key)], "b.json: participant P01 also appears in"),
              ([str(tmp_path / "missing.json"), "--key", str(key)], "missing.json: no such results file"),
              ([str(good), "--key", str(good)], "a.json: not a study key"),
-             ([str(good), "--key", str(key), "--alpha", "5"], "alpha must be between 0 and 1, got 5.0")]
+             ([str(good), "--key", str(key), "--alpha", "5"], "--alpha must be a number from 1e-06 to 0.5, got 5.0")]
     for args, message in cases:
         done = subprocess.run([sys.executable, "-m", "ddcccae_core", "ratings", *args, "--out", str(tmp_path / "o")],
                               cwd=ROOT, capture_output=True, text=True)

@@ -1,0 +1,115 @@
+"""The allowed range of every number a user or a file header gives, in one place.
+
+A number outside its range is a mistake (``--fps 1e9``, ``Frame Time: 1e300``, a 1 Hz WAV
+header, ``count = 100000000`` participants), and without a bound it decides how much the
+program allocates or how long it loops. Each limit here is checked before any work starts
+and refused with one line that names the option (or file field) and the range. The table
+of limits is ``docs/limits.md``; the command line, ``addon/batch.py``, the BVH and audio
+readers and the study planner all import them from here. Standard library only (this
+module runs inside Blender).
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+
+from .errors import RangeError
+
+# Frame rates, frames per second: BVH headers, --fps options, render settings.
+FPS_MIN, FPS_MAX = 1.0, 1000.0
+# Frames in one motion, read or produced (1,000,000 = 13.9 h at 20 fps, 2.3 h at 120 fps;
+# (T, 45, 3) float32 positions of that length take 540 MB).
+MAX_FRAMES = 1_000_000
+# Audio sample rates, Hz (8 kHz telephone speech .. 384 kHz studio files).
+SAMPLE_RATE_MIN, SAMPLE_RATE_MAX = 4000, 384_000
+# Largest |sample| accepted, full scale = 1 (16 = +24 dBFS): floating-point files may
+# exceed full scale a little; integer PCM stored unscaled as float (peaks near 32768) or
+# garbage like 1e30 is refused rather than turned into meaningless features.
+AUDIO_MAX_PEAK = 16.0
+# Study plans.
+MAX_PARTICIPANTS = 10_000
+MAX_SEGMENTS = 1000  # after split_s expansion
+MIN_SEGMENT_S = 0.5  # split_s and end_s - start_s
+MAX_ATTENTION_POOL = 1000
+MAX_RESOLUTION = 7680  # width or height in pixels (8K UHD width)
+MAX_LEAD_IN_S = 60.0
+MAX_CONTEXT_S = 60.0
+# Networks (model.json, training presets).
+MAX_LAYER_WIDTH = 65_536
+MAX_CONTEXT_FRAMES = 50  # window t±50 (the paper: t±3)
+MAX_POSTFILTER_WINDOW = 1000  # frames
+MAX_EPOCHS = 100_000
+MAX_BATCH = 1_000_000
+MAX_THREADS = 256
+# Ratings analysis.
+ALPHA_MIN, ALPHA_MAX = 1e-6, 0.5
+
+
+def _fmt(v: float) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def check_number(value, what: str, lo: float, hi: float, *, integer: bool = False,
+                 lo_open: bool = False) -> float | int:
+    """``value`` as a float (or an int with ``integer``) in ``[lo, hi]`` (``(lo, hi]`` with
+    ``lo_open``); RangeError ``"<what> must be a number from lo to hi, got value"`` otherwise.
+    Booleans, strings, NaN and infinities are refused; numpy scalars are accepted."""
+    kind = "an integer" if integer else "a number"
+    if math.isinf(hi):
+        span = f"above {_fmt(lo)}" if lo_open else f"at least {_fmt(lo)}"
+    else:
+        span = f"above {_fmt(lo)} up to {_fmt(hi)}" if lo_open else f"from {_fmt(lo)} to {_fmt(hi)}"
+    if integer and isinstance(value, float) and value.is_integer():
+        value = int(value)  # TOML/JSON 30.0 for 30
+    if not isinstance(value, bool) and isinstance(value, numbers.Integral if integer else numbers.Real):
+        v = int(value) if integer else float(value)
+        if math.isfinite(v) and (lo < v if lo_open else lo <= v) and v <= hi:
+            return v
+    raise RangeError(f"{what} must be {kind} {span}, got {value!r}")
+
+
+def option(what: str, lo: float, hi: float, *, integer: bool = False, lo_open: bool = False):
+    """An argparse ``type=`` that parses and range-checks one option value."""
+    def parse(text: str):
+        try:
+            value = int(text) if integer else float(text)
+        except ValueError:
+            raise RangeError(f"{what} must be {'an integer' if integer else 'a number'}, got {text!r}") from None
+        return check_number(value, what, lo, hi, integer=integer, lo_open=lo_open)
+    parse.__name__ = what  # argparse names the type in its own messages
+    return parse
+
+
+def check_frames(n: int, what: str) -> int:
+    """``n`` frames, refused above :data:`MAX_FRAMES` (before anything that size is allocated)."""
+    if n > MAX_FRAMES:
+        raise RangeError(f"{what}: {n} frames is more than the {MAX_FRAMES} this program handles "
+                         "(docs/limits.md)")
+    return n
+
+
+def check_fields(config, ranges: dict[str, tuple[float, float]], where: str) -> None:
+    """Type and range of every field of a config dataclass, from the type of its default:
+    bools stay bools, ints are integers and floats are finite numbers in ``ranges[name]``
+    (both ends included), tuples are layer widths from 1 to :data:`MAX_LAYER_WIDTH`.
+    RangeError naming ``where.name`` (e.g. ``[train] batch_size``)."""
+    import dataclasses
+
+    for f in dataclasses.fields(config):
+        value, default = getattr(config, f.name), f.default
+        what = f"{where} {f.name}"
+        if isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise RangeError(f"{what} must be true or false, got {value!r}")
+        elif isinstance(default, (int, float)):
+            lo, hi = ranges.get(f.name, (0, math.inf))
+            check_number(value, what, lo, hi, integer=isinstance(default, int))
+        elif isinstance(default, str):
+            if not isinstance(value, str):
+                raise RangeError(f"{what} must be a string, got {value!r}")
+        elif isinstance(default, tuple):
+            if not isinstance(value, tuple) or not all(
+                    not isinstance(v, bool) and isinstance(v, int) and 1 <= v <= MAX_LAYER_WIDTH for v in value):
+                raise RangeError(f"{what} must be a list of layer widths, integers from 1 to "
+                                 f"{MAX_LAYER_WIDTH}, got {list(value) if isinstance(value, tuple) else value!r}")

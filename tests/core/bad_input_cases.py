@@ -1,0 +1,570 @@
+"""Hostile and mistaken input for every ``python -m ddcccae_core`` command, as data.
+
+Each :class:`Case` builds its files in an empty folder and gives the command line. The
+contract every case must meet (tests/core/test_bad_input_cli.py checks it in-process):
+exit status 2, exactly one stderr line and it starts with ``error:``, no traceback, every
+file that existed before the run byte-identical after it, no temporary file left behind,
+and nothing new written (an empty folder made for ``--out`` is allowed).
+
+Run as a script it measures the contract against the command line in subprocesses, each
+under a time limit and an address-space limit (so a case that hangs or allocates without
+bound is counted, not suffered), and prints the counts per entry point::
+
+    .venv/bin/python -m tests.core.bad_input_cases [--timeout 30] [--memory 4000000000]
+
+Placeholders in ``argv``: ``{d}`` the case's folder, ``{fx}`` tests/fixtures, ``{model}``
+the bundled model folder.
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+import shutil
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+FIXTURES = ROOT / "tests" / "fixtures"
+MODEL = ROOT / "ddcccae_core" / "models" / "default"
+SPEECH = FIXTURES / "speech" / "arctic_a0007.wav"  # 4.0 s, 16 kHz
+SCOTT_WAV = FIXTURES / "beat_scott" / "2_scott_0_1_1.wav"  # 64.1 s
+SCOTT_BVH = FIXTURES / "beat_scott" / "2_scott_0_1_1.bvh"  # 957 frames at 15 fps
+RIG = ROOT / "examples" / "genea2020_gesturer.fbx"
+SENTINEL = b"existing output: must survive\n"
+
+
+# ----------------------------------------------------------------------------- file builders
+
+
+def wav(path: Path, *, sr: int = 16000, seconds: float = 1.0, value: float | None = None,
+        subtype: str = "PCM_16") -> None:
+    import soundfile
+
+    n = int(round(sr * seconds))
+    t = np.arange(n) / sr
+    x = (0.3 * np.sin(2 * np.pi * 220 * t)) if value is None else np.full(n, value)
+    soundfile.write(str(path), x.astype(np.float64 if subtype == "DOUBLE" else np.float32), sr, subtype=subtype)
+
+
+def wav_header(path: Path, *, sr: int, n_samples: int = 64, bits: int = 16) -> None:
+    """A PCM WAV written byte by byte (soundfile refuses some hostile headers)."""
+    block = bits // 8
+    data = b"\0" * (n_samples * block)
+    fmt = struct.pack("<HHIIHH", 1, 1, sr, min(sr * block, 2**32 - 1), block, bits)
+    path.write_bytes(b"RIFF" + struct.pack("<I", 4 + 8 + len(fmt) + 8 + len(data)) + b"WAVE"
+                     + b"fmt " + struct.pack("<I", len(fmt)) + fmt + b"data" + struct.pack("<I", len(data)) + data)
+
+
+_HIERARCHY = (ROOT / "ddcccae_core" / "data" / "trinity_skeleton.bvh").read_text().split("MOTION")[0]
+_CHANNELS = sum(int(line.split()[1]) for line in _HIERARCHY.splitlines() if line.strip().startswith("CHANNELS"))
+_ZERO_ROW = " ".join(["0.0"] * _CHANNELS)
+
+
+def bvh_text(*, frames: int = 60, frame_time: str = "0.05", header_frames: str | None = None) -> str:
+    rows = "\n".join([_ZERO_ROW] * frames)
+    return (_HIERARCHY + f"MOTION\nFrames: {header_frames or frames}\nFrame Time: {frame_time}\n" + rows + "\n")
+
+
+def model_copy(d: Path, name: str = "model", edit: Callable[[dict], None] | None = None,
+               weights: bytes | None = None) -> Path:
+    out = d / name
+    shutil.copytree(MODEL, out)
+    if edit is not None:
+        meta = json.loads((out / "model.json").read_text())
+        edit(meta)
+        (out / "model.json").write_text(json.dumps(meta))
+    if weights is not None:
+        (out / "weights.npz").write_bytes(weights)
+    return out
+
+
+class _Exploit:
+    def __init__(self, marker: str):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return os.system, (f"touch {self.marker}",)
+
+
+def plan_toml(**over) -> str:
+    """A small valid plan (2 segments x natural + mean pose); ``over`` replaces sections'
+    text: study, render, segments, conditions, participants, attention."""
+    parts = {
+        "study": 'name = "t"\nseed = 3',
+        "render": f'character = "{RIG}"',
+        "segments": f'audio = "{SCOTT_WAV}"\nbvh = "{SCOTT_BVH}"\nstart_s = 10.0\nend_s = 14.0\n\n'
+                    f'[[segments]]\naudio = "{SCOTT_WAV}"\nbvh = "{SCOTT_BVH}"\nstart_s = 30.0\nend_s = 34.0',
+        "conditions": 'name = "N"\nkind = "natural"\n\n[[conditions]]\nname = "MP"\nkind = "mean_pose"',
+        "participants": "count = 2",
+        "attention": "per_participant = 1",
+    }
+    parts.update(over)
+    return (f"[study]\n{parts['study']}\n\n[render]\n{parts['render']}\n\n[[segments]]\n{parts['segments']}\n\n"
+            f"[[conditions]]\n{parts['conditions']}\n\n[participants]\n{parts['participants']}\n\n"
+            f"[attention]\n{parts['attention']}\n")
+
+
+def key_json(**over) -> dict:
+    key = {"format": "ddcccae-stimulus-key", "version": 1, "study": "t", "conditions": ["N", "MP"],
+           "stimuli": {"aaaa": {"segment": 1, "condition": "N", "attention_check": None},
+                       "bbbb": {"segment": 1, "condition": "MP", "attention_check": None}}}
+    key.update(over)
+    return key
+
+
+def results_json(stimuli=None) -> dict:
+    stimuli = stimuli if stimuli is not None else [{"video": "aaaa", "score": 80}, {"video": "bbbb", "score": 20}]
+    return {"format": "ddcccae-ratings", "version": 1, "participant": "P01",
+            "trials": [{"page": "page-01", "stimuli": stimuli}]}
+
+
+def train_toml(train: str = "", model: str = "") -> str:
+    """A one-epoch training preset; ``train`` lines (``key = value``) replace its [train] keys."""
+    keys = {"epochs_dcccae": "1", "epochs_regression": "1", "epochs_postfilter": "1"}
+    for line in filter(None, train.splitlines()):
+        k, v = line.split("=", 1)
+        keys[k.strip()] = v.strip()
+    body = "\n".join(f"{k} = {v}" for k, v in keys.items())
+    # [train] first: the model text may open sub-tables ([model.speech_ae]) that must come last
+    return f"[train]\n{body}\n\n[model]\nsystem = \"d-dcccae\"\nspeech_kind = \"wave\"\n{model}\n"
+
+
+def write(d: Path, name: str, content) -> Path:
+    path = d / name
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if isinstance(content, bytes):
+        path.write_bytes(content)
+    elif isinstance(content, (dict, list, int)) or content is None:
+        path.write_text(json.dumps(content))
+    else:
+        path.write_text(content)
+    return path
+
+
+# ----------------------------------------------------------------------------- cases
+
+
+@dataclass
+class Case:
+    id: str
+    argv: list[str]
+    setup: Callable[[Path], None] = lambda d: None
+    expect: int = 2
+    notes: str = ""
+    forbid: list[str] = field(default_factory=list)  # files that must not appear (e.g. an exploit's marker)
+
+    def args(self, d: Path) -> list[str]:
+        return [a.format(d=d, fx=FIXTURES, model=MODEL) for a in self.argv]
+
+
+def _out(d: Path, name: str = "out.npy") -> None:
+    write(d, name, SENTINEL)
+
+
+def _speech(d: Path, name: str = "speech.wav") -> None:
+    shutil.copy(SPEECH, d / name)
+
+
+def _motion(d: Path, **kw) -> None:
+    write(d, "take.bvh", bvh_text(**kw))
+
+
+def _both(*fns):
+    def run(d: Path):
+        for fn in fns:
+            fn(d)
+    return run
+
+
+CASES: list[Case] = []
+
+
+def case(id, argv, setup=lambda d: None, **kw):
+    CASES.append(Case(id, argv.split() if isinstance(argv, str) else argv, setup, **kw))
+
+
+# --- usage (argparse) -------------------------------------------------------------------------
+case("usage/no-command", "")
+case("usage/unknown-command", "frobnicate")
+case("usage/unknown-option", "features --colour red {d}/speech.wav -o {d}/out.npy", _speech)
+case("usage/features-no-output", "features {d}/speech.wav", _speech)
+case("usage/features-bad-kind", "features --kind mel {d}/speech.wav -o {d}/out.npy", _speech)
+case("usage/ratings-alpha-not-a-number", "ratings {d}/r.json --out {d}/t --alpha lots",
+     lambda d: write(d, "r.json", results_json()))
+
+# --- features ---------------------------------------------------------------------------------
+case("features/audio-missing", "features {d}/nothing.wav -o {d}/out.npy", _out)
+case("features/audio-is-a-directory", "features {d}/folder -o {d}/out.npy",
+     lambda d: ((d / "folder").mkdir(), _out(d)))
+case("features/audio-empty-file", "features {d}/empty.wav -o {d}/out.npy",
+     lambda d: (write(d, "empty.wav", b""), _out(d)))
+case("features/audio-binary-garbage", "features {d}/noise.wav -o {d}/out.npy",
+     lambda d: (write(d, "noise.wav", np.random.default_rng(0).bytes(5000)), _out(d)))
+case("features/audio-is-text", "features {d}/notes.wav -o {d}/out.npy",
+     lambda d: (write(d, "notes.wav", "hello\n" * 100), _out(d)))
+case("features/wav-header-only", "features {d}/hdr.wav -o {d}/out.npy",
+     lambda d: (wav_header(d / "hdr.wav", sr=16000, n_samples=0), _out(d)))
+case("features/wav-1-hz", "features {d}/slow.wav -o {d}/out.npy",
+     lambda d: (wav_header(d / "slow.wav", sr=1, n_samples=64), _out(d)))
+case("features/wav-huge-rate", "features {d}/fast.wav -o {d}/out.npy",
+     lambda d: (wav_header(d / "fast.wav", sr=3_000_000_000, n_samples=64), _out(d)))
+case("features/samples-1e30", "features {d}/loud.wav -o {d}/out.npy",
+     lambda d: (wav(d / "loud.wav", value=1e30, subtype="FLOAT"), _out(d)))
+case("features/samples-nan", "features {d}/nan.wav -o {d}/out.npy",
+     lambda d: (wav(d / "nan.wav", value=float("nan"), subtype="FLOAT"), _out(d)))
+case("features/audio-shorter-than-a-frame", "features {d}/tick.wav -o {d}/out.npy",
+     lambda d: (wav(d / "tick.wav", seconds=0.01), _out(d)))
+case("features/output-in-proc", "features {d}/speech.wav -o /proc/x.npy", _speech)
+case("features/output-in-sys", "features {d}/speech.wav -o /sys/x.npy", _speech)
+case("features/output-txt-suffix", "features {d}/speech.wav -o {d}/out.txt",
+     _both(_speech, lambda d: _out(d, "out.txt")))
+case("features/output-no-suffix", "features {d}/speech.wav -o {d}/out", _speech)
+case("features/output-dev-full", "features {d}/speech.wav -o /dev/full", _speech)
+case("features/output-is-a-directory", "features {d}/speech.wav -o {d}/out.npy",
+     lambda d: (_speech(d), (d / "out.npy").mkdir()))
+case("features/output-under-a-file", "features {d}/speech.wav -o {d}/speech.wav/out.npy", _speech)
+case("features/output-equals-input", "features {d}/speech.npy -o {d}/speech.npy",
+     lambda d: shutil.copy(SPEECH, d / "speech.npy"))
+
+# --- positions --------------------------------------------------------------------------------
+case("positions/fps-1e9", "positions {d}/take.bvh -o {d}/out.npy --fps 1e9", _both(_motion, _out))
+case("positions/fps-1e-9", "positions {d}/take.bvh -o {d}/out.npy --fps 1e-9", _both(_motion, _out))
+case("positions/fps-nan", "positions {d}/take.bvh -o {d}/out.npy --fps nan", _both(_motion, _out))
+case("positions/fps-inf", "positions {d}/take.bvh -o {d}/out.npy --fps inf", _both(_motion, _out))
+case("positions/fps-zero", "positions {d}/take.bvh -o {d}/out.npy --fps 0", _both(_motion, _out))
+case("positions/fps-negative", "positions {d}/take.bvh -o {d}/out.npy --fps -20", _both(_motion, _out))
+case("positions/fps-word", "positions {d}/take.bvh -o {d}/out.npy --fps fast", _both(_motion, _out))
+case("positions/frame-time-1e300", "positions {d}/take.bvh -o {d}/out.npy",
+     _both(lambda d: _motion(d, frame_time="1e300"), _out))
+case("positions/frame-time-1e-300", "positions {d}/take.bvh -o {d}/out.npy",
+     _both(lambda d: _motion(d, frame_time="1e-300"), _out))
+case("positions/frame-time-zero", "positions {d}/take.bvh -o {d}/out.npy",
+     _both(lambda d: _motion(d, frame_time="0"), _out))
+case("positions/frames-header-huge", "positions {d}/take.bvh -o {d}/out.npy",
+     _both(lambda d: _motion(d, header_frames="100000000000"), _out))
+case("positions/frames-header-negative", "positions {d}/take.bvh -o {d}/out.npy",
+     _both(lambda d: _motion(d, header_frames="-1"), _out))
+case("positions/zero-frames", "positions {d}/take.bvh -o {d}/out.npy",
+     _both(lambda d: _motion(d, frames=0), _out))
+case("positions/bvh-missing", "positions {d}/none.bvh -o {d}/out.npy", _out)
+case("positions/bvh-is-a-directory", "positions {d}/take.bvh -o {d}/out.npy",
+     lambda d: ((d / "take.bvh").mkdir(), _out(d)))
+case("positions/bvh-empty", "positions {d}/take.bvh -o {d}/out.npy",
+     lambda d: (write(d, "take.bvh", b""), _out(d)))
+case("positions/bvh-binary", "positions {d}/take.bvh -o {d}/out.npy",
+     lambda d: (write(d, "take.bvh", np.random.default_rng(1).bytes(3000)), _out(d)))
+case("positions/bvh-truncated", "positions {d}/take.bvh -o {d}/out.npy",
+     lambda d: (write(d, "take.bvh", bvh_text()[:-2000]), _out(d)))
+case("positions/bvh-without-the-45-joints", "positions {fx}/pymo/AV_8Walk_Meredith_HVHA_Rep1.bvh -o {d}/out.npy", _out)
+case("positions/output-in-proc", "positions {d}/take.bvh -o /proc/x.npy", _motion)
+case("positions/output-txt-suffix", "positions {d}/take.bvh -o {d}/out.txt", _motion)
+case("positions/output-equals-input", "positions {d}/take.npy -o {d}/take.npy",
+     lambda d: write(d, "take.npy", bvh_text()))
+
+# --- generate ---------------------------------------------------------------------------------
+case("generate/audio-missing", "generate {d}/none.wav -o {d}/out.bvh", lambda d: _out(d, "out.bvh"))
+case("generate/audio-is-a-directory", "generate {d}/folder -o {d}/out.bvh",
+     lambda d: ((d / "folder").mkdir(), _out(d, "out.bvh")))
+case("generate/audio-garbage", "generate {d}/noise.wav -o {d}/out.bvh",
+     lambda d: (write(d, "noise.wav", np.random.default_rng(2).bytes(4000)), _out(d, "out.bvh")))
+case("generate/wav-1-hz", "generate {d}/slow.wav -o {d}/out.bvh",
+     lambda d: (wav_header(d / "slow.wav", sr=1, n_samples=64), _out(d, "out.bvh")))
+case("generate/samples-1e30", "generate {d}/loud.wav -o {d}/out.bvh",
+     lambda d: (wav(d / "loud.wav", value=1e30, subtype="FLOAT"), _out(d, "out.bvh")))
+case("generate/output-txt-suffix", "generate {d}/speech.wav -o {d}/out.txt",
+     _both(_speech, lambda d: _out(d, "out.txt")))
+case("generate/output-dev-full", "generate {d}/speech.wav -o /dev/full", _speech)
+case("generate/output-in-proc", "generate {d}/speech.wav -o /proc/x.bvh", _speech)
+case("generate/output-is-a-directory", "generate {d}/speech.wav -o {d}/out.bvh",
+     lambda d: (_speech(d), (d / "out.bvh").mkdir()))
+case("generate/output-equals-input", "generate {d}/speech.npy -o {d}/speech.npy",
+     lambda d: shutil.copy(SPEECH, d / "speech.npy"))
+case("generate/model-missing", "generate {d}/speech.wav --model {d}/nomodel -o {d}/out.bvh",
+     _both(_speech, lambda d: _out(d, "out.bvh")))
+case("generate/model-is-a-file", "generate {d}/speech.wav --model {d}/speech.wav -o {d}/out.bvh",
+     _both(_speech, lambda d: _out(d, "out.bvh")))
+case("generate/model-sizes-abc", "generate {d}/speech.wav --model {d}/model -o {d}/out.bvh",
+     _both(_speech, lambda d: _out(d, "out.bvh"),
+           lambda d: model_copy(d, edit=lambda m: m["networks"]["regression"].update(sizes="abc"))))
+case("generate/model-sizes-floats", "generate {d}/speech.wav --model {d}/model -o {d}/out.bvh",
+     _both(_speech, lambda d: model_copy(d, edit=lambda m: m["networks"]["regression"].update(sizes=[1e12, 2.5]))))
+case("generate/model-networks-null", "generate {d}/speech.wav --model {d}/model -o {d}/out.bvh",
+     _both(_speech, lambda d: _out(d, "out.bvh"), lambda d: model_copy(d, edit=lambda m: m.update(networks=None))))
+case("generate/model-speech-list", "generate {d}/speech.wav --model {d}/model -o {d}/out.bvh",
+     _both(_speech, lambda d: _out(d, "out.bvh"), lambda d: model_copy(d, edit=lambda m: m.update(speech=[]))))
+case("generate/model-motion-string", "generate {d}/speech.wav --model {d}/model -o {d}/out.bvh",
+     _both(_speech, lambda d: model_copy(d, edit=lambda m: m.update(motion="cm"))))
+case("generate/model-config-null", "generate {d}/speech.wav --model {d}/model -o {d}/out.bvh",
+     _both(_speech, lambda d: model_copy(d, edit=lambda m: m.update(config=None))))
+case("generate/model-context-huge", "generate {d}/speech.wav --model {d}/model -o {d}/out.bvh",
+     _both(_speech, lambda d: model_copy(d, edit=lambda m: m["config"].update(context=10**12))))
+case("generate/model-postfilter-window-string", "generate {d}/speech.wav --model {d}/model -o {d}/out.bvh",
+     _both(_speech, lambda d: model_copy(d, edit=lambda m: m["config"]["postfilter"].update(window="x"))))
+case("generate/model-json-a-list", "generate {d}/speech.wav --model {d}/model -o {d}/out.bvh",
+     _both(_speech, lambda d: (model_copy(d), write(d, "model/model.json", [1, 2]))))
+case("generate/model-json-not-json", "generate {d}/speech.wav --model {d}/model -o {d}/out.bvh",
+     _both(_speech, lambda d: (model_copy(d), write(d, "model/model.json", "{ nope"))))
+case("generate/model-json-binary", "generate {d}/speech.wav --model {d}/model -o {d}/out.bvh",
+     _both(_speech, lambda d: (model_copy(d), write(d, "model/model.json", b"\xff\xfe\0\x01" * 50))))
+case("generate/model-weights-garbage", "generate {d}/speech.wav --model {d}/model -o {d}/out.bvh",
+     _both(_speech, lambda d: model_copy(d, weights=b"PK\3\4" + b"\0" * 100)))
+case("generate/model-weights-pickled", "generate {d}/speech.wav --model {d}/model -o {d}/out.bvh",
+     _both(_speech, lambda d: (model_copy(d), np.savez(d / "model" / "weights.npz",
+                                                          **{"regression.0.kernel": np.array([{}], dtype=object)}))))
+case("generate/model-normalisation-nan", "generate {d}/speech.wav --model {d}/model -o {d}/out.bvh",
+     _both(_speech, lambda d: model_copy(d, edit=lambda m: m["speech"]["normalisation"].update(std="NaN"))))
+
+# --- analyse / evaluate -----------------------------------------------------------------------
+case("analyse/data-missing", "analyse --data {d}/nocorpus --quiet")
+case("analyse/data-is-a-file", "analyse --data {d}/speech.wav --quiet", _speech)
+case("analyse/data-empty-folder", "analyse --data {d}/corpus --quiet", lambda d: (d / "corpus").mkdir())
+case("analyse/out-is-a-file", "analyse --data {fx}/beat_scott --out {d}/table --quiet",
+     lambda d: write(d, "table", SENTINEL))
+case("analyse/out-in-proc", "analyse --data {fx}/beat_scott --out /proc/table --quiet")
+case("analyse/model-bad-json", "analyse --data {fx}/beat_scott --model {d}/model --quiet",
+     lambda d: model_copy(d, edit=lambda m: m.update(networks=None)))
+case("evaluate/model-missing", "evaluate --model {d}/nomodel --data {fx}/beat_scott --quiet")
+case("evaluate/data-missing", "evaluate --model {model} --data {d}/nocorpus --quiet")
+case("evaluate/out-is-a-file", "evaluate --model {model} --data {fx}/beat_scott --out {d}/eval --quiet",
+     lambda d: write(d, "eval", SENTINEL))
+case("evaluate/out-in-proc", "evaluate --model {model} --data {fx}/beat_scott --out /proc/eval --quiet")
+case("evaluate/model-speech-list", "evaluate --model {d}/model --data {fx}/beat_scott --quiet",
+     lambda d: model_copy(d, edit=lambda m: m.update(speech=[])))
+
+# --- train ------------------------------------------------------------------------------------
+case("train/config-missing", "train --config {d}/none.toml --data {fx}/beat_scott --out {d}/run --quiet")
+case("train/config-is-a-directory", "train --config {d}/cfg --data {fx}/beat_scott --out {d}/run --quiet",
+     lambda d: (d / "cfg").mkdir())
+case("train/config-binary", "train --config {d}/c.toml --data {fx}/beat_scott --out {d}/run --quiet",
+     lambda d: write(d, "c.toml", b"\xff\xfe\x00garbage\x00" * 20))
+case("train/config-not-toml", "train --config {d}/c.toml --data {fx}/beat_scott --out {d}/run --quiet",
+     lambda d: write(d, "c.toml", "[model\nsystem = "))
+case("train/batch-size-zero", "train --config {d}/c.toml --data {fx}/beat_scott --out {d}/run --quiet",
+     lambda d: write(d, "c.toml", train_toml("batch_size = 0")))
+case("train/lr-string", "train --config {d}/c.toml --data {fx}/beat_scott --out {d}/run --quiet",
+     lambda d: write(d, "c.toml", train_toml('lr = "fast"')))
+case("train/lr-nan", "train --config {d}/c.toml --data {fx}/beat_scott --out {d}/run --quiet",
+     lambda d: write(d, "c.toml", train_toml("lr = nan")))
+case("train/epochs-negative", "train --config {d}/c.toml --data {fx}/beat_scott --out {d}/run --quiet",
+     lambda d: write(d, "c.toml", train_toml("epochs_regression = -5")))
+case("train/epochs-huge", "train --config {d}/c.toml --data {fx}/beat_scott --out {d}/run --quiet",
+     lambda d: write(d, "c.toml", train_toml("epochs_regression = 1000000000000")))
+case("train/threads-zero", "train --config {d}/c.toml --data {fx}/beat_scott --out {d}/run --quiet",
+     lambda d: write(d, "c.toml", train_toml("threads = 0")))
+case("train/context-string", "train --config {d}/c.toml --data {fx}/beat_scott --out {d}/run --quiet",
+     lambda d: write(d, "c.toml", train_toml(model='context = "three"')))
+case("train/hidden-string", "train --config {d}/c.toml --data {fx}/beat_scott --out {d}/run --quiet",
+     lambda d: write(d, "c.toml", train_toml(model='[model.speech_ae]\nhidden = "abc"')))
+case("train/hidden-huge", "train --config {d}/c.toml --data {fx}/beat_scott --out {d}/run --quiet",
+     lambda d: write(d, "c.toml", train_toml(model="[model.motion_ae]\nhidden = [1000000000]")))
+case("train/model-table-is-a-number", "train --config {d}/c.toml --data {fx}/beat_scott --out {d}/run --quiet",
+     lambda d: write(d, "c.toml", "model = 5\n"))
+case("train/out-is-a-file", "train --config {d}/c.toml --data {fx}/beat_scott --out {d}/run --quiet",
+     lambda d: (write(d, "c.toml", train_toml()), write(d, "run", SENTINEL)))
+case("train/out-in-proc", "train --config {d}/c.toml --data {fx}/beat_scott --out /proc/run --quiet",
+     lambda d: write(d, "c.toml", train_toml()))
+case("train/data-missing", "train --config {d}/c.toml --data {d}/nocorpus --out {d}/run --quiet",
+     lambda d: write(d, "c.toml", train_toml()))
+
+# --- export -----------------------------------------------------------------------------------
+case("export/checkpoint-is-text", "export {d}/ckpt.pt --out {d}/model",
+     lambda d: write(d, "ckpt.pt", "this is not a checkpoint\n"))
+case("export/checkpoint-malicious-pickle", "export {d}/ckpt.pt --out {d}/model",
+     lambda d: write(d, "ckpt.pt", pickle.dumps(_Exploit(str(d / "PWNED")))), forbid=["PWNED"])
+case("export/checkpoint-custom-class", "export {d}/ckpt.pt --out {d}/model",
+     lambda d: _torch_save(d / "ckpt.pt", {"format": "ddcccae-checkpoint", "obj": Path("/etc")}))
+case("export/checkpoint-empty", "export {d}/ckpt.pt --out {d}/model",
+     lambda d: write(d, "ckpt.pt", b""))
+case("export/checkpoint-missing", "export {d}/ckpt.pt --out {d}/model")
+case("export/checkpoint-is-a-directory", "export {d}/ckpt --out {d}/model",
+     lambda d: (d / "ckpt").mkdir())
+case("export/checkpoint-wrong-dict", "export {d}/ckpt.pt --out {d}/model",
+     lambda d: _torch_save(d / "ckpt.pt", {"format": "ddcccae-checkpoint", "version": 1,
+                                           "progress": {"stage": "done"}, "config": 5}))
+case("export/out-is-a-file", "export {d}/ckpt.pt --out {d}/model",
+     lambda d: (write(d, "ckpt.pt", b"x"), write(d, "model", SENTINEL)))
+case("export/metrics-not-json", "export {d}/ckpt.pt --out {d}/model --metrics {d}/m.json",
+     lambda d: (write(d, "ckpt.pt", b"x"), write(d, "m.json", "{oops")))
+case("export/metrics-a-list", "export {d}/ckpt.pt --out {d}/model --metrics {d}/m.json",
+     lambda d: (write(d, "ckpt.pt", b"x"), write(d, "m.json", [1, 2])))
+
+# --- plan -------------------------------------------------------------------------------------
+case("plan/plan-is-a-directory", "plan {d}/plan --out {d}/study", lambda d: (d / "plan").mkdir())
+case("plan/plan-missing", "plan {d}/none.toml --out {d}/study")
+case("plan/plan-empty", "plan {d}/p.toml --out {d}/study", lambda d: write(d, "p.toml", ""))
+case("plan/plan-binary", "plan {d}/p.toml --out {d}/study",
+     lambda d: write(d, "p.toml", np.random.default_rng(3).bytes(2000)))
+case("plan/out-is-a-file", "plan {d}/p.toml --out {d}/study",
+     lambda d: (write(d, "p.toml", plan_toml()), write(d, "study", SENTINEL)))
+case("plan/out-in-proc", "plan {d}/p.toml --out /proc/study", lambda d: write(d, "p.toml", plan_toml()))
+case("plan/hemvip-is-a-file", "plan {d}/p.toml --out {d}/study",
+     lambda d: (write(d, "p.toml", plan_toml()), write(d, "study/hemvip", SENTINEL)))
+case("plan/participants-100000000", "plan {d}/p.toml --out {d}/study",
+     lambda d: write(d, "p.toml", plan_toml(participants="count = 100000000")))
+case("plan/participants-float", "plan {d}/p.toml --out {d}/study",
+     lambda d: write(d, "p.toml", plan_toml(participants="count = 2.5")))
+case("plan/split-0.001", "plan {d}/p.toml --out {d}/study",
+     lambda d: write(d, "p.toml", plan_toml(segments=f'audio = "{SCOTT_WAV}"\nbvh = "{SCOTT_BVH}"\nsplit_s = 0.001')))
+case("plan/attention-pool-huge", "plan {d}/p.toml --out {d}/study",
+     lambda d: write(d, "p.toml", plan_toml(attention="per_participant = 1\npool = 100000000")))
+case("plan/prefix-parent", "plan {d}/p.toml --out {d}/study",
+     lambda d: write(d, "p.toml", plan_toml(participants='count = 2\nprefix = "../../x"')))
+case("plan/prefix-absolute", "plan {d}/p.toml --out {d}/study",
+     lambda d: write(d, "p.toml", plan_toml(participants=f'count = 2\nprefix = "{d}/abs/P"')))
+case("plan/seed-string", "plan {d}/p.toml --out {d}/study",
+     lambda d: write(d, "p.toml", plan_toml(study='seed = "abc"')))
+case("plan/render-fps-1e9", "plan {d}/p.toml --out {d}/study",
+     lambda d: write(d, "p.toml", plan_toml(render=f'character = "{RIG}"\nfps = 1e9')))
+case("plan/render-resolution-huge", "plan {d}/p.toml --out {d}/study",
+     lambda d: write(d, "p.toml", plan_toml(render=f'character = "{RIG}"\nresolution = [1000000, 1000000]')))
+case("plan/lead-in-huge", "plan {d}/p.toml --out {d}/study",
+     lambda d: write(d, "p.toml", plan_toml(render=f'character = "{RIG}"\nlead_in_s = 1e300')))
+case("plan/conditions-a-number", "plan {d}/p.toml --out {d}/study",
+     lambda d: write(d, "p.toml", plan_toml().replace('[[conditions]]\nname = "N"\nkind = "natural"\n\n'
+                                                      '[[conditions]]\nname = "MP"\nkind = "mean_pose"', "")
+                     .replace("[study]", "conditions = 5\n[study]")))
+case("plan/video-url-without-id", "plan {d}/p.toml --out {d}/study --video-url videos/x.mp4",
+     lambda d: write(d, "p.toml", plan_toml()))
+
+# --- ratings ----------------------------------------------------------------------------------
+def _ratings(results=None, key=None, *, extra=None):
+    def setup(d: Path):
+        write(d, "r.json", results if results is not None else results_json())
+        write(d, "key.json", key if key is not None else key_json())
+        write(d, "table/table.md", SENTINEL)
+        if extra:
+            extra(d)
+    return setup
+
+
+_R = "ratings {d}/r.json --key {d}/key.json --out {d}/table"
+case("ratings/video-id-a-list", _R, _ratings(results_json([{"video": ["aaaa"], "score": 50}])))
+case("ratings/video-id-a-dict", _R, _ratings(results_json([{"video": {"id": "aaaa"}, "score": 50}])))
+case("ratings/key-string-values", _R, _ratings(key=key_json(stimuli={"aaaa": "N", "bbbb": "MP"})))
+case("ratings/key-without-condition", _R,
+     _ratings(key=key_json(stimuli={"aaaa": {"segment": 1}, "bbbb": {"segment": 1}})))
+case("ratings/key-conditions-5", _R, _ratings(key=key_json(conditions=5)))
+case("ratings/key-condition-twice", _R, _ratings(key=key_json(conditions=["N", "N", "MP"])))
+case("ratings/key-attention-check-a-string", _R,
+     _ratings(key=key_json(stimuli={"aaaa": {"segment": 1, "condition": "N", "attention_check": "yes"},
+                                    "bbbb": {"segment": 1, "condition": "MP", "attention_check": None}})))
+case("ratings/results-a-folder", "ratings {d}/results --key {d}/key.json --out {d}/table",
+     _ratings(extra=lambda d: (d / "results").mkdir()))
+case("ratings/results-missing", "ratings {d}/none.json --key {d}/key.json --out {d}/table", _ratings())
+case("ratings/results-not-json", _R, _ratings(results="{not json"))
+case("ratings/results-binary", _R, _ratings(results=b"\xff\xfe\x00\x01" * 40))
+case("ratings/results-a-number", _R, _ratings(results=5))
+case("ratings/trial-stimuli-a-string", _R,
+     _ratings(results={"participant": "P01", "trials": [{"page": "p", "stimuli": "aaaa"}]}))
+case("ratings/participant-a-list", _R,
+     _ratings(results={"participant": ["P01"], "trials": [{"page": "p", "stimuli": []}]}))
+case("ratings/score-huge", _R, _ratings(results_json([{"video": "aaaa", "score": 1e308}])))
+case("ratings/key-a-folder", "ratings {d}/r.json --key {d}/k --out {d}/table",
+     _ratings(extra=lambda d: (d / "k").mkdir()))
+case("ratings/alpha-nan", _R + " --alpha nan", _ratings())
+case("ratings/alpha-above-1", _R + " --alpha 2", _ratings())
+case("ratings/alpha-pairwise-negative", _R + " --alpha-pairwise -0.5", _ratings())
+case("ratings/out-is-a-file", "ratings {d}/r.json --key {d}/key.json --out {d}/t2",
+     _ratings(extra=lambda d: write(d, "t2", SENTINEL)))
+case("ratings/out-in-proc", "ratings {d}/r.json --key {d}/key.json --out /proc/table", _ratings())
+
+
+def _torch_save(path: Path, obj) -> None:
+    import torch
+
+    torch.save(obj, path)
+
+
+# ----------------------------------------------------------------------------- checking
+
+
+def snapshot(d: Path) -> dict[str, bytes | None]:
+    """Every file under ``d`` (relative path -> bytes; None for a folder)."""
+    out = {}
+    for p in sorted(d.rglob("*")):
+        rel = str(p.relative_to(d))
+        out[rel] = None if p.is_dir() else p.read_bytes()
+    return out
+
+
+def damage(before: dict, after: dict, forbid=()) -> list[str]:
+    """What a run changed that it must not: altered or removed files, new files (folders may appear)."""
+    problems = [f"changed or removed: {k}" for k, v in before.items() if v is not None and after.get(k) != v]
+    problems += [f"new file: {k}" for k, v in after.items() if k not in before and v is not None]
+    problems += [f"forbidden file: {name}" for name in forbid if name in after]
+    return problems
+
+
+def classify(status: int | None, stderr: str) -> str:
+    """One of: clear, traceback, hang, accepted, unclear (exit 2 but not exactly one error: line)."""
+    if status is None:
+        return "hang"
+    if "Traceback" in stderr or "MemoryError" in stderr:
+        return "traceback"
+    if status == 0:
+        return "accepted"
+    lines = [line for line in stderr.splitlines() if line.strip()]
+    if status == 2 and len(lines) == 1 and lines[0].startswith("error:"):
+        return "clear"
+    return "unclear"
+
+
+def _measure(timeout: float, memory: int, only: str | None) -> None:
+    import collections
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    python = sys.executable
+    counts: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    with tempfile.TemporaryDirectory() as top:
+        for i, c in enumerate(CASES):
+            if only and not c.id.startswith(only):
+                continue
+            d = Path(top) / f"case{i:03d}"
+            d.mkdir()
+            c.setup(d)
+            before = snapshot(d)
+            cmd = ["prlimit", f"--as={memory}", "timeout", "-s", "KILL", str(timeout),
+                   python, "-m", "ddcccae_core", *c.args(d)]
+            proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=env)
+            status = None if proc.returncode in (124, 137, -9) else proc.returncode
+            kind = classify(status, proc.stderr)
+            harm = damage(before, snapshot(d), c.forbid)
+            group = c.id.split("/")[0]
+            counts[group]["tried"] += 1
+            counts[group][kind] += 1
+            if any(h.startswith("changed") for h in harm):
+                counts[group]["destroyed"] += 1
+            if any(h.startswith("new file") for h in harm):
+                counts[group]["wrote"] += 1
+            last = (proc.stderr.strip().splitlines() or [""])[-1][:150]
+            print(f"{kind:9s} rc={proc.returncode:<4} {c.id:45s} {last}" + (f"  [{'; '.join(harm)[:120]}]" if harm else ""),
+                  flush=True)
+    cols = ["tried", "clear", "unclear", "traceback", "hang", "accepted", "destroyed", "wrote"]
+    print("\n| entry point | " + " | ".join(cols) + " |\n|---|" + "---:|" * len(cols))
+    total = collections.Counter()
+    for group, c in counts.items():
+        total.update(c)
+        print(f"| {group} | " + " | ".join(str(c[k]) for k in cols) + " |")
+    print("| **all** | " + " | ".join(str(total[k]) for k in cols) + " |")
+
+
+if __name__ == "__main__":
+    import argparse
+
+    p = argparse.ArgumentParser(description="measure the bad-input contract of python -m ddcccae_core")
+    p.add_argument("--timeout", type=float, default=30.0)
+    p.add_argument("--memory", type=int, default=4_000_000_000, help="address-space limit, bytes")
+    p.add_argument("--only", help="run the cases whose id starts with this")
+    a = p.parse_args()
+    _measure(a.timeout, a.memory, a.only)

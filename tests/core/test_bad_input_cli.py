@@ -1,0 +1,143 @@
+"""Bad input, failed writes and Ctrl-C on ``python -m ddcccae_core``: one line, exit 2, nothing lost.
+
+The cases (``bad_input_cases.CASES``, one per mistake or hostile file, by entry point) run
+in-process through :func:`cli.main`; the write-failure and interrupt tests need a real
+process (a file-size limit, a real SIGINT) and run one each.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+import soundfile
+
+from ddcccae_core import cli
+from tests.core.bad_input_cases import CASES, SENTINEL, SPEECH, damage, plan_toml, snapshot
+from tests.support import ROOT
+
+
+def _leftovers(d: Path) -> list[str]:
+    """Temporary or probe files a run left behind (files.atomic_path / check_output_path names)."""
+    return [str(p.relative_to(d)) for p in d.rglob("*") if ".tmp" in p.name or p.name.startswith(".ddcccae-probe")]
+
+
+def _error_lines(stderr: str) -> list[str]:
+    return [line for line in stderr.splitlines() if line.strip()]
+
+
+def test_every_entry_point_has_hostile_cases():
+    per_command = Counter(c.id.split("/")[0] for c in CASES)
+    commands = {"features", "positions", "analyse", "train", "export", "generate", "evaluate", "plan", "ratings"}
+    assert commands <= set(per_command), commands - set(per_command)
+    assert min(per_command[c] for c in commands) >= 5 and len(CASES) >= 70
+    assert len({c.id for c in CASES}) == len(CASES)
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
+def test_bad_input_gives_one_error_line_and_touches_nothing(case, tmp_path, capsys):
+    d = tmp_path / "case"
+    d.mkdir()
+    case.setup(d)
+    before = snapshot(d)
+    try:
+        status = cli.main(case.args(d))
+    except SystemExit as exc:  # argparse's own exits (usage mistakes) go through Parser.error
+        status = exc.code
+    err = capsys.readouterr().err
+    assert status == case.expect, err
+    assert "Traceback" not in err
+    lines = _error_lines(err)
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    assert damage(before, snapshot(d), case.forbid) == []
+    assert _leftovers(d) == []
+
+
+# ----------------------------------------------------------------------------- failed writes
+
+
+def _limit_file_size(limit: int):
+    def preexec():  # in the child: writes beyond `limit` bytes fail with EFBIG instead of killing it
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    return preexec
+
+
+def _run(args, **kw):
+    return subprocess.run([sys.executable, "-m", "ddcccae_core", *map(str, args)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120, **kw)
+
+
+@pytest.mark.parametrize("output, limit", [("existing.bvh", 60_000), ("existing.npy", 20_000)])
+def test_a_write_that_fails_midway_leaves_the_old_output_intact(tmp_path, output, limit):
+    # 4 s of speech: an 80-frame BVH (~140 kB) or a (80, 45, 3) float32 .npy (43 kB)
+    existing = tmp_path / output
+    existing.write_bytes(SENTINEL)
+    proc = _run(["generate", SPEECH, "-o", existing], preexec_fn=_limit_file_size(limit))
+    assert proc.returncode == 2, proc.stderr
+    lines = _error_lines(proc.stderr)
+    assert len(lines) == 1 and lines[0].startswith(f"error: cannot write {existing}"), proc.stderr
+    assert ("File too large" if output.endswith(".bvh") else "stopped short") in lines[0]
+    assert existing.read_bytes() == SENTINEL
+    assert _leftovers(tmp_path) == []
+
+
+def test_a_plan_whose_write_fails_leaves_no_temporary_files(tmp_path):
+    plan = tmp_path / "p.toml"
+    plan.write_text(plan_toml())
+    study = tmp_path / "study"
+    study.mkdir()
+    (study / "jobs.json").write_bytes(SENTINEL)  # the first file plan writes
+    proc = _run(["plan", plan, "--out", study], preexec_fn=_limit_file_size(4000))
+    assert proc.returncode == 2, proc.stderr
+    lines = _error_lines(proc.stderr)
+    assert len(lines) == 1 and lines[0].startswith("error: cannot write"), proc.stderr
+    assert (study / "jobs.json").read_bytes() == SENTINEL
+    assert _leftovers(tmp_path) == []
+    # and without the limit the same plan writes the study
+    assert _run(["plan", plan, "--out", study]).returncode == 0
+    assert (study / "jobs.json").read_bytes() != SENTINEL
+
+
+# ----------------------------------------------------------------------------- Ctrl-C
+
+
+def _cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+
+
+def test_ctrl_c_exits_130_with_one_line_and_keeps_the_old_output(tmp_path):
+    samples, sr = soundfile.read(SPEECH, dtype="float32")
+    long_audio = tmp_path / "long.wav"
+    soundfile.write(long_audio, np.tile(samples, 450), sr)  # 30 min: ~6 s of CPU time
+    existing = tmp_path / "existing.bvh"
+    existing.write_bytes(SENTINEL)
+    proc = subprocess.Popen([sys.executable, "-m", "ddcccae_core", "generate", str(long_audio), "-o", str(existing)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        # Interrupt once the imports are done (~0.9 s of CPU) and the generation is running.
+        deadline = time.monotonic() + 60
+        while _cpu_seconds(proc.pid) < 1.5 and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert proc.poll() is None, "generation finished before it could be interrupted"
+        sent = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+        stopped_after = time.monotonic() - sent
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    assert err == "interrupted\n"
+    assert "wrote" not in out
+    assert stopped_after < 5.0
+    assert existing.read_bytes() == SENTINEL
+    assert _leftovers(tmp_path) == []
