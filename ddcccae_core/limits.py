@@ -44,6 +44,10 @@ MAX_BATCH = 1_000_000
 MAX_THREADS = 256
 # Ratings analysis.
 ALPHA_MIN, ALPHA_MAX = 1e-6, 0.5
+# Blender-side options (addon/batch.py generate / stimuli).
+AMPLITUDE_MIN, AMPLITUDE_MAX = 0.0, 10.0  # motion scale around the mean pose (the panel's soft max is 2)
+START_FRAME_MIN, START_FRAME_MAX = -1_048_574, 1_048_574  # Blender's MINAFRAME..MAXFRAME
+MAX_JOBS = 64  # renderer processes in parallel
 
 
 def _fmt(v: float) -> str:
