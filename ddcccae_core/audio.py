@@ -50,10 +50,15 @@ def load_audio(path, *, mono: bool = True) -> tuple[np.ndarray, int]:
         raise AudioError(f"cannot read {path}: reading audio files needs the soundfile package") from err
     try:
         # the header first: its rate is checked before the samples are read
-        rate = soundfile.info(str(path)).samplerate
+        info = soundfile.info(str(path))
+        rate = info.samplerate
         if not limits.SAMPLE_RATE_MIN <= rate <= limits.SAMPLE_RATE_MAX:
             raise AudioError(f"{path}: sample rate {rate} Hz is outside {limits.SAMPLE_RATE_MIN}-"
                              f"{limits.SAMPLE_RATE_MAX} Hz (docs/limits.md)")
+        hours = limits.MAX_FRAMES / 20.0 / 3600.0  # the longest motion, at the model's 20 fps
+        if info.frames > hours * 3600.0 * rate:
+            raise AudioError(f"{path}: {info.frames / rate / 3600.0:.1f} h of audio is longer than the "
+                             f"{hours:.1f} h this program generates in one run (docs/limits.md); split it")
         samples, sr = soundfile.read(str(path), dtype="float32", always_2d=True)
     except (RuntimeError, soundfile.LibsndfileError, TypeError, ValueError) as err:
         raise AudioError(f"{path}: not a readable audio file ({err})") from None

@@ -23,7 +23,9 @@ damaged by a failed or interrupted run.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -244,12 +246,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _write_errors_not_signals() -> None:
+    # Over a file-size limit (ulimit -f) the kernel kills the writer with SIGXFSZ before the
+    # temporary file can be removed; ignored, the write fails with EFBIG instead and the run
+    # ends with one error line and nothing left behind.
+    if hasattr(signal, "SIGXFSZ") and threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+
+
 def _one_line(text: str) -> str:
     return " ".join(str(text).split()) or "unknown error"
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run one command; returns the exit status (0, 2 for bad input, 130 for Ctrl-C)."""
+    _write_errors_not_signals()
     try:
         args = build_parser().parse_args(argv)  # option types raise RangeError (a GestureError)
         return args.func(args)

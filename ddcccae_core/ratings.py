@@ -45,7 +45,7 @@ import numpy as np
 
 from . import limits
 from .errors import StudyError
-from .files import check_output_dir, write_text, writing
+from .files import check_output_dir, check_output_path, write_text, writing
 from .stimuli import KEY_FORMAT, read_json
 
 ALPHA = 0.01           # Table 3's confidence level
@@ -394,6 +394,8 @@ def run_ratings(result_paths, *, key_path, out, alpha: float = ALPHA,
     for name, a in (("alpha", alpha), ("alpha_pairwise", alpha_pairwise)):
         limits.check_number(a, name, limits.ALPHA_MIN, limits.ALPHA_MAX)
     out = check_output_dir(out)  # before the work, not after it
+    for name in ("table.md", "table.csv", "pairwise.md", "pairwise.csv", "boxplot.png", "summary.json"):
+        check_output_path(out / name, what="--out", inputs=[key_path, *result_paths])
     key = load_key(key_path)
     r = collect(result_paths, key)
     if not r.score:

@@ -48,7 +48,7 @@ import numpy as np
 
 from . import limits, rating_page
 from .errors import RangeError, StudyError
-from .files import check_output_dir, write_text
+from .files import check_output_dir, check_output_path, write_text
 
 JOBS_FORMAT = "ddcccae-stimulus-jobs"
 KEY_FORMAT = "ddcccae-stimulus-key"
@@ -800,6 +800,8 @@ def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", repor
     study = expand(plan)
     out = check_output_dir(out_dir)
     check_output_dir(out / "hemvip", what="--out")
+    for name in ("jobs.json", "key.json", "key.csv", "rating_page.json", "rating_page.html"):
+        check_output_path(out / name, what="--out", inputs=[plan_path])
     _write_json(out / "jobs.json", {"format": JOBS_FORMAT, "version": FORMAT_VERSION, "study": plan.name,
                                     "jobs": study.jobs})
     _write_json(out / "key.json", study.key)

@@ -317,9 +317,8 @@ class Trainer:
 
     def save(self) -> Path:
         self.out.mkdir(parents=True, exist_ok=True)
-        tmp = self.out / (CHECKPOINT + ".tmp")
-        torch.save(self.checkpoint(), tmp)
-        tmp.replace(self.out / CHECKPOINT)  # never leave a half-written checkpoint
+        with writing(self.out / CHECKPOINT) as tmp:  # never leave a half-written checkpoint
+            torch.save(self.checkpoint(), tmp)
         return self.out / CHECKPOINT
 
     def resume(self, path: str | Path) -> None:

@@ -19,6 +19,7 @@ the bundled model folder.
 from __future__ import annotations
 
 import json
+import os
 import pickle
 import shutil
 import struct
@@ -209,6 +210,8 @@ case("features/audio-binary-garbage", "features {d}/noise.wav -o {d}/out.npy",
      lambda d: (write(d, "noise.wav", np.random.default_rng(0).bytes(5000)), _out(d)))
 case("features/audio-is-text", "features {d}/notes.wav -o {d}/out.npy",
      lambda d: (write(d, "notes.wav", "hello\n" * 100), _out(d)))
+case("features/audio-is-a-named-pipe", "features {d}/pipe.wav -o {d}/out.npy",
+     lambda d: (os.mkfifo(d / "pipe.wav"), _out(d)))  # reading it would wait forever for a writer
 case("features/wav-header-only", "features {d}/hdr.wav -o {d}/out.npy",
      lambda d: (wav_header(d / "hdr.wav", sr=16000, n_samples=0), _out(d)))
 case("features/wav-1-hz", "features {d}/slow.wav -o {d}/out.npy",
@@ -430,6 +433,8 @@ case("plan/conditions-a-number", "plan {d}/p.toml --out {d}/study",
      lambda d: write(d, "p.toml", plan_toml().replace('[[conditions]]\nname = "N"\nkind = "natural"\n\n'
                                                       '[[conditions]]\nname = "MP"\nkind = "mean_pose"', "")
                      .replace("[study]", "conditions = 5\n[study]")))
+case("plan/output-equals-plan", "plan {d}/study/key.json --out {d}/study",
+     lambda d: write(d, "study/key.json", plan_toml()))
 case("plan/video-url-without-id", "plan {d}/p.toml --out {d}/study --video-url videos/x.mp4",
      lambda d: write(d, "p.toml", plan_toml()))
 
@@ -473,6 +478,8 @@ case("ratings/alpha-above-1", _R + " --alpha 2", _ratings())
 case("ratings/alpha-pairwise-negative", _R + " --alpha-pairwise -0.5", _ratings())
 case("ratings/out-is-a-file", "ratings {d}/r.json --key {d}/key.json --out {d}/t2",
      _ratings(extra=lambda d: write(d, "t2", SENTINEL)))
+case("ratings/output-equals-results", "ratings {d}/table/summary.json --key {d}/key.json --out {d}/table",
+     _ratings(extra=lambda d: write(d, "table/summary.json", results_json())))
 case("ratings/out-in-proc", "ratings {d}/r.json --key {d}/key.json --out /proc/table", _ratings())
 
 
@@ -486,11 +493,12 @@ def _torch_save(path: Path, obj) -> None:
 
 
 def snapshot(d: Path) -> dict[str, bytes | None]:
-    """Every file under ``d`` (relative path -> bytes; None for a folder)."""
+    """Every file under ``d`` (relative path -> bytes; None for a folder or a named pipe,
+    which must not be read)."""
     out = {}
     for p in sorted(d.rglob("*")):
         rel = str(p.relative_to(d))
-        out[rel] = None if p.is_dir() else p.read_bytes()
+        out[rel] = p.read_bytes() if p.is_file() else None
     return out
 
 

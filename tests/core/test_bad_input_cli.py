@@ -64,9 +64,10 @@ def test_bad_input_gives_one_error_line_and_touches_nothing(case, tmp_path, caps
 # ----------------------------------------------------------------------------- failed writes
 
 
-def _limit_file_size(limit: int):
-    def preexec():  # in the child: writes beyond `limit` bytes fail with EFBIG instead of killing it
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+def _limit_file_size(limit: int, *, ignore_sigxfsz: bool = True):
+    def preexec():  # in the child, before Python starts
+        if ignore_sigxfsz:  # writes beyond `limit` fail with EFBIG instead of killing the process
+            signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
     return preexec
 
@@ -76,12 +77,16 @@ def _run(args, **kw):
                           capture_output=True, text=True, timeout=120, **kw)
 
 
-@pytest.mark.parametrize("output, limit", [("existing.bvh", 60_000), ("existing.npy", 20_000)])
-def test_a_write_that_fails_midway_leaves_the_old_output_intact(tmp_path, output, limit):
+@pytest.mark.parametrize("output, limit, ignore_sigxfsz", [
+    ("existing.bvh", 60_000, True), ("existing.npy", 20_000, True),
+    ("existing.bvh", 60_000, False),  # as `prlimit --fsize=60000 ...` runs it: the CLI ignores SIGXFSZ itself
+])
+def test_a_write_that_fails_midway_leaves_the_old_output_intact(tmp_path, output, limit, ignore_sigxfsz):
     # 4 s of speech: an 80-frame BVH (~140 kB) or a (80, 45, 3) float32 .npy (43 kB)
     existing = tmp_path / output
     existing.write_bytes(SENTINEL)
-    proc = _run(["generate", SPEECH, "-o", existing], preexec_fn=_limit_file_size(limit))
+    proc = _run(["generate", SPEECH, "-o", existing],
+                preexec_fn=_limit_file_size(limit, ignore_sigxfsz=ignore_sigxfsz))
     assert proc.returncode == 2, proc.stderr
     lines = _error_lines(proc.stderr)
     assert len(lines) == 1 and lines[0].startswith(f"error: cannot write {existing}"), proc.stderr
