@@ -79,8 +79,6 @@ def cmd_positions(args) -> int:
 def cmd_analyse(args) -> int:
     from . import analysis
 
-    if args.out:
-        check_output_dir(args.out)
     extra = []
     if args.model:
         from . import evaluate, runtime
@@ -95,7 +93,6 @@ def cmd_analyse(args) -> int:
 def cmd_train(args) -> int:
     from . import train
 
-    check_output_dir(args.out)
     ckpt = train.train(args.config, args.data, args.out, system=args.system, resume=not args.restart,
                        progress=not args.quiet)
     print(f"wrote {ckpt}\nexport it with: python -m ddcccae_core export {ckpt} --out {Path(args.out) / 'model'}")
@@ -105,7 +102,7 @@ def cmd_train(args) -> int:
 def cmd_export(args) -> int:
     from . import export
 
-    check_output_dir(args.out)
+    check_output_dir(args.out)  # before the metrics, the card and the checkpoint are read
     metrics = None
     if args.metrics:
         import json
@@ -147,8 +144,6 @@ def cmd_generate(args) -> int:
 def cmd_evaluate(args) -> int:
     from . import evaluate
 
-    if args.out:
-        check_output_dir(args.out)
     evaluate.run_evaluate([Path(m) for m in args.model], Path(args.data),
                           out=Path(args.out) if args.out else None, progress=not args.quiet)
     return 0

@@ -7,9 +7,15 @@ complete file is moved onto the destination with :func:`os.replace`. A failed or
 write (an exception, Ctrl-C, a full disk, a file-size limit) removes the temporary file and
 leaves whatever was at the destination byte for byte as it was.
 
+:func:`write_bytes`, :func:`write_text` and :func:`write_npy` (exactly the given path: numpy
+would append ``.npy``) are the common cases; :func:`writing` wraps :func:`atomic_path` for
+any other writer and turns its OSError (disk full, a file-size limit) into one OutputError.
+
 :func:`check_output_path` validates a destination before any work starts (folder exists and
 is writable, the path is not a folder, it is none of the inputs, its suffix is one the writer
-produces), so that a run that would fail at its end fails at its start instead.
+produces), so that a run that would fail at its end fails at its start instead. Writability is
+proved by creating (and removing) a file in the folder: ``os.access`` says yes to root even in
+``/proc`` or on a read-only mount.
 """
 
 from __future__ import annotations

@@ -48,7 +48,7 @@ import torch.nn.functional as F
 
 from . import dataset, features, limits
 from .errors import DatasetError, ModelFileError, RangeError
-from .files import write_text, writing
+from .files import check_output_dir, write_text, writing
 from .export import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, load_checkpoint, model_from_checkpoint
 from .model import MOTION_DIM, GestureModel, ModelConfig, cca_correlation, json_ready, predict_sequence
 
@@ -558,6 +558,7 @@ def train(config: str | Path | tuple[ModelConfig, TrainConfig], data: str | Path
     (for "mfcc" also ``speech_kind``). resume: continue ``out/checkpoint.pt`` if present.
     Returns the checkpoint path; export it with :func:`ddcccae_core.export.export_model`.
     """
+    check_output_dir(out)  # before the corpus is read and the stages run
     model_cfg, train_cfg = load_config(config) if isinstance(config, (str, Path)) else config
     card = load_card(config) if isinstance(config, (str, Path)) else {}
     if system is not None:
