@@ -21,7 +21,7 @@ FPS_MIN, FPS_MAX = 1.0, 1000.0
 # Frames in one motion, read or produced (1,000,000 = 13.9 h at 20 fps, 2.3 h at 120 fps;
 # (T, 45, 3) float32 positions of that length take 540 MB).
 MAX_FRAMES = 1_000_000
-# Audio sample rates, Hz (8 kHz telephone speech .. 384 kHz studio files).
+# Audio sample rates, Hz (4 kHz, the waveform features' own rate, .. 384 kHz studio files).
 SAMPLE_RATE_MIN, SAMPLE_RATE_MAX = 4000, 384_000
 # Largest |sample| accepted, full scale = 1 (16 = +24 dBFS): floating-point files may
 # exceed full scale a little; integer PCM stored unscaled as float (peaks near 32768) or
@@ -74,14 +74,15 @@ def check_number(value, what: str, lo: float, hi: float, *, integer: bool = Fals
 
 
 def option(what: str, lo: float, hi: float, *, integer: bool = False, lo_open: bool = False):
-    """An argparse ``type=`` that parses and range-checks one option value."""
+    """An argparse ``type=`` that parses and range-checks one option value. Its RangeError is
+    not one argparse catches: it reaches the command's error handler as one ``error:`` line
+    naming the option and the range."""
     def parse(text: str):
         try:
             value = int(text) if integer else float(text)
         except ValueError:
             raise RangeError(f"{what} must be {'an integer' if integer else 'a number'}, got {text!r}") from None
         return check_number(value, what, lo, hi, integer=integer, lo_open=lo_open)
-    parse.__name__ = what  # argparse names the type in its own messages
     return parse
 
 

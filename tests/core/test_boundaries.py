@@ -12,7 +12,7 @@ CORE = ROOT / "ddcccae_core"
 # Modules that run inside Blender: numpy and the standard library only at import time.
 # (audio.py may import soundfile lazily inside the file reader, which Blender never calls.)
 NUMPY_RUNTIME = ["errors", "skeleton", "bvh", "audio", "features", "runtime", "retarget",
-                 "bonemap", "bvh_export", "stimuli", "rating_page", "video"]
+                 "bonemap", "bvh_export", "stimuli", "rating_page", "video", "limits", "files"]
 BLENDER_SAFE_THIRD_PARTY = {"numpy"}
 
 
