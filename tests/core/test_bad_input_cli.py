@@ -55,6 +55,7 @@ def test_bad_input_gives_one_error_line_and_touches_nothing(case, tmp_path, caps
     err = capsys.readouterr().err
     assert status == case.expect, err
     assert "Traceback" not in err
+    assert "weights_only=False" not in err  # never advise loading a file in a way that runs its code
     lines = _error_lines(err)
     assert len(lines) == 1 and lines[0].startswith("error: "), err
     assert damage(before, snapshot(d), case.forbid) == []
