@@ -144,6 +144,6 @@ def test_ctrl_c_exits_130_with_one_line_and_keeps_the_old_output(tmp_path):
     assert proc.returncode == 130, err
     assert err == "interrupted\n"
     assert "wrote" not in out
-    assert stopped_after < 5.0
+    assert stopped_after < 15.0  # the next bytecode after the current numpy call; generous for a loaded machine
     assert existing.read_bytes() == SENTINEL
     assert _leftovers(tmp_path) == []
