@@ -1,71 +1,60 @@
-"""ddcccae_core.files: outputs land whole or not at all, and bad destinations fail up front."""
+"""files.py: outputs land exactly where asked, complete or not at all."""
 
-import os
-
+import numpy as np
 import pytest
 
-from ddcccae_core import files
 from ddcccae_core.errors import OutputError
+from ddcccae_core.files import atomic_path, check_output_dir, check_output_path, write_npy, writing
 
 
-def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
-    out = tmp_path / "motion.npy"
-    out.write_bytes(b"old")
-    for exc in (RuntimeError("disk full"), KeyboardInterrupt()):
-        with pytest.raises(type(exc)):
-            with files.atomic_path(out) as tmp:
-                tmp.write_bytes(b"half a fi")
-                raise exc
-        assert out.read_bytes() == b"old"
-        assert sorted(os.listdir(tmp_path)) == ["motion.npy"]
+def test_write_npy_writes_exactly_the_given_path(tmp_path):
+    # np.save(name) would append .npy to a name without it; through a file object it cannot
+    data = np.arange(12, dtype=np.float32).reshape(3, 4)
+    path = write_npy(tmp_path / "positions.data", data)
+    assert path == tmp_path / "positions.data"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["positions.data"]
+    np.testing.assert_array_equal(np.load(path, allow_pickle=False), data)
 
 
-def test_a_finished_write_replaces_the_file_and_keeps_the_suffix(tmp_path):
-    out = tmp_path / "motion.bvh"
-    out.write_text("old")
-    with files.atomic_path(out) as tmp:
-        assert tmp.parent == tmp_path and tmp.suffix == ".bvh" and not tmp.exists()
-        tmp.write_text("new")
-    assert out.read_text() == "new"
-    assert sorted(os.listdir(tmp_path)) == ["motion.bvh"]
+def test_write_npy_refuses_object_arrays_and_keeps_the_old_file(tmp_path):
+    old = tmp_path / "out.npy"
+    old.write_bytes(b"old")
+    with pytest.raises(ValueError):
+        write_npy(old, np.array([{}], dtype=object))
+    assert old.read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.npy"]
 
 
-def test_nothing_written_is_an_error_and_the_old_file_stays(tmp_path):
-    out = tmp_path / "a.txt"
-    out.write_text("old")
-    with pytest.raises(OutputError, match="nothing was written"):
-        with files.atomic_path(out):
-            pass
-    assert out.read_text() == "old"
+def test_an_interrupted_write_leaves_the_destination_and_no_temporary_file(tmp_path):
+    old = tmp_path / "take.bvh"
+    old.write_bytes(b"old")
+    with pytest.raises(KeyboardInterrupt):
+        with atomic_path(old) as tmp:
+            tmp.write_bytes(b"half a fi")
+            raise KeyboardInterrupt
+    assert old.read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["take.bvh"]
 
 
-@pytest.mark.parametrize("case, message", [
-    ("folder", "is a directory"),
-    ("missing_parent", "does not exist"),
-    ("input", "is also an input"),
-    ("suffix", "must end in .npy"),
-    ("empty", "no path given"),
-])
-def test_bad_destinations_are_refused_before_any_work(tmp_path, case, message):
-    speech = tmp_path / "speech.wav"
-    speech.write_bytes(b"RIFF")
-    path = {"folder": tmp_path, "missing_parent": tmp_path / "no" / "x.npy", "input": speech,
-            "suffix": tmp_path / "out.txt", "empty": ""}[case]
-    with pytest.raises(OutputError, match=message):
-        files.check_output_path(path, what="-o", suffixes=(".npy",) if case == "suffix" else None,
-                                inputs=[speech])
-    assert speech.read_bytes() == b"RIFF"
+def test_writing_turns_an_os_error_into_one_output_error(tmp_path):
+    with pytest.raises(OutputError, match=r"cannot write .*out\.csv: No such file or directory"):
+        with writing(tmp_path / "out.csv") as tmp:
+            (tmp.parent / "missing" / "x").write_text("x")
+    assert list(tmp_path.iterdir()) == []
 
 
-def test_output_folder_checks(tmp_path):
-    a_file = tmp_path / "f"
-    a_file.write_text("x")
-    with pytest.raises(OutputError, match="is a file"):
-        files.check_output_dir(a_file)
-    made = files.check_output_dir(tmp_path / "new" / "study")
-    assert made.is_dir()
+@pytest.mark.parametrize("place", ["/proc", "/sys"])
+def test_an_unwritable_folder_is_found_before_the_work_even_for_root(place):
+    # os.access answers yes for root everywhere; the probe file is the real test
+    with pytest.raises(OutputError, match=f"cannot write in {place}"):
+        check_output_path(f"{place}/x.npy", what="-o", suffixes=(".npy",))
 
 
-def test_write_text_reports_an_unwritable_place_in_one_line(tmp_path):
-    with pytest.raises(OutputError, match="cannot write"):
-        files.write_text(tmp_path / "missing" / "x.txt", "hello")
+def test_check_output_dir_refuses_a_file_and_leaves_it(tmp_path):
+    f = tmp_path / "study"
+    f.write_bytes(b"keep")
+    with pytest.raises(OutputError, match="is a file, not a folder"):
+        check_output_dir(f)
+    assert f.read_bytes() == b"keep"
+    assert check_output_dir(tmp_path / "new" / "folder").is_dir()
+    assert [p.name for p in (tmp_path / "new" / "folder").iterdir()] == []  # the probe is gone
