@@ -152,11 +152,9 @@ def cmd_generate(args) -> int:
     options = matching.MatchOptions(variety=variety, seed=seed)
     positions = matching.generate(model, samples, sr, style=args.style, library=lib, options=options)
     if out.suffix.lower() == ".bvh":
-        from .bvh_export import positions_to_bvh
-        from .bvh import write_bvh
+        from .bvh_export import write_positions_bvh
 
-        with files.writing(out) as tmp:
-            write_bvh(tmp, positions_to_bvh(positions, runtime.FPS))
+        write_positions_bvh(out, positions, fps=runtime.FPS)  # atomic (bvh.write_bvh)
         print(f"wrote {out} ({len(positions)} frames at 20 fps, Trinity skeleton, style {args.style})")
     else:
         files.write_npy(out, np.ascontiguousarray(positions, dtype=np.float32))

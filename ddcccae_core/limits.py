@@ -80,8 +80,8 @@ def option(what: str, lo: float, hi: float, *, integer: bool = False, lo_open: b
     def parse(text: str):
         try:
             value = int(text) if integer else float(text)
-        except ValueError:
-            raise RangeError(f"{what} must be {'an integer' if integer else 'a number'}, got {text!r}") from None
+        except ValueError:  # the same one line as an out-of-range number: what and the range
+            value = text
         return check_number(value, what, lo, hi, integer=integer, lo_open=lo_open)
     return parse
 
