@@ -300,7 +300,7 @@ def test_cli_generate_styles_and_libraries(tmp_path, capsys, bundled):
     (["--style", "paper"], ["--style", "matched or model", "'paper'"]),
     (["--variety", "1.5"], ["--variety", "from 0 to 1"]),
     (["--variety", "lots"], ["--variety", "from 0 to 1"]),
-    (["--seed", "2.5"], ["--seed", "whole number", "4294967295"]),
+    (["--seed", "2.5"], ["--seed", "an integer", "4294967295"]),
     (["--seed", "-3"], ["--seed", "from 0 to"]),
     (["--library", "{tmp}/missing.npz"], ["missing.npz"]),
     (["--library", "{tmp}/broken.npz"], ["broken.npz"]),
