@@ -4,7 +4,8 @@
     python3 build.py setup      create/refresh the pinned virtual environments and system packages
     python3 build.py test       set up if needed, then run every test tier
     python3 build.py bench      run the benchmarks in bench/ (ratios against a baseline in the same run)
-    python3 build.py demo       the main job on the embedded default -> demo/demo.blend, demo/demo.mp4
+    python3 build.py demo       the main job on the embedded default -> demo/demo.blend, demo.mp4,
+                                demo.bvh, contact_sheet.png (--out DIR: another folder)
     python3 build.py extension  build dist/<id>-<version>.zip with Blender's own tool and validate it
 
 Test tiers:
@@ -213,20 +214,44 @@ DEMO_SPEECH = ROOT / "examples" / "speech_librivox_kittens.ogg"
 DEMO_RIG = ROOT / "examples" / "genea2020_gesturer.fbx"
 
 
-def cmd_demo(_args=None) -> int:
+#: What ``build.py demo`` writes into its folder.
+DEMO_FILES = ("demo.blend", "demo.mp4", "demo.bvh", "contact_sheet.png")
+
+
+def cmd_demo(args=None) -> int:
     """The main job on the embedded default: speech + the GENEA 2020 character -> keys,
-    demo/demo.blend, a preview demo/demo.mp4 and the motion as demo/demo.bvh."""
+    DIR/demo.blend, a preview DIR/demo.mp4, the motion as DIR/demo.bvh and a contact sheet
+    of the preview (one frame a second) as DIR/contact_sheet.png; DIR is ``--out``
+    (default demo/). The character's FBX file is only read."""
+    out = Path(getattr(args, "out", None) or ROOT / "demo").resolve()
+    if out.exists() and not out.is_dir():
+        log(f"error: --out {out} is a file, not a folder")
+        return 2
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        log(f"error: --out {out}: cannot create the folder ({err.strerror or err})")
+        return 2
+    if not os.access(out, os.W_OK | os.X_OK):
+        log(f"error: --out {out}: the folder is not writable")
+        return 2
     cmd_setup()
-    out = ROOT / "demo"
     cmd = [str(venv_python(".venv")), str(ROOT / "addon" / "batch.py"), "generate",
            "--audio", str(DEMO_SPEECH), "--rig", str(DEMO_RIG), "--fps", "25",
            "--out", str(out / "demo.blend"), "--preview", str(out / "demo.mp4"),
            "--bvh", str(out / "demo.bvh")]
     log(" ".join(cmd))
     status = subprocess.run(cmd, cwd=ROOT).returncode
+    if status != 0:
+        return status
+    sheet = out / "contact_sheet.png"
+    status = subprocess.run(
+        [str(venv_python(".venv")), "-c",
+         "import sys; from ddcccae_core.video import contact_sheet; contact_sheet(sys.argv[1], sys.argv[2])",
+         str(out / "demo.mp4"), str(sheet)], cwd=ROOT).returncode
     if status == 0:
         log(f"demo: open {out / 'demo.blend'} in Blender; watch {out / 'demo.mp4'}; "
-            f"GENEA-compatible motion in {out / 'demo.bvh'}")
+            f"GENEA-compatible motion in {out / 'demo.bvh'}; one frame a second in {sheet}")
     return status
 
 
@@ -241,7 +266,8 @@ def main(argv: list[str] | None = None) -> int:
     p_bench = sub.add_parser("bench", help="run the benchmarks in bench/")
     p_bench.add_argument("only", nargs="*", help="run only benchmarks whose name contains one of these")
     sub.add_parser("extension", help="build and validate the extension zip in dist/")
-    sub.add_parser("demo", help="the main job on the embedded speech sample and character -> demo/")
+    p_demo = sub.add_parser("demo", help="the main job on the embedded speech sample and character -> demo/")
+    p_demo.add_argument("--out", help="folder to write the demo files into (default: demo/)")
     args = parser.parse_args(argv)
     if args.command == "setup":
         cmd_setup()

@@ -15,7 +15,8 @@ Stimuli for a perceptual test (docs/stimuli.md)::
     .venv/bin/python addon/batch.py stimuli PLAN.toml --out DIR [--jobs N] [--shard I/N]
 
 ``--rig`` is the name of an armature object in the open .blend, or an FBX / glTF / GLB /
-BVH file to import. ``--audio`` becomes a sound strip of the scene (so the saved .blend and
+BVH file to import. Without a .blend (``--blend`` or ``blender -b scene.blend``) the run
+starts from an empty scene: the saved file holds only the rig, its keys and the speech. ``--audio`` becomes a sound strip of the scene (so the saved .blend and
 the preview carry the speech) where the Blender build has audio support; the PyPI 4.2 wheel
 has none, and there the file is read directly. On failure: exit status 1 and one line
 ``error: <reason>`` on stderr.
@@ -130,6 +131,10 @@ def cmd_generate(args) -> int:
     t0 = time.monotonic()
     if args.blend:
         bpy.ops.wm.open_mainfile(filepath=str(Path(args.blend).resolve()))
+    elif not bpy.data.filepath:
+        # No .blend was opened: start from an empty scene, so that Blender's factory cube,
+        # camera and light never reach the saved file or the preview (they hid the character).
+        bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     audio = Path(args.audio).resolve()
     if not audio.is_file():

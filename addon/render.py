@@ -5,11 +5,18 @@ The user's scene is never changed: the render runs on a linked copy of the scene
 (``Scene.copy()``: same objects and animation, its own settings, camera and sequencer
 strips), which is removed afterwards together with the camera and light made for it.
 
-Framing: a perspective camera looks at the character from the front (Blender's
-convention: Z up, characters face -Y, which Blender's FBX/glTF importers follow) and
-frames the upper half of the posed bones' bounding box over the rendered frames (hips to
-head, both hands), so every stimulus of a study gets the same framing for the same
-character and motion range.
+Framing (:func:`character_box`): a perspective camera looks at the character from the front
+(Blender's convention: Z up, characters face -Y, which Blender's FBX/glTF importers follow)
+and frames the upper half of the *evaluated meshes the armature shows* (skinned through an
+Armature modifier, or parented to the armature or one of its bones) over the rendered
+frames, together with the whole path of the hands, so the head and every gesture stay in the
+picture. The meshes are what the viewer sees: on Mixamo-style exports the armature object is
+scaled 0.01 and its bones can lie far from the skin, so bones frame only a rig that deforms
+no mesh.
+
+What the preview leaves out: objects used as bone shapes (the glTF importer's
+``Icosphere``) and objects hidden in the viewport are hidden from the render for its
+duration (their ``hide_render`` is restored afterwards).
 """
 
 from __future__ import annotations
@@ -31,9 +38,17 @@ class RenderError(GestureError):
     """The preview cannot be rendered (bad options, nothing to frame, output not writable)."""
 
 
-def _upper_body_box(armature, frames: list[int], scene) -> tuple[Vector, Vector]:
-    """World-space bounding box of the upper half (by height) of the posed bones' heads and
-    tails, over ``frames``."""
+#: Bone names (lower case) that start a hand: Trinity/Mixamo ``LeftHand``, GENEA 2023
+#: ``b_l_wrist``, glTF robots' ``Palm1.L``. A hand is the bone and everything below it.
+_HAND_WORDS = ("hand", "wrist", "palm")
+#: Evaluated vertices read per mesh and frame at most (a stride thins denser meshes): the
+#: box needs the silhouette, not every vertex, and this bounds the cost on 100k-vertex scans.
+_MAX_POINTS = 20000
+
+
+def _bone_box(armature, frames: list[int], scene) -> tuple[Vector, Vector]:
+    """World-space box of the upper half (by height) of the posed bones' heads and tails,
+    over ``frames``: the framing of a rig that deforms no mesh."""
     points = []
     for frame in frames:
         scene.frame_set(frame)
@@ -44,10 +59,158 @@ def _upper_body_box(armature, frames: list[int], scene) -> tuple[Vector, Vector]
     pts = np.array(points, dtype=np.float64)
     if pts.size == 0:
         raise RenderError(f"armature '{armature.name}' has no bones to frame")
+    return _upper_half(pts, np.zeros(len(pts), bool))
+
+
+def _upper_half(pts: np.ndarray, keep: np.ndarray, hips_z: float | None = None) -> tuple[Vector, Vector]:
+    """Box of the points from the hips up plus the points flagged ``keep`` (the hands,
+    wherever they go). The hips are at ``hips_z`` (world Z, up) when that lies within the
+    points' height range or a little below it (an upper-body-only character, whose hips
+    joint sits under its lowest mesh), else half-way up, where they sit on a standing
+    character (and where they are taken to be when the bones lie far from the meshes)."""
     lo, hi = pts.min(axis=0), pts.max(axis=0)
-    mid = 0.5 * (lo[2] + hi[2])  # world Z is up: the hips sit about half-way up
-    upper = pts[pts[:, 2] >= mid - 0.05 * (hi[2] - lo[2])]
+    cut = 0.5 * (lo[2] + hi[2])
+    if hips_z is not None and lo[2] - 0.25 * (hi[2] - lo[2]) <= hips_z <= hi[2]:
+        cut = min(cut, max(hips_z, lo[2]))
+    upper = pts[(pts[:, 2] >= cut - 0.05 * (hi[2] - lo[2])) | keep]
     return Vector(upper.min(axis=0)), Vector(upper.max(axis=0))
+
+
+def _hips_bone(armature, hips_bone):
+    """The pose bone where the upper body starts: ``hips_bone`` if given, else one named
+    like the hips or pelvis, else the first root bone that has children (or None)."""
+    bones = armature.pose.bones
+    if hips_bone and hips_bone in bones:
+        return bones[hips_bone]
+    named = [b for b in bones if any(w in b.name.lower() for w in ("hips", "pelvis"))]
+    if named:
+        return min(named, key=lambda b: len(b.parent_recursive))
+    return next((b for b in bones if b.parent is None and b.children), None)
+
+
+def hidden_objects(scene, view_layer=None) -> set:
+    """Objects of ``scene`` that no preview should show: bone shapes of any armature in it
+    (the glTF importer's ``Icosphere``) and objects hidden in the viewport."""
+    hidden = set()
+    for obj in scene.objects:
+        if obj.type == "ARMATURE" and obj.pose is not None:
+            hidden.update(pb.custom_shape for pb in obj.pose.bones if pb.custom_shape is not None)
+        if obj.hide_viewport or (view_layer is not None and obj.name in view_layer.objects
+                                 and obj.hide_get(view_layer=view_layer)):
+            hidden.add(obj)
+    return hidden
+
+
+def character_meshes(armature, scene, view_layer=None) -> list:
+    """The visible mesh objects that show ``armature``'s character: deformed by it through an
+    Armature modifier, or parented (at any depth) to it or to one of its bones."""
+    hidden = hidden_objects(scene, view_layer)
+    found = []
+    for obj in scene.objects:
+        if obj.type != "MESH" or obj in hidden:
+            continue
+        deformed = any(m.type == "ARMATURE" and m.object == armature and m.show_render for m in obj.modifiers)
+        parent = obj.parent
+        while parent is not None and parent != armature:
+            parent = parent.parent
+        if deformed or parent == armature:
+            found.append(obj)
+    return found
+
+
+def _hand_bones(armature, hand_bones) -> set[str]:
+    """Names of the hand bones and all their descendants."""
+    bones = armature.data.bones
+    if hand_bones:
+        roots = [bones[n] for n in hand_bones if n in bones]
+    else:
+        roots = [b for b in bones if any(w in b.name.lower() for w in _HAND_WORDS)]
+    return {b.name for r in roots for b in (r, *r.children_recursive)}
+
+
+def _hand_mask(obj, armature, hands: set[str]) -> np.ndarray | None:
+    """Per vertex of ``obj``'s own mesh: True where the vertex moves with a hand (its
+    strongest vertex group is a hand bone, or the whole object hangs from a hand bone)."""
+    n = len(obj.data.vertices)
+    link = obj  # rigid parts hang from a bone directly or through other parts
+    while link.parent is not None and link.parent != armature:
+        link = link.parent
+    if link.parent == armature and link.parent_type == "BONE" and link.parent_bone in hands:
+        return np.ones(n, bool)
+    hand_groups = {g.index for g in obj.vertex_groups if g.name in hands}
+    if not hand_groups:
+        return None
+    mask = np.zeros(n, bool)
+    for v in obj.data.vertices:
+        if v.groups:
+            mask[v.index] = max(v.groups, key=lambda g: g.weight).group in hand_groups
+    return mask
+
+
+def _evaluated_points(obj, depsgraph) -> np.ndarray:
+    """World-space vertex positions of ``obj`` as evaluated (after its modifiers): ``(N, 3)``."""
+    ev = obj.evaluated_get(depsgraph)
+    mesh = ev.to_mesh()
+    try:
+        co = np.empty(len(mesh.vertices) * 3, np.float64)
+        mesh.vertices.foreach_get("co", co)
+    finally:
+        ev.to_mesh_clear()
+    co = co.reshape(-1, 3)
+    mw = np.array(ev.matrix_world, np.float64)
+    return co @ mw[:3, :3].T + mw[:3, 3]
+
+
+def character_box(context, armature, frames: list[int], *, scene=None, hand_bones=None,
+                  hips_bone=None) -> tuple[Vector, Vector]:
+    """World-space box (min, max corners, metres, Z up) to frame ``armature``'s character on
+    over ``frames`` of ``scene`` (default ``context.scene``, which must be the active scene
+    so that frame changes evaluate it): the upper half of its evaluated meshes
+    (:func:`character_meshes`) with the whole path of the hands over those frames, or of its
+    posed bones when it deforms no mesh. ``hand_bones``: the rig's hand bone names (default:
+    bones named like a hand, wrist or palm); ``hips_bone``: where the upper body starts
+    (default: a bone named like the hips or pelvis, else the root). The current frame is
+    restored.
+    """
+    scene = scene or context.scene
+    view_layer = context.view_layer
+    meshes = character_meshes(armature, scene, view_layer)
+    frame_before = scene.frame_current
+    try:
+        if not meshes:
+            return _bone_box(armature, frames, scene)
+        hands = _hand_bones(armature, hand_bones)
+        masks = {obj.name: _hand_mask(obj, armature, hands) for obj in meshes}
+        hips = _hips_bone(armature, hips_bone)
+        points, keep, hips_z = [], [], []
+        for frame in frames:
+            scene.frame_set(frame)
+            depsgraph = context.evaluated_depsgraph_get()
+            if hips is not None:
+                hips_z.append((armature.matrix_world @ hips.head).z)
+            for obj in meshes:
+                pts = _evaluated_points(obj, depsgraph)
+                mask = masks[obj.name]
+                if mask is None or len(mask) != len(pts):  # a modifier changed the topology
+                    mask = np.zeros(len(pts), bool)
+                stride = max(1, len(pts) // _MAX_POINTS)
+                hand = pts[mask]  # every hand vertex: the hands are what must not leave the frame
+                points += [pts[::stride], hand]
+                keep += [mask[::stride], np.ones(len(hand), bool)]
+        pts = np.concatenate(points)
+        if len(pts) == 0:
+            return _bone_box(armature, frames, scene)
+        return _upper_half(pts, np.concatenate(keep), min(hips_z) if hips_z else None)
+    finally:
+        scene.frame_set(frame_before)
+
+
+def union_box(boxes) -> tuple[Vector, Vector]:
+    """The box holding every ``(min, max)`` box of ``boxes``."""
+    boxes = list(boxes)
+    lo = np.min([tuple(b[0]) for b in boxes], axis=0)
+    hi = np.max([tuple(b[1]) for b in boxes], axis=0)
+    return Vector(lo), Vector(hi)
 
 
 def place_camera(cam_obj, box: tuple[Vector, Vector], aspect: float, margin: float = 1.15):
@@ -102,10 +265,18 @@ def render_preview(context, filepath, *, armature=None, resolution=(640, 360), f
         raise RenderError(f"frame range is empty: {f0}–{f1}")
 
     frame_before = scene.frame_current
+    box = None
+    if not (use_scene_camera and scene.camera):  # framed on the user's scene, the active one
+        frames = np.linspace(f0, f1, num=min(24, f1 - f0 + 1)).round().astype(int).tolist()
+        box = character_box(context, armature, frames, scene=scene)
+    hidden = {obj: obj.hide_render for obj in hidden_objects(scene, context.view_layer)}
     copy = scene.copy()
     copy.name = f"{scene.name} (preview)"
     made = []
+    world = None
     try:
+        for obj in hidden:
+            obj.hide_render = True
         r = copy.render
         r.engine = ENGINES[engine] or compat.eevee_engine_id()
         if engine == "EEVEE" and hasattr(copy, "eevee"):
@@ -125,8 +296,11 @@ def render_preview(context, filepath, *, armature=None, resolution=(640, 360), f
             made.append(cam)
             copy.collection.objects.link(cam)
             copy.camera = cam
-            frames = np.linspace(f0, f1, num=min(24, f1 - f0 + 1)).round().astype(int).tolist()
-            place_camera(cam, _upper_body_box(armature, frames, copy), width / height)
+            place_camera(cam, box, width / height)
+        if copy.world is None:  # an empty scene has no world: a black background, no ambient light
+            world = bpy.data.worlds.new("DDCCCAE preview world")
+            world.color = (0.05, 0.05, 0.05)  # linear: a dark grey behind the light-grey character
+            copy.world = world
         if engine != "WORKBENCH":
             sun = bpy.data.objects.new("DDCCCAE preview light", bpy.data.lights.new("DDCCCAE preview light", "SUN"))
             made.append(sun)
@@ -135,7 +309,11 @@ def render_preview(context, filepath, *, armature=None, resolution=(640, 360), f
         report(f"rendering {copy.frame_end - copy.frame_start + 1} frames at {width}×{height} to {out}")
         bpy.ops.render.render(animation=True, scene=copy.name)
     finally:
+        for obj, flag in hidden.items():
+            obj.hide_render = flag
         bpy.data.scenes.remove(copy)
+        if world is not None:
+            bpy.data.worlds.remove(world)
         for obj in made:
             data, kind = obj.data, obj.type
             bpy.data.objects.remove(obj)

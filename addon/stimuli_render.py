@@ -2,10 +2,18 @@
 """Render one stimulus job of a study plan (``ddcccae_core.stimuli``) to its MP4.
 
 Every job gets the same treatment, so stimuli differ only in their motion: a fresh empty
-scene at the plan's frame rate, the plan's character, a camera fixed from the character's
-*rest* pose (or the plan's fixed camera), Workbench's default studio light, the speech
-segment as a sound strip when the study carries audio, and, for attention checks, a text
-overlay in front of the camera for the planned time span.
+scene at the plan's frame rate, the plan's character, a camera (the plan's fixed one, or
+framed on the upper body over the segment's motion: :func:`framing_box`), Workbench's default
+studio light, the speech segment as a sound strip when the study carries audio, and, for
+attention checks, a text overlay in front of the camera for the planned time span.
+
+Framing: the job's ``framing`` list (``ddcccae_core.stimuli``) names the captured motions of
+its segment (natural, the mismatched donor's, the mean pose), the same for every condition
+of that segment. Each is keyed on the character in turn and the camera frames the upper half
+of the character's evaluated meshes with the whole path of both hands over all of them
+(``render.character_box``), as GENEA's visualiser frames one camera for all systems. So
+every condition of a segment gets the identical camera, and the head and hands of the
+natural motion never leave the picture; generated motion is covered by the margin.
 
 The video is written under a temporary name and renamed only once ffprobe confirms its
 streams and length (:func:`ddcccae_core.video.is_complete`), so an interrupted study never
@@ -59,15 +67,17 @@ def _write_wav(path: Path, samples: np.ndarray, sr: int) -> None:
         w.writeframes(pcm.tobytes())
 
 
-#: Joints whose rest heads define the framing: the torso from the spine base to the head.
+#: Joints whose rest heads define the fallback framing (a segment with no captured motion).
 _FRAME_JOINTS = ("Spine", "Spine1", "Spine2", "Spine3", "Neck", "Neck1", "Head",
                  "LeftShoulder", "RightShoulder", "LeftArm", "RightArm")
+#: Frames sampled per framing motion at most: a hand's extremes last several frames at 20 fps.
+_FRAMING_SAMPLES = 80
 
 
 def _rest_upper_body_box(armature, mapping: dict) -> tuple[Vector, Vector]:
     """World box of the character's rest torso and head, grown so that hands gesturing in
-    front of the belly and beside the body stay in the picture. Independent of the motion,
-    so every stimulus of a study is framed the same; independent of T- or A-pose arms."""
+    front of the belly and beside the body stay in the picture: the framing of a segment
+    without captured motion (model conditions only, no BVH)."""
     mw = armature.matrix_world
     bones = armature.data.bones
     pts = [mw @ bones[mapping[j]].head_local for j in _FRAME_JOINTS if j in mapping]
@@ -79,13 +89,49 @@ def _rest_upper_body_box(armature, mapping: dict) -> tuple[Vector, Vector]:
     lo, hi = arr.min(axis=0), arr.max(axis=0)
     height = hi[2] - lo[2]
     center = 0.5 * (lo + hi)
-    half = np.array([0.6 * height, 0.5 * (hi[1] - lo[1]), 0.5 * height])
+    half = np.array([0.6 * height, 0.5 * (hi[1] - lo[1]), 0.6 * height])
     box_lo, box_hi = center - half, center + half
     box_lo[2] -= 0.25 * height  # the hands gesture down to the hips
     return Vector(box_lo), Vector(box_hi)
 
 
-def _camera(scene, armature, mapping: dict, cam_spec: dict, aspect: float):
+def framing_box(job: dict, armature, target, fps: float) -> tuple[Vector, Vector]:
+    """World box (metres, Z up) the camera of ``job``'s segment frames: the character's
+    upper body over every motion of ``job['framing']``, keyed in turn at ``fps`` on
+    ``armature`` through ``target`` (a prepared ``generate.RigTarget``). The armature's
+    animation is left as it was. Falls back to the rest pose when the list is empty."""
+    mapping = target.resolution.mapping
+    motions = job.get("framing") or []
+    if not motions:
+        return _rest_upper_body_box(armature, mapping)
+    hands = [mapping[j] for j in ("LeftHand", "RightHand") if j in mapping]
+    anim = armature.animation_data
+    before = anim.action if anim is not None else None
+    fake_user = before.use_fake_user if before is not None else False
+    boxes = []
+    try:
+        for k, motion in enumerate(motions):
+            spec = {"id": f"{job['id']} framing {k + 1}", "motion": motion,
+                    "duration_s": job["duration_s"], "audio": job["audio"]}
+            positions = job_positions(spec, fps=FPS_MODEL)
+            action = target.key(positions, start_frame=1, fps=fps, action_name=spec["id"],
+                                keep_previous="FAKE_USER")
+            try:
+                last = int(round(job["duration_s"] * fps))
+                frames = np.unique(np.linspace(1, max(1, last), num=min(_FRAMING_SAMPLES, max(1, last)))
+                                   .round().astype(int)).tolist()
+                boxes.append(render.character_box(bpy.context, armature, frames, hand_bones=hands))
+            finally:
+                bpy.data.actions.remove(action)
+    finally:
+        if before is not None:
+            compat.assign_action(armature, before)
+            before.use_fake_user = fake_user
+    return render.union_box(boxes)
+
+
+def _camera(scene, job: dict, armature, target, fps: float, aspect: float):
+    cam_spec = job["render"]["camera"]
     cam = bpy.data.objects.new("Stimulus camera", bpy.data.cameras.new("Stimulus camera"))
     scene.collection.objects.link(cam)
     scene.camera = cam
@@ -94,8 +140,8 @@ def _camera(scene, armature, mapping: dict, cam_spec: dict, aspect: float):
         cam.location = cam_spec["location"]
         direction = Vector(cam_spec["look_at"]) - Vector(cam_spec["location"])
         cam.rotation_euler = direction.to_track_quat("-Z", "Y").to_euler()
-    else:  # framed on the rest pose: identical for every stimulus of the study
-        box = _rest_upper_body_box(armature, mapping)
+    else:  # framed on the segment's motion: identical for every condition of the segment
+        box = framing_box(job, armature, target, fps)
         render.place_camera(cam, box, aspect, margin=cam_spec.get("margin", 1.15))
     return cam
 
@@ -137,6 +183,9 @@ def render_job(job: dict, out_dir, *, report=print) -> Path:
     n_frames = int(round(job["duration_s"] * fps))
     scene.frame_start, scene.frame_end = 1, max(1, n_frames)
     target = generate.RigTarget.prepare(armature, bone_map=r.get("bonemap") or "")
+    width, height = r["resolution"]
+    # Framed before the job's own keys go on: framing keys each of the segment's motions.
+    cam = _camera(scene, job, armature, target, fps, width / height)
     target.key(positions, start_frame=1, fps=fps, action_name=job["id"])
 
     tmp_dir = out_dir / ".partial"
@@ -150,8 +199,6 @@ def render_job(job: dict, out_dir, *, report=print) -> Path:
         b = int(round(job["audio"]["end_s"] * sr))
         _write_wav(wav, samples[max(a, 0):b], sr)
         compat.new_sound_strip(scene, "speech", str(wav), frame_start=1)
-    width, height = r["resolution"]
-    cam = _camera(scene, armature, target.resolution.mapping, r["camera"], width / height)
     if job.get("overlay"):
         _overlay(scene, cam, job["overlay"], fps)
     partial = tmp_dir / f"{job['id']}.mp4"

@@ -69,6 +69,9 @@ JOB_FIELDS = {
     "motion": "{'kind': 'bvh' | 'model' | 'mean_pose', ...}: see MOTION_KINDS",
     "overlay": "null, or {'text', 'start_s', 'end_s'} (seconds from the video's start): attention checks",
     "render": "{'character', 'bonemap', 'camera', 'resolution', 'fps', 'engine', 'lead_in_s'}, same for every job",
+    "framing": "[motion, ...]: the captured motions (natural, mismatched donor, mean pose) of the job's "
+               "segment, the same list for every condition of it; the camera frames the character over "
+               "all of them, so each condition of a segment is seen through the identical camera",
 }
 MOTION_KINDS = {
     "bvh": "{'bvh': absolute path, 'start_s', 'end_s'}: natural motion from the BVH's own timeline "
@@ -333,7 +336,7 @@ def _parse_render(r: dict, base: Path, source: str) -> dict:
         framing = cam.get("framing", "upper_body")
         if framing != "upper_body":
             raise _fail(source, "[render.camera]", f"framing must be 'upper_body', got {framing!r}")
-        camera = {"mode": "upper_body_rest", "margin": _number(cam, "margin", source, "[render.camera]",
+        camera = {"mode": "upper_body", "margin": _number(cam, "margin", source, "[render.camera]",
                                                                1.15, positive=True)}
     return {
         "character": str(character), "bonemap": str(bonemap) if bonemap else None, "camera": camera,
@@ -522,13 +525,36 @@ def _motion(plan: Plan, seg: Segment, cond: Condition, donor: Segment | None) ->
     return {"kind": "mean_pose", "bvh": str(cond.bvh or seg.bvh)}
 
 
-def _job(plan: Plan, vid: str, seg: Segment, motion: dict, overlay: dict | None) -> dict:
+def _job(plan: Plan, vid: str, seg: Segment, motion: dict, overlay: dict | None,
+         framing: list[dict]) -> dict:
     start = seg.start_s - plan.render["lead_in_s"]
     return {
         "id": vid, "output": f"videos/{vid}.mp4", "duration_s": round(seg.end_s - start, 6),
         "audio": {"path": str(seg.audio), "start_s": round(start, 6), "end_s": round(seg.end_s, 6)},
         "with_audio": plan.with_audio, "motion": motion, "overlay": overlay, "render": dict(plan.render),
+        "framing": [dict(m) for m in framing],
     }
+
+
+def _framing(plan: Plan, seg: Segment, donor: Segment | None) -> list[dict]:
+    """The motions the camera of ``seg``'s videos is framed on: every captured motion its
+    conditions show (natural, the mismatched donor's, the mean pose), plus the segment's
+    natural motion when it has a BVH, each once. Model output is left out: it is computed
+    only in its own job, and its range is that of the capture it learnt from (or, matched,
+    is drawn from); the camera's margin covers the rest (docs/stimuli.md)."""
+    found: list[dict] = []
+    conds = list(plan.conditions)
+    if seg.bvh is not None:
+        conds.append(Condition(name="", kind="natural"))
+    for cond in conds:
+        if cond.kind == "model" or (cond.kind == "mismatched" and donor is None):
+            continue
+        if cond.kind in ("natural", "mean_pose") and seg.bvh is None and not (cond.bvh or cond.model):
+            continue
+        motion = _motion(plan, seg, cond, donor)
+        if motion not in found:
+            found.append(motion)
+    return found
 
 
 @dataclass
@@ -545,12 +571,15 @@ def expand(plan: Plan) -> Study:
     """Expand a plan into its jobs, key and participant pages (deterministic given the seed)."""
     donors = _mismatch(plan) if any(c.kind == "mismatched" for c in plan.conditions) else None
     jobs, stimuli, ids_by_segment = [], {}, []
+    framings = []
     for si, seg in enumerate(plan.segments):
         ids = []
+        framing = _framing(plan, seg, plan.segments[donors[si]] if donors else None)
+        framings.append(framing)
         for cond in plan.conditions:
             vid = blinded_id(plan.seed, f"stimulus|{_segment_text(seg)}|{cond.name}")
             donor = plan.segments[donors[si]] if donors and cond.kind == "mismatched" else None
-            jobs.append(_job(plan, vid, seg, _motion(plan, seg, cond, donor), None))
+            jobs.append(_job(plan, vid, seg, _motion(plan, seg, cond, donor), None, framing))
             stimuli[vid] = {"segment": si + 1, "audio": seg.audio.name, "start_s": seg.start_s,
                             "end_s": seg.end_s, "condition": cond.name, "attention_check": None}
             if donor is not None:
@@ -574,7 +603,7 @@ def expand(plan: Plan) -> Study:
             dur = base["duration_s"]
             overlay = {"text": plan.attention_text.format(score=score),
                        "start_s": round(0.25 * dur, 3), "end_s": round(dur, 6)}
-            jobs.append(_job(plan, vid, seg, dict(base["motion"]), overlay))
+            jobs.append(_job(plan, vid, seg, dict(base["motion"]), overlay, framings[si]))
             stimuli[vid] = {"segment": si + 1, "audio": seg.audio.name, "start_s": seg.start_s,
                             "end_s": seg.end_s, "condition": cond.name,
                             "attention_check": {"expected": score, "tolerance": plan.attention_tolerance}}
