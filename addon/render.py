@@ -77,15 +77,14 @@ def _upper_half(pts: np.ndarray, keep: np.ndarray, hips_z: float | None = None) 
 
 
 def _hips_bone(armature, hips_bone):
-    """The pose bone where the upper body starts: ``hips_bone`` if given, else one named
-    like the hips or pelvis, else the first root bone that has children (or None)."""
+    """The pose bone where the upper body starts: ``hips_bone`` if given, else the
+    topmost one named like the hips or pelvis, else None (a root bone often sits on the
+    floor, so it is no guess for the hips)."""
     bones = armature.pose.bones
     if hips_bone and hips_bone in bones:
         return bones[hips_bone]
     named = [b for b in bones if any(w in b.name.lower() for w in ("hips", "pelvis"))]
-    if named:
-        return min(named, key=lambda b: len(b.parent_recursive))
-    return next((b for b in bones if b.parent is None and b.children), None)
+    return min(named, key=lambda b: len(b.parent_recursive)) if named else None
 
 
 def hidden_objects(scene, view_layer=None) -> set:
@@ -169,7 +168,7 @@ def character_box(context, armature, frames: list[int], *, scene=None, hand_bone
     (:func:`character_meshes`) with the whole path of the hands over those frames, or of its
     posed bones when it deforms no mesh. ``hand_bones``: the rig's hand bone names (default:
     bones named like a hand, wrist or palm); ``hips_bone``: where the upper body starts
-    (default: a bone named like the hips or pelvis, else the root). The current frame is
+    (default: a bone named like the hips or pelvis, else half-way up the meshes). The current frame is
     restored.
     """
     scene = scene or context.scene

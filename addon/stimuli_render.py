@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 import os
 import wave
+from dataclasses import dataclass
 from pathlib import Path
 
 import bpy
@@ -120,7 +121,8 @@ def framing_box(job: dict, armature, target, fps: float) -> tuple[Vector, Vector
                 last = int(round(job["duration_s"] * fps))
                 frames = np.unique(np.linspace(1, max(1, last), num=min(_FRAMING_SAMPLES, max(1, last)))
                                    .round().astype(int)).tolist()
-                boxes.append(render.character_box(bpy.context, armature, frames, hand_bones=hands))
+                boxes.append(render.character_box(bpy.context, armature, frames, hand_bones=hands,
+                                                  hips_bone=mapping.get("Hips")))
             finally:
                 bpy.data.actions.remove(action)
     finally:
@@ -165,11 +167,24 @@ def _overlay(scene, cam, overlay: dict, fps: float):
         text.keyframe_insert("hide_render", frame=frame)
 
 
-def render_job(job: dict, out_dir, *, report=print) -> Path:
-    """Render ``job`` (one entry of ``jobs.json``) to ``out_dir / job['output']``; returns it."""
-    out_dir = Path(out_dir)
-    final = out_dir / job["output"]
-    final.parent.mkdir(parents=True, exist_ok=True)
+@dataclass
+class Stage:
+    """A job's scene, ready to render: the character keyed with the job's motion, the camera."""
+
+    scene: object
+    armature: object
+    camera: object
+    samples: np.ndarray | None  # the job's whole audio file, mono float32 (None if unused)
+    sr: int | None
+    n_frames: int  # frames 1..n_frames at fps
+    fps: float
+
+
+def stage_job(job: dict) -> Stage:
+    """Set up ``job`` (one entry of ``jobs.json``) in a fresh empty scene: the plan's
+    character with the job's motion keyed from frame 1 at the plan's rate, and the camera
+    (framed on the segment, :func:`framing_box`). No overlay, no sound: :func:`render_job`
+    adds those."""
     r = job["render"]
     fps = float(r["fps"])
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -187,6 +202,19 @@ def render_job(job: dict, out_dir, *, report=print) -> Path:
     # Framed before the job's own keys go on: framing keys each of the segment's motions.
     cam = _camera(scene, job, armature, target, fps, width / height)
     target.key(positions, start_frame=1, fps=fps, action_name=job["id"])
+    return Stage(scene=scene, armature=armature, camera=cam, samples=samples, sr=sr,
+                 n_frames=n_frames, fps=fps)
+
+
+def render_job(job: dict, out_dir, *, report=print) -> Path:
+    """Render ``job`` (one entry of ``jobs.json``) to ``out_dir / job['output']``; returns it."""
+    out_dir = Path(out_dir)
+    final = out_dir / job["output"]
+    final.parent.mkdir(parents=True, exist_ok=True)
+    r = job["render"]
+    stage = stage_job(job)
+    scene, samples, sr, fps, n_frames = stage.scene, stage.samples, stage.sr, stage.fps, stage.n_frames
+    width, height = r["resolution"]
 
     tmp_dir = out_dir / ".partial"
     tmp_dir.mkdir(exist_ok=True)
@@ -200,10 +228,10 @@ def render_job(job: dict, out_dir, *, report=print) -> Path:
         _write_wav(wav, samples[max(a, 0):b], sr)
         compat.new_sound_strip(scene, "speech", str(wav), frame_start=1)
     if job.get("overlay"):
-        _overlay(scene, cam, job["overlay"], fps)
+        _overlay(scene, stage.camera, job["overlay"], fps)
     partial = tmp_dir / f"{job['id']}.mp4"
     partial.unlink(missing_ok=True)
-    render.render_preview(bpy.context, partial, armature=armature, resolution=(width, height),
+    render.render_preview(bpy.context, partial, armature=stage.armature, resolution=(width, height),
                           engine=r.get("engine", "WORKBENCH"), audio=with_audio,
                           use_scene_camera=True, report=lambda *_: None)
     wav.unlink(missing_ok=True)

@@ -124,3 +124,44 @@ def test_bad_plan_exits_with_one_line(tmp_path):
     done = _batch("stimuli", str(plan), "--out", str(tmp_path / "o"))
     assert done.returncode == 1
     assert done.stderr.strip().startswith("error:") and len(done.stderr.strip().splitlines()) == 1
+
+
+def test_every_condition_of_a_segment_gets_one_camera_that_holds_head_and_hands(extension, tmp_path):
+    """Framing (docs/stimuli.md): each segment's camera is framed on its captured motions,
+    the same for every condition (attention checks too), and the character's head and hands
+    stay in the picture in every frame of every condition."""
+    import bpy
+    import numpy as np
+    from bpy_extras.object_utils import world_to_camera_view
+    from mathutils import Vector
+
+    stimuli_render = extension.module("addon.stimuli_render")
+    render = extension.module("addon.render")
+    plan = tmp_path / "plan.toml"
+    plan.write_text(PLAN.format(root=ROOT, rig=GENEA2020_FBX, fixtures=FIXTURES, with_audio="false"))
+    study = stimuli.expand(stimuli.load_plan(plan))
+    cameras: dict[str, list] = {}
+    for job in study.jobs:
+        stage = stimuli_render.stage_job(job)
+        scene, cam = stage.scene, stage.camera
+        scene.render.resolution_x, scene.render.resolution_y = job["render"]["resolution"]
+        segment = study.key["stimuli"][job["id"]]["segment"]
+        cameras.setdefault(segment, []).append((job["id"], [tuple(r) for r in cam.matrix_world], cam.data.lens))
+        meshes = render.character_meshes(stage.armature, scene, bpy.context.view_layer)
+        assert "pCube4" not in {m.name for m in meshes} and len(meshes) > 40
+        lowest = 1.0
+        for frame in range(1, stage.n_frames + 1):
+            scene.frame_set(frame)
+            depsgraph = bpy.context.evaluated_depsgraph_get()
+            for obj in meshes:
+                ev = obj.evaluated_get(depsgraph)
+                corners = [ev.matrix_world @ Vector(c) for c in ev.bound_box]  # the part's box
+                uv = np.array([tuple(world_to_camera_view(scene, cam, c))[:2] for c in corners])
+                assert uv.min() >= 0.0 and uv.max() <= 1.0, (job["id"], frame, obj.name, uv.min(0), uv.max(0))
+                lowest = min(lowest, uv[:, 1].min())
+        assert lowest < 0.5  # framed on the upper body, not on a far-away box around it
+    assert len(cameras) == 2
+    for segment, seen in cameras.items():
+        first = seen[0]
+        for vid, matrix, lens in seen[1:]:
+            assert np.allclose(matrix, first[1], atol=1e-6) and lens == first[2], (segment, vid)
