@@ -225,15 +225,15 @@ def cmd_demo(args=None) -> int:
     (default demo/). The character's FBX file is only read."""
     out = Path(getattr(args, "out", None) or ROOT / "demo").resolve()
     if out.exists() and not out.is_dir():
-        log(f"error: --out {out} is a file, not a folder")
+        print(f"error: --out {out} is a file, not a folder", file=sys.stderr)
         return 2
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        log(f"error: --out {out}: cannot create the folder ({err.strerror or err})")
+        print(f"error: --out {out}: cannot create the folder ({err.strerror or err})", file=sys.stderr)
         return 2
     if not os.access(out, os.W_OK | os.X_OK):
-        log(f"error: --out {out}: the folder is not writable")
+        print(f"error: --out {out}: the folder is not writable", file=sys.stderr)
         return 2
     cmd_setup()
     cmd = [str(venv_python(".venv")), str(ROOT / "addon" / "batch.py"), "generate",

@@ -1,5 +1,7 @@
-"""The README's first command, `python3 build.py demo`, run as a new user runs it."""
+"""The README's first command, `python3 build.py demo`, run as a new user runs it (into a
+temporary folder: the user's own demo/ is never touched by the tests)."""
 
+import hashlib
 import json
 import shutil
 import subprocess
@@ -17,19 +19,52 @@ def _streams(path):
     return {s["codec_type"]: s for s in json.loads(out.stdout)["streams"]}
 
 
+FBX = ROOT / "examples" / "genea2020_gesturer.fbx"
+
+
+def _sha256(path):
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _state(folder):
+    return {p.name: p.stat().st_mtime_ns for p in folder.iterdir()} if folder.is_dir() else None
+
+
 @pytest.fixture(scope="module")
-def demo():
-    done = subprocess.run(["python3", "build.py", "demo"],
+def demo(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("demo") / "out"  # made by the demo itself
+    fbx_before, user_demo = _sha256(FBX), _state(ROOT / "demo")
+    done = subprocess.run(["python3", "build.py", "demo", "--out", str(folder)],
                           cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
-    return ROOT / "demo", done.stdout
+    assert _sha256(FBX) == fbx_before  # the character's file is only read
+    assert _state(ROOT / "demo") == user_demo  # the user's demo/ is left alone
+    return folder, done.stdout
 
 
-def test_demo_writes_the_blend_the_video_and_the_bvh(demo):
+def test_demo_writes_the_blend_the_video_the_bvh_and_a_contact_sheet(demo):
     folder, stdout = demo
-    for name in ("demo.blend", "demo.mp4", "demo.bvh"):
+    for name in ("demo.blend", "demo.mp4", "demo.bvh", "contact_sheet.png"):
         assert (folder / name).stat().st_size > 0
         assert str(folder / name) in stdout  # it says where they are
+
+
+def test_contact_sheet_shows_one_frame_a_second(demo):
+    from ddcccae_core import video
+
+    folder, _ = demo
+    sheet = video.probe(folder / "contact_sheet.png")["video"]
+    # 12 s at one frame a second, four 320-pixel tiles a row: 3 rows of 16:9 tiles.
+    assert (sheet["width"], sheet["height"]) == (4 * 320, 3 * 180)
+
+
+def test_demo_out_refuses_a_file(tmp_path):
+    not_a_folder = tmp_path / "file"
+    not_a_folder.write_text("mine")
+    done = subprocess.run(["python3", "build.py", "demo", "--out", str(not_a_folder)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "error:" in done.stdout + done.stderr
+    assert not_a_folder.read_text() == "mine"
 
 
 def test_demo_video_has_h264_and_aac_of_the_speech_length(demo):

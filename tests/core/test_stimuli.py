@@ -149,6 +149,31 @@ def test_motion_sources_cut_to_the_segment_with_lead_in(study):
         assert 0 < j["overlay"]["start_s"] < j["overlay"]["end_s"] == j["duration_s"]
 
 
+def test_every_job_of_a_segment_is_framed_on_the_same_captured_motions(study):
+    """The renderer frames each segment's camera on ``job['framing']``: one list per segment,
+    shared by all its conditions and attention checks, holding every captured motion they
+    show (natural, the mismatched donor's, the mean pose) and no model output."""
+    job = {j["id"]: j for j in study.jobs}
+    for segment in (1, 2):
+        ids = [vid for vid, s in study.key["stimuli"].items() if s["segment"] == segment]
+        framings = [job[vid]["framing"] for vid in ids]
+        assert len(ids) == 5 and all(f == framings[0] for f in framings)
+        shown = [job[vid]["motion"] for vid in ids if job[vid]["motion"]["kind"] != "model"]
+        assert all(m in framings[0] for m in shown)
+        assert len(framings[0]) == 3 and all(m["kind"] != "model" for m in framings[0])
+
+
+def test_a_segment_of_model_conditions_only_is_framed_on_its_natural_motion(tmp_path, model_dir):
+    text = plan_text(model_dir, conditions=f"""
+[[conditions]]
+name = "SB"
+kind = "model"
+model = "{model_dir}"
+""")
+    jobs = stimuli.expand(stimuli.load_plan(write_plan(tmp_path, text))).jobs
+    assert jobs[0]["framing"] == [{"kind": "bvh", "bvh": str(BVH.resolve()), "start_s": 9.5, "end_s": 18.0}]
+
+
 def test_job_positions_cut_every_kind_of_motion_source_to_the_video(study):
     from ddcccae_core import audio, bvh
 
