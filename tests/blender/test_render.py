@@ -6,6 +6,7 @@ import pytest
 
 from ddcccae_core import video
 from tests.blender.build_options import AUDASPACE
+from tests.blender.frames import content_rows
 from tests.support import FIXTURES
 
 SPEECH = FIXTURES / "speech" / "arctic_a0007.wav"  # 4.0 s
@@ -143,24 +144,6 @@ def _in_view(scene, cam, points):
     return np.array([tuple(world_to_camera_view(scene, cam, Vector(p)))[:2] for p in points])
 
 
-def _frame_rows(video_path, frame_s, tmp_path):
-    """Rows of the rendered frame at ``frame_s`` (seconds) holding something other than
-    the background (the colour of the top-left corner), as a fraction of the height: (first, last)."""
-    import subprocess
-
-    import numpy as np
-
-    png = tmp_path / "frame.png"
-    subprocess.run(["ffmpeg", "-v", "error", "-y", "-ss", str(frame_s), "-i", str(video_path),
-                    "-frames:v", "1", str(png)], check=True)
-    raw = subprocess.run(["ffmpeg", "-v", "error", "-i", str(png), "-f", "rawvideo", "-pix_fmt", "rgb24", "-"],
-                         check=True, capture_output=True).stdout
-    w, h = video.probe(png)["video"]["width"], video.probe(png)["video"]["height"]
-    img = np.frombuffer(raw, np.uint8).reshape(h, w, 3).astype(int)
-    rows = np.nonzero((np.abs(img - img[0, 0]).max(axis=2) > 24).any(axis=1))[0]
-    return (rows.min() / h, (rows.max() + 1) / h) if len(rows) else (None, None)
-
-
 def _mixamo_style(scene):
     """The GENEA 2023 glTF character rebuilt the way Mixamo exports come in: bones in
     centimetres under an armature object scaled 0.01, the skin not parented (it keeps its
@@ -244,7 +227,7 @@ def test_mixamo_style_rig_is_framed_on_its_skin_not_its_bones(render, tmp_path):
         top = uv[:, 1].max() if top is None else max(top, uv[:, 1].max())
         bottom = uv[:, 1].min() if bottom is None else min(bottom, uv[:, 1].min())
     assert 0.30 <= top - bottom <= 0.95  # the upper body fills the frame: not a dot, not cut
-    first, last = _frame_rows(out, 0.0, tmp_path)  # and the rendered picture shows it
+    first, last = content_rows(out, 0.0, tmp_path)  # and the rendered picture shows it
     assert first is not None and last - first >= 0.30, (first, last)
     assert first > 0.0  # a background row above the head: the head is whole
 
