@@ -41,9 +41,10 @@ class RenderError(GestureError):
 #: Bone names (lower case) that start a hand: Trinity/Mixamo ``LeftHand``, GENEA 2023
 #: ``b_l_wrist``, glTF robots' ``Palm1.L``. A hand is the bone and everything below it.
 _HAND_WORDS = ("hand", "wrist", "palm")
-#: Evaluated vertices read per mesh and frame at most (a stride thins denser meshes): the
-#: box needs the silhouette, not every vertex, and this bounds the cost on 100k-vertex scans.
-_MAX_POINTS = 20000
+#: Vertices kept per mesh and frame for the upper-body box at most (a stride thins denser
+#: meshes; each axis' extreme vertices are always kept, the hands are boxed whole): the box
+#: needs the silhouette, not every vertex, and this bounds the memory on 100k-vertex scans.
+_MAX_POINTS = 4000
 
 
 def _bone_box(armature, frames: list[int], scene) -> tuple[Vector, Vector]:
@@ -146,16 +147,22 @@ def _hand_mask(obj, armature, hands: set[str]) -> np.ndarray | None:
     return mask
 
 
-def _evaluated_points(obj, depsgraph) -> np.ndarray:
-    """World-space vertex positions of ``obj`` as evaluated (after its modifiers): ``(N, 3)``."""
+def _evaluated_points(obj, depsgraph, rigid: dict) -> np.ndarray:
+    """World-space vertex positions of ``obj`` as evaluated (after its modifiers): ``(N, 3)``.
+    ``rigid`` caches the local positions of meshes that nothing deforms (no modifiers, no
+    shape keys: parts hanging from bones), which then only move with their object."""
     ev = obj.evaluated_get(depsgraph)
-    mesh = ev.to_mesh()
-    try:
-        co = np.empty(len(mesh.vertices) * 3, np.float64)
-        mesh.vertices.foreach_get("co", co)
-    finally:
-        ev.to_mesh_clear()
-    co = co.reshape(-1, 3)
+    co = rigid.get(obj.name)
+    if co is None:
+        mesh = ev.to_mesh()
+        try:
+            co = np.empty(len(mesh.vertices) * 3, np.float64)
+            mesh.vertices.foreach_get("co", co)
+        finally:
+            ev.to_mesh_clear()
+        co = co.reshape(-1, 3)
+        if not obj.modifiers and obj.data.shape_keys is None:
+            rigid[obj.name] = co
     mw = np.array(ev.matrix_world, np.float64)
     return co @ mw[:3, :3].T + mw[:3, 3]
 
@@ -181,21 +188,27 @@ def character_box(context, armature, frames: list[int], *, scene=None, hand_bone
         hands = _hand_bones(armature, hand_bones)
         masks = {obj.name: _hand_mask(obj, armature, hands) for obj in meshes}
         hips = _hips_bone(armature, hips_bone)
-        points, keep, hips_z = [], [], []
+        points, keep, hips_z, rigid = [], [], [], {}
         for frame in frames:
             scene.frame_set(frame)
             depsgraph = context.evaluated_depsgraph_get()
             if hips is not None:
                 hips_z.append((armature.matrix_world @ hips.head).z)
             for obj in meshes:
-                pts = _evaluated_points(obj, depsgraph)
+                pts = _evaluated_points(obj, depsgraph, rigid)
+                if len(pts) == 0:
+                    continue
                 mask = masks[obj.name]
                 if mask is None or len(mask) != len(pts):  # a modifier changed the topology
                     mask = np.zeros(len(pts), bool)
-                stride = max(1, len(pts) // _MAX_POINTS)
-                hand = pts[mask]  # every hand vertex: the hands are what must not leave the frame
-                points += [pts[::stride], hand]
-                keep += [mask[::stride], np.ones(len(hand), bool)]
+                # A sample of the body with each axis' extreme vertices (the silhouette), and
+                # the box of every hand vertex: the hands are what must not leave the frame.
+                sample = np.unique(np.concatenate([np.arange(0, len(pts), max(1, len(pts) // _MAX_POINTS)),
+                                                   pts.argmin(axis=0), pts.argmax(axis=0)]))
+                hand = pts[mask]
+                hand = np.stack([hand.min(axis=0), hand.max(axis=0)]) if len(hand) else hand
+                points += [pts[sample], hand]
+                keep += [mask[sample], np.ones(len(hand), bool)]
         pts = np.concatenate(points)
         if len(pts) == 0:
             return _bone_box(armature, frames, scene)
