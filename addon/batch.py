@@ -17,21 +17,48 @@ Stimuli for a perceptual test (docs/stimuli.md)::
 ``--rig`` is the name of an armature object in the open .blend, or an FBX / glTF / GLB /
 BVH file to import. ``--audio`` becomes a sound strip of the scene (so the saved .blend and
 the preview carry the speech) where the Blender build has audio support; the PyPI 4.2 wheel
-has none, and there the file is read directly. On failure: exit status 1 and one line
-``error: <reason>`` on stderr.
+has none, and there the file is read directly.
+
+Every option and output path is checked before any work starts; outputs are written to
+temporary files beside their destinations and moved into place together only when all of
+them are complete, so a failed or interrupted run leaves what was there as it was. Exit
+status: 0 done; 2 a mistake in the input (one line ``error: <reason>`` on stderr); 1 the work
+itself failed (a stimulus that would not render; the same one line); 130 interrupted
+(Ctrl-C, one line ``interrupted``; 143 for SIGTERM, ``terminated``).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.util
+import math
 import os
+import shutil
+import signal
+import socket
 import sys
+import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = "ddcccae_gestures"
+
+# ----------------------------------------------------------------------------- limits
+# The allowed range of every number the batch command takes (docs/blender.md, "Batch").
+# The frame rate and picture size bounds are those of ddcccae_core's CLI; the frame bound is
+# Blender's own (a scene frame lies in 0..MAXFRAME = 1048574).
+FPS_RANGE = (1.0, 1000.0)  # frames per second
+AMPLITUDE_RANGE = (0.0, 10.0)  # motion scale around the mean pose
+FRAME_RANGE = (0, 1_048_574)  # first keyed frame; the last one must fit too
+RESOLUTION_RANGE = (16, 7680)  # preview width and height, pixels, even
+JOBS_RANGE = (1, 64)  # renderer processes at once (each a Blender of ~0.3-1 GB)
+#: A stimulus job whose renderer process dies (a signal, or an exit without an ``error:``
+#: line) is started again at most this many times.
+RETRIES = 2
+RIG_SUFFIXES = (".fbx", ".glb", ".gltf", ".bvh")
 
 
 def load_extension():
@@ -46,9 +73,151 @@ def load_extension():
     return module
 
 
+def _core(name: str):
+    """A module of the extension's copy of ddcccae_core (no bpy)."""
+    from importlib import import_module
+
+    load_extension()
+    return import_module(f"{PACKAGE}.ddcccae_core.{name}")
+
+
+def _addon(name: str):
+    from importlib import import_module
+
+    load_extension()
+    return import_module(f"{PACKAGE}.addon.{name}")
+
+
 def _argv() -> list[str]:
     argv = sys.argv
     return argv[argv.index("--") + 1:] if "--" in argv else argv[1:]
+
+
+# ----------------------------------------------------------------------------- what a run leaves behind
+
+
+class _Run:
+    """What this run made and must not outlive it: temporary files and folders, and the
+    renderer processes it started. :meth:`cleanup` removes them (at every exit, and from the
+    signal watcher when the run is interrupted). Registration and cleanup share one lock, so
+    an interrupt never lands half-way through moving the finished outputs into place."""
+
+    def __init__(self):
+        self.lock = threading.RLock()
+        self.files: set[Path] = set()
+        self.dirs: set[Path] = set()
+        self.procs: set = set()
+
+    def add_file(self, path) -> Path:
+        with self.lock:
+            self.files.add(Path(path))
+        return Path(path)
+
+    def add_dir(self, path) -> Path:
+        with self.lock:
+            self.dirs.add(Path(path))
+        return Path(path)
+
+    def cleanup(self) -> None:
+        with self.lock:
+            for proc in list(self.procs):
+                with contextlib.suppress(OSError):
+                    proc.kill()  # a renderer has nothing worth saving: its outputs are temporary
+            for proc in list(self.procs):
+                with contextlib.suppress(Exception):
+                    proc.wait(timeout=5)
+            self.procs.clear()
+            for path in list(self.files):
+                with contextlib.suppress(OSError):
+                    path.unlink(missing_ok=True)
+            for path in list(self.dirs):
+                shutil.rmtree(path, ignore_errors=True)
+            self.files.clear()
+            self.dirs.clear()
+
+
+RUN = _Run()
+
+
+def _import_bpy():
+    """``import bpy``, and note Blender's session temporary folder (``blender_XXXXXX`` in the
+    system temp dir), which Blender removes only on its own clean exit and this script's
+    ``os._exit`` skips."""
+    import bpy
+
+    tempdir = getattr(bpy.app, "tempdir", "")
+    if tempdir and Path(tempdir).name.startswith("blender_"):
+        RUN.add_dir(tempdir)
+    return bpy
+
+
+_SIGNALS = {signal.SIGINT: (130, "interrupted"), signal.SIGTERM: (143, "terminated")}
+
+
+def _watch_signals() -> None:
+    """Make Ctrl-C (and SIGTERM, as SLURM and Flamenco send) end the run at once, even in the
+    middle of a render.
+
+    ``bpy.ops.render.render`` runs in C for the whole animation, and Python runs its signal
+    handlers only between bytecodes of the main thread, so a KeyboardInterrupt would wait for
+    the render to end (and can be swallowed by Blender's callbacks). Blender releases the GIL
+    while it renders, though, and Python's C-level handler writes each signal to the wakeup
+    fd at once: a watcher thread blocked on that fd wakes, removes what the run made
+    (:class:`_Run`), prints one line and leaves with 130 (143 for SIGTERM)."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+    reader, writer = socket.socketpair()
+    writer.setblocking(False)
+    for sig in _SIGNALS:
+        signal.signal(sig, lambda *_: None)  # the watcher thread does the work
+    signal.set_wakeup_fd(writer.fileno(), warn_on_full_buffer=False)
+
+    def watch():
+        sig = reader.recv(1)[0]
+        status, word = _SIGNALS.get(sig, (128 + sig, "interrupted"))
+        RUN.cleanup()
+        print(f"\n{word}", file=sys.stderr, flush=True)
+        with contextlib.suppress(Exception):
+            sys.stdout.flush()
+        os._exit(status)
+
+    threading.Thread(target=watch, name="batch-signal-watch", daemon=True).start()
+    watch.sockets = (reader, writer)  # kept alive with the thread
+    _watch_signals.sockets = watch.sockets
+
+
+@contextlib.contextmanager
+def _outputs():
+    """Collect atomic outputs: ``add(path)`` gives the temporary path to write ``path``
+    through (:func:`ddcccae_core.files.atomic_path`); all of them are moved into place
+    together when the block ends normally, none when it raises."""
+    files = _core("files")
+    with contextlib.ExitStack() as stack:
+        def add(path) -> Path:
+            tmp = stack.enter_context(files.atomic_path(path))
+            RUN.add_file(tmp)
+            RUN.add_file(f"{tmp}@")  # Blender saves a .blend as "<name>@", then renames it
+            return tmp
+
+        yield add
+        with RUN.lock:  # an interrupt waits for the moves, so they happen all or none
+            stack.close()
+
+
+# ----------------------------------------------------------------------------- the parser
+
+
+class UsageError(Exception):
+    """A command line argparse refuses (exit 2, one line)."""
+
+
+class StimuliFailed(Exception):
+    """Some stimuli did not render although the study was fine (exit 1)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse prints the usage and exits; one line is the rule here
+        raise UsageError(f"{self.prog}: {message}")
 
 
 def _resolution(text: str) -> tuple[int, int]:
@@ -60,8 +229,7 @@ def _resolution(text: str) -> tuple[int, int]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="batch.py", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = _Parser(prog="batch.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     g = sub.add_parser("generate", help="speech -> gesture keys on a rig -> .blend (+ MP4, BVH)")
     g.add_argument("--audio", required=True, help="speech audio file (any format Blender plays)")
@@ -71,44 +239,156 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--bvh", help="also export the motion as a Trinity-skeleton BVH at 20 fps here")
     g.add_argument("--blend", help="open this .blend first (same as passing it to blender)")
     g.add_argument("--model", default="", help="model folder (default: the bundled model)")
-    g.add_argument("--bone-map", default="", help="bone map preset name (default: auto-detect)")
-    g.add_argument("--fps", type=float, help="scene frame rate (default: the scene's)")
-    g.add_argument("--start-frame", type=float, help="first keyed frame (default: the scene start)")
-    g.add_argument("--amplitude", type=float, default=1.0, help="motion scale around the mean pose")
+    g.add_argument("--bone-map", default="", help="bone map preset name or .json file (default: auto-detect)")
+    g.add_argument("--fps", type=float, help="scene frame rate, %g to %g (default: the scene's)" % FPS_RANGE)
+    g.add_argument("--start-frame", type=float,
+                   help="first keyed frame, %d to %d (default: the scene start)" % FRAME_RANGE)
+    g.add_argument("--amplitude", type=float, default=1.0,
+                   help="motion scale around the mean pose, %g to %g (default 1)" % AMPLITUDE_RANGE)
     g.add_argument("--no-smoothing", action="store_true", help="skip the post-filter")
     g.add_argument("--bones", choices=["ALL", "ARMS", "NO_HEAD"], default="ALL")
-    g.add_argument("--resolution", type=_resolution, default=(640, 360), help="preview size, e.g. 640x360")
+    g.add_argument("--resolution", type=_resolution, default=(640, 360),
+                   help="preview size, e.g. 640x360 (even, %d to %d each)" % RESOLUTION_RANGE)
     g.add_argument("--engine", choices=["WORKBENCH", "EEVEE", "CYCLES"], default="WORKBENCH")
     st = sub.add_parser("stimuli", help="render every stimulus of a study plan (MUSHRA-style test)")
     st.add_argument("plan", help="study plan TOML (see presets/stimuli/example.toml)")
     st.add_argument("--out", required=True, help="study folder: jobs, key, pages and videos/")
-    st.add_argument("--jobs", type=int, default=1, help="renderer processes in parallel (default 1)")
+    st.add_argument("--jobs", type=int, default=1,
+                    help="renderer processes in parallel, %d to %d (default 1)" % JOBS_RANGE)
     st.add_argument("--shard", help="render only shard I of N, e.g. 2/4 (SLURM: $SLURM_ARRAY_TASK_ID/N)")
     rj = sub.add_parser("render-job", help=argparse.SUPPRESS)
     rj.add_argument("--out", required=True)
     return parser
 
 
-def _import_rig(bpy, rig: str):
-    path = Path(rig)
-    if path.suffix.lower() in (".fbx", ".glb", ".gltf", ".bvh"):
-        if not path.is_file():
-            raise FileNotFoundError(f"rig file not found: {path}")
+# ----------------------------------------------------------------------------- checks before any work
+
+
+def _fmt(value) -> str:
+    return str(int(value)) if math.isfinite(value) and float(value).is_integer() and abs(value) < 1e15 else f"{value:g}"
+
+
+def _in_range(value, what: str, lo, hi, unit: str = "") -> None:
+    if value is None:
+        return
+    if not (math.isfinite(value) and lo <= value <= hi):
+        raise _core("errors").GestureError(f"{what} must be from {_fmt(lo)} to {_fmt(hi)}{unit}, got {_fmt(value)}")
+
+
+def _input_file(path, what: str, suffixes=None) -> Path:
+    errors = _core("errors")
+    path = Path(path).absolute()
+    if path.is_dir():
+        raise errors.GestureError(f"{what} {path} is a directory, not a file")
+    if not path.exists():
+        raise errors.GestureError(f"{what} {path}: file not found")
+    if not path.is_file():
+        raise errors.GestureError(f"{what} {path} is not a regular file")
+    if suffixes and path.suffix.lower() not in suffixes:
+        raise errors.GestureError(f"{what} {path}: the file name must end in {' or '.join(suffixes)}")
+    if not os.access(path, os.R_OK):
+        raise errors.GestureError(f"{what} {path} is not readable")
+    return path
+
+
+def _output_file(path, what: str, suffix: str, inputs: list) -> tuple[Path, str, bool]:
+    """Check an output path; (absolute path, what, whether its folder has to be made). A missing
+    folder is made only after every check has passed (so a refused run creates nothing)."""
+    files, errors = _core("files"), _core("errors")
+    path = Path(path).absolute()
+    if path.suffix.lower() != suffix:
+        raise errors.OutputError(f"{what} {path}: the file name must end in {suffix}")
+    folder = path.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if folder == path.parent:
+        files.check_output_path(path, what=what, suffixes=(suffix,), inputs=inputs)
+        return path, what, False
+    if not folder.is_dir():
+        raise errors.OutputError(f"{what} {path}: {folder} is not a folder")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise errors.OutputError(f"{what} {path}: cannot make its folder in {folder} (not writable)")
+    return path, what, True
+
+
+@dataclass(frozen=True)
+class GeneratePaths:
+    """generate's files, checked: inputs that exist, outputs that can be written."""
+
+    audio: Path
+    rig_file: Path | None
+    blend: Path | None
+    out: Path
+    preview: Path | None
+    bvh: Path | None
+
+
+def check_generate(args) -> GeneratePaths:
+    """Every option and path of ``generate``, before anything is read or written. Raises
+    GestureError (OutputError for outputs) with one line naming the option."""
+    errors = _core("errors")
+    _in_range(args.fps, "--fps", *FPS_RANGE, " frames per second")
+    _in_range(args.start_frame, "--start-frame", *FRAME_RANGE)
+    _in_range(args.amplitude, "--amplitude", *AMPLITUDE_RANGE)
+    width, height = args.resolution
+    lo, hi = RESOLUTION_RANGE
+    if not (lo <= width <= hi and lo <= height <= hi) or width % 2 or height % 2:
+        raise errors.GestureError(f"--resolution must be even and from {lo} to {hi} pixels each, "
+                                  f"got {width}x{height}")
+    audio = _input_file(args.audio, "--audio")
+    if audio.stat().st_size == 0:
+        raise errors.GestureError(f"--audio {audio}: the file is empty")
+    blend = _input_file(args.blend, "--blend", (".blend",)) if args.blend else None
+    rig_file = None
+    if Path(args.rig).suffix.lower() in RIG_SUFFIXES:
+        rig_file = _input_file(args.rig, "--rig", RIG_SUFFIXES)
+    elif not args.rig.strip():
+        raise errors.GestureError("--rig: give an armature object name or a rig file")
+    inputs = [audio, blend, rig_file]
+    if args.bone_map.lower().endswith(".json"):
+        inputs.append(_input_file(args.bone_map, "--bone-map"))
+    if args.model:
+        model = Path(args.model).absolute()
+        if not model.is_dir():
+            raise errors.GestureError(f"--model {model}: not a model folder"
+                                      + ("" if model.exists() else " (it does not exist)"))
+        inputs += list(model.iterdir())
+    out = _output_file(args.out, "--out", ".blend", inputs)
+    preview = _output_file(args.preview, "--preview", ".mp4", inputs) if args.preview else None
+    bvh = _output_file(args.bvh, "--bvh", ".bvh", inputs) if args.bvh else None
+    for checked in (out, preview, bvh):  # everything passed: only now make missing folders
+        if checked and checked[2]:
+            _core("files").check_output_path(checked[0], what=checked[1], inputs=inputs, create_parent=True)
+    return GeneratePaths(audio=audio, rig_file=rig_file, blend=blend, out=out[0],
+                         preview=preview[0] if preview else None, bvh=bvh[0] if bvh else None)
+
+
+# ----------------------------------------------------------------------------- generate
+
+
+def _import_rig(bpy, rig: str, rig_file: Path | None):
+    errors = _core("errors")
+    if rig_file is not None:
         before = set(bpy.data.objects)
-        ext = path.suffix.lower()
-        if ext == ".fbx":
-            bpy.ops.import_scene.fbx(filepath=str(path))
-        elif ext in (".glb", ".gltf"):
-            bpy.ops.import_scene.gltf(filepath=str(path))
-        else:
-            bpy.ops.import_anim.bvh(filepath=str(path))
+        ext = rig_file.suffix.lower()
+        try:
+            if ext == ".fbx":
+                bpy.ops.import_scene.fbx(filepath=str(rig_file))
+            elif ext in (".glb", ".gltf"):
+                bpy.ops.import_scene.gltf(filepath=str(rig_file))
+            else:
+                bpy.ops.import_anim.bvh(filepath=str(rig_file))
+        except RuntimeError as err:  # the importer's report, e.g. a file that is not an FBX
+            reason = str(err).strip().splitlines()[0] if str(err).strip() else "import failed"
+            raise errors.GestureError(f"--rig {rig_file}: cannot import it ({reason})") from None
         new = [o for o in bpy.data.objects if o not in before and o.type == "ARMATURE"]
         if not new:
-            raise ValueError(f"{path.name} holds no armature")
+            raise errors.GestureError(f"--rig {rig_file} holds no armature")
         return new[0]
     obj = bpy.data.objects.get(rig)
     if obj is None:
-        raise ValueError(f"no object named {rig!r} in the open file, and it is not a rig file")
+        raise errors.GestureError(f"--rig: no object named {rig!r} in the open file, and it is not a rig file "
+                                  f"({', '.join(RIG_SUFFIXES)})")
     return obj
 
 
@@ -119,25 +399,17 @@ def _sound_strip(bpy, compat, scene, audio: Path, frame: int):
 
 
 def cmd_generate(args) -> int:
-    import bpy
-
-    ext = load_extension()
-    from importlib import import_module
-
-    generate = import_module(f"{PACKAGE}.addon.generate")
-    compat = import_module(f"{PACKAGE}.addon.compat")
-    strip_audio = import_module(f"{PACKAGE}.addon.strip_audio")
+    paths = check_generate(args)
+    bpy = _import_bpy()
+    generate, compat, strip_audio = _addon("generate"), _addon("compat"), _addon("strip_audio")
+    errors = _core("errors")
     t0 = time.monotonic()
-    if args.blend:
-        bpy.ops.wm.open_mainfile(filepath=str(Path(args.blend).resolve()))
+    if paths.blend:
+        bpy.ops.wm.open_mainfile(filepath=str(paths.blend))
     scene = bpy.context.scene
-    audio = Path(args.audio).resolve()
-    if not audio.is_file():
-        raise generate.AudioError(f"audio file not found: {audio}")
-    armature = _import_rig(bpy, args.rig)
+    armature = _import_rig(bpy, args.rig, paths.rig_file)
     if args.fps:  # after the import: Blender's FBX importer sets the scene rate to the file's
-        render = import_module(f"{PACKAGE}.addon.render")
-        scene.render.fps, scene.render.fps_base = render.fps_fraction(args.fps)
+        scene.render.fps, scene.render.fps_base = _addon("render").fps_fraction(args.fps)
     start = int(args.start_frame) if args.start_frame is not None else scene.frame_start
     options = generate.GenerateOptions(
         amplitude=args.amplitude, smoothing=not args.no_smoothing, bones=args.bones,
@@ -147,37 +419,41 @@ def cmd_generate(args) -> int:
         print(f"\rgenerating: {100 * fraction:5.1f} %", end="", flush=True)
 
     if strip_audio.has_audio_support():
-        strip = _sound_strip(bpy, compat, scene, audio, start)
+        strip = _sound_strip(bpy, compat, scene, paths.audio, start)
         job = generate.generate_gestures(bpy.context, armature=armature, strip=strip,
                                          options=options, progress=progress)
     else:
-        job = generate.generate_gestures(bpy.context, armature=armature, audio_path=str(audio),
+        job = generate.generate_gestures(bpy.context, armature=armature, audio_path=str(paths.audio),
                                          options=options, progress=progress)
     print()
     first, last = job.action.frame_range
+    if last > FRAME_RANGE[1]:
+        raise errors.GestureError(f"the motion ends at frame {last:.0f}, past Blender's last frame "
+                                  f"{FRAME_RANGE[1]}: choose an earlier --start-frame or a lower --fps")
     scene.frame_start, scene.frame_end = int(first), int(round(last))
-    out = Path(args.out).resolve()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    bpy.ops.wm.save_as_mainfile(filepath=str(out))
-    print(f"wrote {out}")
-    if args.bvh:
-        bvh_export = import_module(f"{PACKAGE}.ddcccae_core.bvh_export")
-        path = bvh_export.write_positions_bvh(args.bvh, job.positions(), fps=20.0)
-        print(f"wrote {path}")
-    if args.preview:
-        render = import_module(f"{PACKAGE}.addon.render")
-        path = render.render_preview(bpy.context, args.preview, armature=armature,
-                                     resolution=args.resolution, engine=args.engine)
-        print(f"wrote {path}")
+    with _outputs() as output:
+        blend_tmp = output(paths.out)
+        try:  # a copy: the open file keeps its name, and relative paths stay right (same folder)
+            bpy.ops.wm.save_as_mainfile(filepath=str(blend_tmp), copy=True)
+        except RuntimeError as err:
+            raise errors.OutputError(f"cannot write {paths.out}: {str(err).strip().splitlines()[0]}") from None
+        if paths.bvh:
+            _core("bvh_export").write_positions_bvh(output(paths.bvh), job.positions(), fps=20.0)
+        if paths.preview:
+            _addon("render").render_preview(bpy.context, output(paths.preview), armature=armature,
+                                            resolution=args.resolution, engine=args.engine)
+    for path in (paths.out, paths.bvh, paths.preview):
+        if path:
+            print(f"wrote {path}")
     print(f"done in {time.monotonic() - t0:.1f} s")
-    del ext
     return 0
 
 
-def _worker_command(out: Path) -> list[str]:
-    """How to start one more renderer like this one: Blender itself, or this Python with bpy."""
-    import bpy
+# ----------------------------------------------------------------------------- stimuli
 
+
+def _worker_command(bpy, out: Path) -> list[str]:
+    """How to start one more renderer like this one: Blender itself, or this Python with bpy."""
     script = str(Path(__file__).resolve())
     if bpy.app.binary_path:  # inside a Blender executable
         return [bpy.app.binary_path, "-b", "--factory-startup", "-P", script, "--",
@@ -185,75 +461,158 @@ def _worker_command(out: Path) -> list[str]:
     return [sys.executable, script, "render-job", "--out", str(out)]
 
 
+def check_stimuli(args) -> tuple[Path, Path, int, int]:
+    """stimuli's options and paths before anything is written: (plan, out, shard i, n)."""
+    errors, stimuli = _core("errors"), _core("stimuli")
+    if not JOBS_RANGE[0] <= args.jobs <= JOBS_RANGE[1]:
+        raise errors.GestureError(f"--jobs must be from {JOBS_RANGE[0]} to {JOBS_RANGE[1]} renderer "
+                                  f"processes, got {args.jobs}")
+    i, n = stimuli.parse_shard(args.shard) if args.shard is not None else (1, 1)
+    plan = _input_file(args.plan, "plan", (".toml",))
+    out = Path(args.out).absolute()
+    if out.exists() and not out.is_dir():
+        raise errors.OutputError(f"--out {out} is a file, not a folder")
+    folder = out
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
+        raise errors.OutputError(f"--out {out}: {folder} is not a writable folder")
+    return plan, out, i, n
+
+
+def _signal_name(returncode: int) -> str:
+    try:
+        return signal.Signals(-returncode).name
+    except ValueError:
+        return f"signal {-returncode}"
+
+
+@dataclass
+class _Attempt:
+    proc: object
+    job: dict
+    number: int  # 1 = first try
+    started: float
+    tmpdir: Path
+    partial: tuple[Path, ...]
+
+
 def cmd_stimuli(args) -> int:
-    """Render every job of a study plan (or of one shard), ``--jobs`` at a time."""
+    """Render every job of a study plan (or of one shard), ``--jobs`` at a time.
+
+    A job whose renderer process dies (a signal, or an exit without an ``error:`` line) is
+    started again, at most :data:`RETRIES` times, each death logged with its signal and the
+    end of its stderr; a renderer that died after its video was complete and verified counts
+    as done. An interrupt kills the renderers and removes their partial files; the next run
+    resumes with the jobs whose videos are not complete."""
     import json
     import subprocess
+    import tempfile
 
-    load_extension()
-    from importlib import import_module
-
-    stimuli = import_module(f"{PACKAGE}.ddcccae_core.stimuli")
-    video = import_module(f"{PACKAGE}.ddcccae_core.video")
-    out = Path(args.out).resolve()
-    study = stimuli.write_study(args.plan, out)
-    i, n = stimuli.parse_shard(args.shard) if args.shard else (1, 1)
+    plan, out, i, n = check_stimuli(args)
+    stimuli, video = _core("stimuli"), _core("video")
+    study = stimuli.write_study(plan, out)
     jobs = stimuli.shard(study.jobs, i, n)
+    bpy = _import_bpy()
 
-    def done(job):
-        return video.is_complete(out / job["output"], duration_s=round(job["duration_s"] * job["render"]["fps"])
-                                 / job["render"]["fps"], with_audio=job["with_audio"], fps=job["render"]["fps"])
+    def frames_s(job) -> float:
+        return round(job["duration_s"] * job["render"]["fps"]) / job["render"]["fps"]
 
-    pending = [j for j in jobs if not done(j)]
+    def complete(job, path=None) -> bool:
+        return video.is_complete(path or out / job["output"], duration_s=frames_s(job),
+                                 with_audio=job["with_audio"], fps=job["render"]["fps"])
+
+    pending = [j for j in jobs if not complete(j)]
     total = len(jobs)
     print(f"stimuli: shard {i}/{n}: {total} jobs, {total - len(pending)} already complete, "
           f"{len(pending)} to render with {args.jobs} process(es)", flush=True)
-    cmd = _worker_command(out)
+    cmd = _worker_command(bpy, out)
     env = dict(os.environ)
     # Share the cores between the renderers instead of oversubscribing them: Mesa's software
     # OpenGL (llvmpipe, what Workbench uses without a GPU) starts a thread per core in every
     # process. A rate set by the user wins.
-    env.setdefault("LP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // max(args.jobs, 1))))
-    running: list[tuple[subprocess.Popen, dict, float]] = []
+    env.setdefault("LP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // args.jobs)))
+    env["PYTHONFAULTHANDLER"] = "1"  # a renderer that crashes names the Python line it was on
+    running: list[_Attempt] = []
     failed: list[str] = []
     finished = total - len(pending)
     t0 = time.monotonic()
     durations: list[float] = []
-    queue = list(pending)
+    queue = [(job, 1) for job in pending]
+
+    def start(job, number):
+        # Its own temporary folder: Blender's session folder (and a crash log) land there and
+        # go with it even when the renderer is killed.
+        tmpdir = RUN.add_dir(tempfile.mkdtemp(prefix=f"ddcccae-render-{job['id']}-"))
+        partial = tuple(RUN.add_file(out / ".partial" / f"{job['id']}{ext}") for ext in (".mp4", ".wav"))
+        with RUN.lock:
+            proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                    text=True, env=dict(env, TMPDIR=str(tmpdir)))
+            RUN.procs.add(proc)
+        proc.stdin.write(json.dumps(job))
+        proc.stdin.close()
+        running.append(_Attempt(proc, job, number, time.monotonic(), tmpdir, partial))
+
+    def forget(attempt):
+        with RUN.lock:
+            RUN.procs.discard(attempt.proc)
+            shutil.rmtree(attempt.tmpdir, ignore_errors=True)
+            RUN.dirs.discard(attempt.tmpdir)
+            for path in attempt.partial:
+                path.unlink(missing_ok=True)
+                RUN.files.discard(path)
+
     while queue or running:
         while queue and len(running) < args.jobs:
-            job = queue.pop(0)
-            proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                    stderr=subprocess.PIPE, text=True, env=env)
-            proc.stdin.write(json.dumps(job))
-            proc.stdin.close()
-            running.append((proc, job, time.monotonic()))
+            start(*queue.pop(0))
         time.sleep(0.2)
-        for entry in list(running):
-            proc, job, started = entry
+        for attempt in list(running):
+            proc, job = attempt.proc, attempt.job
             if proc.poll() is None:
                 continue
-            running.remove(entry)
-            stdout, stderr = proc.stdout.read(), proc.stderr.read()
+            running.remove(attempt)
+            # Small outputs (a job's log is a few lines), so reading after the exit cannot block.
+            proc.stdout.read()
+            stderr = proc.stderr.read()
             proc.stdout.close()
             proc.stderr.close()
-            finished += 1
-            took = time.monotonic() - started
-            durations.append(took)
-            if proc.returncode != 0 or not done(job):
-                reason = next((line for line in reversed(stderr.splitlines()) if line.startswith("error:")),
-                              stderr.strip().splitlines()[-1] if stderr.strip() else f"exit {proc.returncode}")
+            took = time.monotonic() - attempt.started
+            error_line = next((ln for ln in reversed(stderr.splitlines()) if ln.startswith("error:")), None)
+            status, note = "done", ""
+            if proc.returncode != 0 and complete(job, attempt.partial[0]) and not complete(job):
+                os.replace(attempt.partial[0], out / job["output"])  # died after a verified render
+            if proc.returncode == 0 and complete(job):
+                pass
+            elif complete(job):
+                note = (f" (its renderer then died with {_signal_name(proc.returncode)}"
+                        if proc.returncode < 0 else f" (its renderer then exited {proc.returncode}") \
+                    + "; the video is complete and verified, so it counts)"
+            elif error_line is None and attempt.number <= RETRIES:
+                how = _signal_name(proc.returncode) if proc.returncode < 0 else f"exit {proc.returncode}"
+                tail = "\n".join(f"    | {ln}" for ln in stderr.strip().splitlines()[-12:])
+                print(f"[{finished}/{total}] {job['id']}: renderer died ({how}) after {took:.1f} s; "
+                      f"retrying ({attempt.number + 1} of {RETRIES + 1}); its stderr ended:\n{tail}", flush=True)
+                forget(attempt)
+                queue.insert(0, (job, attempt.number + 1))
+                continue
+            else:
+                how = _signal_name(proc.returncode) if proc.returncode < 0 else f"exit {proc.returncode}"
+                reason = error_line or (f"renderer died ({how}) {attempt.number} times; last stderr: "
+                                        + (stderr.strip().splitlines() or ["(none)"])[-1])
                 failed.append(f"{job['id']}: {reason}")
+                status = "FAILED"
+            forget(attempt)
+            finished += 1
+            durations.append(took)
             left = len(queue) + len(running)
-            eta = (sum(durations) / len(durations)) * left / max(args.jobs, 1)
-            print(f"[{finished}/{total}] {job['id']} {'FAILED' if failed and failed[-1].startswith(job['id']) else 'done'} "
-                  f"in {took:.1f} s; about {eta:.0f} s left", flush=True)
-            del stdout
+            eta = (sum(durations) / len(durations)) * left / args.jobs
+            print(f"[{finished}/{total}] {job['id']} {status} in {took:.1f} s{note}; about {eta:.0f} s left",
+                  flush=True)
     print(f"stimuli: {total - len(failed)}/{total} complete in {time.monotonic() - t0:.1f} s -> {out / 'videos'}")
     if failed:
         for line in failed:
             print(f"failed: {line}", file=sys.stderr)
-        raise RuntimeError(f"{len(failed)} of {total} stimuli failed")
+        raise StimuliFailed(f"{len(failed)} of {total} stimuli failed")
     return 0
 
 
@@ -261,25 +620,41 @@ def cmd_render_job(args) -> int:
     """Worker: render the one job given as JSON on stdin (started by ``stimuli``)."""
     import json
 
-    load_extension()
-    from importlib import import_module
-
-    stimuli_render = import_module(f"{PACKAGE}.addon.stimuli_render")
+    _import_bpy()
     job = json.loads(sys.stdin.read())
-    stimuli_render.render_job(job, Path(args.out))
+    out = Path(args.out)
+    for ext in (".mp4", ".wav"):  # an interrupted render leaves neither behind
+        RUN.add_file(out / ".partial" / f"{job['id']}{ext}")
+    _addon("stimuli_render").render_job(job, out)
     return 0
 
 
+# ----------------------------------------------------------------------------- main
+
+COMMANDS = {"generate": cmd_generate, "stimuli": cmd_stimuli, "render-job": cmd_render_job}
+
+
+def _one_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(_argv() if argv is None else argv)
+    """Run one command; returns the exit status (see the module's docstring)."""
     try:
-        return {"generate": cmd_generate, "stimuli": cmd_stimuli, "render-job": cmd_render_job}[args.command](args)
-    except Exception as err:  # one line for the user; the exit status says it failed
+        _watch_signals()
+        args = build_parser().parse_args(_argv() if argv is None else argv)
+        return COMMANDS[args.command](args)
+    except KeyboardInterrupt:  # only before the watcher runs, or when main() is called in a thread
+        print("interrupted", file=sys.stderr)
+        return 130
+    except Exception as err:
         if os.environ.get("DDCCCAE_DEBUG"):
             raise
-        message = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        print(f"error: {message}", file=sys.stderr)
-        return 1
+        print(f"error: {_one_line(err)}", file=sys.stderr)
+        return 2 if isinstance(err, (UsageError, _core("errors").GestureError)) else 1
+    finally:
+        RUN.cleanup()
 
 
 if __name__ == "__main__":
