@@ -15,7 +15,7 @@ import os
 import bpy
 import numpy as np
 
-from ..ddcccae_core import bvh_export
+from ..ddcccae_core import bvh_export, files
 from ..ddcccae_core.errors import GestureError
 from ..ddcccae_core.runtime import GenerationCancelled
 from . import compat, generate, preferences, properties, render
@@ -23,6 +23,15 @@ from . import compat, generate, preferences, properties, render
 #: Generated motion per armature (name -> (T, 45, 3) at 20 fps), for Export BVH. Kept in
 #: memory only: the keys in the Action are what is saved with the .blend.
 LAST_MOTION: dict[str, np.ndarray] = {}
+
+
+def default_output_path(context, obj, suffix: str) -> str:
+    """``<output folder>/<object name><suffix>``, the name made safe for a file name first:
+    an object may be called ``/etc/x``, ``../../x`` or ``a/b``, and the file must still land
+    in the output folder (:func:`bpy.path.clean_name`: every character but A-Z, a-z, 0-9
+    becomes ``_``)."""
+    name = bpy.path.clean_name(obj.name) or "armature"
+    return os.path.join(preferences.output_directory(context), name + suffix)
 
 
 def chosen_strip(context):
@@ -170,10 +179,12 @@ class DDCCCAE_OT_export_bvh(bpy.types.Operator):
 
     def execute(self, context):
         arm = chosen_armature(context)
-        path = self.filepath or os.path.join(preferences.output_directory(context), f"{arm.name}.bvh")
+        path = bpy.path.abspath(self.filepath or default_output_path(context, arm, ".bvh"))
         try:
             os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-            out = bvh_export.write_positions_bvh(bpy.path.abspath(path), LAST_MOTION[arm.name])
+            with files.atomic_path(path) as tmp:  # a failed write leaves an older file whole
+                bvh_export.write_positions_bvh(tmp, LAST_MOTION[arm.name])
+            out = path
         except (GestureError, OSError) as err:
             self.report({'ERROR'}, str(err))
             return {'CANCELLED'}
@@ -206,12 +217,17 @@ class DDCCCAE_OT_render_preview(bpy.types.Operator):
 
     def execute(self, context):
         arm = chosen_armature(context)
-        path = self.filepath or os.path.join(preferences.output_directory(context), f"{arm.name}_preview.mp4")
+        path = bpy.path.abspath(self.filepath or default_output_path(context, arm, "_preview.mp4"))
+        if not path.lower().endswith(".mp4"):
+            path = os.path.splitext(path)[0] + ".mp4"  # the movie writer makes MP4 only
         try:
-            out = render.render_preview(context, path, armature=arm,
-                                        resolution=(self.resolution_x, self.resolution_y),
-                                        fps=self.fps or None, engine=self.engine,
-                                        report=lambda m: self.report({'INFO'}, m))
+            os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+            with files.atomic_path(path) as tmp:  # an older video stays whole until this one is
+                render.render_preview(context, tmp, armature=arm,
+                                      resolution=(self.resolution_x, self.resolution_y),
+                                      fps=self.fps or None, engine=self.engine,
+                                      report=lambda m: self.report({'INFO'}, m))
+            out = path
         except (GestureError, OSError, RuntimeError) as err:
             self.report({'ERROR'}, str(err))
             return {'CANCELLED'}

@@ -237,7 +237,7 @@ def test_batch_failure_is_one_line(tmp_path):
     done = subprocess.run([sys.executable, str(ROOT / "addon" / "batch.py"), "generate", "--audio",
                            str(tmp_path / "missing.wav"), "--rig", str(GENEA2020_FBX), "--out", str(tmp_path / "o.blend")],
                           capture_output=True, text=True, timeout=300)
-    assert done.returncode == 1
+    assert done.returncode == 2  # a mistake in the input
     lines = done.stderr.strip().splitlines()
     assert lines[-1].startswith("error:") and "missing.wav" in lines[-1]
     assert "Traceback" not in done.stderr

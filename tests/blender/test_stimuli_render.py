@@ -122,5 +122,5 @@ def test_bad_plan_exits_with_one_line(tmp_path):
     plan = tmp_path / "bad.toml"
     plan.write_text("[study]\nname = 'x'\n")
     done = _batch("stimuli", str(plan), "--out", str(tmp_path / "o"))
-    assert done.returncode == 1
+    assert done.returncode == 2  # a mistake in the plan
     assert done.stderr.strip().startswith("error:") and len(done.stderr.strip().splitlines()) == 1

@@ -1,0 +1,203 @@
+"""addon/batch.py refuses bad input with one line and destroys nothing; failed writes and
+Ctrl-C leave the old outputs whole and nothing behind (no temporary files, no Blender
+temporary folder in the system temp dir).
+
+Every case runs the real script in its own process, as a user runs it, in a folder that
+already holds outputs of an earlier run (``o.blend``, ``p.mp4``, ``o.bvh``) and with its own
+system temp dir (``TMPDIR``), so that anything a run leaves behind shows.
+"""
+
+import os
+import resource
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import bpy
+import pytest
+
+from tests.support import FIXTURES, GENEA2020_FBX, ROOT
+
+BATCH = ROOT / "addon" / "batch.py"
+SPEECH = FIXTURES / "speech" / "arctic_a0007.wav"  # 4.0 s
+OLD = {"o.blend": b"an earlier .blend", "p.mp4": b"an earlier preview", "o.bvh": b"an earlier BVH"}
+
+
+@pytest.fixture
+def folder(tmp_path):
+    """A folder with earlier outputs, odd inputs and its own temp dir."""
+    for name, data in OLD.items():
+        (tmp_path / name).write_bytes(data)
+    (tmp_path / "empty.wav").write_bytes(b"")
+    (tmp_path / "speech.blend").write_bytes(SPEECH.read_bytes())  # speech under a .blend name
+    (tmp_path / "a.txt").write_text("not a folder")
+    (tmp_path / "dir.wav").mkdir()
+    (tmp_path / "dir.fbx").mkdir()
+    (tmp_path / "dir.blend").mkdir()
+    (tmp_path / "dir.bvh").mkdir()
+    (tmp_path / "dir.toml").mkdir()
+    (tmp_path / "rig.bvh").write_bytes(b"HIERARCHY\n")
+    (tmp_path / "garbage.fbx").write_bytes(b"this is not an FBX file\n" * 10)
+    (tmp_path / "plan.toml").write_text("[study]\nname = 'x'\n")
+    (tmp_path / "systmp").mkdir()
+    return tmp_path
+
+
+def snapshot(folder: Path) -> dict:
+    """Every file and folder under ``folder`` with its bytes (None for folders)."""
+    return {str(p.relative_to(folder)): (None if p.is_dir() else p.read_bytes())
+            for p in sorted(folder.rglob("*"))}
+
+
+def run_batch(folder: Path, args, **kwargs):
+    env = dict(os.environ, TMPDIR=str(folder / "systmp"))
+    env.pop("DDCCCAE_DEBUG", None)
+    return subprocess.run([sys.executable, str(BATCH), *args], cwd=folder, capture_output=True, text=True,
+                          timeout=300, env=env, **kwargs)
+
+
+def assert_refused(done, folder: Path, before: dict, status: int, words: str):
+    error_lines = [ln for ln in done.stderr.splitlines() if ln.startswith("error:")]
+    assert done.returncode == status, done.stderr[-2000:]
+    assert len(error_lines) == 1, done.stderr[-2000:]
+    assert all(w.lower() in error_lines[0].lower() for w in words.split("|")), error_lines[0]
+    assert "Traceback" not in done.stderr and "Traceback" not in done.stdout
+    assert snapshot(folder) == before  # old outputs byte for byte, no temp files, no new folders
+    assert not list((folder / "systmp").iterdir())  # Blender's temp folder went with the run
+
+
+
+def gen(*extra, audio=str(SPEECH), rig=str(GENEA2020_FBX), out="o.blend"):
+    return ["generate", "--audio", audio, "--rig", rig, "--out", out, *extra]
+
+
+# (arguments, words the error line must contain, separated by |). All of them fail before
+# bpy is imported (about 0.3 s each) unless marked in BPY_CASES.
+CASES = {
+    "no command": ([], "required|command"),
+    "unknown command": (["render"], "invalid choice"),
+    "generate without options": (["generate"], "required|--audio"),
+    "fps zero": (gen("--fps", "0"), "--fps|1 to 1000"),
+    "fps negative": (gen("--fps", "-5"), "--fps|1 to 1000"),
+    "fps huge": (gen("--fps", "1e9"), "--fps|1 to 1000"),
+    "fps nan": (gen("--fps", "nan"), "--fps"),
+    "fps text": (gen("--fps", "fast"), "--fps|invalid"),
+    "start frame huge": (gen("--start-frame", "1e12"), "--start-frame|0 to 1048574"),
+    "start frame negative": (gen("--start-frame", "-1"), "--start-frame"),
+    "start frame inf": (gen("--start-frame", "inf"), "--start-frame"),
+    "amplitude inf": (gen("--amplitude", "inf"), "--amplitude|0 to 10"),
+    "amplitude negative": (gen("--amplitude", "-1"), "--amplitude"),
+    "amplitude nan": (gen("--amplitude", "nan"), "--amplitude"),
+    "resolution zero with preview": (gen("--resolution", "0x0", "--preview", "p.mp4"), "--resolution|0x0"),
+    "resolution odd": (gen("--resolution", "641x360", "--preview", "p.mp4"), "--resolution|even"),
+    "resolution huge": (gen("--resolution", "100000x100000"), "--resolution|7680"),
+    "resolution text": (gen("--resolution", "big"), "--resolution|640x360"),
+    "engine unknown": (gen("--engine", "POVRAY"), "--engine|invalid choice"),
+    "bones unknown": (gen("--bones", "LEGS"), "--bones|invalid choice"),
+    "audio missing": (gen(audio="missing.wav"), "--audio|missing.wav|not found"),
+    "audio is a directory": (gen(audio="dir.wav"), "--audio|is a directory"),
+    "audio empty": (gen(audio="empty.wav"), "--audio|empty"),
+    "out is the audio": (gen(audio=str(SPEECH), out=str(SPEECH)), "--out|.blend"),
+    "out is the audio, same suffix": (gen(audio="speech.blend", out="speech.blend"), "--out|also an input"),
+    "out wrong suffix": (gen(out="o.txt"), "--out|.blend"),
+    "out is a directory": (gen(out="dir.blend"), "--out|directory"),
+    "out under a file": (gen(out="a.txt/o.blend"), "--out|not a folder"),
+    "preview wrong suffix": (gen("--preview", "p.avi"), "--preview|.mp4"),
+    "preview under a file": (gen("--preview", "a.txt/sub/p.mp4"), "--preview|not a folder"),
+    "preview in an unwritable folder": (gen("--preview", "/proc/1/p.mp4"), "--preview"),
+    "bvh wrong suffix": (gen("--bvh", "o.txt"), "--bvh|.bvh"),
+    "bvh is a directory": (gen("--bvh", "dir.bvh"), "--bvh|directory"),
+    "bvh is the rig": (gen("--bvh", "rig.bvh", rig="rig.bvh"), "--bvh|also an input"),
+    "blend missing": (gen("--blend", "missing.blend"), "--blend|not found"),
+    "blend wrong suffix": (gen("--blend", "a.txt"), "--blend|.blend"),
+    "rig file missing": (gen(rig="missing.fbx"), "--rig|missing.fbx|not found"),
+    "rig is a directory": (gen(rig="dir.fbx"), "--rig|directory"),
+    "rig empty name": (gen(rig=" "), "--rig"),
+    "model folder missing": (gen("--model", "nomodel"), "--model|does not exist"),
+    "bone map file missing": (gen("--bone-map", "missing.json"), "--bone-map|not found"),
+    "jobs zero": (["stimuli", "plan.toml", "--out", "study", "--jobs", "0"], "--jobs|1 to 64"),
+    "jobs negative": (["stimuli", "plan.toml", "--out", "study", "--jobs", "-1"], "--jobs|1 to 64"),
+    "jobs huge": (["stimuli", "plan.toml", "--out", "study", "--jobs", "100000"], "--jobs|1 to 64"),
+    "jobs text": (["stimuli", "plan.toml", "--out", "study", "--jobs", "two"], "--jobs|invalid"),
+    "shard zero": (["stimuli", "plan.toml", "--out", "study", "--shard", "0/2"], "--shard"),
+    "shard past the end": (["stimuli", "plan.toml", "--out", "study", "--shard", "3/2"], "--shard"),
+    "shard text": (["stimuli", "plan.toml", "--out", "study", "--shard", "half"], "--shard"),
+    "plan missing": (["stimuli", "missing.toml", "--out", "study"], "plan|not found"),
+    "plan is a directory": (["stimuli", "dir.toml", "--out", "study"], "plan|directory"),
+    "plan wrong suffix": (["stimuli", "a.txt", "--out", "study"], "plan|.toml"),
+    "stimuli out is a file": (["stimuli", "plan.toml", "--out", "a.txt"], "--out|is a file"),
+    "plan without segments": (["stimuli", "plan.toml", "--out", "study"], "plan.toml"),
+    # These get as far as Blender (bpy imported, its temp folder made): ~2 s each.
+    "rig object not in the file": (gen(rig="NoSuchArmature"), "--rig|NoSuchArmature"),
+    "rig file that is not an FBX": (gen(rig="garbage.fbx"), "--rig|garbage.fbx"),
+}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_bad_input_is_refused_with_one_line(folder, name):
+    args, words = CASES[name]
+    before = snapshot(folder)
+    done = run_batch(folder, args)
+    assert_refused(done, folder, before, 2, words)
+
+
+def test_a_failed_write_leaves_the_old_blend_whole(folder):
+    """A file-size limit (as a full disk): saving the .blend fails half-way; the earlier
+    o.blend stays byte for byte, and no temporary file is left."""
+    before = snapshot(folder)
+    limit = 200_000  # bytes: well below the .blend with the character (~600 kB)
+
+    def small_files():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    done = run_batch(folder, gen("--bvh", "o.bvh"), preexec_fn=small_files)
+    assert_refused(done, folder, before, 2, "o.blend")
+
+
+def test_ctrl_c_during_the_preview_render_stops_at_once_and_keeps_the_old_files(folder):
+    """SIGINT while the preview renders: exit 130 within 2 s with one line, the earlier
+    .blend, BVH and MP4 unchanged, no partial video, no temporary files or folders."""
+    before = snapshot(folder)
+    env = dict(os.environ, TMPDIR=str(folder / "systmp"))
+    proc = subprocess.Popen([sys.executable, str(BATCH), *gen("--bvh", "o.bvh", "--preview", "p.mp4",
+                                                              "--resolution", "640x360")],
+                            cwd=folder, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        for line in proc.stdout:  # the render has started once this line is out
+            if line.startswith("rendering"):
+                break
+        else:
+            pytest.fail(f"the preview render never started: {proc.stderr.read()[-2000:]}")
+        time.sleep(1.0)  # well inside the ~90-frame render
+        assert proc.poll() is None
+        sent = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=30)
+        took = time.monotonic() - sent
+        stderr = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, stderr[-2000:]
+    assert took < 2.0, f"exited {took:.2f} s after SIGINT"
+    assert stderr.strip().splitlines()[-1] == "interrupted"
+    assert "Traceback" not in stderr and not any(ln.startswith("error:") for ln in stderr.splitlines())
+    assert snapshot(folder) == before
+    assert not list((folder / "systmp").iterdir())
+
+
+def test_a_good_run_leaves_only_its_outputs(folder):
+    """The outputs replace the earlier ones; nothing else appears (no temporary files, and
+    Blender's own temp folder is gone although the script ends with os._exit)."""
+    before = snapshot(folder)
+    done = run_batch(folder, gen("--bvh", "o.bvh"))
+    assert done.returncode == 0, done.stderr[-2000:]
+    after = snapshot(folder)
+    assert set(after) == set(before)
+    assert after["o.bvh"].startswith(b"HIERARCHY")
+    bpy.ops.wm.open_mainfile(filepath=str(folder / "o.blend"))  # a whole .blend with the keys
+    assert any(o.type == "ARMATURE" and o.animation_data and o.animation_data.action for o in bpy.data.objects)
+    assert after["p.mp4"] == before["p.mp4"]  # not asked for: untouched
+    assert not list((folder / "systmp").iterdir())
