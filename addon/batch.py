@@ -175,11 +175,12 @@ def _watch_signals() -> None:
     def watch():
         sig = reader.recv(1)[0]
         status, word = _SIGNALS.get(sig, (128 + sig, "interrupted"))
-        RUN.cleanup()
-        print(f"\n{word}", file=sys.stderr, flush=True)
-        with contextlib.suppress(Exception):
-            sys.stdout.flush()
-        os._exit(status)
+        with RUN.lock:  # held to the end: the main thread makes nothing new after the clean-up
+            RUN.cleanup()
+            print(f"\n{word}", file=sys.stderr, flush=True)
+            with contextlib.suppress(Exception):
+                sys.stdout.flush()
+            os._exit(status)
 
     threading.Thread(target=watch, name="batch-signal-watch", daemon=True).start()
     watch.sockets = (reader, writer)  # kept alive with the thread
@@ -487,6 +488,17 @@ def _signal_name(returncode: int) -> str:
         return f"signal {-returncode}"
 
 
+def _stderr_tail(stderr: str, n: int = 30) -> list[str]:
+    """The part of a dead renderer's stderr that says where it died: from the C library's
+    message (``free(): ...``) or faulthandler's ``Fatal Python error`` on, else its last lines."""
+    lines = [ln for ln in stderr.strip().splitlines()
+             if not ln.startswith(("EGL Error", "Extension modules:"))]  # noise of every run
+    start = next((i for i, ln in enumerate(lines) if ln.startswith("Fatal Python error")), None)
+    if start is not None and start > 0 and not lines[start - 1].startswith(("Fatal", "  File")):
+        start -= 1  # the line before it is the C library's own message
+    return lines[start:start + n] if start is not None else lines[-n:]
+
+
 @dataclass
 class _Attempt:
     proc: object
@@ -541,11 +553,11 @@ def cmd_stimuli(args) -> int:
     queue = [(job, 1) for job in pending]
 
     def start(job, number):
-        # Its own temporary folder: Blender's session folder (and a crash log) land there and
-        # go with it even when the renderer is killed.
-        tmpdir = RUN.add_dir(tempfile.mkdtemp(prefix=f"ddcccae-render-{job['id']}-"))
-        partial = tuple(RUN.add_file(out / ".partial" / f"{job['id']}{ext}") for ext in (".mp4", ".wav"))
-        with RUN.lock:
+        with RUN.lock:  # nothing is made between an interrupt's clean-up and the exit
+            # Its own temporary folder: Blender's session folder (and a crash log) land there
+            # and go with it even when the renderer is killed.
+            tmpdir = RUN.add_dir(tempfile.mkdtemp(prefix=f"ddcccae-render-{job['id']}-"))
+            partial = tuple(RUN.add_file(out / ".partial" / f"{job['id']}{ext}") for ext in (".mp4", ".wav"))
             proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                     text=True, env=dict(env, TMPDIR=str(tmpdir)))
             RUN.procs.add(proc)
@@ -589,9 +601,9 @@ def cmd_stimuli(args) -> int:
                     + "; the video is complete and verified, so it counts)"
             elif error_line is None and attempt.number <= RETRIES:
                 how = _signal_name(proc.returncode) if proc.returncode < 0 else f"exit {proc.returncode}"
-                tail = "\n".join(f"    | {ln}" for ln in stderr.strip().splitlines()[-12:])
+                tail = "\n".join(f"    | {ln}" for ln in _stderr_tail(stderr))
                 print(f"[{finished}/{total}] {job['id']}: renderer died ({how}) after {took:.1f} s; "
-                      f"retrying ({attempt.number + 1} of {RETRIES + 1}); its stderr ended:\n{tail}", flush=True)
+                      f"retrying ({attempt.number + 1} of {RETRIES + 1}); from its stderr:\n{tail}", flush=True)
                 forget(attempt)
                 queue.insert(0, (job, attempt.number + 1))
                 continue

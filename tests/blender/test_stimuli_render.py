@@ -1,9 +1,14 @@
 """Rendering a MUSHRA-style study (addon/batch.py stimuli): every planned video exists, is
 complete (streams, length), carries only its blinded id in its name, and a re-run resumes."""
 
+import contextlib
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 
@@ -66,14 +71,67 @@ def _batch(*args):
     return subprocess.run([sys.executable, str(BATCH), *args], capture_output=True, text=True, timeout=900)
 
 
+def _renderers(pid: int) -> list[int]:
+    """The renderer processes ``batch.py stimuli`` (process ``pid``) has started."""
+    kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    found = []
+    for kid in kids:
+        with contextlib.suppress(OSError):
+            if b"render-job" in Path(f"/proc/{kid}/cmdline").read_bytes():
+                found.append(int(kid))
+    return found
+
+
+def _complete(out: Path, plan: Path) -> int:
+    jobs = stimuli.expand(stimuli.load_plan(plan)).jobs
+    return sum(video.is_complete(out / j["output"], duration_s=1.25, with_audio=AUDASPACE, fps=20) for j in jobs)
+
+
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
+    """The study rendered as a researcher's run may go: a renderer dies (SIGABRT, as glibc's
+    ``free(): corrupted unsorted chunks`` abort does) and its job is retried; Ctrl-C stops the
+    study after its first video, leaving no partial file and no temporary folder; the same
+    command then resumes and renders the rest."""
     folder = tmp_path_factory.mktemp("study")
     plan = folder / "plan.toml"
     plan.write_text(PLAN.format(root=ROOT, rig=GENEA2020_FBX, fixtures=FIXTURES, with_audio=str(AUDASPACE).lower()))
     out = folder / "out"
+    systmp = folder / "systmp"
+    systmp.mkdir()
+    proc = subprocess.Popen([sys.executable, str(BATCH), "stimuli", str(plan), "--out", str(out), "--jobs", "2"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, TMPDIR=str(systmp)))
+    try:
+        deadline = time.monotonic() + 300
+        while not _renderers(proc.pid) and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.1)
+        time.sleep(1.0)  # inside its import or render
+        victim = _renderers(proc.pid)[0]
+        os.kill(victim, signal.SIGABRT)
+        lines = []
+        for line in proc.stdout:
+            lines.append(line)
+            if " done in " in line:  # the first video is there: interrupt the rest
+                break
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=30)
+        lines += proc.stdout.readlines()
+        stderr = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    first_run = "".join(lines)
+    assert proc.returncode == 130, first_run[-3000:] + stderr[-3000:]
+    assert stderr.strip().splitlines()[-1] == "interrupted" and "Traceback" not in stderr
+    assert "renderer died (SIGABRT)" in first_run and "retrying (2 of 3)" in first_run
+    assert "Fatal Python error: Aborted" in first_run  # its stderr tail, with the Python line it was on
+    assert not list((out / ".partial").glob("*")) and not list(systmp.iterdir())
+    rendered = _complete(out, plan)
+    assert rendered >= 1
     done = _batch("stimuli", str(plan), "--out", str(out), "--jobs", "2")
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert f"{rendered} already complete, {10 - rendered} to render" in done.stdout
     return plan, out, done.stdout
 
 
@@ -94,7 +152,7 @@ def test_every_planned_video_is_complete_and_blinded(study):
         assert streams["video"]["duration"] == pytest.approx(1.25, abs=0.06)
         assert ("audio" in streams) == AUDASPACE
         assert key["stimuli"][job["id"]]["condition"] in conditions
-    assert "10/10" in stdout and "left" in stdout  # progress across the study
+    assert "[10/10]" in stdout and "left" in stdout  # progress across the study
 
 
 def test_rerun_skips_complete_videos_and_redoes_a_broken_one(study):
