@@ -1,6 +1,8 @@
 """The exported BVH (Trinity skeleton, 20 fps) reads back to the same positions in Blender's
 own BVH importer and in the core's parser."""
 
+from pathlib import Path
+
 import bpy
 import numpy as np
 import pytest
@@ -37,3 +39,32 @@ def test_blender_importer_and_core_parser_agree(generated, tmp_path):
         worst = max(worst, float(np.abs(back - core[frame]).max()))
     assert worst < 1e-3  # cm
     assert parsed.n_frames == len(generated) and parsed.fps == 20.0
+
+
+def test_export_bvh_default_name_stays_in_the_output_folder(extension, generated, tmp_path):
+    """Export BVH names the file after the armature; an armature called like an absolute or
+    a climbing path must still write into the output folder, and nowhere else."""
+    import tempfile
+
+    operators = extension.module("addon.operators")
+    prefs = extension.module("addon.preferences").preferences()
+    out_dir = tmp_path / "gestures"
+    outside = Path(tempfile.mkdtemp(prefix="ddx"))  # short: object names hold 63 bytes
+    names = {"../escaped": "___escaped.bvh", f"{outside}/evil": f"{bpy.path.clean_name(str(outside))}_evil.bvh"}
+    prefs.output_dir = str(out_dir)
+    try:
+        for name, expected in names.items():
+            arm = bpy.data.objects.new(name, bpy.data.armatures.new("rig"))
+            bpy.context.scene.collection.objects.link(arm)
+            bpy.context.view_layer.objects.active = arm
+            assert arm.name == name
+            operators.LAST_MOTION[arm.name] = generated
+            assert bpy.ops.ddcccae.export_bvh() == {'FINISHED'}
+            assert bvh.read_bvh(out_dir / expected).n_frames == len(generated)
+    finally:
+        prefs.output_dir = ""
+        for name in names:
+            operators.LAST_MOTION.pop(name, None)
+    assert sorted(p.name for p in out_dir.iterdir()) == sorted(names.values())  # no temporary files
+    assert not (tmp_path / "escaped.bvh").exists() and not list(outside.iterdir())
+    outside.rmdir()
