@@ -177,14 +177,13 @@ def _watch_signals() -> None:
         status, word = _SIGNALS.get(sig, (128 + sig, "interrupted"))
         with RUN.lock:  # held to the end: the main thread makes nothing new after the clean-up
             RUN.cleanup()
-            print(f"\n{word}", file=sys.stderr, flush=True)
             with contextlib.suppress(Exception):
-                sys.stdout.flush()
+                print(flush=True)  # ends a "generating: … %" progress line
+            print(word, file=sys.stderr, flush=True)
             os._exit(status)
 
     threading.Thread(target=watch, name="batch-signal-watch", daemon=True).start()
-    watch.sockets = (reader, writer)  # kept alive with the thread
-    _watch_signals.sockets = watch.sockets
+    _watch_signals.sockets = (reader, writer)  # kept open for the life of the process
 
 
 @contextlib.contextmanager
