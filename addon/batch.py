@@ -46,21 +46,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = "ddcccae_gestures"
 
-# ----------------------------------------------------------------------------- limits
-# The allowed range of every number the batch command takes (docs/blender.md, "Batch").
-# The frame rate and picture size bounds are those of ddcccae_core's CLI; the frame bound is
-# Blender's own (a scene frame lies in 0..MAXFRAME = 1048574).
-FPS_RANGE = (1.0, 1000.0)  # frames per second
-AMPLITUDE_RANGE = (0.0, 10.0)  # motion scale around the mean pose
-FRAME_RANGE = (0, 1_048_574)  # first keyed frame; the last one must fit too
-RESOLUTION_RANGE = (16, 7680)  # preview width and height, pixels, even
-JOBS_RANGE = (1, 64)  # renderer processes at once (each a Blender of ~0.3-1 GB)
-#: A stimulus job whose renderer process dies (a signal, or an exit without an ``error:``
-#: line) is started again at most this many times.
-RETRIES = 2
-RIG_SUFFIXES = (".fbx", ".glb", ".gltf", ".bvh")
-
-
 def load_extension():
     """The repository as the extension package (relative imports need a package)."""
     if PACKAGE in sys.modules:
@@ -86,6 +71,22 @@ def _addon(name: str):
 
     load_extension()
     return import_module(f"{PACKAGE}.addon.{name}")
+
+
+# ----------------------------------------------------------------------------- limits
+# The allowed range of every number the batch command takes (docs/blender.md, "Batch").
+# The frame rate and picture size bounds are the project's (ddcccae_core/limits.py); the
+# frame bound is Blender's own (a scene frame lies in 0..MAXFRAME = 1048574).
+_LIMITS = _core("limits")
+FPS_RANGE = (_LIMITS.FPS_MIN, _LIMITS.FPS_MAX)  # frames per second
+AMPLITUDE_RANGE = (0.0, 10.0)  # motion scale around the mean pose
+FRAME_RANGE = (0, 1_048_574)  # first keyed frame; the last one must fit too
+RESOLUTION_RANGE = (16, _LIMITS.MAX_RESOLUTION)  # preview width and height, pixels, even
+JOBS_RANGE = (1, 64)  # renderer processes at once (each a Blender of ~0.3-1 GB)
+#: A stimulus job whose renderer process dies (a signal, or an exit without an ``error:``
+#: line) is started again at most this many times.
+RETRIES = 2
+RIG_SUFFIXES = (".fbx", ".glb", ".gltf", ".bvh")
 
 
 def _argv() -> list[str]:
@@ -247,6 +248,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="motion scale around the mean pose, %g to %g (default 1)" % AMPLITUDE_RANGE)
     g.add_argument("--no-smoothing", action="store_true", help="skip the post-filter")
     g.add_argument("--bones", choices=["ALL", "ARMS", "NO_HEAD"], default="ALL")
+    g.add_argument("--style", default="matched",
+                   help="matched (default: motion matching on a library) or model (the model's output as it is)")
+    g.add_argument("--library", default="",
+                   help="motion library for --style matched: a .npz or the name of one of your libraries "
+                        "(default: the bundled one)")
+    g.add_argument("--variety", type=float, default=0.5, help="0..1: long continuous clips (0) to frequent cuts (1)")
+    g.add_argument("--seed", type=int, default=0, help="seed of the library search (same seed, same motion)")
     g.add_argument("--resolution", type=_resolution, default=(640, 360),
                    help="preview size, e.g. 640x360 (even, %d to %d each)" % RESOLUTION_RANGE)
     g.add_argument("--engine", choices=["WORKBENCH", "EEVEE", "CYCLES"], default="WORKBENCH")
@@ -347,6 +355,8 @@ def check_generate(args) -> GeneratePaths:
     inputs = [audio, blend, rig_file]
     if args.bone_map.lower().endswith(".json"):
         inputs.append(_input_file(args.bone_map, "--bone-map"))
+    if args.library.lower().endswith(".npz"):
+        inputs.append(_input_file(args.library, "--library"))
     if args.model:
         model = Path(args.model).absolute()
         if not model.is_dir():
@@ -404,6 +414,13 @@ def cmd_generate(args) -> int:
     generate, compat, strip_audio = _addon("generate"), _addon("compat"), _addon("strip_audio")
     errors = _core("errors")
     t0 = time.monotonic()
+    options = generate.GenerateOptions(
+        amplitude=args.amplitude, smoothing=not args.no_smoothing, bones=args.bones,
+        bone_map=args.bone_map, model_dir=args.model, start_frame=args.start_frame,
+        style=args.style, library=args.library, variety=args.variety, seed=args.seed)
+    options.check()  # every option's type and range, before the scene is touched
+    if options.style == "matched":  # a missing or corrupt library, too (kept loaded for the run)
+        generate.library_files.load_library(options.library)
     if paths.blend:
         bpy.ops.wm.open_mainfile(filepath=str(paths.blend))
     scene = bpy.context.scene
@@ -411,9 +428,6 @@ def cmd_generate(args) -> int:
     if args.fps:  # after the import: Blender's FBX importer sets the scene rate to the file's
         scene.render.fps, scene.render.fps_base = _addon("render").fps_fraction(args.fps)
     start = int(args.start_frame) if args.start_frame is not None else scene.frame_start
-    options = generate.GenerateOptions(
-        amplitude=args.amplitude, smoothing=not args.no_smoothing, bones=args.bones,
-        bone_map=args.bone_map, model_dir=args.model, start_frame=args.start_frame)
 
     def progress(fraction):
         print(f"\rgenerating: {100 * fraction:5.1f} %", end="", flush=True)

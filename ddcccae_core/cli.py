@@ -6,36 +6,62 @@
     train --config TOML --data DIR --out DIR      train a system (resumes OUT/checkpoint.pt); [--system mfcc|dcccae|d-dcccae]
     export CKPT --out DIR [--metrics JSON] [--card TOML]
                                                   checkpoint -> model.json + weights.npz for the numpy runtime
-    generate AUDIO [--model DIR] -o OUT.npy|.bvh  positions (T, 45, 3) at 20 fps, or a Trinity-skeleton BVH
+    generate AUDIO [--model DIR] [--style matched|model] [--library LIB] [--variety 0..1] [--seed N] -o OUT.npy|.bvh
+                                                  positions (T, 45, 3) at 20 fps, or a Trinity-skeleton BVH
     evaluate --model DIR [--model DIR ...] --data DIR [--out DIR]
                                                   the paper's Table 2, GENEA metrics, Table 1's embedding rows
     plan PLAN.toml --out DIR                      a perceptual study: jobs.json, key.json/csv, HEMVIP configs, rating page
     ratings RESULTS.json... --out DIR [--key KEY] Table 3 (median/mean with 0.01 CIs), pairwise Wilcoxon tests, box plot
+    library build BVH_OR_DIR... --out LIB.npz [--mirror] [--joint-map NAME] [--licence TEXT]
+                                                  a motion library (20 fps model space) for matched generation
+    library info [LIB.npz]                        a library's frames, clips, joints and sources (default: bundled)
 
-Errors from bad input print one line (``error: ...``) on stderr and exit with status 2.
+Bad input and failures (README, docs/limits.md): every user mistake - a bad option, a
+missing or malformed file, a number out of its range, an output that cannot be written -
+prints one line ``error: ...`` on stderr and exits with status 2, before any output is
+touched; Ctrl-C prints ``interrupted`` and exits with status 130. Outputs are written to a
+temporary file and moved into place only when complete, so nothing that was there is
+damaged by a failed or interrupted run.
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
 
+from . import limits
 from .errors import GestureError
+from .files import check_output_dir, check_output_path, write_npy
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with the project's contract: a usage mistake is one ``error:`` line, exit 2
+    (the default prints the whole usage text first)."""
+
+    def error(self, message: str):
+        command = self.prog.removeprefix("python -m ddcccae_core").strip()
+        self.exit(2, f"error: {command + ': ' if command else ''}{message} (see --help)\n")
+
+
+def _output(path: str, *inputs, suffixes=(".npy",)) -> Path:
+    """-o checked before any work: writable, not a folder or device, none of the inputs."""
+    return check_output_path(path, what="-o", suffixes=suffixes, inputs=inputs, create_parent=True)
 
 
 def _save_npy(path: str, array: np.ndarray) -> None:
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    np.save(out, np.ascontiguousarray(array, dtype=np.float32), allow_pickle=False)
+    out = write_npy(path, np.ascontiguousarray(array, dtype=np.float32))
     print(f"wrote {out} {tuple(array.shape)} float32")
 
 
 def cmd_features(args) -> int:
     from . import audio, features
 
+    _output(args.output, args.audio)
     samples, sr = audio.load_audio(args.audio)
     if args.kind == "mfcc":
         out = features.mfcc(samples, sr)
@@ -48,6 +74,7 @@ def cmd_features(args) -> int:
 def cmd_positions(args) -> int:
     from . import bvh
 
+    _output(args.output, args.motion)
     motion = bvh.read_bvh(args.motion)
     _save_npy(args.output, bvh.upper_body_positions(motion, fps=args.fps))
     return 0
@@ -79,6 +106,7 @@ def cmd_train(args) -> int:
 def cmd_export(args) -> int:
     from . import export
 
+    check_output_dir(args.out)  # before the metrics, the card and the checkpoint are read
     metrics = None
     if args.metrics:
         import json
@@ -87,6 +115,9 @@ def cmd_export(args) -> int:
             metrics = json.loads(Path(args.metrics).read_text(encoding="utf-8"))
         except (OSError, ValueError) as err:
             raise GestureError(f"{args.metrics}: cannot read metrics JSON ({err})") from None
+        if not isinstance(metrics, dict):
+            raise GestureError(f"{args.metrics}: metrics must be a JSON object (evaluate --out's "
+                               f"evaluation.json), got {type(metrics).__name__}")
     card = None
     if args.card:
         from .train import load_card
@@ -97,19 +128,37 @@ def cmd_export(args) -> int:
     return 0
 
 
-def cmd_generate(args) -> int:
-    from . import audio, runtime
+def _ranged(value: str, option: str, kind, low, high):
+    """``value`` parsed as ``kind`` (float or int) in [low, high]; RangeError naming ``option``."""
+    return limits.option(option, low, high, integer=kind is int)(value)
 
+
+def cmd_generate(args) -> int:
+    from . import audio, files, matching, runtime
+
+    # every option and the output path are checked before anything is loaded or computed
+    if args.style not in matching.STYLES:
+        raise GestureError(f"--style must be {' or '.join(matching.STYLES)}, got {args.style!r}")
+    variety = _ranged(args.variety, "--variety", float, 0.0, 1.0)
+    seed = _ranged(args.seed, "--seed", int, 0, 2**32 - 1)
+    out = _output(args.output, args.audio, args.library, suffixes=(".npy", ".bvh"))
     model = runtime.load_model(args.model)
+    lib = None
+    if args.style == "matched":
+        from . import library
+
+        lib = library.load(args.library)  # None: the bundled library; LibraryError names the file
     samples, sr = audio.load_audio(args.audio)
-    positions = runtime.generate(model, samples, sr)
-    if str(args.output).lower().endswith(".bvh"):
+    options = matching.MatchOptions(variety=variety, seed=seed)
+    positions = matching.generate(model, samples, sr, style=args.style, library=lib, options=options)
+    if out.suffix.lower() == ".bvh":
         from .bvh_export import write_positions_bvh
 
-        path = write_positions_bvh(args.output, positions, fps=runtime.FPS)
-        print(f"wrote {path} ({len(positions)} frames at 20 fps, Trinity skeleton)")
+        write_positions_bvh(out, positions, fps=runtime.FPS)  # atomic (bvh.write_bvh)
+        print(f"wrote {out} ({len(positions)} frames at 20 fps, Trinity skeleton, style {args.style})")
     else:
-        _save_npy(args.output, positions)
+        files.write_npy(out, np.ascontiguousarray(positions, dtype=np.float32))
+        print(f"wrote {out} {tuple(positions.shape)} float32 (style {args.style})")
     return 0
 
 
@@ -137,10 +186,27 @@ def cmd_ratings(args) -> int:
     return 0
 
 
+def cmd_library(args) -> int:
+    from . import library
+
+    if args.action == "info":
+        print(library.describe(library.load(args.library)))
+        return 0
+    from .files import check_output_path
+
+    files = library.find_sources(args.sources)
+    out = check_output_path(args.out, what="--out", suffixes=(".npz",), inputs=files)
+    lib = library.build(files, mirror=args.mirror, joint_map=args.joint_map, licence=args.licence)
+    library.save(lib, out)
+    print(f"wrote {out} ({lib.n_frames} frames = {lib.seconds:.1f} s at 20 fps, {lib.n_clips} clip(s), "
+          f"{int(lib.joint_mask.sum())} of 45 joints carried)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m ddcccae_core", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = Parser(prog="python -m ddcccae_core", description=__doc__,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
 
     p = sub.add_parser("features", help="speech features at 20 fps")
     p.add_argument("--kind", choices=["mfcc", "wave"], default="mfcc")
@@ -151,7 +217,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("positions", help="upper-body joint positions from a BVH at 20 fps")
     p.add_argument("motion", help="BVH file with the Trinity/BEAT/ZEGGS joint names")
     p.add_argument("-o", "--output", required=True, help="output .npy")
-    p.add_argument("--fps", type=float, default=20.0, help="output frame rate (default 20)")
+    p.add_argument("--fps", type=limits.option("--fps", limits.FPS_MIN, limits.FPS_MAX), default=20.0,
+                   help=f"output frame rate, {limits.FPS_MIN:g} to {limits.FPS_MAX:g} (default 20)")
     p.set_defaults(func=cmd_positions)
 
     p = sub.add_parser("analyse", help="Table 1: local CCA between speech features and motion")
@@ -182,6 +249,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("generate", help="speech -> upper-body motion")
     p.add_argument("audio", help="WAV/FLAC/OGG, any rate and channel count")
     p.add_argument("--model", help="model folder (default: the bundled model)")
+    p.add_argument("--style", default="matched",
+                   help="matched (default: motion matching on the model's prediction, real capture's "
+                        "amplitude) or model (the model's output as it is)")
+    p.add_argument("--library", help="motion library .npz for --style matched (default: the bundled BEAT library)")
+    p.add_argument("--variety", default="0.5",
+                   help="0..1: 0 favours long continuous clips, 1 frequent cuts (default 0.5)")
+    p.add_argument("--seed", default="0", help="0..4294967295: the same seed gives the same motion (default 0)")
     p.add_argument("-o", "--output", required=True, help="OUT.npy (positions (T, 45, 3)) or OUT.bvh")
     p.set_defaults(func=cmd_generate)
 
@@ -203,20 +277,60 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("results", nargs="+", help="results JSON from the rating page or HEMVIP-style sessions")
     p.add_argument("--key", help="the study's key.json (default: key.json beside the first results file)")
     p.add_argument("--out", required=True, help="folder for table.md, table.csv, pairwise.md/.csv, boxplot.png")
-    p.add_argument("--alpha", type=float, default=0.01, help="confidence level of the CIs (default 0.01)")
-    p.add_argument("--alpha-pairwise", type=float, default=0.05,
+    p.add_argument("--alpha", type=limits.option("--alpha", limits.ALPHA_MIN, limits.ALPHA_MAX), default=0.01,
+                   help="confidence level of the CIs (default 0.01)")
+    p.add_argument("--alpha-pairwise", type=limits.option("--alpha-pairwise", limits.ALPHA_MIN, limits.ALPHA_MAX),
+                   default=0.05,
                    help="family-wise level of the Holm-corrected tests (default 0.05)")
     p.set_defaults(func=cmd_ratings)
+
+    p = sub.add_parser("library", help="motion libraries for matched generation: build from BVH, info")
+    lib_sub = p.add_subparsers(dest="action", required=True)
+    q = lib_sub.add_parser("build", help="build a library (.npz) from BVH files and/or folders")
+    q.add_argument("sources", nargs="+", metavar="BVH_OR_DIR", help="BVH files, or folders searched recursively")
+    q.add_argument("--out", required=True, help="library file to write (.npz)")
+    q.add_argument("--mirror", action="store_true", help="add each source's left/right mirror image")
+    q.add_argument("--joint-map", help="bone-map preset name or .json file for the BVH joint names "
+                                       "(default: detect from presets/bonemaps)")
+    q.add_argument("--licence", default="", help="licence text stored for every source (default: the "
+                                                 "first line of a LICENSE file beside the BVH, if any)")
+    q.set_defaults(func=cmd_library)
+    q = lib_sub.add_parser("info", help="print a library's size, joints and sources")
+    q.add_argument("library", nargs="?", help="library file (.npz; default: the bundled library)")
+    q.set_defaults(func=cmd_library)
     return parser
 
 
+def _write_errors_not_signals() -> None:
+    # Over a file-size limit (ulimit -f) the kernel kills the writer with SIGXFSZ before the
+    # temporary file can be removed; ignored, the write fails with EFBIG instead and the run
+    # ends with one error line and nothing left behind.
+    if hasattr(signal, "SIGXFSZ") and threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split()) or "unknown error"
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """Run one command; returns the exit status (0, 2 for bad input, 130 for Ctrl-C)."""
+    _write_errors_not_signals()
     try:
+        args = build_parser().parse_args(argv)  # option types raise RangeError (a GestureError)
         return args.func(args)
     except GestureError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        print(f"error: {_one_line(err)}", file=sys.stderr)
+    except OSError as err:  # a file the checks could not foresee (vanished, I/O error, disk full)
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"error: {where}{_one_line(err.strerror or err)}", file=sys.stderr)
+    except MemoryError:
+        print("error: out of memory (the input is too large for this machine; see docs/limits.md)",
+              file=sys.stderr)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    return 2
 
 
 if __name__ == "__main__":
