@@ -185,9 +185,7 @@ class DDCCCAE_OT_export_bvh(bpy.types.Operator):
         path = bpy.path.abspath(self.filepath or default_output_path(context, arm, ".bvh"))
         try:
             os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-            with files.atomic_path(path) as tmp:  # a failed write leaves an older file whole
-                bvh_export.write_positions_bvh(tmp, LAST_MOTION[arm.name])
-            out = path
+            out = bvh_export.write_positions_bvh(path, LAST_MOTION[arm.name])  # atomic (bvh.write_bvh)
         except (GestureError, OSError) as err:
             self.report({'ERROR'}, str(err))
             return {'CANCELLED'}
