@@ -45,14 +45,15 @@ def test_generate_with_a_library_file_and_the_model_style(tmp_path, pymo_library
     (["--variety", "1.5"], "variety must be between 0 and 1, got 1.5"),
     (["--variety", "nan"], "variety must be a finite number"),
     (["--seed", "-3"], "seed must be an integer from 0 to 4294967295, got -3"),
-    (["--style", "model", "--library", "x.npz"], "a library is used by style 'matched' only"),
+    (["--style", "model", "--library", str(library.BUNDLED_LIBRARY)], "a library is used by style 'matched' only"),
+    (["--style", "model", "--library", "x.npz"], "x.npz: file not found"),
 ])
 def test_bad_style_options_are_one_line_and_write_nothing(tmp_path, flags, message):
     out = tmp_path / "o.blend"
     done = _batch("generate", "--audio", str(SPEECH), "--rig", str(GENEA2020_FBX), "--out", str(out), *flags)
-    assert done.returncode == 1
-    last = done.stderr.strip().splitlines()[-1]
-    assert last.startswith("error: ") and message in last and "Traceback" not in done.stderr
+    assert done.returncode == 2  # a mistake in the input (docs/blender.md, exit statuses)
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], done.stderr
     assert not out.exists()
 
 
@@ -63,7 +64,8 @@ def test_a_corrupt_library_file_is_refused_and_left_as_it_was(tmp_path):
     out = tmp_path / "o.blend"
     done = _batch("generate", "--audio", str(SPEECH), "--rig", str(GENEA2020_FBX), "--out", str(out),
                   "--library", str(broken))
-    assert done.returncode == 1 and "broken.npz" in done.stderr.strip().splitlines()[-1]
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(lines) == 1 and "broken.npz" in lines[0], done.stderr
     assert broken.read_bytes() == content and not out.exists()
 
 
