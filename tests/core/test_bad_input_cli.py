@@ -121,6 +121,12 @@ def _cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
 
 
+def _sigint_as_in_a_terminal() -> None:
+    # A test run started in the background of a script (`cmd &`, nohup) inherits SIGINT
+    # ignored, and Python then keeps ignoring it; a user's terminal gives the default.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_exits_130_with_one_line_and_keeps_the_old_output(tmp_path):
     samples, sr = soundfile.read(SPEECH, dtype="float32")
     long_audio = tmp_path / "long.wav"
@@ -128,7 +134,8 @@ def test_ctrl_c_exits_130_with_one_line_and_keeps_the_old_output(tmp_path):
     existing = tmp_path / "existing.bvh"
     existing.write_bytes(SENTINEL)
     proc = subprocess.Popen([sys.executable, "-m", "ddcccae_core", "generate", str(long_audio), "-o", str(existing)],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_sigint_as_in_a_terminal)
     try:
         # Interrupt once the imports are done (~0.9 s of CPU) and the generation is running.
         deadline = time.monotonic() + 60
