@@ -128,19 +128,12 @@ def cmd_export(args) -> int:
     return 0
 
 
-def _ranged(value: str, option: str, kind, low, high):
-    """``value`` parsed as ``kind`` (float or int) in [low, high]; RangeError naming ``option``."""
-    return limits.option(option, low, high, integer=kind is int)(value)
-
-
 def cmd_generate(args) -> int:
     from . import audio, files, matching, runtime
 
     # every option and the output path are checked before anything is loaded or computed
     if args.style not in matching.STYLES:
         raise GestureError(f"--style must be {' or '.join(matching.STYLES)}, got {args.style!r}")
-    variety = _ranged(args.variety, "--variety", float, 0.0, 1.0)
-    seed = _ranged(args.seed, "--seed", int, 0, 2**32 - 1)
     out = _output(args.output, args.audio, args.library, suffixes=(".npy", ".bvh"))
     model = runtime.load_model(args.model)
     lib = None
@@ -149,7 +142,7 @@ def cmd_generate(args) -> int:
 
         lib = library.load(args.library)  # None: the bundled library; LibraryError names the file
     samples, sr = audio.load_audio(args.audio)
-    options = matching.MatchOptions(variety=variety, seed=seed)
+    options = matching.MatchOptions(variety=args.variety, seed=args.seed)
     positions = matching.generate(model, samples, sr, style=args.style, library=lib, options=options)
     if out.suffix.lower() == ".bvh":
         from .bvh_export import write_positions_bvh
@@ -253,9 +246,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="matched (default: motion matching on the model's prediction, real capture's "
                         "amplitude) or model (the model's output as it is)")
     p.add_argument("--library", help="motion library .npz for --style matched (default: the bundled BEAT library)")
-    p.add_argument("--variety", default="0.5",
+    p.add_argument("--variety", default=0.5, type=limits.option("--variety", 0.0, 1.0),
                    help="0..1: 0 favours long continuous clips, 1 frequent cuts (default 0.5)")
-    p.add_argument("--seed", default="0", help="0..4294967295: the same seed gives the same motion (default 0)")
+    p.add_argument("--seed", default=0, type=limits.option("--seed", 0, 2**32 - 1, integer=True), help="0..4294967295: the same seed gives the same motion (default 0)")
     p.add_argument("-o", "--output", required=True, help="OUT.npy (positions (T, 45, 3)) or OUT.bvh")
     p.set_defaults(func=cmd_generate)
 
