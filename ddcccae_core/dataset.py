@@ -17,7 +17,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from . import audio, bvh, features, skeleton
+from . import audio, bvh, features, metrics, skeleton, vad
 from .errors import DatasetError
 
 #: Model frame rate (Hz) of every stream.
@@ -54,6 +54,9 @@ class Take:
     speech: ``(T, D)`` float32 features at ``fps`` (D = 39 for ``mfcc``, 500 for ``wave``).
     motion: ``(T, 45, 3)`` float32 Hips-relative joint positions (BVH axes, corpus units).
     start: index of frame 0 within the whole source take (non-zero for split parts).
+    voice: ``(T,)`` bool, somebody speaks (:func:`vad.voice_activity` of the take's audio),
+        or None when not known (treated as speech throughout).
+    energy: ``(T,)`` float64 log RMS energy per 50 ms frame (:func:`metrics.log_energy`), or None.
     """
 
     name: str
@@ -62,6 +65,8 @@ class Take:
     fps: float = FPS
     kind: str = "mfcc"
     start: int = 0
+    voice: np.ndarray | None = None
+    energy: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
@@ -74,7 +79,9 @@ class Take:
     def part(self, begin: int, end: int, suffix: str) -> "Take":
         """Frames ``[begin, end)`` as their own take, named ``<name>/<suffix>``."""
         return replace(self, name=f"{self.name}/{suffix}", speech=self.speech[begin:end],
-                       motion=self.motion[begin:end], start=self.start + begin)
+                       motion=self.motion[begin:end], start=self.start + begin,
+                       voice=None if self.voice is None else self.voice[begin:end],
+                       energy=None if self.energy is None else self.energy[begin:end])
 
 
 def _warn(message: str) -> None:
@@ -192,8 +199,10 @@ def load_take(pair: Pair, *, kind: str = "mfcc", report: Report | None = None) -
     if abs(len(speech) - len(motion)) > FPS:
         (report or _warn)(f"{pair.name}: speech is {len(speech) / FPS:.1f} s but motion {len(motion) / FPS:.1f} s; "
                           f"using the first {n / FPS:.1f} s of both")
+    voice = vad.fit_frames(vad.voice_activity(samples, sr).speech, n)
+    energy = metrics.log_energy(samples, sr, n)
     return Take(pair.name, np.ascontiguousarray(speech[:n]), np.ascontiguousarray(motion[:n]),
-                fps=FPS, kind=kind)
+                fps=FPS, kind=kind, voice=voice, energy=energy)
 
 
 def _progress(items, enabled: bool, desc: str):
@@ -250,3 +259,31 @@ def split_validation(takes: Iterable[Take], seconds: float = VALID_SECONDS, *,
     if mirror:
         train = train + [mirror_take(t) for t in train]
     return train, valid
+
+
+def textgrid_words(path) -> list[tuple[float, float, str]]:
+    """The non-empty intervals of the first IntervalTier of a Praat TextGrid (long text form, as
+    BEAT ships word timings): ``(start s, end s, label)`` in file order. DatasetError for a file
+    that is not such a TextGrid."""
+    import re
+
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError as err:
+        raise DatasetError(f"{path}: cannot read ({err.strerror or err})") from None
+    tiers = re.split(r'class = "IntervalTier"', text)
+    if len(tiers) < 2 or 'Object class = "TextGrid"' not in text:
+        raise DatasetError(f"{path}: not a Praat TextGrid with an interval tier")
+    found = re.findall(r'xmin = ([-\d.eE+]+)\s*xmax = ([-\d.eE+]+)\s*text = "((?:[^"]|"")*)"', tiers[1])
+    return [(float(a), float(b), label.replace('""', '"')) for a, b, label in found if label.strip()]
+
+
+def word_frames(words: Iterable[tuple[float, float, str]], n_frames: int) -> np.ndarray:
+    """``(n_frames,)`` bool at 20 fps: the speech-feature row ``t`` (centred at ``t/20 + 0.05`` s)
+    lies inside a word."""
+    centre = np.arange(int(n_frames)) / FPS + 0.05
+    out = np.zeros(int(n_frames), bool)
+    for a, b, _ in words:
+        out |= (centre >= a) & (centre < b)
+    return out
