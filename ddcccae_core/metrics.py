@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import FeatureError
+from .skeleton import JOINT_INDEX
 
 #: Default local-CCA segment length in frames (10 s at 20 fps).
 LOCAL_CCA_SEGMENT = 200
@@ -363,3 +364,85 @@ def wrist_amplitude(positions) -> float:
     if not width > 0:
         raise FeatureError("wrist_amplitude: the shoulders coincide (shoulder width 0)")
     return float(wrists.std(axis=0).mean() / width)
+
+
+# --------------------------------------------------------------------------------------
+# Speech-following measures (docs/metrics.md, "Motion that follows the speech")
+
+#: A pause frame: its log RMS energy lies more than ln 30 below the file's 95th percentile ...
+PAUSE_BELOW = float(np.log(30.0))
+#: ... in a run of at least this many seconds.
+PAUSE_MIN_S = 1.0
+#: Envelopes are moving means over this many seconds.
+ENVELOPE_S = 0.5
+
+
+def wrist_speed(positions) -> np.ndarray:
+    """``(T-1,)`` speed of both wrists, the two wrists' speeds added, cm per frame (positions
+    ``(T, 45, 3)``, cm): the BEAT speaker's is 5.5 while he talks."""
+    p = _as_positions("positions", positions, min_frames=2)
+    w = p[:, [JOINT_INDEX[j] for j in WRIST_JOINTS]].astype(np.float64)
+    return np.sqrt((np.diff(w, axis=0) ** 2).sum(axis=2)).sum(axis=1)
+
+
+def longest_still(positions, moving, *, threshold: float = 1e-3) -> int:
+    """The longest run of frames (20 fps) in which a joint that ``moving`` ``(45,)`` bool marks
+    moves less than ``threshold`` cm per frame: a frozen pose shows as a long run."""
+    p = _as_positions("positions", positions, min_frames=2).astype(np.float64)
+    still = np.sqrt((np.diff(p, axis=0) ** 2).sum(axis=2))[:, np.asarray(moving, bool)] < threshold
+    worst = 0
+    for col in still.T:
+        m = np.concatenate([[False], col, [False]])
+        edges = np.flatnonzero(m[1:] != m[:-1])
+        if len(edges):
+            worst = max(worst, int((edges[1::2] - edges[::2]).max()))
+    return worst
+
+
+def log_energy(samples, sr: int, n_frames: int) -> np.ndarray:
+    """``(n_frames,)`` log RMS energy of the 50 ms frames ``[t/20, t/20 + 0.05)`` of mono audio."""
+    x = np.asarray(samples, dtype=np.float64).reshape(-1)
+    hop = sr / 20.0
+    out = np.full(int(n_frames), np.log(1e-10))
+    for t in range(int(n_frames)):
+        f = x[int(round(t * hop)):int(round((t + 1) * hop))]
+        if len(f):
+            out[t] = 0.5 * np.log(np.mean(f * f) + 1e-20)
+    return out
+
+
+def energy_pauses(energy) -> np.ndarray:
+    """``(T,)`` bool: frames in pauses (energy more than ln 30 below the 95th percentile, runs
+    of at least 1 s at 20 fps)."""
+    e = np.asarray(energy, dtype=np.float64)
+    low = e < np.percentile(e, 95.0) - PAUSE_BELOW
+    out = np.zeros(len(e), bool)
+    m = np.concatenate([[False], low, [False]])
+    edges = np.flatnonzero(m[1:] != m[:-1])
+    for a, b in zip(edges[::2], edges[1::2]):
+        if b - a >= PAUSE_MIN_S * 20:
+            out[a:b] = True
+    return out
+
+
+def _moving_mean(x: np.ndarray, n: int) -> np.ndarray:
+    k = np.ones(max(1, n)) / max(1, n)
+    return np.convolve(x, k, mode="valid")
+
+
+def speech_following(positions, energy) -> dict:
+    """How motion follows the voice. positions ``(T, 45, 3)`` cm at 20 fps; energy ``(T,)``
+    (:func:`log_energy` of the same audio). Returns ``pause_ratio`` (mean wrist speed in
+    pauses ≥ 1 s ÷ elsewhere; NaN without such pauses), ``energy_correlation`` (Pearson r of the
+    0.5 s moving means of wrist speed and log energy), ``pause_speed`` and ``speech_speed``
+    (cm per frame)."""
+    v = wrist_speed(positions)
+    e = np.asarray(energy, dtype=np.float64)[: len(v) + 1]
+    pause = energy_pauses(e)[1:len(v) + 1]
+    n = int(round(ENVELOPE_S * 20))
+    ev, ee = _moving_mean(v, n), _moving_mean(e[1:len(v) + 1], n)
+    r = float(np.corrcoef(ev, ee)[0, 1]) if len(ev) > 2 and ev.std() > 0 and ee.std() > 0 else float("nan")
+    sp = float(v[pause].mean()) if pause.any() else float("nan")
+    ss = float(v[~pause].mean()) if (~pause).any() else float("nan")
+    return {"pause_ratio": sp / ss if pause.any() and ss > 0 else float("nan"),
+            "energy_correlation": r, "pause_speed": sp, "speech_speed": ss}
