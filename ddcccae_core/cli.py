@@ -6,13 +6,14 @@
     train --config TOML --data DIR --out DIR      train a system (resumes OUT/checkpoint.pt); [--system mfcc|dcccae|d-dcccae]
     export CKPT --out DIR [--metrics JSON] [--card TOML]
                                                   checkpoint -> model.json + weights.npz for the numpy runtime
-    generate AUDIO [--model DIR] [--style matched|model] [--library LIB] [--variety 0..1] [--seed N] -o OUT.npy|.bvh
+    generate AUDIO [--model DIR] [--style matched|model] [--library LIB] [--variety 0..1] [--seed N]
+             [--no-rest] [--pause-seconds 0.3..10] -o OUT.npy|.bvh
                                                   positions (T, 45, 3) at 20 fps, or a Trinity-skeleton BVH
     evaluate --model DIR [--model DIR ...] --data DIR [--out DIR]
                                                   the paper's Table 2, GENEA metrics, Table 1's embedding rows
     plan PLAN.toml --out DIR                      a perceptual study: jobs.json, key.json/csv, HEMVIP configs, rating page
     ratings RESULTS.json... --out DIR [--key KEY] Table 3 (median/mean with 0.01 CIs), pairwise Wilcoxon tests, box plot
-    library build BVH_OR_DIR... --out LIB.npz [--mirror] [--joint-map NAME] [--licence TEXT]
+    library build BVH_OR_DIR... --out LIB.npz [--mirror] [--joint-map NAME] [--licence TEXT] [--idle BVH] [--derive-idle]
                                                   a motion library (20 fps model space) for matched generation
     library info [LIB.npz]                        a library's frames, clips, joints and sources (default: bundled)
 
@@ -142,7 +143,8 @@ def cmd_generate(args) -> int:
 
         lib = library.load(args.library)  # None: the bundled library; LibraryError names the file
     samples, sr = audio.load_audio(args.audio)
-    options = matching.MatchOptions(variety=args.variety, seed=args.seed)
+    options = matching.MatchOptions(variety=args.variety, seed=args.seed, rest=not args.no_rest,
+                                    pause_seconds=args.pause_seconds)
     positions = matching.generate(model, samples, sr, style=args.style, library=lib, options=options)
     if out.suffix.lower() == ".bvh":
         from .bvh_export import write_positions_bvh
@@ -189,7 +191,8 @@ def cmd_library(args) -> int:
 
     files = library.find_sources(args.sources)
     out = check_output_path(args.out, what="--out", suffixes=(".npz",), inputs=files)
-    lib = library.build(files, mirror=args.mirror, joint_map=args.joint_map, licence=args.licence)
+    lib = library.build(files, mirror=args.mirror, joint_map=args.joint_map, licence=args.licence,
+                        idle=args.idle, derive=args.derive_idle)
     library.save(lib, out)
     print(f"wrote {out} ({lib.n_frames} frames = {lib.seconds:.1f} s at 20 fps, {lib.n_clips} clip(s), "
           f"{int(lib.joint_mask.sum())} of 45 joints carried)")
@@ -249,6 +252,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variety", default=0.5, type=limits.option("--variety", 0.0, 1.0),
                    help="0..1: 0 favours long continuous clips, 1 frequent cuts (default 0.5)")
     p.add_argument("--seed", default=0, type=limits.option("--seed", 0, 2**32 - 1, integer=True), help="0..4294967295: the same seed gives the same motion (default 0)")
+    p.add_argument("--no-rest", action="store_true",
+                   help="keep gesturing through pauses (default: rest in pauses, --style matched)")
+    p.add_argument("--pause-seconds", default=0.7,
+                   type=limits.option("--pause-seconds", limits.PAUSE_SECONDS_MIN, limits.PAUSE_SECONDS_MAX),
+                   help="%g..%g: the shortest pause in which the hands settle (default 0.7)"
+                        % (limits.PAUSE_SECONDS_MIN, limits.PAUSE_SECONDS_MAX))
     p.add_argument("-o", "--output", required=True, help="OUT.npy (positions (T, 45, 3)) or OUT.bvh")
     p.set_defaults(func=cmd_generate)
 
@@ -287,6 +296,10 @@ def build_parser() -> argparse.ArgumentParser:
                                        "(default: detect from presets/bonemaps)")
     q.add_argument("--licence", default="", help="licence text stored for every source (default: the "
                                                  "first line of a LICENSE file beside the BVH, if any)")
+    q.add_argument("--idle", action="append", default=[], metavar="BVH",
+                   help="a source that is idle capture (standing, not gesturing), played in pauses; repeatable")
+    q.add_argument("--derive-idle", action="store_true",
+                   help="add idle motion derived from the first source (for libraries without idle capture)")
     q.set_defaults(func=cmd_library)
     q = lib_sub.add_parser("info", help="print a library's size, joints and sources")
     q.add_argument("library", nargs="?", help="library file (.npz; default: the bundled library)")

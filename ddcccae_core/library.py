@@ -350,7 +350,7 @@ def _licence_text(text) -> str:
 
 def from_clips(clips: Sequence[np.ndarray], *, names: Sequence[str], licences="",
                joint_mask=None, mirror: bool = False, details: Sequence[dict] | None = None,
-               cancel: Callable[[], bool] | None = None) -> MotionLibrary:
+               idle=False, cancel: Callable[[], bool] | None = None) -> MotionLibrary:
     """A library from clips already in model space at 20 fps.
 
     clips: sequence of ``(T_i, 45, 3)`` positions (any float dtype, any units/proportions;
@@ -360,7 +360,9 @@ def from_clips(clips: Sequence[np.ndarray], *, names: Sequence[str], licences=""
         or one per clip. joint_mask: ``(45,)`` bool for all clips, or ``(C, 45)`` one per
         clip; None = every joint carried. mirror: add each clip's left/right mirror image as
         its own clip, right after it. details: optional extra manifest fields per clip
-        (JSON-able dicts, e.g. the path, source frame rate, joint map).
+        (JSON-able dicts, e.g. the path, source frame rate, joint map). idle: one bool for
+        all clips or one per clip: idle clips (a person standing, not gesturing) are what the
+        matched style plays in pauses (``"idle": true`` in the manifest; their mirror too).
     Raises LibraryError: no clips, an empty clip, a mask without the arm joints, NaN/Inf in
     carried joints, wrong shapes, more than MAX_FRAMES frames.
     """
@@ -371,6 +373,7 @@ def from_clips(clips: Sequence[np.ndarray], *, names: Sequence[str], licences=""
     names = _as_list(names, n, "names")
     licences = [_licence_text(t) for t in _as_list(licences, n, "licences")]
     details = [{}] * n if details is None else _as_list(details, n, "details")
+    idle = [bool(idle)] * n if isinstance(idle, (bool, np.bool_)) else [bool(i) for i in _as_list(idle, n, "idle")]
     if joint_mask is None:
         masks = np.ones((n, N_JOINTS), dtype=bool)
     else:
@@ -436,6 +439,8 @@ def from_clips(clips: Sequence[np.ndarray], *, names: Sequence[str], licences=""
                      "seconds": round(len(data) / FPS, 3), "mirrored": mirrored,
                      "licence": licences[c], "joints_carried": int(m.sum()),
                      "unit_scale": scale}
+            if idle[c]:
+                entry["idle"] = True
             if on_parent.any():
                 entry["joints_on_parent"] = [JOINTS[k] for k in np.flatnonzero(
                     on_parent[skeleton.MIRROR] if mirrored else on_parent)]
@@ -583,7 +588,45 @@ def source_positions(path, *, joint_map=None) -> tuple[np.ndarray, np.ndarray, d
     return out, mask, details
 
 
+#: Derived idle clips (:func:`derive_idle`): seconds, the share of the capture's slow motion
+#: they keep, and the smoothing (s) that leaves only the slow part.
+IDLE_SECONDS = 30.0
+IDLE_SCALE = 0.15
+IDLE_SMOOTH_S = 1.5
+
+
+def derive_idle(positions: np.ndarray, *, seconds: float = IDLE_SECONDS) -> np.ndarray:
+    """Idle motion derived from a gesturing capture ``(T, 45, 3)`` (20 fps, model space, cm):
+    what a library without idle capture plays in pauses. Not captured idle motion.
+
+    The rest pose is the capture's own: among its calmest tenth of frames (wrist speed over
+    1 s), the one with the lowest hands. The motion is the capture's slow part (a moving mean
+    over ``IDLE_SMOOTH_S``) around its mean, at ``IDLE_SCALE`` of its size, added to that
+    pose: the hands and arms drift a few centimetres, as a standing person's do, and never
+    freeze. Returns ``(min(T, seconds·20), 45, 3)`` float64.
+    """
+    p = np.asarray(positions, dtype=np.float64)
+    T = len(p)
+    if T < 2:
+        raise LibraryError("a clip of one frame has no motion to derive idle motion from")
+    hands = [skeleton.JOINT_INDEX["RightHand"], skeleton.JOINT_INDEX["LeftHand"]]
+    speed = np.zeros(T)
+    speed[1:] = np.sqrt(((np.diff(p[:, hands], axis=0)) ** 2).sum(axis=2)).mean(axis=1)
+    k = max(1, int(FPS))
+    calm = np.convolve(speed, np.ones(k) / k, mode="same")
+    candidates = np.flatnonzero(calm <= np.percentile(calm, 10.0))
+    rest = p[candidates[np.argmin(p[candidates][:, hands, 1].mean(axis=1))]]
+    w = max(1, int(round(IDLE_SMOOTH_S * FPS)))
+    pad = np.concatenate([np.repeat(p[:1], w // 2, 0), p, np.repeat(p[-1:], w - 1 - w // 2, 0)])
+    c = np.cumsum(np.concatenate([np.zeros((1, N_JOINTS, 3)), pad]), axis=0)
+    slow = (c[w:] - c[:-w]) / w
+    n = int(min(T, max(2, round(seconds * FPS))))
+    slow = slow[:n]
+    return rest[None] + IDLE_SCALE * (slow - slow.mean(axis=0, keepdims=True))
+
+
 def build(sources, *, mirror: bool = False, joint_map=None, licence: str = "",
+          idle: Iterable = (), derive: bool = False,
           progress: Callable[[float], None] | None = None,
           cancel: Callable[[], bool] | None = None) -> MotionLibrary:
     """A library from BVH files and/or folders (searched recursively for ``*.bvh``).
@@ -595,8 +638,17 @@ def build(sources, *, mirror: bool = False, joint_map=None, licence: str = "",
     every source; empty = the first line of a LICENSE/LICENCE/COPYING file beside the BVH,
     if any. progress(fraction in 0..1) after each file; cancel() -> True raises
     LibraryCancelled before anything is returned. LibraryError naming the file otherwise.
+    idle: BVH files among the sources that are idle capture (standing, not gesturing;
+    LibraryError for one that is not a source). derive: add idle motion derived from the
+    first source (:func:`derive_idle`) as its own clip, for a library without idle capture.
     """
     files = find_sources(sources)
+    idle_files = set()
+    for path in idle:
+        found = [f for f in files if f.resolve() == Path(path).resolve()]
+        if not found:
+            raise LibraryError(f"--idle {path}: not one of the library's BVH sources")
+        idle_files.add(found[0])
     licence = _licence_text(licence)
     if joint_map is not None:  # an unknown name fails before any file is read
         joint_map = _preset(joint_map)
@@ -624,8 +676,19 @@ def build(sources, *, mirror: bool = False, joint_map=None, licence: str = "",
             progress((i + 1) / len(files))
     if cancel is not None and cancel():
         raise LibraryCancelled("cancelled")
+    flags = [f in idle_files for f in files]
+    if derive:
+        first = np.where(masks[0][None, :, None], clips[0], 0.0)
+        clips.append(derive_idle(first))
+        masks.append(masks[0])
+        names.append(f"{names[0]} (idle, derived)")
+        licences.append(licences[0])
+        details.append({"derived_from": names[0], "derived": "idle motion derived from the capture: "
+                        "its calmest low-hands pose plus its slow motion at "
+                        f"{IDLE_SCALE:g} of its size (library.derive_idle)"})
+        flags.append(True)
     return from_clips(clips, names=names, licences=licences, joint_mask=np.stack(masks),
-                      mirror=mirror, details=details, cancel=cancel)
+                      mirror=mirror, details=details, idle=flags, cancel=cancel)
 
 
 # ---------------------------------------------------------------------------------------

@@ -58,22 +58,24 @@ def _rewrite(src, dst, *, manifest=None, arrays=None, drop=()):
 
 def test_bundled_library_is_the_beat_take_and_its_mirror_and_matches_a_fresh_build(beat_positions):
     bundled = library.load()
-    fresh = library.build([BEAT], mirror=True, licence=BEAT_LICENCE)
+    fresh = library.build([BEAT], mirror=True, licence=BEAT_LICENCE, derive=True)
     assert library.BUNDLED_LIBRARY.stat().st_size < 5 * 1024 * 1024
     for name in ("positions", "clip_starts", "joint_mask", "bone_lengths"):
         assert np.array_equal(getattr(bundled, name), getattr(fresh, name)), name
-    assert [s["name"] for s in bundled.manifest["sources"]] == ["2_scott_0_1_1.bvh"] * 2
-    assert [s["licence"] for s in bundled.manifest["sources"]] == [BEAT_LICENCE] * 2
+    assert [s["name"] for s in bundled.manifest["sources"]] == ["2_scott_0_1_1.bvh"] * 2 + \
+        ["2_scott_0_1_1.bvh (idle, derived)"] * 2
+    assert [s.get("idle", False) for s in bundled.manifest["sources"]] == [False, False, True, True]
+    assert [s["licence"] for s in bundled.manifest["sources"]] == [BEAT_LICENCE] * 4
     assert "CC BY-NC 4.0" in library.describe(bundled)
     # One source: it is the reference body, so its positions are stored exactly.
-    assert bundled.n_clips == 2 and bundled.joint_mask.all()
+    assert bundled.n_clips == 4 and bundled.joint_mask.all()
     assert np.array_equal(bundled.clip(0), beat_positions)
     assert np.array_equal(bundled.clip(1), skeleton.mirror_positions(beat_positions))
 
 
 def test_model_card_names_the_bundled_library_and_its_command():
     card = (library.BUNDLED_LIBRARY.parent / "MODEL_CARD.md").read_text(encoding="utf-8")
-    assert "library.npz" in card and "library build tests/fixtures/beat_scott/2_scott_0_1_1.bvh --mirror" in card
+    assert "library.npz" in card and "library build tests/fixtures/beat_scott/2_scott_0_1_1.bvh --mirror --derive-idle" in card
 
 
 # ---------------------------------------------------------------------------------------
@@ -463,7 +465,7 @@ def test_cli_build_and_info(tmp_path, capsys):
     assert "2906 frames at 20 fps = 145.3 s in 4 clips (2 mirrored)" in text
     assert "joints carried: 10 of 45" in text and "CC BY-NC 4.0 / MIT" in text
     assert cli.main(["library", "info"]) == 0  # the bundled library
-    assert "2550 frames" in capsys.readouterr().out
+    assert "3750 frames" in capsys.readouterr().out
     assert cli.main(["library", "build", str(PYMO), "--out", str(out), "--joint-map", "Mixamo"]) == 0
     assert library.load(out).manifest["sources"][0]["joint_map"] == "Mixamo"
 
