@@ -25,7 +25,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from ..ddcccae_core import bonemap, bvh, matching, runtime, skeleton
+from ..ddcccae_core import bonemap, bvh, limits, matching, runtime, skeleton, vad
 from ..ddcccae_core.errors import AudioError, BoneMapError, GestureError
 from ..ddcccae_core.retarget import model_to_armature, solve
 from . import armature as rig_io
@@ -65,6 +65,8 @@ class GenerateOptions:
     bone_map: a preset name ('' = auto-detect). model_dir: a model folder ('' = bundled).
     keep_previous: 'NLA' or 'FAKE_USER'. seed: 0..2**32-1, makes the library search
     deterministic (and seeds stochastic models; the bundled model is deterministic).
+    rest: 'matched': rest in pauses of at least ``pause_seconds`` (0.3..10 s; the voice
+    activity of the audio, ``ddcccae_core.vad``); 'model' is the paper's output untouched.
     """
 
     amplitude: float = 1.0
@@ -79,6 +81,8 @@ class GenerateOptions:
     style: str = matching.DEFAULT_STYLE
     library: str = ""
     variety: float = 0.5
+    rest: bool = True
+    pause_seconds: float = 0.7
 
     def check(self) -> None:
         """GestureError naming the first option of the wrong type or out of range (called
@@ -99,6 +103,9 @@ class GenerateOptions:
             raise GestureError(f"style must be one of {', '.join(matching.STYLES)}, not {self.style!r}")
         number("amplitude", 0.0)
         number("variety", 0.0, 1.0)
+        number("pause_seconds", limits.PAUSE_SECONDS_MIN, limits.PAUSE_SECONDS_MAX)
+        if not isinstance(self.rest, bool):
+            raise GestureError(f"rest must be true or false, got {self.rest!r}")
         if self.start_frame is not None:
             number("start_frame", -1048574, 1048574)  # Blender's frame range (MINAFRAME/MAXFRAME)
         if not isinstance(self.smoothing, bool):
@@ -301,10 +308,12 @@ class GestureJob:
             model = dataclasses.replace(model, postfilter_window=0)
         self.model = model
         self.speech = model.speech_features(samples, sr)
+        voice = vad.voice_activity(samples, sr).speech if options.style == "matched" else None
         self.generation = matching.make_generation(
             model, self.speech, style=options.style, library=self.library,
-            options=matching.MatchOptions(variety=float(options.variety), seed=int(options.seed)),
-            chunk_frames=chunk_frames)
+            options=matching.MatchOptions(variety=float(options.variety), seed=int(options.seed),
+                                          rest=options.rest, pause_seconds=float(options.pause_seconds)),
+            chunk_frames=chunk_frames, voice=voice)
         self.duration = len(samples) / sr
 
     @property

@@ -135,6 +135,15 @@ class DDCCCAE_PG_settings(bpy.types.PropertyGroup):
         name="Variety", subtype='FACTOR', default=0.5, min=0.0, max=1.0,
         description="0: long continuous stretches of captured motion, 1: frequent cuts",
     )
+    rest_in_pauses: bpy.props.BoolProperty(
+        name="Rest in Pauses", default=True,
+        description="Come to rest (the library's idle motion) while nobody speaks; "
+                    "shorter pauses flow on",
+    )
+    pause_seconds: bpy.props.FloatProperty(
+        name="Pause", default=0.7, min=0.3, max=10.0, unit='TIME_ABSOLUTE', precision=2,
+        description="The shortest pause (seconds) in which the hands settle to rest",
+    )
 
 
 def settings(scene: bpy.types.Scene) -> DDCCCAE_PG_settings:
@@ -166,6 +175,10 @@ def draw_settings(layout: bpy.types.UILayout, scene: bpy.types.Scene) -> None:
     sub.prop(props, "library_choice")
     sub.prop(props, "library_file")
     sub.prop(props, "variety")
+    sub.prop(props, "rest_in_pauses")
+    row = sub.row()
+    row.active = props.rest_in_pauses
+    row.prop(props, "pause_seconds")
     col.prop(props, "bones")
     col.prop(props, "amplitude")
     col.prop(props, "smoothing")

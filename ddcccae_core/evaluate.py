@@ -109,8 +109,11 @@ def training_library(train_parts: list[dataset.Take]):
     from . import library
 
     parts = [p for p in train_parts if not p.name.endswith("~mirror")]
-    return library.from_clips([p.motion for p in parts], names=[p.name for p in parts],
-                              licences="training part of the evaluated corpus", mirror=True)
+    idle = library.derive_idle(parts[0].motion)  # derived from training motion only
+    return library.from_clips([p.motion for p in parts] + [idle],
+                              names=[p.name for p in parts] + [f"{parts[0].name} (idle, derived)"],
+                              licences="training part of the evaluated corpus", mirror=True,
+                              idle=[False] * len(parts) + [True])
 
 
 def _seeded(label: str, runs: list[SystemResult]) -> SystemResult:
@@ -141,7 +144,8 @@ def _library_rows(model: runtime.GestureModel, valid: list[dataset.Take], lib, s
     runs = []
     for seed in range(seeds):
         options = matching.MatchOptions(seed=seed)
-        pairs = [(matching.run(matching.make_generation(model, p.speech, library=lib, options=options)), p.motion)
+        pairs = [(matching.run(matching.make_generation(model, p.speech, library=lib, options=options,
+                                                        voice=p.voice)), p.motion)
                  for p in valid]
         runs.append(result(MATCHED.format(LABELS[model.system]), pairs))
     rows.append(_seeded(MATCHED.format(LABELS[model.system]), runs))

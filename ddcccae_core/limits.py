@@ -48,6 +48,9 @@ ALPHA_MIN, ALPHA_MAX = 1e-6, 0.5
 AMPLITUDE_MIN, AMPLITUDE_MAX = 0.0, 10.0  # motion scale around the mean pose (the panel's soft max is 2)
 START_FRAME_MIN, START_FRAME_MAX = -1_048_574, 1_048_574  # Blender's MINAFRAME..MAXFRAME
 MAX_JOBS = 64  # renderer processes in parallel
+# The shortest pause (s) in which matched motion settles to rest (--pause-seconds): shorter
+# than 0.3 s is a breath inside a phrase, longer than 10 s no longer a pause to wait out.
+PAUSE_SECONDS_MIN, PAUSE_SECONDS_MAX = 0.3, 10.0
 
 
 def _fmt(v: float) -> str:

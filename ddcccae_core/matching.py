@@ -43,7 +43,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import features, runtime
+from . import features, limits, runtime
 from .errors import GestureError, LibraryError
 from .skeleton import JOINT_INDEX, N_JOINTS
 
@@ -66,6 +66,19 @@ _BLOCK = 64  # decisions per distance block: fixed, so chunking never changes a 
 #: n-th valid start; its continuations stay exact). 24,000 frames = 20 minutes at 20 fps.
 CUT_TARGETS = 24_000
 _SEED_MAX = 2**32 - 1
+#: Pause lengths (s) at which the hands may settle (``MatchOptions.pause_seconds``; limits.py).
+PAUSE_SECONDS_MIN, PAUSE_SECONDS_MAX = limits.PAUSE_SECONDS_MIN, limits.PAUSE_SECONDS_MAX
+#: Gesture preparation starts this long before the voice, retraction this long after its end
+#: (seconds; docs/matching.md, "Pauses and activity", has the measurement).
+PREPARE_S = 0.2
+RETRACT_S = 0.2
+#: Half-life (s) of the blends into and out of rest: a retraction takes longer than a cut.
+REST_HALFLIFE = 0.3
+#: Share of the activity cost a continuation pays: all of it (measured: a free continuation
+#: keeps playing a clip whose speed no longer fits the voice; docs/matching.md).
+CONTINUE_ACTIVITY = 1.0
+#: Cost that keeps idle clips out of speech and gestures out of rest.
+_MODE_COST = 1e3
 
 
 @dataclass(frozen=True)
@@ -86,6 +99,13 @@ class MatchOptions:
     reuse_cost, reuse_seconds: the cost of playing a window again within that time.
     jitter: standard deviation of the seeded noise on the candidates' match costs.
     blend_halflife: seconds for the inertialisation offset to halve.
+    rest: rest in pauses: in a pause of at least ``pause_seconds`` the character plays the
+        library's idle clips (a person standing) from ``RETRACT_S`` after the voice stops to
+        ``PREPARE_S`` before it starts again; shorter pauses flow on (docs/matching.md,
+        "Pauses and activity"). Needs the voice activity (``make_generation(voice=)``).
+    pause_seconds: the shortest pause (s) in which the hands settle to rest, 0.3..10.
+    activity_weight: weight of the activity cost, how far a candidate window's wrist speed
+        (log, in library standard deviations) lies from the speed the prediction asks for.
     shape: 0..1, how far the match cost compares the *shape* of a window rather than its size:
         each query and library window feature is divided by its length to the power ``shape``
         (1: unit length, the cost is 2 − 2·cosine; 0: plain distances, where, when the query
@@ -100,7 +120,7 @@ class MatchOptions:
     window: int = 10
     candidates: int = 48
     beam: int = 24
-    transition_weight: float = 1.0
+    transition_weight: float = 2.0
     cut_cost_min: float = 0.05
     cut_cost_max: float = 1.5
     reuse_cost: float = 2.0
@@ -108,6 +128,9 @@ class MatchOptions:
     jitter: float = 0.1
     blend_halflife: float = 0.15
     shape: float = 0.6
+    rest: bool = True
+    pause_seconds: float = 0.7
+    activity_weight: float = 0.2
 
     @property
     def cut_cost(self) -> float:
@@ -124,6 +147,8 @@ class MatchOptions:
             raise GestureError(f"seed must be a whole number from 0 to {_SEED_MAX}, got {s!r}")
         if self.query not in QUERIES:
             raise GestureError(f"query must be one of {', '.join(QUERIES)}, got {self.query!r}")
+        if not isinstance(self.rest, (bool, np.bool_)):
+            raise GestureError(f"rest must be true or false, got {self.rest!r}")
         ints = {"hop": (1, 200), "window": (1, 400), "candidates": (1, 4096), "beam": (1, 1024)}
         for name, (lo, hi) in ints.items():
             x = getattr(self, name)
@@ -131,7 +156,8 @@ class MatchOptions:
                 raise GestureError(f"{name} must be a whole number from {lo} to {hi}, got {x!r}")
         reals = {"embedding_weight": (0.0, 1.0), "shape": (0.0, 1.0), "transition_weight": (0.0, 1e3), "cut_cost_min": (0.0, 1e3),
                  "cut_cost_max": (0.0, 1e3), "reuse_cost": (0.0, 1e3), "reuse_seconds": (0.0, 60.0),
-                 "jitter": (0.0, 10.0), "blend_halflife": (0.01, 5.0)}
+                 "jitter": (0.0, 10.0), "blend_halflife": (0.01, 5.0),
+                 "pause_seconds": (PAUSE_SECONDS_MIN, PAUSE_SECONDS_MAX), "activity_weight": (0.0, 100.0)}
         for name, (lo, hi) in reals.items():
             x = getattr(self, name)
             if isinstance(x, bool) or not isinstance(x, (int, float)) or not lo <= float(x) <= hi:
@@ -153,7 +179,8 @@ class _Library:
     positions (N, 45, 3) float32; clip (N,) clip index of each frame; end (N,) the clip's end
     (exclusive) for each frame; start (N,) its start; vmax (45,) each joint's largest speed
     in the library, cm per frame (within clips); weights (J_f,) and joints (J_f,) of the
-    feature joints it carries.
+    feature joints it carries; idle (N,) bool, frames of idle clips (a person standing, played
+    in pauses); speed (N,) float32, the mean speed of both wrists at each frame, cm per frame.
     """
 
     positions: np.ndarray
@@ -164,6 +191,8 @@ class _Library:
     joints: np.ndarray
     weights: np.ndarray
     mean_pose: np.ndarray
+    idle: np.ndarray
+    speed: np.ndarray
 
     @property
     def n(self) -> int:
@@ -202,9 +231,20 @@ def _check_library(library) -> _Library:
     vmax = step.max(axis=0) if n > 1 else np.zeros(N_JOINTS, np.float32)
     joints = np.array([JOINT_INDEX[j] for j in FEATURE_JOINTS if mask[JOINT_INDEX[j]]], dtype=np.int64)
     weights = np.array([w for j, w in FEATURE_JOINTS.items() if mask[JOINT_INDEX[j]]], dtype=np.float32)
+    idle_clips = np.zeros(len(lengths), bool)
+    sources = (getattr(library, "manifest", None) or {}).get("sources")
+    if isinstance(sources, list) and len(sources) == len(lengths):
+        idle_clips = np.array([isinstance(e, dict) and e.get("idle") is True for e in sources], bool)
+    idle = idle_clips[clip]
+    wrists = [JOINT_INDEX["RightHand"], JOINT_INDEX["LeftHand"]]
+    speed = np.zeros(n, np.float32)
+    if n > 1:
+        speed[1:] = step[:, wrists].mean(axis=1)
+        speed[starts[:-1]] = speed[np.minimum(starts[:-1] + 1, n - 1)]  # a clip's first frame
     return _Library(positions=pos, clip=clip, start=starts[clip], end=starts[clip + 1],
                     vmax=vmax.astype(np.float64), joints=joints, weights=weights,
-                    mean_pose=pos.mean(axis=0).astype(np.float32))
+                    mean_pose=pos[~idle].mean(axis=0).astype(np.float32) if (~idle).any()
+                    else pos.mean(axis=0).astype(np.float32), idle=idle, speed=speed)
 
 
 def _velocity(pos: np.ndarray, starts: np.ndarray) -> np.ndarray:
@@ -216,12 +256,14 @@ def _velocity(pos: np.ndarray, starts: np.ndarray) -> np.ndarray:
     return vel
 
 
-def _motion_frames(pos: np.ndarray, starts: np.ndarray, lib: _Library) -> np.ndarray:
+def _motion_frames(pos: np.ndarray, starts: np.ndarray, lib: _Library,
+                   fit: np.ndarray | None = None) -> np.ndarray:
     """Per-frame motion features ``(N, 6·J_f)``: feature-joint positions and velocities,
-    standardised with the sequence's own statistics, weighted by sqrt(joint weight)."""
+    standardised with the sequence's own statistics (of the frames ``fit`` (N,) bool marks,
+    when any: the gestures, not the rests), weighted by sqrt(joint weight)."""
     p = pos[:, lib.joints].astype(np.float32)                     # (N, J_f, 3)
     f = np.concatenate([p, _velocity(p, starts)], axis=1).reshape(len(p), -1)
-    f = features.Standardiser.fit(f).apply(f)
+    f = features.Standardiser.fit(f[fit] if fit is not None and fit.sum() >= 2 else f).apply(f)
     w = np.sqrt(np.concatenate([lib.weights, lib.weights]))
     return f * np.repeat(w, 3)[None, :]
 
@@ -297,7 +339,9 @@ def _render(lib: _Library, runs: list[tuple[int, int]], n_frames: int, halflife:
     """
     P = lib.positions.astype(np.float64)
     out = np.empty((n_frames, N_JOINTS, 3), np.float64)
-    y = 2.0 * math.log(2.0) / max(halflife * FPS, 1e-3)
+    y_cut = 2.0 * math.log(2.0) / max(halflife * FPS, 1e-3)
+    y_rest = min(y_cut, 2.0 * math.log(2.0) / (REST_HALFLIFE * FPS))
+    y = y_cut
     x = np.zeros((N_JOINTS, 3))
     v = np.zeros((N_JOINTS, 3))
     t = 0
@@ -316,6 +360,8 @@ def _render(lib: _Library, runs: list[tuple[int, int]], n_frames: int, halflife:
                 ((P[start] - P[start - 1]) if start - 1 >= lib.start[start] else np.zeros((N_JOINTS, 3)))
             x = x + (cont - P[start])
             v = v + (v_old - v_new)
+            # into or out of rest: the hands travel further, the blend takes longer
+            y = y_rest if lib.idle[start] != lib.idle[prev_end] else y_cut
         tau = np.arange(length, dtype=np.float64)
         ox, ov = _spring(x, v, tau, y)
         out[t:t + length] = P[start:start + length] + ox
@@ -377,14 +423,98 @@ def _valid_starts(lib: _Library, play: int) -> np.ndarray:
     return ok
 
 
+# --------------------------------------------------------------------------- pauses and activity
+
+def rest_frames(voice: np.ndarray, pause_seconds: float) -> np.ndarray:
+    """``(T,)`` bool, the frames the character rests in: inside every pause (run of non-speech
+    frames of ``voice`` ``(T,)`` bool, 20 fps) of at least ``pause_seconds``, from
+    ``RETRACT_S`` after the voice stops to ``PREPARE_S`` before it starts (a pause at the start
+    or end of the audio rests from its edge)."""
+    from . import vad
+
+    voice = np.asarray(voice, bool)
+    T = len(voice)
+    out = np.zeros(T, bool)
+    retract, prepare = int(round(RETRACT_S * FPS)), int(round(PREPARE_S * FPS))
+    for a, b in vad.pauses(voice, pause_seconds):
+        lo = a if a == 0 else a + retract
+        hi = b if b == T else b - prepare
+        if hi > lo:
+            out[lo:hi] = True
+    return out
+
+
+def _window_speed(speed: np.ndarray, first: np.ndarray, last: np.ndarray, window: int) -> np.ndarray:
+    """Mean of ``speed`` (N,) over frames ``first .. first + window - 1`` (held at ``last``)."""
+    idx = np.minimum(first[:, None] + np.arange(window)[None, :], last[:, None])
+    return speed[idx].mean(axis=1)
+
+
+def _wrist_speed(pos: np.ndarray) -> np.ndarray:
+    """(T,) mean speed of both wrists, cm per frame (frame 0 takes frame 1's)."""
+    w = pos[:, [JOINT_INDEX["RightHand"], JOINT_INDEX["LeftHand"]]].astype(np.float64)
+    out = np.zeros(len(pos))
+    if len(pos) > 1:
+        out[1:] = np.sqrt(((w[1:] - w[:-1]) ** 2).sum(axis=2)).mean(axis=1)
+        out[0] = out[1]
+    return out
+
+
+class _Activity:
+    """The activity cost and the rest/speech split of every decision.
+
+    lib_log: (N,) log window speed of every library frame; target (S,) the log window speed
+    each decision asks for (the prediction's speed envelope mapped onto the library's, in
+    standard deviations); scale: 1 / the library's standard deviation; rest (S,) bool, the
+    decisions inside a rest; idle (N,) bool, the library's idle frames.
+    """
+
+    def __init__(self, lib: _Library, query: np.ndarray, rest: np.ndarray, opts: MatchOptions):
+        T, hop, w = len(query), opts.hop, opts.window
+        dec = np.arange(0, T, hop)
+        self.rest = rest[np.minimum(dec + hop // 2, T - 1)] if rest.any() else np.zeros(len(dec), bool)
+        self.idle = lib.idle
+        self.has_idle = bool(lib.idle.any())
+        self.weight = float(opts.activity_weight)
+        lib_speed = _window_speed(lib.speed.astype(np.float64), np.arange(lib.n), lib.end - 1, w)
+        moving = ~lib.idle if (~lib.idle).any() else np.ones(lib.n, bool)
+        eps_l = 0.05 * float(np.median(lib_speed[moving])) + 1e-6
+        self.lib_log = np.log(lib_speed + eps_l)
+        mu_l, sd_l = float(self.lib_log[moving].mean()), float(self.lib_log[moving].std()) + 1e-6
+        q_speed = _window_speed(_wrist_speed(query), dec, np.full(len(dec), T - 1), w)
+        speaking = ~self.rest if (~self.rest).any() else np.ones(len(dec), bool)
+        eps_q = 0.05 * float(np.median(q_speed[speaking])) + 1e-9
+        q_log = np.log(q_speed + eps_q)
+        mu_q, sd_q = float(q_log[speaking].mean()), float(q_log[speaking].std())
+        z = (q_log - mu_q) / sd_q if sd_q > 1e-6 else np.zeros(len(dec))
+        self.target = mu_l + sd_l * np.clip(z, -2.5, 2.5)
+        self.scale = 1.0 / sd_l
+        if not self.has_idle:  # no idle clips: rest is the library's calmest motion
+            self.target[self.rest] = float(np.percentile(self.lib_log[moving], 2.0))
+
+    def cost(self, s0: int, s1: int, idx: np.ndarray, continuing: bool = False) -> np.ndarray:
+        """Extra cost of library frames ``idx`` ((C,) or (s1-s0, C)) for decisions [s0, s1)."""
+        tgt = self.target[s0:s1]
+        rest = self.rest[s0:s1]
+        idx2 = idx if idx.ndim == 2 else idx[None, :]
+        z = (self.lib_log[idx2] - tgt[:, None]) * self.scale
+        w = self.weight * (CONTINUE_ACTIVITY if continuing else 1.0)
+        weight = np.where(rest, 4.0 * w if not self.has_idle else 0.0, w)
+        out = weight[:, None] * z * z
+        if self.has_idle:
+            out += _MODE_COST * (self.idle[idx2] != rest[:, None])
+        return out if idx.ndim == 2 else out[0]
+
+
 # --------------------------------------------------------------------------- the search
 
 class _Search:
     """Beam search over pruned candidates, one block of decisions at a time (see module doc)."""
 
     def __init__(self, lib: _Library, query_win: np.ndarray, lib_win: np.ndarray, lib_frames: np.ndarray,
-                 n_frames: int, opts: MatchOptions):
+                 n_frames: int, opts: MatchOptions, activity: _Activity | None = None):
         self.lib, self.opts = lib, opts
+        self.activity = activity
         self.q, self.L = query_win, lib_win
         self.F = np.ascontiguousarray(lib_frames / np.sqrt(lib_frames.shape[1]), dtype=np.float32)
         self.F_sq = np.einsum("nd,nd->n", self.F, self.F)
@@ -433,6 +563,8 @@ class _Search:
         d = q @ self.L_cols.T                                    # (block, cut targets), in place from here
         d *= -2.0
         d += self.L_cols_sq[None, :]                             # |q|^2 is added to the chosen few only
+        if self.activity is not None:
+            d += self.activity.cost(s0, s1, np.broadcast_to(self.cols, (s1 - s0, len(self.cols))))
         if self.k2 < d.shape[1]:
             idx = np.argpartition(d, self.k2 - 1, axis=1)[:, :self.k2]
         else:
@@ -474,6 +606,8 @@ class _Search:
             mark[cont] = False
             qs = self.q[s]
             cd = np.maximum(self.L_sq[cont] - 2.0 * (self.L[cont] @ qs) + qs @ qs, 0.0)
+            if self.activity is not None:
+                cd = cd + self.activity.cost(s, s + 1, cont, continuing=True)
             idx = np.concatenate([idx[keep], cont])
             mc = np.concatenate([mc[keep], cd])
             first_cont = len(idx) - len(cont)
@@ -536,7 +670,7 @@ class MatchedGeneration:
     the blend. Same interface as :class:`runtime.Generation`; :attr:`mean_pose` is the library's."""
 
     def __init__(self, model: runtime.GestureModel, speech: np.ndarray, library, options: MatchOptions,
-                 *, chunk_frames: int = 2048):
+                 *, chunk_frames: int = 2048, voice: np.ndarray | None = None):
         self.options = options.checked()
         if isinstance(chunk_frames, bool) or not isinstance(chunk_frames, (int, np.integer)) or chunk_frames < 1:
             raise GestureError(f"chunk_frames must be a whole number >= 1, got {chunk_frames!r}")
@@ -545,6 +679,9 @@ class MatchedGeneration:
         self._job = runtime.Generation(model, speech, chunk_frames=chunk_frames)  # checks the speech
         self.speech = self._job.speech
         self.n_frames = self._job.n_frames
+        self.voice = _check_voice(voice, self.n_frames)
+        self.rest = rest_frames(self.voice, self.options.pause_seconds) if self.options.rest \
+            else np.zeros(self.n_frames, bool)
         self.chunk_frames = int(chunk_frames)
         self.mean_pose = self._lib.mean_pose
         self.style = "matched"
@@ -597,9 +734,10 @@ class MatchedGeneration:
         offsets = _offsets(o.window)
         dec = np.arange(0, T, o.hop)
         parts_q, parts_l, frames_l = [], [], None
+        gestures = ~lib.idle  # the standardisation describes gestures, not rests
         if o.query in ("motion", "both"):
-            fq = _motion_frames(self.query_positions, np.array([0, T]), lib)
-            fl = _motion_frames(lib.positions, lib_starts, lib)
+            fq = _motion_frames(self.query_positions, np.array([0, T]), lib, fit=~self.rest)
+            fl = _motion_frames(lib.positions, lib_starts, lib, fit=gestures)
             wq = 1.0 - o.embedding_weight if o.query == "both" else 1.0
             parts_q.append(np.sqrt(wq) * _windows(fq, dec, np.full(len(dec), T - 1), offsets))
             parts_l.append(np.sqrt(wq) * _windows(fl, np.arange(lib.n), lib.end - 1, offsets))
@@ -611,13 +749,15 @@ class MatchedGeneration:
             parts_q.append(np.sqrt(we) * _windows(eq, dec, np.full(len(dec), T - 1), offsets))
             parts_l.append(np.sqrt(we) * _windows(el, np.arange(lib.n), lib.end - 1, offsets))
         if frames_l is None:  # the transition cost always compares poses and velocities
-            frames_l = _motion_frames(lib.positions, lib_starts, lib)
+            frames_l = _motion_frames(lib.positions, lib_starts, lib, fit=gestures)
         q = np.ascontiguousarray(np.concatenate(parts_q, axis=1), dtype=np.float32)
         L = np.ascontiguousarray(np.concatenate(parts_l, axis=1), dtype=np.float32)
         if o.shape > 0:
             for w in (q, L):
                 w /= np.maximum(np.sqrt(np.einsum("nd,nd->n", w, w)), 1e-6)[:, None] ** o.shape
-        self._search = _Search(lib, q, L, frames_l, T, o)
+        activity = _Activity(lib, self.query_positions, self.rest, o) \
+            if (o.activity_weight > 0 or self.rest.any()) else None
+        self._search = _Search(lib, q, L, frames_l, T, o, activity)
 
     def _finish(self) -> None:
         o = self.options
@@ -638,13 +778,29 @@ def _load_library(library):
     return library
 
 
+def _check_voice(voice, n_frames: int) -> np.ndarray:
+    """The voice activity as ``(n_frames,)`` bool (None: speech throughout)."""
+    if voice is None:
+        return np.ones(n_frames, bool)
+    v = np.asarray(voice)
+    if v.ndim != 1 or v.dtype != np.bool_:
+        raise GestureError(f"voice must be a (T,) bool array (vad.voice_activity(...).speech), got {v.shape} {v.dtype}")
+    if abs(len(v) - n_frames) > 4:  # speech rows and motion frames of one file differ by < 4
+        raise GestureError(f"voice has {len(v)} frames, the speech features {n_frames}: not the same audio")
+    from . import vad
+    return vad.fit_frames(v, n_frames)
+
+
 def make_generation(model: runtime.GestureModel, speech: np.ndarray, *, style: str = DEFAULT_STYLE,
-                    library=None, options: MatchOptions = MatchOptions(), chunk_frames: int = 2048):
+                    library=None, options: MatchOptions = MatchOptions(), chunk_frames: int = 2048,
+                    voice: np.ndarray | None = None):
     """A step-wise generation for speech features ``(T, Dx)`` (``model.speech_features``), T >= 1.
 
     style: "matched" (motion matching on the model's prediction; default) or "model" (the
     model's output as it is). library: a MotionLibrary, a path to a library ``.npz``, or
-    None / "" for the bundled one (ignored for "model"). The returned object has the
+    None / "" for the bundled one (ignored for "model"). voice: ``(T,)`` bool, somebody
+    speaks (``vad.voice_activity(samples, sr).speech`` of the same audio; None: speech
+    throughout, so the character never rests). The returned object has the
     :class:`runtime.Generation` interface (``step() -> bool``, ``progress``, ``done``,
     ``total_steps``, ``steps_done``, ``result`` ``(T, 45, 3)`` float32) and ``mean_pose``
     ``(45, 3)``: the pose :func:`apply_amplitude` scales around. Bad options, speech or
@@ -657,7 +813,8 @@ def make_generation(model: runtime.GestureModel, speech: np.ndarray, *, style: s
     options.checked()
     if style == "model":
         return _ModelGeneration(model, speech, chunk_frames=chunk_frames)
-    return MatchedGeneration(model, speech, _load_library(library), options, chunk_frames=chunk_frames)
+    return MatchedGeneration(model, speech, _load_library(library), options, chunk_frames=chunk_frames,
+                             voice=voice)
 
 
 def run(job, *, progress: Callable[[float], None] | None = None,
@@ -678,9 +835,14 @@ def generate(model: runtime.GestureModel, samples: np.ndarray, sr: int, *, style
              library=None, options: MatchOptions = MatchOptions(), chunk_frames: int = 2048,
              progress: Callable[[float], None] | None = None,
              cancel: Callable[[], bool] | None = None) -> np.ndarray:
-    """Mono audio ``(n,)`` float32 at ``sr`` Hz -> positions ``(T, 45, 3)`` float32 at 20 fps."""
-    job = make_generation(model, model.speech_features(samples, sr), style=style, library=library,
-                          options=options, chunk_frames=chunk_frames)
+    """Mono audio ``(n,)`` float32 at ``sr`` Hz -> positions ``(T, 45, 3)`` float32 at 20 fps
+    (the voice activity of the same audio decides the pauses, ``vad.voice_activity``)."""
+    from . import vad
+
+    speech = model.speech_features(samples, sr)
+    voice = vad.voice_activity(samples, sr).speech if style == "matched" else None
+    job = make_generation(model, speech, style=style, library=library,
+                          options=options, chunk_frames=chunk_frames, voice=voice)
     return run(job, progress=progress, cancel=cancel)
 
 

@@ -91,7 +91,7 @@ _STUDY_KEYS = {"name", "seed", "with_audio", "question", "instructions"}
 _RENDER_KEYS = {"character", "bonemap", "camera", "resolution", "fps", "engine", "lead_in_s"}
 _CAMERA_KEYS = {"framing", "margin", "location", "look_at", "lens_mm"}
 _SEGMENT_KEYS = {"audio", "bvh", "bvh_offset_s", "start_s", "end_s", "split_s", "first_s", "max_segments"}
-_CONDITION_KEYS = {"name", "kind", "bvh", "model", "context_s", "style", "library"}
+_CONDITION_KEYS = {"name", "kind", "bvh", "model", "context_s", "style", "library", "rest", "pause_seconds"}
 _PARTICIPANT_KEYS = {"count", "pages", "prefix"}
 _ATTENTION_KEYS = {"per_participant", "pool", "tolerance", "text"}
 
@@ -127,6 +127,8 @@ class Condition:
     context_s: float = 2.0
     style: str | None = None  # model conditions: "matched" | "model"
     library: Path | None = None  # matched conditions: a library .npz (None: the bundled one)
+    rest: bool = True  # matched conditions: rest in pauses (matching.MatchOptions.rest)
+    pause_seconds: float = 0.7  # matched conditions: the shortest pause the hands settle in
 
 
 @dataclass
@@ -401,12 +403,19 @@ def _parse_conditions(items, base: Path, source: str) -> list[Condition]:
             raise _fail(source, f"{where} ({name})", f"style applies to model conditions only, not {kind}")
         if kind == "model" and style not in STYLES:
             raise _fail(source, f"{where} ({name})", f"unknown style {style!r} (one of {', '.join(STYLES)})")
-        if "library" in c and style != "matched":
-            raise _fail(source, f"{where} ({name})", "library applies to style = \"matched\" only")
+        for key in ("library", "rest", "pause_seconds"):
+            if key in c and style != "matched":
+                raise _fail(source, f"{where} ({name})", f"{key} applies to style = \"matched\" only")
+        rest = c.get("rest", True)
+        if not isinstance(rest, bool):
+            raise _fail(source, f"{where} ({name})", f"rest must be true or false, got {rest!r}")
+        from .matching import PAUSE_SECONDS_MAX, PAUSE_SECONDS_MIN
+        pause_seconds = _bounded(c, "pause_seconds", source, where, 0.7, PAUSE_SECONDS_MIN, PAUSE_SECONDS_MAX)
         cond = Condition(name=name, kind=kind, bvh=_path(c, "bvh", base, source, where),
                          model=_path(c, "model", base, source, where, directory=True),
                          context_s=_bounded(c, "context_s", source, where, 2.0, 0.0, limits.MAX_CONTEXT_S),
-                         style=style, library=_path(c, "library", base, source, where))
+                         style=style, library=_path(c, "library", base, source, where),
+                         rest=rest, pause_seconds=pause_seconds)
         if cond.library is not None:
             from . import library  # checks the library file now, not at render time
 
@@ -579,8 +588,11 @@ def _motion(plan: Plan, seg: Segment, cond: Condition, donor: Segment | None) ->
         lo, hi = _donor_range(plan, seg, donor)
         return {"kind": "bvh", "bvh": str(donor.bvh), "start_s": round(lo, 6), "end_s": round(hi, 6)}
     if cond.kind == "model":
-        return {"kind": "model", "model": str(cond.model), "context_s": cond.context_s, "style": cond.style,
-                "library": str(cond.library) if cond.library else None}
+        out = {"kind": "model", "model": str(cond.model), "context_s": cond.context_s, "style": cond.style,
+               "library": str(cond.library) if cond.library else None}
+        if cond.style == "matched":
+            out.update(rest=cond.rest, pause_seconds=cond.pause_seconds)
+        return out
     if cond.model:
         return {"kind": "mean_pose", "model": str(cond.model)}
     return {"kind": "mean_pose", "bvh": str(cond.bvh or seg.bvh)}
@@ -747,8 +759,11 @@ def job_positions(job: dict, *, samples=None, sr: int | None = None, fps: float 
         hi = min(len(samples) / sr, end + motion.get("context_s", 0.0))
         from . import matching
 
+        options = matching.MatchOptions(rest=bool(motion.get("rest", True)),
+                                        pause_seconds=float(motion.get("pause_seconds", 0.7)))
         pos = matching.generate(model, np.asarray(samples[int(round(lo * sr)):int(round(hi * sr))]), sr,
-                                style=motion.get("style", "model"), library=motion.get("library") or None)
+                                style=motion.get("style", "model"), library=motion.get("library") or None,
+                                options=options)
         if fps != runtime.FPS:
             pos = bvh.resample_positions(pos, runtime.FPS, fps)
         out = pos[int(round((start - lo) * fps)):][:n]

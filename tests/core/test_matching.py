@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from ddcccae_core import audio, cli, dataset, evaluate, library, matching, metrics, runtime
+from ddcccae_core import audio, cli, dataset, evaluate, library, matching, metrics, runtime, vad
 from ddcccae_core.errors import GestureError, LibraryError
 from ddcccae_core.skeleton import JOINT_INDEX, N_JOINTS
 from tests.support import FIXTURES, ROOT
@@ -161,7 +161,10 @@ def test_masked_joints_take_no_part_in_the_search(model, kittens):
 def test_the_training_library_holds_no_validation_frame(split):
     train, valid = split
     lib = evaluate.training_library(train)
-    assert lib.n_frames == 2 * sum(p.n_frames for p in train)      # the training parts and their mirrors
+    idle = [s.get("idle", False) for s in lib.manifest["sources"]]
+    assert idle == [False, False] * len(train) + [True, True]       # + idle motion derived from part 0
+    moving = lib.clip_starts[-3]
+    assert moving == 2 * sum(p.n_frames for p in train)             # the training parts and their mirrors
     assert np.array_equal(lib.clip(0), train[0].motion)            # exactly the capture
 
     def nearest(lib, part):  # smallest squared distance (cm^2) of a validation pose to a library pose
@@ -202,7 +205,8 @@ def test_model_style_is_the_runtime_output_and_amplitude_has_one_rule(model, kit
     assert np.array_equal(out, runtime.generate_from_features(model, kittens))
     assert np.allclose(job.mean_pose, model.motion_norm.mean.reshape(N_JOINTS, 3))
     matched = matching.make_generation(model, kittens, library=bundled)
-    assert np.allclose(matched.mean_pose, bundled.positions.mean(axis=0), atol=1e-3)
+    gestures = bundled.positions[:bundled.clip_starts[2]]             # the idle clips (2, 3) excluded
+    assert np.allclose(matched.mean_pose, gestures.mean(axis=0), atol=1e-3)
     pos = matching.run(matched)
     assert np.array_equal(matching.apply_amplitude(pos, matched.mean_pose, 1.0), pos)
     assert np.allclose(matching.apply_amplitude(pos, matched.mean_pose, 0.0), matched.mean_pose[None], atol=1e-4)
@@ -313,3 +317,110 @@ def test_cli_generate_bad_options_leave_the_output_alone(tmp_path, capsys, args,
     assert cli.main(["generate", str(UNSEEN), *args, "-o", str(out)]) == 2
     _one_error_line(capsys, *words)
     assert out.read_bytes() == b"previous"
+
+
+# --------------------------------------------------------------------------- pauses and activity
+
+SR = 16000
+
+
+def _speech_with_pauses():
+    """arctic a0007 + 4 s of silence + a0009 + 4 s + a0007 (speech the model never heard)."""
+    a7, sr = audio.load_audio(FIXTURES / "speech" / "arctic_a0007.wav")
+    a9, _ = audio.load_audio(FIXTURES / "speech" / "arctic_a0009.wav")
+    gap = np.zeros(4 * sr, np.float32)
+    return np.concatenate([a7, gap, a9, gap, a7]), sr
+
+
+@pytest.fixture(scope="module")
+def capture_moving():
+    """(45,) joints that move in the BEAT capture (median step > 0.001 cm: not the Spine)."""
+    take = dataset.load_corpus(BEAT, kind="wave")[0].motion
+    return np.median(_speeds(take), axis=0) > 1e-3
+
+
+def test_silence_throughout_comes_to_rest_with_idle_motion(model, bundled, capture_moving):
+    out = matching.generate(model, np.zeros(10 * SR, np.float32), SR, library=bundled)
+    speed = metrics.wrist_speed(out).mean()  # both wrists added, cm per frame; the speaker talking: 5.5
+    assert speed <= 0.6, speed
+    assert metrics.longest_still(out, capture_moving) <= 40  # idle, not a frozen pose (2 s = 40 frames)
+    busy = matching.generate(model, np.zeros(10 * SR, np.float32), SR, library=bundled,
+                             options=matching.MatchOptions(rest=False))
+    assert metrics.wrist_speed(busy).mean() > 4 * speed  # rest=False: gestures through the silence
+
+
+def test_speech_with_pauses_rests_in_them_and_follows_the_voice(model, bundled):
+    x, sr = _speech_with_pauses()
+    out = matching.generate(model, x, sr, library=bundled)
+    energy = metrics.log_energy(x, sr, len(out))
+    follow = metrics.speech_following(out, energy)
+    # measured 0.18 and 0.82 (docs/matching.md); without rest and activity 0.51 and 0.56
+    assert follow["pause_ratio"] <= 0.6, follow
+    assert follow["energy_correlation"] >= 0.45, follow
+    vmax = _library_vmax(bundled)
+    assert (_speeds(out) <= vmax[None, :] * (1 + 1e-6) + 1e-4).all()  # into and out of rest: no pops
+    # it starts with the words: the hands leave rest before the voice returns
+    act = vad.voice_activity(x, sr).speech
+    onset = [b for a, b in vad.pauses(act, 2.0) if b < len(act)]
+    speed = metrics.wrist_speed(out)
+    for t in onset:
+        assert speed[t - 2:t + 2].mean() > 2 * speed[t - 30:t - 10].mean()
+
+
+def test_rest_frames_leave_room_for_preparation_and_retraction():
+    voice = np.ones(200, bool)
+    voice[50:110] = False          # a 3 s pause
+    voice[150:160] = False         # 0.5 s: flows on
+    rest = matching.rest_frames(voice, 0.7)
+    assert np.flatnonzero(rest).tolist() == list(range(50 + 4, 110 - 4))  # 0.2 s after, 0.2 s before
+    lead = np.zeros(60, bool)
+    lead[40:] = True               # silence before the first word rests from the start
+    assert matching.rest_frames(lead, 0.7)[:36].all() and not matching.rest_frames(lead, 0.7)[36:].any()
+
+
+def test_model_style_ignores_the_voice_and_rest_options(model, kittens):
+    plain = runtime.generate_from_features(model, kittens)
+    job = matching.make_generation(model, kittens, style="model", voice=np.zeros(len(kittens), bool),
+                                   options=matching.MatchOptions(rest=True, pause_seconds=0.3))
+    assert np.array_equal(matching.run(job), plain)
+
+
+@pytest.mark.parametrize("field,value,message", [
+    ("pause_seconds", 0.1, "pause_seconds must be a number from 0.3 to 10"),
+    ("pause_seconds", 11, "pause_seconds must be a number from 0.3 to 10"),
+    ("pause_seconds", "1", "pause_seconds"),
+    ("rest", "yes", "rest must be true or false"),
+    ("activity_weight", -1.0, "activity_weight"),
+])
+def test_bad_pause_options_are_refused(model, kittens, field, value, message):
+    with pytest.raises(GestureError, match=message):
+        matching.make_generation(model, kittens, options=dataclasses.replace(matching.MatchOptions(), **{field: value}))
+
+
+def test_voice_of_other_audio_is_refused(model, kittens):
+    with pytest.raises(GestureError, match="not the same audio"):
+        matching.make_generation(model, kittens, voice=np.ones(len(kittens) + 40, bool))
+    with pytest.raises(GestureError, match="bool"):
+        matching.make_generation(model, kittens, voice=np.ones(len(kittens)))
+
+
+def test_cli_generate_pause_options(tmp_path, capsys):
+    x, sr = _speech_with_pauses()
+    wav = tmp_path / "gapped.wav"
+    audio_file = soundfile_write(wav, x, sr)
+    out = tmp_path / "m.npy"
+    assert cli.main(["generate", str(audio_file), "--pause-seconds", "1.5", "-o", str(out)]) == 0
+    assert np.load(out, allow_pickle=False).shape[1:] == (N_JOINTS, 3)
+    for bad in (["--pause-seconds", "0.1"], ["--pause-seconds", "nan"], ["--pause-seconds", "x"]):
+        out.write_bytes(b"old")
+        assert cli.main(["generate", str(audio_file), *bad, "-o", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--pause-seconds" in err[0] and err[0].startswith("error:")
+        assert out.read_bytes() == b"old"
+
+
+def soundfile_write(path, x, sr):
+    import soundfile
+
+    soundfile.write(str(path), x, sr)
+    return path
