@@ -861,7 +861,8 @@ def describe(library: MotionLibrary) -> str:
     lines = [
         f"motion library ({m.get('format')} version {m.get('format_version')})",
         f"  {library.n_frames} frames at {FPS:g} fps = {library.seconds:.1f} s in {clips} "
-        f"clip{'s' if clips != 1 else ''} ({sum(bool(s.get('mirrored')) for s in m['sources'])} mirrored)",
+        f"clip{'s' if clips != 1 else ''} ({sum(bool(s.get('mirrored')) for s in m['sources'])} mirrored, "
+        f"{sum(s.get('idle') is True for s in m['sources'])} idle)",
         f"  joints carried: {carried} of {N_JOINTS}"
         + (f" (filled in, ignored by the search: {', '.join(missing)})" if missing else ""),
         f"  reference skeleton: {m.get('reference', {}).get('source', '?')} "
@@ -870,8 +871,11 @@ def describe(library: MotionLibrary) -> str:
                                  f"centimetres or metres)"),
         "  sources:",
     ]
+    if not any(s.get("idle") is True for s in m["sources"]):
+        lines.insert(-1, "  no idle clips: in pauses the matched style plays the library's calmest motion "
+                         "(library build --idle FILE or --derive-idle adds them)")
     for c, s in enumerate(m["sources"]):
-        flag = " (mirror)" if s.get("mirrored") else ""
+        flag = (" (mirror)" if s.get("mirrored") else "") + (" [idle: played in pauses]" if s.get("idle") is True else "")
         lines.append(f"    {c:3d}  {s.get('name')}{flag}: {s.get('frames')} frames, "
                      f"{s.get('seconds')} s, joint map {s.get('joint_map', '-')}, "
                      f"licence: {s.get('licence') or 'not given'}")

@@ -126,11 +126,11 @@ class MatchOptions:
     reuse_cost: float = 2.0
     reuse_seconds: float = 4.0
     jitter: float = 0.1
-    blend_halflife: float = 0.15
+    blend_halflife: float = 0.25
     shape: float = 0.6
     rest: bool = True
     pause_seconds: float = 0.7
-    activity_weight: float = 0.2
+    activity_weight: float = 0.35
 
     @property
     def cut_cost(self) -> float:
@@ -755,8 +755,10 @@ class MatchedGeneration:
         if o.shape > 0:
             for w in (q, L):
                 w /= np.maximum(np.sqrt(np.einsum("nd,nd->n", w, w)), 1e-6)[:, None] ** o.shape
+        # the activity object also keeps idle clips out of speech, so it exists whenever the
+        # library has idle clips, even with rest off or no activity cost
         activity = _Activity(lib, self.query_positions, self.rest, o) \
-            if (o.activity_weight > 0 or self.rest.any()) else None
+            if (o.activity_weight > 0 or self.rest.any() or lib.idle.any()) else None
         self._search = _Search(lib, q, L, frames_l, T, o, activity)
 
     def _finish(self) -> None:
@@ -780,6 +782,8 @@ def _load_library(library):
 
 def _check_voice(voice, n_frames: int) -> np.ndarray:
     """The voice activity as ``(n_frames,)`` bool (None: speech throughout)."""
+    from . import vad
+
     if voice is None:
         return np.ones(n_frames, bool)
     v = np.asarray(voice)
@@ -787,7 +791,6 @@ def _check_voice(voice, n_frames: int) -> np.ndarray:
         raise GestureError(f"voice must be a (T,) bool array (vad.voice_activity(...).speech), got {v.shape} {v.dtype}")
     if abs(len(v) - n_frames) > 4:  # speech rows and motion frames of one file differ by < 4
         raise GestureError(f"voice has {len(v)} frames, the speech features {n_frames}: not the same audio")
-    from . import vad
     return vad.fit_frames(v, n_frames)
 
 
@@ -878,12 +881,16 @@ def _check_n(n_frames) -> int:
 def random_selection(library, n_frames: int, *, seed: int, segment_frames: int = RANDOM_SEGMENT,
                      halflife: float = MatchOptions.blend_halflife) -> np.ndarray:
     """Evaluation control: library windows of ``segment_frames`` chosen uniformly at random
-    (seeded), played with the matched style's blending. ``(n_frames, 45, 3)`` float32."""
+    (seeded) from its gesturing clips (not the idle ones), played with the matched style's
+    blending. ``(n_frames, 45, 3)`` float32."""
     n = _check_n(n_frames)
     replace(MatchOptions(), seed=seed).checked()
     lib = _check_library(_load_library(library))
     seg = max(1, min(int(segment_frames), n))
-    starts = np.nonzero(_valid_starts(lib, seg))[0]
+    valid = _valid_starts(lib, seg)
+    if (valid & ~lib.idle).any():  # the controls gesture: idle clips are for rests
+        valid &= ~lib.idle
+    starts = np.nonzero(valid)[0]
     rng = np.random.default_rng([int(seed), 1])
     k = -(-n // seg)
     picks = starts[rng.integers(0, len(starts), k)]
@@ -892,15 +899,18 @@ def random_selection(library, n_frames: int, *, seed: int, segment_frames: int =
 
 
 def library_loop(library, n_frames: int, *, halflife: float = MatchOptions.blend_halflife) -> np.ndarray:
-    """Evaluation control: the library played in order from its first frame, clip after clip,
-    looping, with the matched style's blending at every clip change. ``(n_frames, 45, 3)``."""
+    """Evaluation control: the library's gesturing clips (not the idle ones) played in order from
+    its first frame, clip after clip, looping, with the matched style's blending at every clip
+    change. ``(n_frames, 45, 3)``."""
     n = _check_n(n_frames)
     lib = _check_library(_load_library(library))
-    starts = np.concatenate([np.unique(lib.start), [lib.n]])
+    bounds = np.concatenate([np.unique(lib.start), [lib.n]])
+    clips = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if not lib.idle[a]] or \
+        [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]  # the controls gesture: no idle clips
     runs, t, c = [], 0, 0
-    n_clips = len(starts) - 1
+    n_clips = len(clips)
     while t < n:
-        a, b = int(starts[c % n_clips]), int(starts[c % n_clips + 1])
+        a, b = clips[c % n_clips]
         length = min(b - a, n - t)
         runs.append((a, length))
         t += length
