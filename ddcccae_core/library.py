@@ -858,11 +858,12 @@ def describe(library: MotionLibrary) -> str:
     arm = float(sum(lengths[skeleton.JOINT_INDEX[f"Left{j}"]] for j in ("ForeArm", "Hand")))
     plausible = PLAUSIBLE_ARM_CM[0] <= arm <= PLAUSIBLE_ARM_CM[1]
     clips = library.n_clips
+    n_idle = sum(s.get("idle") is True for s in m["sources"])
     lines = [
         f"motion library ({m.get('format')} version {m.get('format_version')})",
         f"  {library.n_frames} frames at {FPS:g} fps = {library.seconds:.1f} s in {clips} "
-        f"clip{'s' if clips != 1 else ''} ({sum(bool(s.get('mirrored')) for s in m['sources'])} mirrored, "
-        f"{sum(s.get('idle') is True for s in m['sources'])} idle)",
+        f"clip{'s' if clips != 1 else ''} ({sum(bool(s.get('mirrored')) for s in m['sources'])} mirrored"
+        + (f", {n_idle} idle)" if n_idle else ")"),
         f"  joints carried: {carried} of {N_JOINTS}"
         + (f" (filled in, ignored by the search: {', '.join(missing)})" if missing else ""),
         f"  reference skeleton: {m.get('reference', {}).get('source', '?')} "

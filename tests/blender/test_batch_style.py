@@ -45,6 +45,8 @@ def test_generate_with_a_library_file_and_the_model_style(tmp_path, pymo_library
     (["--variety", "1.5"], "variety must be between 0 and 1, got 1.5"),
     (["--variety", "nan"], "variety must be a finite number"),
     (["--seed", "-3"], "seed must be an integer from 0 to 4294967295, got -3"),
+    (["--pause-seconds", "0.1"], "pause_seconds must be between 0.3 and 10, got 0.1"),
+    (["--pause-seconds", "inf"], "pause_seconds must be a finite number"),
     (["--style", "model", "--library", str(library.BUNDLED_LIBRARY)], "a library is used by style 'matched' only"),
     (["--style", "model", "--library", "x.npz"], "x.npz: file not found"),
 ])

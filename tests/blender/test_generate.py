@@ -151,6 +151,11 @@ def test_panel_settings_become_the_options(extension, rig):
     options.check()  # a library chosen in the panel does not stop Model Only
     props.style, props.library_file = 'MATCHED', "//libs/mine.npz"
     assert operators.options_from_scene(bpy.context).library == "//libs/mine.npz"
+    assert (options.rest, options.pause_seconds) == (True, pytest.approx(0.7))
+    props.rest_in_pauses, props.pause_seconds = False, 2.5
+    options = operators.options_from_scene(bpy.context)
+    assert (options.rest, options.pause_seconds) == (False, 2.5)
+    props.rest_in_pauses, props.pause_seconds = True, 0.7
 
 
 def test_poll_explains_what_is_missing(extension, rig):

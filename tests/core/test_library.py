@@ -533,3 +533,29 @@ def test_the_library_does_not_change_the_callers_arrays(beat_positions):
 
 def test_library_error_is_a_gesture_error():
     assert issubclass(library.LibraryCancelled, LibraryError) and issubclass(LibraryError, GestureError)
+
+
+def test_idle_sources_are_marked_and_a_stranger_is_refused(tmp_path, capsys):
+    out = tmp_path / "lib.npz"
+    assert cli.main(["library", "build", str(BEAT), str(PYMO), "--idle", str(PYMO), "--out", str(out)]) == 0
+    lib = library.load(out)
+    assert [s.get("idle", False) for s in lib.manifest["sources"]] == [False, True]
+    capsys.readouterr()
+    assert cli.main(["library", "info", str(out)]) == 0
+    assert "1 idle" in capsys.readouterr().out
+    out.write_bytes(b"old")
+    assert cli.main(["library", "build", str(BEAT), "--idle", str(PYMO), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and "--idle" in err[0] and "not one of" in err[0]
+    assert out.read_bytes() == b"old"
+
+
+def test_derived_idle_motion_is_the_captures_rest_pose_drifting_slowly(beat_positions):
+    idle = library.derive_idle(beat_positions)
+    assert idle.shape == (600, 45, 3) and np.isfinite(idle).all()
+    hands = [skeleton.JOINT_INDEX["RightHand"], skeleton.JOINT_INDEX["LeftHand"]]
+    step = np.linalg.norm(np.diff(idle[:, hands], axis=0), axis=-1).sum(axis=1)  # both wrists, cm/frame
+    assert 0.02 < step.mean() < 0.6          # moves, slowly (the speaker talking: 5.5)
+    # the hands hang: the capture's own lowest calm pose, lower than in 80 % of its frames
+    # (measured: 91 %; the median frame holds them 19 cm higher)
+    assert idle[:, hands, 1].mean() < np.percentile(beat_positions[:, hands, 1].mean(axis=1), 20)

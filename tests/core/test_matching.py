@@ -240,6 +240,11 @@ def test_evaluation_reports_matched_and_library_controls_with_their_spread(model
     assert "| matched (M_D-DCCCAE) | - | n/a | n/a | " in text and " ± " in text and "Wrist amplitude" in text
     flat = evaluate.as_dict(results, [])["table2"]
     assert flat[1]["wrist_amplitude_sd"] == matched.extra["sd"]["wrist_amplitude"]
+    # following the speech: the matched motion follows the voice's energy, the controls do not;
+    # the validation speech has no pause of 1 s (measured: 0.40 against about 0)
+    assert "Energy-speed r" in text and "Pause / speech speed" in text
+    assert matched.energy_correlation > 0.25 and abs(rnd.energy_correlation) < 0.25
+    assert np.isnan(matched.pause_ratio) and flat[1]["pause_ratio"] is None
 
 
 def _duck(positions, starts, mask):

@@ -84,6 +84,10 @@ def test_a_job_list_without_style_renders_the_model_output(tmp_path):
     ("style = 3", r"\(SB\): unknown style 3"),
     ('style = "model"\nlibrary = "x.npz"', r"\(SB\): library applies to style = \"matched\" only"),
     ('library = "missing.npz"', r"\[\[conditions\]\] 2: library: file not found: .*missing.npz"),
+    ("pause_seconds = 0.1", r"pause_seconds"),
+    ('pause_seconds = "long"', r"pause_seconds"),
+    ('rest = "yes"', r"\(SB\): rest must be true or false, got 'yes'"),
+    ('style = "model"\nrest = false', r"\(SB\): rest applies to style = \"matched\" only"),
 ])
 def test_bad_style_or_library_names_the_plan_and_condition(tmp_path, extra, message):
     path = _plan(tmp_path, _model("SB", extra))
@@ -100,3 +104,11 @@ def test_style_on_a_natural_condition_and_a_corrupt_library_are_refused(tmp_path
     broken.write_bytes(library.BUNDLED_LIBRARY.read_bytes()[:3000])
     with pytest.raises(StudyError, match=r"\(SB\): library: .*broken.npz"):
         stimuli.load_plan(_plan(tmp_path, _model("SB", f'library = "{broken}"')))
+
+
+def test_rest_options_reach_the_jobs_and_the_motion(tmp_path):
+    plan = stimuli.load_plan(_plan(tmp_path, _model("SM") + _model("SR", "rest = false\npause_seconds = 2.0")))
+    jobs = {stimuli.study_key(plan)["stimuli"][j["id"]]["condition"]: j for j in stimuli.plan_jobs(plan)}
+    assert (jobs["SM"]["motion"]["rest"], jobs["SM"]["motion"]["pause_seconds"]) == (True, 0.7)
+    assert (jobs["SR"]["motion"]["rest"], jobs["SR"]["motion"]["pause_seconds"]) == (False, 2.0)
+    assert "rest" not in next(j for j in jobs.values() if j["motion"]["kind"] == "bvh")["motion"]
