@@ -7,13 +7,13 @@
     export CKPT --out DIR [--metrics JSON] [--card TOML]
                                                   checkpoint -> model.json + weights.npz for the numpy runtime
     generate AUDIO [--model DIR] [--style matched|model] [--library LIB] [--variety 0..1] [--seed N]
-             [--no-rest] [--pause-seconds 0.3..10] -o OUT.npy|.bvh
+             [--no-rest] [--pause-seconds 0.3..10] [--speech-weight 0..1] -o OUT.npy|.bvh
                                                   positions (T, 45, 3) at 20 fps, or a Trinity-skeleton BVH
     evaluate --model DIR [--model DIR ...] --data DIR [--out DIR]
                                                   the paper's Table 2, GENEA metrics, Table 1's embedding rows
     plan PLAN.toml --out DIR                      a perceptual study: jobs.json, key.json/csv, HEMVIP configs, rating page
     ratings RESULTS.json... --out DIR [--key KEY] Table 3 (median/mean with 0.01 CIs), pairwise Wilcoxon tests, box plot
-    library build BVH_OR_DIR... --out LIB.npz [--mirror] [--joint-map NAME] [--licence TEXT] [--idle BVH] [--derive-idle]
+    library build BVH_OR_DIR... --out LIB.npz [--mirror] [--joint-map NAME] [--licence TEXT] [--idle BVH] [--derive-idle] [--speech]
                                                   a motion library (20 fps model space) for matched generation
     library info [LIB.npz]                        a library's frames, clips, joints and sources (default: bundled)
 
@@ -144,7 +144,7 @@ def cmd_generate(args) -> int:
         lib = library.load(args.library)  # None: the bundled library; LibraryError names the file
     samples, sr = audio.load_audio(args.audio)
     options = matching.MatchOptions(variety=args.variety, seed=args.seed, rest=not args.no_rest,
-                                    pause_seconds=args.pause_seconds)
+                                    pause_seconds=args.pause_seconds, speech_weight=args.speech_weight)
     positions = matching.generate(model, samples, sr, style=args.style, library=lib, options=options)
     if out.suffix.lower() == ".bvh":
         from .bvh_export import write_positions_bvh
@@ -192,7 +192,7 @@ def cmd_library(args) -> int:
     files = library.find_sources(args.sources)
     out = check_output_path(args.out, what="--out", suffixes=(".npz",), inputs=files)
     lib = library.build(files, mirror=args.mirror, joint_map=args.joint_map, licence=args.licence,
-                        idle=args.idle, derive=args.derive_idle)
+                        idle=args.idle, derive=args.derive_idle, speech=args.speech)
     library.save(lib, out)
     print(f"wrote {out} ({lib.n_frames} frames = {lib.seconds:.1f} s at 20 fps, {lib.n_clips} clip(s), "
           f"{int(lib.joint_mask.sum())} of 45 joints carried)")
@@ -258,6 +258,9 @@ def build_parser() -> argparse.ArgumentParser:
                    type=limits.option("--pause-seconds", limits.PAUSE_SECONDS_MIN, limits.PAUSE_SECONDS_MAX),
                    help="%g..%g: the shortest pause in which the hands settle (default 0.7)"
                         % (limits.PAUSE_SECONDS_MIN, limits.PAUSE_SECONDS_MAX))
+    p.add_argument("--speech-weight", default=0.0, type=limits.option("--speech-weight", 0.0, 1.0),
+                   help="0..1: share of the match cost comparing the speech with a --speech library's "
+                        "own (default 0: motion only; docs/matching.md)")
     p.add_argument("-o", "--output", required=True, help="OUT.npy (positions (T, 45, 3)) or OUT.bvh")
     p.set_defaults(func=cmd_generate)
 
@@ -298,6 +301,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                  "first line of a LICENSE file beside the BVH, if any)")
     q.add_argument("--idle", action="append", default=[], metavar="BVH",
                    help="a source that is idle capture (standing, not gesturing), played in pauses; repeatable")
+    q.add_argument("--speech", action="store_true",
+                   help="store each source's speech (its audio beside it: same stem, .wav/.flac/.ogg) "
+                        "for --speech-weight in generate")
     q.add_argument("--derive-idle", action="store_true",
                    help="add idle motion derived from the first source (for libraries without idle capture)")
     q.set_defaults(func=cmd_library)

@@ -53,7 +53,13 @@ from .errors import GestureError, LibraryError
 from .skeleton import JOINTS, N_JOINTS, PARENTS
 
 FORMAT = "ddcccae-gestures-library"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2            # written when the library holds speech; version 1 otherwise
+READ_VERSIONS = (1, 2)
+#: Speech a library may store per frame (``build(speech=True)``): MFCC12_E_D_A, 20 fps.
+SPEECH_FEATURES, SPEECH_DIMS = "mfcc", 39
+#: A source's audio may differ from its motion in length by at most this (s).
+SPEECH_LENGTH_TOLERANCE_S = 0.5
+AUDIO_BESIDE = (".wav", ".flac", ".ogg")
 FPS = 20.0
 #: The bundled library: the BEAT take 2_scott_0_1_1 and its mirror image (CC BY-NC 4.0).
 BUNDLED_LIBRARY = Path(__file__).resolve().parent / "models" / "default" / "library.npz"
@@ -75,7 +81,7 @@ MAX_MANIFEST_BYTES = 16 * 1024 * 1024
 #: Longest licence text kept per source (characters).
 MAX_LICENCE_CHARS = 4000
 
-_ARRAYS = ("positions", "clip_starts", "joint_mask", "bone_lengths", "manifest")
+_ARRAYS = ("positions", "clip_starts", "joint_mask", "bone_lengths", "manifest", "speech")
 
 
 class LibraryCancelled(LibraryError):
@@ -112,6 +118,9 @@ class MotionLibrary:
         sources: one entry per clip ``{name, frames, seconds, mirrored, licence, ...}``).
     bone_lengths: ``(45,)`` float32 reference length (cm) of each joint's bone from its
         parent (Spine: from the Hips); None = measured from the first clip.
+    speech: ``(N, 39)`` float32 MFCC12_E_D_A of each frame's speech (its source's audio,
+        row t the 100 ms frame from t/20 s), zeros for clips without speech
+        (``manifest["sources"][c]["speech"]`` is false); None for a motion-only library.
     """
 
     positions: np.ndarray
@@ -119,6 +128,7 @@ class MotionLibrary:
     joint_mask: np.ndarray
     manifest: dict
     bone_lengths: np.ndarray | None = field(default=None)
+    speech: np.ndarray | None = field(default=None)
 
     def __post_init__(self):
         p = np.asarray(self.positions)
@@ -153,6 +163,14 @@ class MotionLibrary:
                                    f"got {lengths.shape} {lengths.dtype}")
         if not isinstance(self.manifest, dict):
             raise LibraryError("the library manifest must be a dict")
+        if self.speech is not None:
+            sp = np.asarray(self.speech)
+            if sp.dtype != np.float32 or sp.shape != (p.shape[0], SPEECH_DIMS) or not np.all(np.isfinite(sp)):
+                raise LibraryError(f"library speech must be ({p.shape[0]}, {SPEECH_DIMS}) finite float32, "
+                                   f"got {sp.shape} {sp.dtype}")
+            value = np.ascontiguousarray(sp).view()
+            value.flags.writeable = False
+            object.__setattr__(self, "speech", value)
         for name, value in (("positions", p), ("clip_starts", starts), ("joint_mask", mask),
                             ("bone_lengths", lengths)):
             value = np.ascontiguousarray(value).view()  # a view: the caller's array keeps its flags
@@ -176,6 +194,14 @@ class MotionLibrary:
         if not 0 <= c < self.n_clips:
             raise LibraryError(f"clip {c} out of range (the library has {self.n_clips})")
         return self.positions[self.clip_starts[c]:self.clip_starts[c + 1]]
+
+    def speech_frames(self) -> np.ndarray:
+        """``(N,)`` bool: frames whose speech the library holds (none for a motion-only one)."""
+        if self.speech is None:
+            return np.zeros(self.n_frames, bool)
+        has = np.array([s.get("speech") is True for s in self.manifest.get("sources", [])], bool)
+        return np.repeat(has, np.diff(self.clip_starts)) if len(has) == self.n_clips \
+            else np.zeros(self.n_frames, bool)
 
     def clip_index(self) -> np.ndarray:
         """``(N,)`` int64: the clip each frame belongs to."""
@@ -350,7 +376,8 @@ def _licence_text(text) -> str:
 
 def from_clips(clips: Sequence[np.ndarray], *, names: Sequence[str], licences="",
                joint_mask=None, mirror: bool = False, details: Sequence[dict] | None = None,
-               idle=False, cancel: Callable[[], bool] | None = None) -> MotionLibrary:
+               idle=False, speech: Sequence | None = None,
+               cancel: Callable[[], bool] | None = None) -> MotionLibrary:
     """A library from clips already in model space at 20 fps.
 
     clips: sequence of ``(T_i, 45, 3)`` positions (any float dtype, any units/proportions;
@@ -363,6 +390,8 @@ def from_clips(clips: Sequence[np.ndarray], *, names: Sequence[str], licences=""
         (JSON-able dicts, e.g. the path, source frame rate, joint map). idle: one bool for
         all clips or one per clip: idle clips (a person standing, not gesturing) are what the
         matched style plays in pauses (``"idle": true`` in the manifest; their mirror too).
+        speech: None, or one ``(T_i, 39)`` MFCC array (or None) per clip, the clip's own speech
+        at 20 fps (a mirror image keeps its clip's speech).
     Raises LibraryError: no clips, an empty clip, a mask without the arm joints, NaN/Inf in
     carried joints, wrong shapes, more than MAX_FRAMES frames.
     """
@@ -374,6 +403,14 @@ def from_clips(clips: Sequence[np.ndarray], *, names: Sequence[str], licences=""
     licences = [_licence_text(t) for t in _as_list(licences, n, "licences")]
     details = [{}] * n if details is None else _as_list(details, n, "details")
     idle = [bool(idle)] * n if isinstance(idle, (bool, np.bool_)) else [bool(i) for i in _as_list(idle, n, "idle")]
+    speech = [None] * n if speech is None else list(speech)
+    if len(speech) != n:
+        raise LibraryError(f"speech must give one entry per clip ({n}), got {len(speech)}")
+    for c, sp in enumerate(speech):
+        if sp is not None and (np.shape(sp) != (len(clips[c]), SPEECH_DIMS) or not np.all(np.isfinite(sp))):
+            raise LibraryError(f"{names[c]}: speech must be ({len(clips[c])}, {SPEECH_DIMS}) finite, "
+                               f"got {np.shape(sp)}")
+    has_speech = any(sp is not None for sp in speech)
     if joint_mask is None:
         masks = np.ones((n, N_JOINTS), dtype=bool)
     else:
@@ -398,6 +435,7 @@ def from_clips(clips: Sequence[np.ndarray], *, names: Sequence[str], licences=""
                            f"({MAX_FRAMES / FPS / 3600:.0f} h) a library may hold")
 
     positions = np.empty((total, N_JOINTS, 3), dtype=np.float32)
+    speech_out = np.zeros((total, SPEECH_DIMS), np.float32) if has_speech else None
     starts = [0]
     sources = []
     reference = None
@@ -433,6 +471,8 @@ def from_clips(clips: Sequence[np.ndarray], *, names: Sequence[str], licences=""
         for data, m, mirrored in variants:
             t0 = starts[-1]
             positions[t0:t0 + len(data)] = data
+            if speech_out is not None and speech[c] is not None:
+                speech_out[t0:t0 + len(data)] = speech[c]
             starts.append(t0 + len(data))
             library_mask &= m
             entry = {"name": str(names[c]), "frames": int(len(data)),
@@ -441,6 +481,8 @@ def from_clips(clips: Sequence[np.ndarray], *, names: Sequence[str], licences=""
                      "unit_scale": scale}
             if idle[c]:
                 entry["idle"] = True
+            if has_speech:
+                entry["speech"] = speech[c] is not None
             if on_parent.any():
                 entry["joints_on_parent"] = [JOINTS[k] for k in np.flatnonzero(
                     on_parent[skeleton.MIRROR] if mirrored else on_parent)]
@@ -449,7 +491,7 @@ def from_clips(clips: Sequence[np.ndarray], *, names: Sequence[str], licences=""
     if not np.all(np.isfinite(positions)):
         raise LibraryError("positions contain values too large for float32")
     manifest = {
-        "format": FORMAT, "format_version": FORMAT_VERSION, "fps": FPS,
+        "format": FORMAT, "format_version": FORMAT_VERSION if has_speech else 1, "fps": FPS,
         "joints": list(JOINTS), "frames": int(total), "clips": len(sources),
         "seconds": round(total / FPS, 3),
         "joints_carried": [j for j, m in zip(JOINTS, library_mask) if m],
@@ -457,12 +499,15 @@ def from_clips(clips: Sequence[np.ndarray], *, names: Sequence[str], licences=""
                       "note": "every clip re-proportioned to the first clip's bone lengths"},
         "sources": sources,
     }
+    if has_speech:
+        manifest["speech"] = {"features": SPEECH_FEATURES, "dims": SPEECH_DIMS,
+                              "note": "MFCC12_E_D_A of each clip's source audio, 20 fps (features.mfcc)"}
     try:
         json.dumps(manifest)
     except (TypeError, ValueError) as err:
         raise LibraryError(f"library details are not JSON-able: {err}") from None
     return MotionLibrary(positions, np.asarray(starts, dtype=np.int64), library_mask, manifest,
-                         reference.astype(np.float32))
+                         reference.astype(np.float32), speech_out)
 
 
 def find_sources(sources: Iterable) -> list[Path]:
@@ -626,7 +671,7 @@ def derive_idle(positions: np.ndarray, *, seconds: float = IDLE_SECONDS) -> np.n
 
 
 def build(sources, *, mirror: bool = False, joint_map=None, licence: str = "",
-          idle: Iterable = (), derive: bool = False,
+          idle: Iterable = (), derive: bool = False, speech: bool = False,
           progress: Callable[[float], None] | None = None,
           cancel: Callable[[], bool] | None = None) -> MotionLibrary:
     """A library from BVH files and/or folders (searched recursively for ``*.bvh``).
@@ -641,6 +686,8 @@ def build(sources, *, mirror: bool = False, joint_map=None, licence: str = "",
     idle: BVH files among the sources that are idle capture (standing, not gesturing;
     LibraryError for one that is not a source). derive: add idle motion derived from the
     first source (:func:`derive_idle`) as its own clip, for a library without idle capture.
+    speech: store each source's speech when its audio lies beside it (same stem, .wav/.flac/
+    .ogg; :func:`source_speech`): format version 2. A source without audio has none.
     """
     files = find_sources(sources)
     idle_files = set()
@@ -652,12 +699,17 @@ def build(sources, *, mirror: bool = False, joint_map=None, licence: str = "",
     licence = _licence_text(licence)
     if joint_map is not None:  # an unknown name fails before any file is read
         joint_map = _preset(joint_map)
-    clips, masks, names, licences, details = [], [], [], [], []
+    clips, masks, names, licences, details, voices = [], [], [], [], [], []
     total = 0
     for i, path in enumerate(files):
         if cancel is not None and cancel():
             raise LibraryCancelled("cancelled")
         positions, mask, info = source_positions(path, joint_map=joint_map)
+        if speech:
+            found = source_speech(path, len(positions), info)
+            voices.append(found)
+            if found is not None:
+                info["audio"] = str(audio_beside(path))
         total += len(positions) * (2 if mirror else 1)
         if total > MAX_FRAMES:
             raise LibraryError(f"{path}: the sources exceed the {MAX_FRAMES} frames "
@@ -687,8 +739,46 @@ def build(sources, *, mirror: bool = False, joint_map=None, licence: str = "",
                         "its calmest low-hands pose plus its slow motion at "
                         f"{IDLE_SCALE:g} of its size (library.derive_idle)"})
         flags.append(True)
+        voices.append(None)
     return from_clips(clips, names=names, licences=licences, joint_mask=np.stack(masks),
-                      mirror=mirror, details=details, idle=flags, cancel=cancel)
+                      mirror=mirror, details=details, idle=flags,
+                      speech=voices if speech and any(v is not None for v in voices) else None,
+                      cancel=cancel)
+
+
+def audio_beside(path) -> Path | None:
+    """The audio file of a BVH source: the same stem with .wav, .flac or .ogg (any case)."""
+    path = Path(path)
+    for p in sorted(path.parent.glob(path.stem + ".*")):
+        if p.suffix.lower() in AUDIO_BESIDE and p.is_file():
+            return p
+    return None
+
+
+def source_speech(path, n_frames: int, info: dict | None = None) -> np.ndarray | None:
+    """``(n_frames, 39)`` float32 MFCC of the audio beside BVH ``path`` (None without audio),
+    row t paired with motion frame t; LibraryError naming the file when the audio cannot be
+    read or its length differs from the motion's by more than 0.5 s."""
+    from . import audio, features
+
+    found = audio_beside(path)
+    if found is None:
+        return None
+    try:
+        x, sr = audio.load_audio(found)
+    except GestureError as err:
+        raise LibraryError(str(err)) from None
+    seconds = len(x) / sr
+    if abs(seconds - n_frames / FPS) > SPEECH_LENGTH_TOLERANCE_S:
+        raise LibraryError(f"{found}: its audio is {seconds:.2f} s, the motion of {Path(path).name} "
+                           f"{n_frames / FPS:.2f} s (more than {SPEECH_LENGTH_TOLERANCE_S:g} s apart: "
+                           "not the same take?)")
+    m = features.mfcc(x, sr) if features.n_frames(len(x), sr) >= 1 else np.zeros((0, SPEECH_DIMS), np.float32)
+    if len(m) == 0:
+        return np.zeros((n_frames, SPEECH_DIMS), np.float32)
+    if len(m) < n_frames:  # the motion runs a few frames past the last full speech frame
+        m = np.concatenate([m, np.repeat(m[-1:], n_frames - len(m), axis=0)])
+    return np.ascontiguousarray(m[:n_frames], dtype=np.float32)
 
 
 # ---------------------------------------------------------------------------------------
@@ -721,6 +811,8 @@ def save(library: MotionLibrary, path) -> Path:
     members = {"manifest": np.frombuffer(manifest, dtype=np.uint8),
                "positions": library.positions, "clip_starts": library.clip_starts,
                "joint_mask": library.joint_mask, "bone_lengths": library.bone_lengths}
+    if library.speech is not None:
+        members["speech"] = library.speech
     try:
         with atomic_path(path) as tmp:
             # Stored, not deflated: the positions barely compress and loading stays a plain read.
@@ -802,9 +894,9 @@ def _load_zip(zf: zipfile.ZipFile, where: str) -> MotionLibrary:
         found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
         raise LibraryError(f"{where}: not a motion library (format {found!r}, expected {FORMAT!r})")
     version = manifest.get("format_version")
-    if version != FORMAT_VERSION:
+    if version not in READ_VERSIONS:
         raise LibraryError(f"{where}: library format version {version!r}; this version of the "
-                           f"add-on reads version {FORMAT_VERSION} (rebuild the library)")
+                           f"add-on reads versions {', '.join(map(str, READ_VERSIONS))} (rebuild the library)")
     if manifest.get("joints") != list(JOINTS):
         joints = manifest.get("joints")
         count = len(joints) if isinstance(joints, list) else "?"
@@ -826,10 +918,16 @@ def _load_zip(zf: zipfile.ZipFile, where: str) -> MotionLibrary:
         if got_shape != shape or got_dtype != np.dtype(dtype).newbyteorder("="):
             raise LibraryError(f"{where}: array {name!r} is {got_shape} {got_dtype}, the manifest "
                                f"says {shape} {np.dtype(dtype)}")
+    if version >= 2 and "speech" in manifest:
+        got_shape, got_dtype = _member_header(zf, "speech", where)
+        if got_shape != (frames, SPEECH_DIMS) or got_dtype != np.dtype(np.float32).newbyteorder("="):
+            raise LibraryError(f"{where}: array 'speech' is {got_shape} {got_dtype}, the manifest "
+                               f"says ({frames}, {SPEECH_DIMS}) float32")
+        expected["speech"] = ((frames, SPEECH_DIMS), np.float32)
     arrays = {name: _read_member(zf, name) for name in expected}
     try:
         library = MotionLibrary(arrays["positions"], arrays["clip_starts"], arrays["joint_mask"],
-                                manifest, arrays["bone_lengths"])
+                                manifest, arrays["bone_lengths"], arrays.get("speech"))
     except LibraryError as err:
         raise LibraryError(f"{where}: {err}") from None
     lengths = np.diff(library.clip_starts)

@@ -106,6 +106,10 @@ class MatchOptions:
     pause_seconds: the shortest pause (s) in which the hands settle to rest, 0.3..10.
     activity_weight: weight of the activity cost, how far a candidate window's wrist speed
         (log, in library standard deviations) lies from the speed the prediction asks for.
+    speech_weight: 0..1, the share of the match cost that compares the input speech (its
+        MFCC, own-standardised) with the library's own speech (a library built with
+        ``--speech``); 0 = motion only (the default: docs/matching.md, "Libraries with their
+        speech").
     shape: 0..1, how far the match cost compares the *shape* of a window rather than its size:
         each query and library window feature is divided by its length to the power ``shape``
         (1: unit length, the cost is 2 − 2·cosine; 0: plain distances, where, when the query
@@ -131,6 +135,7 @@ class MatchOptions:
     rest: bool = True
     pause_seconds: float = 0.7
     activity_weight: float = 0.35
+    speech_weight: float = 0.0
 
     @property
     def cut_cost(self) -> float:
@@ -157,7 +162,8 @@ class MatchOptions:
         reals = {"embedding_weight": (0.0, 1.0), "shape": (0.0, 1.0), "transition_weight": (0.0, 1e3), "cut_cost_min": (0.0, 1e3),
                  "cut_cost_max": (0.0, 1e3), "reuse_cost": (0.0, 1e3), "reuse_seconds": (0.0, 60.0),
                  "jitter": (0.0, 10.0), "blend_halflife": (0.01, 5.0),
-                 "pause_seconds": (PAUSE_SECONDS_MIN, PAUSE_SECONDS_MAX), "activity_weight": (0.0, 100.0)}
+                 "pause_seconds": (PAUSE_SECONDS_MIN, PAUSE_SECONDS_MAX), "activity_weight": (0.0, 100.0),
+                 "speech_weight": (0.0, 1.0)}
         for name, (lo, hi) in reals.items():
             x = getattr(self, name)
             if isinstance(x, bool) or not isinstance(x, (int, float)) or not lo <= float(x) <= hi:
@@ -193,6 +199,7 @@ class _Library:
     mean_pose: np.ndarray
     idle: np.ndarray
     speed: np.ndarray
+    speech: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -241,7 +248,14 @@ def _check_library(library) -> _Library:
     if n > 1:
         speed[1:] = step[:, wrists].mean(axis=1)
         speed[starts[:-1]] = speed[np.minimum(starts[:-1] + 1, n - 1)]  # a clip's first frame
-    return _Library(positions=pos, clip=clip, start=starts[clip], end=starts[clip + 1],
+    speech = None
+    if getattr(library, "speech", None) is not None:
+        has = library.speech_frames() if hasattr(library, "speech_frames") else np.ones(n, bool)
+        if has.any():  # own-standardised over the frames that have speech; zeros elsewhere
+            sp = np.asarray(library.speech, np.float32)
+            speech = np.zeros_like(sp)
+            speech[has] = features.Standardiser.fit(sp[has]).apply(sp[has])
+    return _Library(speech=speech, positions=pos, clip=clip, start=starts[clip], end=starts[clip + 1],
                     vmax=vmax.astype(np.float64), joints=joints, weights=weights,
                     mean_pose=pos[~idle].mean(axis=0).astype(np.float32) if (~idle).any()
                     else pos.mean(axis=0).astype(np.float32), idle=idle, speed=speed)
@@ -670,7 +684,8 @@ class MatchedGeneration:
     the blend. Same interface as :class:`runtime.Generation`; :attr:`mean_pose` is the library's."""
 
     def __init__(self, model: runtime.GestureModel, speech: np.ndarray, library, options: MatchOptions,
-                 *, chunk_frames: int = 2048, voice: np.ndarray | None = None):
+                 *, chunk_frames: int = 2048, voice: np.ndarray | None = None,
+                 mfcc: np.ndarray | None = None):
         self.options = options.checked()
         if isinstance(chunk_frames, bool) or not isinstance(chunk_frames, (int, np.integer)) or chunk_frames < 1:
             raise GestureError(f"chunk_frames must be a whole number >= 1, got {chunk_frames!r}")
@@ -683,6 +698,18 @@ class MatchedGeneration:
         self.rest = rest_frames(self.voice, self.options.pause_seconds) if self.options.rest \
             else np.zeros(self.n_frames, bool)
         self.chunk_frames = int(chunk_frames)
+        self.mfcc = None
+        if self.options.speech_weight > 0:
+            if self._lib.speech is None:
+                raise GestureError("speech_weight needs a library with its speech "
+                                   "(library build --speech, sources with their audio beside them)")
+            m = None if mfcc is None else np.asarray(mfcc, dtype=np.float32)
+            if m is None or m.ndim != 2 or m.shape[1] != 39 or abs(len(m) - self.n_frames) > 4:
+                raise GestureError(f"speech_weight needs the input's MFCC ({self.n_frames}, 39) "
+                                   f"(features.mfcc of the same audio), got {None if m is None else m.shape}")
+            if len(m) < self.n_frames:
+                m = np.concatenate([m, np.repeat(m[-1:], self.n_frames - len(m), axis=0)])
+            self.mfcc = features.Standardiser.fit(m[:self.n_frames]).apply(m[:self.n_frames])
         self.mean_pose = self._lib.mean_pose
         self.style = "matched"
         _valid_starts(self._lib, min(self.options.hop, self.n_frames))  # fail before any work
@@ -738,16 +765,20 @@ class MatchedGeneration:
         if o.query in ("motion", "both"):
             fq = _motion_frames(self.query_positions, np.array([0, T]), lib, fit=~self.rest)
             fl = _motion_frames(lib.positions, lib_starts, lib, fit=gestures)
-            wq = 1.0 - o.embedding_weight if o.query == "both" else 1.0
+            wq = (1.0 - o.embedding_weight if o.query == "both" else 1.0) * (1.0 - o.speech_weight)
             parts_q.append(np.sqrt(wq) * _windows(fq, dec, np.full(len(dec), T - 1), offsets))
             parts_l.append(np.sqrt(wq) * _windows(fl, np.arange(lib.n), lib.end - 1, offsets))
             frames_l = fl
         if o.query in ("embedding", "both"):
             eq = _predicted_embedding(self.model, self.speech, self.chunk_frames)
             el = _embedding_frames(self.model, lib)
-            we = o.embedding_weight if o.query == "both" else 1.0
+            we = (o.embedding_weight if o.query == "both" else 1.0) * (1.0 - o.speech_weight)
             parts_q.append(np.sqrt(we) * _windows(eq, dec, np.full(len(dec), T - 1), offsets))
             parts_l.append(np.sqrt(we) * _windows(el, np.arange(lib.n), lib.end - 1, offsets))
+        if o.speech_weight > 0:  # the input's speech against the library's own
+            ws = np.sqrt(o.speech_weight)
+            parts_q.append(ws * _windows(self.mfcc, dec, np.full(len(dec), T - 1), offsets))
+            parts_l.append(ws * _windows(lib.speech, np.arange(lib.n), lib.end - 1, offsets))
         if frames_l is None:  # the transition cost always compares poses and velocities
             frames_l = _motion_frames(lib.positions, lib_starts, lib, fit=gestures)
         q = np.ascontiguousarray(np.concatenate(parts_q, axis=1), dtype=np.float32)
@@ -796,14 +827,15 @@ def _check_voice(voice, n_frames: int) -> np.ndarray:
 
 def make_generation(model: runtime.GestureModel, speech: np.ndarray, *, style: str = DEFAULT_STYLE,
                     library=None, options: MatchOptions = MatchOptions(), chunk_frames: int = 2048,
-                    voice: np.ndarray | None = None):
+                    voice: np.ndarray | None = None, mfcc: np.ndarray | None = None):
     """A step-wise generation for speech features ``(T, Dx)`` (``model.speech_features``), T >= 1.
 
     style: "matched" (motion matching on the model's prediction; default) or "model" (the
     model's output as it is). library: a MotionLibrary, a path to a library ``.npz``, or
     None / "" for the bundled one (ignored for "model"). voice: ``(T,)`` bool, somebody
     speaks (``vad.voice_activity(samples, sr).speech`` of the same audio; None: speech
-    throughout, so the character never rests). The returned object has the
+    throughout, so the character never rests). mfcc: ``(T, 39)`` ``features.mfcc`` of the same
+    audio, needed when ``options.speech_weight`` > 0. The returned object has the
     :class:`runtime.Generation` interface (``step() -> bool``, ``progress``, ``done``,
     ``total_steps``, ``steps_done``, ``result`` ``(T, 45, 3)`` float32) and ``mean_pose``
     ``(45, 3)``: the pose :func:`apply_amplitude` scales around. Bad options, speech or
@@ -817,7 +849,7 @@ def make_generation(model: runtime.GestureModel, speech: np.ndarray, *, style: s
     if style == "model":
         return _ModelGeneration(model, speech, chunk_frames=chunk_frames)
     return MatchedGeneration(model, speech, _load_library(library), options, chunk_frames=chunk_frames,
-                             voice=voice)
+                             voice=voice, mfcc=mfcc)
 
 
 def run(job, *, progress: Callable[[float], None] | None = None,
@@ -844,8 +876,9 @@ def generate(model: runtime.GestureModel, samples: np.ndarray, sr: int, *, style
 
     speech = model.speech_features(samples, sr)
     voice = vad.voice_activity(samples, sr).speech if style == "matched" else None
+    mfcc = features.mfcc(samples, sr) if style == "matched" and options.speech_weight > 0 else None
     job = make_generation(model, speech, style=style, library=library,
-                          options=options, chunk_frames=chunk_frames, voice=voice)
+                          options=options, chunk_frames=chunk_frames, voice=voice, mfcc=mfcc)
     return run(job, progress=progress, cancel=cancel)
 
 

@@ -92,7 +92,7 @@ def test_save_load_round_trip_is_exact_and_deterministic(mixed, tmp_path):
         assert got.dtype == want.dtype and np.array_equal(got, want), name
     assert back.manifest == mixed.manifest
     with zipfile.ZipFile(a) as zf:
-        assert sorted(zf.namelist()) == sorted(f"{n}.npy" for n in library._ARRAYS)
+        assert sorted(zf.namelist()) == sorted(f"{n}.npy" for n in library._ARRAYS if n != "speech")
     with np.load(a, allow_pickle=False) as npz:  # plain arrays any numpy reads
         assert npz["positions"].dtype == np.float32 and npz["manifest"].dtype == np.uint8
         assert json.loads(npz["manifest"].tobytes())["format"] == library.FORMAT
@@ -350,7 +350,10 @@ def test_a_source_shorter_than_one_frame_is_refused(tmp_path):
 def test_other_format_version_joint_set_and_format_name_are_refused(mixed, tmp_path):
     good = library.save(mixed, tmp_path / "good.npz")
     cases = {
-        "version": (dict(mixed.manifest, format_version=2), "library format version 2"),
+        "version": (dict(mixed.manifest, format_version=3), "library format version 3"),
+        # version 2 that says it holds speech but has no speech array
+        "speech": (dict(mixed.manifest, format_version=2, speech={"features": "mfcc", "dims": 39}),
+                   "no 'speech' array"),
         "joints": (dict(mixed.manifest, joints=list(JOINTS) + ["Hips"]), "another joint set \\(46 joints\\)"),
         "format": (dict(mixed.manifest, format="something-else"), "not a motion library"),
         "fps": (dict(mixed.manifest, fps=30.0), "30.0 fps"),
@@ -559,3 +562,42 @@ def test_derived_idle_motion_is_the_captures_rest_pose_drifting_slowly(beat_posi
     # the hands hang: the capture's own lowest calm pose, lower than in 80 % of its frames
     # (measured: 91 %; the median frame holds them 19 cm higher)
     assert idle[:, hands, 1].mean() < np.percentile(beat_positions[:, hands, 1].mean(axis=1), 20)
+
+
+def test_speech_beside_a_source_is_stored_and_version_1_still_loads(tmp_path, capsys):
+    folder = tmp_path / "take"
+    folder.mkdir()
+    shutil.copy(BEAT, folder / BEAT.name)
+    shutil.copy(BEAT.with_suffix(".wav"), folder / "2_scott_0_1_1.wav")
+    shutil.copy(PYMO, folder / PYMO.name)  # no audio beside it: no speech, not an error
+    out = tmp_path / "speech.npz"
+    assert cli.main(["library", "build", str(folder), "--mirror", "--speech", "--out", str(out)]) == 0
+    lib = library.load(out)
+    assert lib.manifest["format_version"] == 2 and lib.manifest["speech"]["dims"] == 39
+    assert [s["speech"] for s in lib.manifest["sources"]] == [True, True, False, False]
+    has = lib.speech_frames()
+    assert lib.speech.shape == (lib.n_frames, 39) and has.sum() == 2 * 1275
+    # the clip's own speech, row for row: the take's MFCC, and its mirror keeps it
+    from ddcccae_core import audio, features
+    x, sr = audio.load_audio(BEAT.with_suffix(".wav"))
+    m = features.mfcc(x, sr)
+    np.testing.assert_array_equal(lib.speech[:len(m)][:1275], m[:1275])
+    np.testing.assert_array_equal(lib.speech[1275:2550], lib.speech[:1275])
+    assert not lib.speech[~has].any()
+    assert library.load().manifest["format_version"] == 1 and library.load().speech is None  # version 1 loads
+
+
+def test_audio_of_another_length_is_refused_when_the_library_is_built(tmp_path, capsys):
+    import soundfile
+
+    folder = tmp_path / "take"
+    folder.mkdir()
+    shutil.copy(BEAT, folder / BEAT.name)
+    soundfile.write(str(folder / "2_scott_0_1_1.wav"), np.zeros(16000 * 62, np.float32), 16000)  # 1.75 s short
+    out = tmp_path / "speech.npz"
+    assert cli.main(["library", "build", str(folder), "--speech", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "2_scott_0_1_1.wav" in err[0] and "not the same take" in err[0]
+    assert not out.exists()
+    # without --speech the audio is not read at all
+    assert cli.main(["library", "build", str(folder), "--out", str(out)]) == 0

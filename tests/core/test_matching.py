@@ -429,3 +429,24 @@ def soundfile_write(path, x, sr):
 
     soundfile.write(str(path), x, sr)
     return path
+
+
+def test_speech_weight_needs_a_library_with_speech_and_the_inputs_mfcc(model, kittens, split):
+    from ddcccae_core import features
+
+    train, valid = split
+    speechless = matching.MatchOptions(speech_weight=0.5)
+    with pytest.raises(GestureError, match="library build --speech"):
+        matching.make_generation(model, kittens, options=speechless)  # the bundled library has none
+    parts = [p for p in train if not p.name.endswith("~mirror")]
+    x, sr = audio.load_audio(BEAT / "2_scott_0_1_1.wav")
+    mfcc = features.mfcc(x, sr)
+    lib = library.from_clips([p.motion for p in parts], names=[p.name for p in parts],
+                             speech=[mfcc[p.start:p.start + p.n_frames] for p in parts])
+    v = valid[0]
+    with pytest.raises(GestureError, match="MFCC"):
+        matching.make_generation(model, v.speech, library=lib, options=speechless)
+    q = mfcc[v.start:v.start + v.n_frames]
+    a = matching.run(matching.make_generation(model, v.speech, library=lib, options=speechless, mfcc=q))
+    b = matching.run(matching.make_generation(model, v.speech, library=lib, mfcc=q))
+    assert a.shape == (v.n_frames, N_JOINTS, 3) and np.abs(a - b).max() > 1.0  # the speech changes the choice
