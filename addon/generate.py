@@ -196,6 +196,20 @@ def read_audio_file(path: str, rate: int = strip_audio.READ_RATE) -> tuple[np.nd
     return samples, int(sr)
 
 
+def audio_file_seconds(path: str) -> float:
+    """Duration of an audio file (s), from its header where soundfile reads it."""
+    if not Path(path).is_file():
+        raise AudioError(f"audio file not found: {path}")
+    try:
+        import soundfile
+        return float(soundfile.info(str(path)).duration)
+    except ImportError:
+        samples, sr = read_audio_file(path)
+        return len(samples) / sr
+    except Exception as err:  # soundfile's own errors: the file is not audio
+        raise AudioError(f"{path}: not a readable audio file ({err})") from None
+
+
 def _read_wav_stdlib(path: str) -> tuple[np.ndarray, int]:
     import wave
 
@@ -275,7 +289,7 @@ class GestureJob:
     """
 
     def __init__(self, context, *, armature, strip=None, audio_path=None, options=GenerateOptions(),
-                 report=print, chunk_frames: int = 2048):
+                 report=print, chunk_frames: int = 2048, span: tuple[float, float] | None = None):
         if not isinstance(options, GenerateOptions):
             raise GestureError(f"options must be GenerateOptions, got {type(options).__name__}")
         options.check()
@@ -301,7 +315,13 @@ class GestureJob:
         else:
             raise AudioError("no sound strip: add one in the Video Sequencer or choose it in the panel")
         self.start_frame = float(options.start_frame) if options.start_frame is not None else start
-
+        if span is not None:  # a scene: silence before and after this voice, so the motion
+            # covers the whole scene and the character rests while the others speak
+            lead = max(0, int(round((self.start_frame - span[0]) / self.fps * sr)))
+            trail = max(0, int(round((span[1] - self.start_frame) / self.fps * sr)) - lead - len(samples))
+            samples = np.concatenate([np.zeros(lead, np.float32), np.asarray(samples, np.float32),
+                                      np.zeros(trail, np.float32)])
+            self.start_frame -= lead / sr * self.fps
 
         model = runtime.load_model(options.model_dir or None)
         if not options.smoothing:

@@ -1,0 +1,186 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Scenes with several speakers: every character its own voice, listeners at rest, all or nothing.
+
+A scene is a list of pairs, a voice (a sound strip or an audio file) and an armature. Each
+pair is one :class:`generate.GestureJob`, and every job covers the *whole* scene's time
+(the union of every voice's audible range): a character's own audio is padded with silence
+where the others speak, so it rests there (``matching``'s rest in pauses) instead of
+holding its last pose. :class:`SceneJob` builds every job first, so every check of every
+pair (bone map, audio, library, options) runs before anything is changed; then it steps
+them in turn (one progress for all; cancelling between steps changes nothing) and writes
+every character's keys at the end.
+
+Characters that draw from the same library get different seeds (``seed + index``), so two
+characters never play the same capture in sync.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from dataclasses import dataclass
+
+from ..ddcccae_core.errors import GestureError
+from . import generate, strip_audio
+
+_SUFFIX = re.compile(r"\.\d{3}$")
+
+
+def base_name(name: str) -> str:
+    """A name without Blender's ``.001`` suffix, lower case: how strips and armatures pair."""
+    return _SUFFIX.sub("", str(name)).strip().lower()
+
+
+def auto_pairs(strips: list, armatures: list) -> list[tuple[object, object]]:
+    """Pair sound strips with armatures, each armature at most once, in three passes:
+
+    1. the same name (case and ``.001`` suffixes ignored): strip "Anna" -> armature "anna.001";
+    2. a strip whose name contains an armature's name: "anna_take3.wav" -> "Anna";
+    3. the rest by channel order (then start frame) against the rest of the armatures in
+       ``armatures``' order (the view layer's).
+
+    Returns ``[(strip, armature)]`` in channel order; strips left over (more strips than
+    armatures) are not paired.
+    """
+    strips = sorted(strips, key=lambda s: (s.channel, s.frame_final_start, s.name))
+    free = list(armatures)
+    paired: dict[int, object] = {}
+    for rule in (lambda s, a: base_name(s.name) == base_name(a.name),
+                 lambda s, a: base_name(a.name) and base_name(a.name) in base_name(s.name)):
+        for i, s in enumerate(strips):
+            if i in paired:
+                continue
+            match = next((a for a in free if rule(s, a)), None)
+            if match is not None:
+                paired[i] = match
+                free.remove(match)
+    for i, s in enumerate(strips):
+        if i not in paired and free:
+            paired[i] = free.pop(0)
+    return [(s, paired[i]) for i, s in enumerate(strips) if i in paired]
+
+
+def distinct_seeds(libraries: list[str], seeds: list[int]) -> list[int]:
+    """Seeds for characters in order: a character whose library an earlier one also uses gets
+    its seed plus the number of earlier users (wrapping in 0..2**32-1), so no two share one."""
+    out, used = [], {}
+    for lib, seed in zip(libraries, seeds):
+        k = used.get(lib, 0)
+        used[lib] = k + 1
+        out.append((int(seed) + k) % (generate.MAX_SEED + 1))
+    return out
+
+
+@dataclass(frozen=True)
+class Pair:
+    """One character: ``armature`` (a bpy Object), its voice (``strip`` or ``audio_path``),
+    its ``options`` (:class:`generate.GenerateOptions`), and ``label`` (how reports name it)."""
+
+    armature: object
+    options: generate.GenerateOptions
+    strip: object = None
+    audio_path: str | None = None
+    label: str = ""
+
+
+class SceneJob:
+    """Every pair of a scene, generated step by step with one progress; keys written at the end.
+
+    Construction checks everything (the same armature twice, a pair without a voice, and every
+    check of :class:`generate.GestureJob`): a GestureError names the pair, and nothing has
+    been changed. ``span``: the scene frames ``(first, end)`` every character's motion covers.
+    """
+
+    def __init__(self, context, pairs: list[Pair], *, report=print, chunk_frames: int = 2048):
+        if not pairs:
+            raise GestureError("the scene has no pairs: add a sound strip and an armature per character")
+        seen = {}
+        for i, p in enumerate(pairs):
+            name = getattr(p.armature, "name", None)
+            if p.armature is None:
+                raise GestureError(f"{self._label(p, i)}: no armature")
+            if name in seen:
+                raise GestureError(f"{self._label(p, i)}: armature '{name}' is also in "
+                                   f"{self._label(pairs[seen[name]], seen[name])}; one voice per character")
+            seen[name] = i
+            if p.strip is None and not p.audio_path:
+                raise GestureError(f"{self._label(p, i)}: no sound strip")
+        seeds = distinct_seeds([p.options.library if p.options.style == "matched" else f"model:{i}"
+                                for i, p in enumerate(pairs)], [p.options.seed for p in pairs])
+        fps = strip_audio.scene_fps(context.scene)
+        spans = []
+        for i, p in enumerate(pairs):
+            try:
+                spans.append(self._range(context, p, fps))
+            except GestureError as err:
+                raise type(err)(f"{self._label(p, i)}: {err}") from None
+        self.span = (min(a for a, _ in spans), max(b for _, b in spans))
+        self.jobs: list[generate.GestureJob] = []
+        self.pairs = pairs
+        for i, (p, seed) in enumerate(zip(pairs, seeds)):
+            options = dataclasses.replace(p.options, seed=seed,
+                                          action_name=p.options.action_name or self._voice_name(p))
+            try:
+                self.jobs.append(generate.GestureJob(context, armature=p.armature, strip=p.strip,
+                                                     audio_path=p.audio_path, options=options,
+                                                     report=report, chunk_frames=chunk_frames,
+                                                     span=self.span))
+            except GestureError as err:
+                raise type(err)(f"{self._label(p, i)}: {err}") from None
+        self.report = report
+
+    @staticmethod
+    def _voice_name(p: Pair) -> str:
+        if p.strip is not None:
+            return p.strip.name
+        from pathlib import Path
+        return Path(p.audio_path).stem
+
+    @staticmethod
+    def _label(p: Pair, i: int) -> str:
+        if p.label:
+            return p.label
+        voice = p.strip.name if p.strip is not None else (p.audio_path or "no voice")
+        arm = getattr(p.armature, "name", "no armature")
+        return f"pair {i + 1} ('{voice}' -> '{arm}')"
+
+    @staticmethod
+    def _range(context, p: Pair, fps: float) -> tuple[float, float]:
+        """Scene frames ``[first, end)`` a pair's voice is heard."""
+        if p.strip is not None:
+            return float(p.strip.frame_final_start), float(p.strip.frame_final_end)
+        if p.options.start_frame is not None:
+            start = float(p.options.start_frame)
+        else:
+            start = float(context.scene.frame_start)
+        seconds = generate.audio_file_seconds(p.audio_path)
+        return start, start + seconds * fps
+
+    @property
+    def progress(self) -> float:
+        return sum(j.progress for j in self.jobs) / len(self.jobs)
+
+    def step(self) -> bool:
+        """One step of the first unfinished job; True when every motion is ready."""
+        for job in self.jobs:
+            if job.generation.result is None:
+                job.step()
+                return all(j.generation.result is not None for j in self.jobs)
+        return True
+
+    def finish(self) -> list:
+        """Write every character's keys (new actions named after their voices)."""
+        return [job.finish() for job in self.jobs]
+
+
+def generate_scene(context, pairs: list[Pair], *, report=print, progress=None) -> SceneJob:
+    """Run a whole scene synchronously (background mode, scripts, tests); see :class:`SceneJob`."""
+    job = SceneJob(context, pairs, report=report)
+    while not job.step():
+        if progress is not None:
+            progress(job.progress)
+    if progress is not None:
+        progress(1.0)
+    job.finish()
+    return job
+
