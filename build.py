@@ -5,7 +5,8 @@
     python3 build.py test       set up if needed, then run every test tier
     python3 build.py bench      run the benchmarks in bench/ (ratios against a baseline in the same run)
     python3 build.py demo       the main job on the embedded default -> demo/demo.blend, demo.mp4,
-                                demo.bvh, contact_sheet.png (--out DIR: another folder)
+                                demo.bvh, contact_sheet.png (--out DIR: another folder;
+                                --dialogue: the two-character scene examples/dialogue.toml)
     python3 build.py extension  build dist/<id>-<version>.zip with Blender's own tool and validate it
 
 Test tiers:
@@ -216,6 +217,7 @@ def cmd_extension(_args=None) -> int:
 
 
 DEMO_SPEECH = ROOT / "examples" / "speech_librivox_kittens.ogg"
+DEMO_DIALOGUE = ROOT / "examples" / "dialogue.toml"
 DEMO_RIG = ROOT / "examples" / "genea2020_gesturer.fbx"
 
 
@@ -241,20 +243,30 @@ def cmd_demo(args=None) -> int:
         print(f"error: --out {out}: the folder is not writable", file=sys.stderr)
         return 2
     cmd_setup()
-    cmd = [str(venv_python(".venv")), str(ROOT / "addon" / "batch.py"), "generate",
-           "--audio", str(DEMO_SPEECH), "--rig", str(DEMO_RIG), "--fps", "25",
-           "--out", str(out / "demo.blend"), "--preview", str(out / "demo.mp4"),
-           "--bvh", str(out / "demo.bvh")]
+    dialogue = bool(getattr(args, "dialogue", False))
+    if dialogue:  # two characters taking turns (examples/dialogue.toml)
+        stem = "dialogue"
+        cmd = [str(venv_python(".venv")), str(ROOT / "addon" / "batch.py"), "scene", str(DEMO_DIALOGUE),
+               "--out", str(out / "dialogue.blend"), "--preview", str(out / "dialogue.mp4")]
+    else:
+        stem = "demo"
+        cmd = [str(venv_python(".venv")), str(ROOT / "addon" / "batch.py"), "generate",
+               "--audio", str(DEMO_SPEECH), "--rig", str(DEMO_RIG), "--fps", "25",
+               "--out", str(out / "demo.blend"), "--preview", str(out / "demo.mp4"),
+               "--bvh", str(out / "demo.bvh")]
     log(" ".join(cmd))
     status = subprocess.run(cmd, cwd=ROOT).returncode
     if status != 0:
         return status
-    sheet = out / "contact_sheet.png"
+    sheet = out / ("dialogue_contact_sheet.png" if dialogue else "contact_sheet.png")
     status = subprocess.run(
         [str(venv_python(".venv")), "-c",
          "import sys; from ddcccae_core.video import contact_sheet; contact_sheet(sys.argv[1], sys.argv[2])",
-         str(out / "demo.mp4"), str(sheet)], cwd=ROOT).returncode
-    if status == 0:
+         str(out / f"{stem}.mp4"), str(sheet)], cwd=ROOT).returncode
+    if status == 0 and dialogue:
+        log(f"demo: open {out / 'dialogue.blend'} in Blender; watch {out / 'dialogue.mp4'}; "
+            f"one frame a second in {sheet}")
+    elif status == 0:
         log(f"demo: open {out / 'demo.blend'} in Blender; watch {out / 'demo.mp4'}; "
             f"GENEA-compatible motion in {out / 'demo.bvh'}; one frame a second in {sheet}")
     return status
@@ -273,6 +285,9 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("extension", help="build and validate the extension zip in dist/")
     p_demo = sub.add_parser("demo", help="the main job on the embedded speech sample and character -> demo/")
     p_demo.add_argument("--out", help="folder to write the demo files into (default: demo/)")
+    p_demo.add_argument("--dialogue", action="store_true",
+                        help="the two-character scene examples/dialogue.toml -> DIR/dialogue.blend, dialogue.mp4, "
+                             "dialogue_contact_sheet.png")
     args = parser.parse_args(argv)
     if args.command == "setup":
         cmd_setup()

@@ -10,6 +10,10 @@ With the ``bpy`` wheel from PyPI::
 
     .venv/bin/python addon/batch.py generate --audio speech.wav --rig RIG --out out.blend ...
 
+Several characters, each with its own voice (docs/blender.md, "Scenes with several speakers")::
+
+    .venv/bin/python addon/batch.py scene SCENE.toml --out scene.blend [--preview scene.mp4]
+
 Stimuli for a perceptual test (docs/stimuli.md)::
 
     .venv/bin/python addon/batch.py stimuli PLAN.toml --out DIR [--jobs N] [--shard I/N]
@@ -264,6 +268,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--resolution", type=_resolution, default=(640, 360),
                    help="preview size, e.g. 640x360 (even, %d to %d each)" % RESOLUTION_RANGE)
     g.add_argument("--engine", choices=["WORKBENCH", "EEVEE", "CYCLES"], default="WORKBENCH")
+    sc = sub.add_parser("scene", help="several characters, each its own voice -> one .blend (+ MP4)")
+    sc.add_argument("scene", help="scene file (TOML; see examples/dialogue.toml, docs/blender.md)")
+    sc.add_argument("--out", required=True, help="the .blend to write")
+    sc.add_argument("--preview", help="also render a preview MP4 of every character here")
+    sc.add_argument("--resolution", type=_resolution, default=(640, 360),
+                    help="preview size, e.g. 640x360 (even, %d to %d each)" % RESOLUTION_RANGE)
     st = sub.add_parser("stimuli", help="render every stimulus of a study plan (MUSHRA-style test)")
     st.add_argument("plan", help="study plan TOML (see presets/stimuli/example.toml)")
     st.add_argument("--out", required=True, help="study folder: jobs, key, pages and videos/")
@@ -474,6 +484,111 @@ def cmd_generate(args) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------- scene
+
+
+def check_scene(args):
+    """scene's file, characters and outputs before anything is read or written:
+    (scenes.Scene, out, preview or None). GestureError with one line naming the entry."""
+    errors = _core("errors")
+    width, height = args.resolution
+    lo, hi = RESOLUTION_RANGE
+    if not (lo <= width <= hi and lo <= height <= hi) or width % 2 or height % 2:
+        raise errors.GestureError(f"--resolution must be even and from {lo} to {hi} pixels each, "
+                                  f"got {width}x{height}")
+    plan = _core("scenes").load_scene(_input_file(args.scene, "scene", (".toml",)))
+    generate = _addon("generate")
+    for c in plan.characters:  # the options as batch.py generate checks them, named per character
+        try:
+            _scene_options(generate, c).check()
+            if c.style == "matched":
+                generate.library_files.load_library(c.library)
+        except errors.GestureError as err:
+            raise type(err)(f"{plan.path}: character {c.name!r}: {err}") from None
+    inputs = plan.inputs()
+    out = _output_file(args.out, "--out", ".blend", inputs)
+    preview = _output_file(args.preview, "--preview", ".mp4", inputs) if args.preview else None
+    for checked in (out, preview):
+        if checked and checked[2]:
+            _core("files").check_output_path(checked[0], what=checked[1], inputs=inputs, create_parent=True)
+    return plan, out[0], preview[0] if preview else None
+
+
+def _scene_options(generate, c):
+    return generate.GenerateOptions(amplitude=c.amplitude, style=c.style, library=c.library,
+                                    variety=c.variety, seed=c.seed, rest=c.rest,
+                                    pause_seconds=c.pause_seconds, bone_map=c.bone_map)
+
+
+def _place(bpy, objects, location, rotation_deg) -> None:
+    """Move the imported character: its root objects turned by ``rotation_deg`` (XYZ Euler,
+    degrees, about the world origin) and moved by ``location`` (m), on top of the transform
+    the importer gave them (an FBX importer's axis conversion stays)."""
+    from mathutils import Euler, Matrix
+
+    place = Matrix.Translation(location) @ Euler([math.radians(a) for a in rotation_deg], "XYZ").to_matrix().to_4x4()
+    for o in [o for o in objects if o.parent is None or o.parent not in objects]:
+        o.matrix_world = place @ o.matrix_world
+
+
+def cmd_scene(args) -> int:
+    plan, out, preview = check_scene(args)
+    bpy = _import_bpy()
+    generate, compat, strip_audio, scene_mod = (_addon("generate"), _addon("compat"),
+                                                _addon("strip_audio"), _addon("scene"))
+    t0 = time.monotonic()
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    pairs, armatures = [], []
+    for c in plan.characters:
+        before = set(bpy.data.objects)
+        try:
+            armature = _import_rig(bpy, "", c.rig)
+        except _core("errors").GestureError as err:
+            raise type(err)(f"{plan.path}: character {c.name!r}: {err}") from None
+        new = [o for o in bpy.data.objects if o not in before]
+        _place(bpy, new, c.location, c.rotation)
+        armature.name = c.name
+        armatures.append(armature)
+        pairs.append((c, armature))
+    if plan.fps:  # after the imports: Blender's FBX importer sets the scene rate to the file's
+        scene.render.fps, scene.render.fps_base = _addon("render").fps_fraction(plan.fps)
+    bpy.context.view_layer.update()
+    start = scene.frame_start
+    jobs = []
+    for c, armature in pairs:
+        options = _scene_options(generate, c)
+        if strip_audio.has_audio_support():
+            strip = _sound_strip(bpy, compat, scene, c.audio, start)
+            strip.name = c.name
+            jobs.append(scene_mod.Pair(armature, options, strip=strip, label=f"character {c.name!r}"))
+        else:
+            jobs.append(scene_mod.Pair(armature, options, audio_path=str(c.audio), label=f"character {c.name!r}"))
+
+    def progress(fraction):
+        print(f"\rgenerating: {100 * fraction:5.1f} %", end="", flush=True)
+
+    job = scene_mod.generate_scene(bpy.context, jobs, report=print, progress=progress)
+    print()
+    first = min(a.frame_range[0] for a in (j.action for j in job.jobs))
+    last = max(a.frame_range[1] for a in (j.action for j in job.jobs))
+    scene.frame_start, scene.frame_end = int(first), int(round(last))
+    with _outputs() as output:
+        blend_tmp = output(out)
+        try:
+            bpy.ops.wm.save_as_mainfile(filepath=str(blend_tmp), copy=True)
+        except RuntimeError as err:
+            raise _core("errors").OutputError(f"cannot write {out}: {str(err).strip().splitlines()[0]}") from None
+        if preview:
+            _addon("render").render_preview(bpy.context, output(preview), armatures=armatures,
+                                            resolution=args.resolution)
+    for path in (out, preview):
+        if path:
+            print(f"wrote {path}")
+    print(f"done in {time.monotonic() - t0:.1f} s")
+    return 0
+
+
 # ----------------------------------------------------------------------------- stimuli
 
 
@@ -667,7 +782,7 @@ def cmd_render_job(args) -> int:
 
 # ----------------------------------------------------------------------------- main
 
-COMMANDS = {"generate": cmd_generate, "stimuli": cmd_stimuli, "render-job": cmd_render_job}
+COMMANDS = {"generate": cmd_generate, "scene": cmd_scene, "stimuli": cmd_stimuli, "render-job": cmd_render_job}
 
 
 def _one_line(err: BaseException) -> str:

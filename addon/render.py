@@ -246,14 +246,16 @@ def place_camera(cam_obj, box: tuple[Vector, Vector], aspect: float, margin: flo
 
 def render_preview(context, filepath, *, armature=None, resolution=(640, 360), fps=None,
                    engine="WORKBENCH", frame_start=None, frame_end=None, audio=True,
-                   use_scene_camera=False, report=print):
+                   use_scene_camera=False, report=print, armatures=None):
     """Render ``context.scene`` to ``filepath`` (MP4, H.264, + AAC of the sound strips if
     ``audio`` and the Blender build has audio support).
 
     resolution: (width, height) pixels, both even. fps: output frame rate (default: the
     scene's; a different rate keeps the animation's timing via frame remapping).
     engine: 'WORKBENCH' (default), 'EEVEE' or 'CYCLES'. frame_start/frame_end: default the
-    scene range. Returns the written path. Raises RenderError on bad options.
+    scene range. armatures: several characters to frame together (a scene with several
+    speakers: the box holding every character's). Returns the written path. Raises
+    RenderError on bad options.
     """
     scene = context.scene
     width, height = (int(v) for v in resolution)
@@ -261,6 +263,8 @@ def render_preview(context, filepath, *, armature=None, resolution=(640, 360), f
         raise RenderError(f"resolution must be even and at least 16×16 pixels, got {width}×{height}")
     if engine not in ENGINES:
         raise RenderError(f"unknown render engine {engine!r}; choose one of {', '.join(ENGINES)}")
+    if armatures:
+        armature = armatures[0]
     if armature is None:
         armature = context.active_object if context.active_object and context.active_object.type == "ARMATURE" else None
     if armature is None and not (use_scene_camera and scene.camera):
@@ -280,7 +284,7 @@ def render_preview(context, filepath, *, armature=None, resolution=(640, 360), f
     box = None
     if not (use_scene_camera and scene.camera):  # framed on the user's scene, the active one
         frames = np.linspace(f0, f1, num=min(24, f1 - f0 + 1)).round().astype(int).tolist()
-        box = character_box(context, armature, frames, scene=scene)
+        box = union_box(character_box(context, a, frames, scene=scene) for a in (armatures or [armature]))
     hidden = {obj: obj.hide_render for obj in hidden_objects(scene, context.view_layer)}
     copy = scene.copy()
     copy.name = f"{scene.name} (preview)"

@@ -10,8 +10,9 @@ pair (bone map, audio, library, options) runs before anything is changed; then i
 them in turn (one progress for all; cancelling between steps changes nothing) and writes
 every character's keys at the end.
 
-Characters that draw from the same library get different seeds (``seed + index``), so two
-characters never play the same capture in sync.
+Characters that draw from the same library get different seeds (``seed + index``), and each
+one's search keeps off the capture the earlier ones play at the same moments (``matching``'s
+``avoid``), so two characters never play the same capture in sync, even to the same voice.
 """
 
 from __future__ import annotations
@@ -162,11 +163,26 @@ class SceneJob:
 
     def step(self) -> bool:
         """One step of the first unfinished job; True when every motion is ready."""
-        for job in self.jobs:
+        for k, job in enumerate(self.jobs):
             if job.generation.result is None:
+                if job.generation.steps_done == 0:
+                    self._avoid_earlier(k)
                 job.step()
                 return all(j.generation.result is not None for j in self.jobs)
         return True
+
+    def _avoid_earlier(self, k: int) -> None:
+        """Before character k starts: keep it off the capture that earlier characters with the
+        same library play at the same moments (``matching``'s ``avoid``)."""
+        gen = self.jobs[k].generation
+        if not hasattr(gen, "set_avoid"):  # the model style plays no capture
+            return
+        mine = self.jobs[k].options.library
+        n = -(-gen.n_frames // gen.options.hop)
+        paths = [j.generation.path for j in self.jobs[:k]
+                 if j.options.style == "matched" and j.options.library == mine
+                 and getattr(j.generation, "path", None) is not None and len(j.generation.path) == n]
+        gen.set_avoid(paths)
 
     def finish(self) -> list:
         """Write every character's keys (new actions named after their voices)."""

@@ -77,6 +77,9 @@ REST_HALFLIFE = 0.3
 #: Share of the activity cost a continuation pays: all of it (measured: a free continuation
 #: keeps playing a clip whose speed no longer fits the voice; docs/matching.md).
 CONTINUE_ACTIVITY = 1.0
+#: Cost of playing, at a decision, a library frame within ``hop`` frames of what another
+#: character plays at the same decision (``make_generation(avoid=)``): as the reuse cost.
+AVOID_COST = 2.0
 #: Cost that keeps idle clips out of speech and gestures out of rest.
 _MODE_COST = 1e3
 
@@ -483,8 +486,11 @@ class _Activity:
     decisions inside a rest; idle (N,) bool, the library's idle frames.
     """
 
-    def __init__(self, lib: _Library, query: np.ndarray, rest: np.ndarray, opts: MatchOptions):
+    def __init__(self, lib: _Library, query: np.ndarray, rest: np.ndarray, opts: MatchOptions,
+                 avoid: np.ndarray | None = None):
         T, hop, w = len(query), opts.hop, opts.window
+        self.hop = hop
+        self.avoid = avoid  # (K, S) library frames other characters play at each decision
         dec = np.arange(0, T, hop)
         self.rest = rest[np.minimum(dec + hop // 2, T - 1)] if rest.any() else np.zeros(len(dec), bool)
         self.idle = lib.idle
@@ -517,6 +523,9 @@ class _Activity:
         out = weight[:, None] * z * z
         if self.has_idle:
             out += _MODE_COST * (self.idle[idx2] != rest[:, None])
+        if self.avoid is not None:  # never the same capture as another character, in sync
+            for path in self.avoid:
+                out += AVOID_COST * (np.abs(idx2 - path[s0:s1, None]) < self.hop)
         return out if idx.ndim == 2 else out[0]
 
 
@@ -685,7 +694,7 @@ class MatchedGeneration:
 
     def __init__(self, model: runtime.GestureModel, speech: np.ndarray, library, options: MatchOptions,
                  *, chunk_frames: int = 2048, voice: np.ndarray | None = None,
-                 mfcc: np.ndarray | None = None):
+                 mfcc: np.ndarray | None = None, avoid=None):
         self.options = options.checked()
         if isinstance(chunk_frames, bool) or not isinstance(chunk_frames, (int, np.integer)) or chunk_frames < 1:
             raise GestureError(f"chunk_frames must be a whole number >= 1, got {chunk_frames!r}")
@@ -726,6 +735,8 @@ class MatchedGeneration:
         self.query_positions: np.ndarray | None = None  # the model's output, kept for inspection
         self.path: np.ndarray | None = None              # library start frame per decision
         self._search: _Search | None = None
+        self.avoid = None
+        self.set_avoid(avoid)
 
     @property
     def progress(self) -> float:
@@ -734,6 +745,21 @@ class MatchedGeneration:
     @property
     def done(self) -> bool:
         return self.result is not None
+
+    def set_avoid(self, paths) -> None:
+        """Other characters' ``path`` (library start frame per decision, same length) to keep
+        away from (``make_generation(avoid=)``); before the search starts. None or [] clears it."""
+        if self._search is not None or self.path is not None:
+            raise GestureError("avoid must be set before the search starts")
+        if paths is None or len(paths) == 0:
+            self.avoid = None
+            return
+        n_dec = -(-self.n_frames // self.options.hop)
+        arrays = [np.asarray(p, dtype=np.int64).reshape(-1) for p in paths]
+        if any(len(p) != n_dec for p in arrays):
+            raise GestureError(f"avoid: each path must have {n_dec} decisions (another character's "
+                               f"MatchedGeneration.path of the same length), got {[len(p) for p in arrays]}")
+        self.avoid = np.stack(arrays)
 
     def step(self) -> bool:
         """Run one step; True once :attr:`result` is ready."""
@@ -788,8 +814,8 @@ class MatchedGeneration:
                 w /= np.maximum(np.sqrt(np.einsum("nd,nd->n", w, w)), 1e-6)[:, None] ** o.shape
         # the activity object also keeps idle clips out of speech, so it exists whenever the
         # library has idle clips, even with rest off or no activity cost
-        activity = _Activity(lib, self.query_positions, self.rest, o) \
-            if (o.activity_weight > 0 or self.rest.any() or lib.idle.any()) else None
+        activity = _Activity(lib, self.query_positions, self.rest, o, self.avoid) \
+            if (o.activity_weight > 0 or self.rest.any() or lib.idle.any() or self.avoid is not None) else None
         self._search = _Search(lib, q, L, frames_l, T, o, activity)
 
     def _finish(self) -> None:
@@ -827,7 +853,7 @@ def _check_voice(voice, n_frames: int) -> np.ndarray:
 
 def make_generation(model: runtime.GestureModel, speech: np.ndarray, *, style: str = DEFAULT_STYLE,
                     library=None, options: MatchOptions = MatchOptions(), chunk_frames: int = 2048,
-                    voice: np.ndarray | None = None, mfcc: np.ndarray | None = None):
+                    voice: np.ndarray | None = None, mfcc: np.ndarray | None = None, avoid=None):
     """A step-wise generation for speech features ``(T, Dx)`` (``model.speech_features``), T >= 1.
 
     style: "matched" (motion matching on the model's prediction; default) or "model" (the
@@ -835,7 +861,10 @@ def make_generation(model: runtime.GestureModel, speech: np.ndarray, *, style: s
     None / "" for the bundled one (ignored for "model"). voice: ``(T,)`` bool, somebody
     speaks (``vad.voice_activity(samples, sr).speech`` of the same audio; None: speech
     throughout, so the character never rests). mfcc: ``(T, 39)`` ``features.mfcc`` of the same
-    audio, needed when ``options.speech_weight`` > 0. The returned object has the
+    audio, needed when ``options.speech_weight`` > 0. avoid: the ``path`` of other characters'
+    matched generations of the same length and library (a scene): library frames they play at
+    a decision cost ``AVOID_COST`` there, so two characters never play the same capture in
+    sync. The returned object has the
     :class:`runtime.Generation` interface (``step() -> bool``, ``progress``, ``done``,
     ``total_steps``, ``steps_done``, ``result`` ``(T, 45, 3)`` float32) and ``mean_pose``
     ``(45, 3)``: the pose :func:`apply_amplitude` scales around. Bad options, speech or
@@ -849,7 +878,7 @@ def make_generation(model: runtime.GestureModel, speech: np.ndarray, *, style: s
     if style == "model":
         return _ModelGeneration(model, speech, chunk_frames=chunk_frames)
     return MatchedGeneration(model, speech, _load_library(library), options, chunk_frames=chunk_frames,
-                             voice=voice, mfcc=mfcc)
+                             voice=voice, mfcc=mfcc, avoid=avoid)
 
 
 def run(job, *, progress: Callable[[float], None] | None = None,
