@@ -568,7 +568,8 @@ def cmd_scene(args) -> int:
     def progress(fraction):
         print(f"\rgenerating: {100 * fraction:5.1f} %", end="", flush=True)
 
-    job = scene_mod.generate_scene(bpy.context, jobs, report=print, progress=progress)
+    job = scene_mod.generate_scene(bpy.context, jobs, report=print, progress=progress,
+                                   look_at_speaker=plan.look_at_speaker)
     print()
     first = min(a.frame_range[0] for a in (j.action for j in job.jobs))
     last = max(a.frame_range[1] for a in (j.action for j in job.jobs))

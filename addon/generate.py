@@ -27,7 +27,7 @@ import numpy as np
 
 from ..ddcccae_core import bonemap, bvh, limits, matching, runtime, skeleton, vad
 from ..ddcccae_core.errors import AudioError, BoneMapError, GestureError
-from ..ddcccae_core.retarget import model_to_armature, solve
+from ..ddcccae_core.retarget import model_to_armature, quat_mul, solve
 from . import armature as rig_io
 from . import keyframes, library_files, strip_audio
 
@@ -258,9 +258,11 @@ class RigTarget:
         return cls(armature, resolution, chosen, rig, model_to_armature(rig, resolution.mapping))
 
     def key(self, positions20: np.ndarray, *, start_frame: float, fps: float, action_name: str,
-            keep_previous: str = "NLA") -> bpy.types.Action:
+            keep_previous: str = "NLA", head_yaw20: np.ndarray | None = None) -> bpy.types.Action:
         """Positions ``(T, 45, 3)`` at 20 fps (model space) -> keys at the scene rate ``fps``
-        from ``start_frame`` on, in a new Action called ``action_name``."""
+        from ``start_frame`` on, in a new Action called ``action_name``. head_yaw20: ``(T,)``
+        radians at 20 fps, a turn of the head bone about its own axis (Y, along the bone) on
+        top of the retargeted motion (a listener looking at the speaker; ``addon/scene.py``)."""
         pos = positions20 if abs(fps - 20.0) < 1e-9 else bvh.resample_positions(positions20, 20.0, fps)
         if rig_io.prepare_rig(self.armature, self.resolution):  # e.g. Rigify's limbs to FK
             bpy.context.view_layer.update()
@@ -276,6 +278,13 @@ class RigTarget:
             index = [result.names.index(b) for b in bones]
             parts.append(result.quaternions[:, index])
         quats = np.concatenate(parts, axis=0)
+        head = self.bone_map.get("Head")
+        if head_yaw20 is not None and head in bones:
+            yaw = np.interp(np.arange(len(pos)) * 20.0 / fps, np.arange(len(head_yaw20)), head_yaw20)
+            turn = np.zeros((len(yaw), 4))
+            turn[:, 0], turn[:, 2] = np.cos(yaw / 2), np.sin(yaw / 2)  # about the bone's local Y
+            i = bones.index(head)
+            quats[:, i] = quat_mul(quats[:, i].astype(np.float64), turn)
         frames = float(start_frame) + np.arange(len(pos), dtype=np.float64)
         return keyframes.write_rotation_keys(self.armature, action_name, bones, frames, quats,
                                              keep_previous=keep_previous)
@@ -328,7 +337,9 @@ class GestureJob:
             model = dataclasses.replace(model, postfilter_window=0)
         self.model = model
         self.speech = model.speech_features(samples, sr)
-        voice = vad.voice_activity(samples, sr).speech if options.style == "matched" else None
+        # who speaks when: the pauses the matched style rests in, and a scene's look at the speaker
+        self.voice = vad.fit_frames(vad.voice_activity(samples, sr).speech, len(self.speech))
+        voice = self.voice if options.style == "matched" else None
         self.generation = matching.make_generation(
             model, self.speech, style=options.style, library=self.library,
             options=matching.MatchOptions(variety=float(options.variety), seed=int(options.seed),
@@ -352,11 +363,12 @@ class GestureJob:
             raise GestureError("the generation has not finished")
         return matching.apply_amplitude(pos, self.generation.mean_pose, self.options.amplitude)
 
-    def finish(self) -> bpy.types.Action:
-        """Retarget onto the armature and write the keys into a new Action."""
+    def finish(self, head_yaw20: np.ndarray | None = None) -> bpy.types.Action:
+        """Retarget onto the armature and write the keys into a new Action (head_yaw20: see
+        :meth:`RigTarget.key`)."""
         action = self.target.key(self.positions(), start_frame=self.start_frame, fps=self.fps,
                                  action_name=self.options.action_name or self.name,
-                                 keep_previous=self.options.keep_previous)
+                                 keep_previous=self.options.keep_previous, head_yaw20=head_yaw20)
         bones = self.target.bone_map
         frames = action.frame_range
         resolution = self.target.resolution

@@ -10,6 +10,11 @@ pair (bone map, audio, library, options) runs before anything is changed; then i
 them in turn (one progress for all; cancelling between steps changes nothing) and writes
 every character's keys at the end.
 
+**Look at speaker** (off by default): a listener's head turns towards whoever speaks, within
+``LOOK_LIMIT_DEG`` of straight ahead, smoothly (a critically damped follow with half-life
+``LOOK_HALFLIFE_S``), on top of the head's own motion (a turn of the head bone about its
+own axis). The limit is the BEAT speaker's own neck + head yaw range (docs/blender.md).
+
 Characters that draw from the same library get different seeds (``seed + index``), and each
 one's search keeps off the capture the earlier ones play at the same moments (``matching``'s
 ``avoid``), so two characters never play the same capture in sync, even to the same voice.
@@ -18,13 +23,21 @@ one's search keeps off the capture the earlier ones play at the same moments (``
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from dataclasses import dataclass
+
+import numpy as np
 
 from ..ddcccae_core.errors import GestureError
 from . import generate, strip_audio
 
 _SUFFIX = re.compile(r"\.\d{3}$")
+#: Look at speaker: the largest turn of the head (degrees either way) and how fast it follows.
+#: The BEAT speaker's neck + head yaw (SMPL-X parameters of 2_scott_0_1_1) spans 35 degrees
+#: between its 1st and 99th percentiles, -28 to +7 around a median of -8.
+LOOK_LIMIT_DEG = 25.0
+LOOK_HALFLIFE_S = 0.3
 
 
 def base_name(name: str) -> str:
@@ -92,7 +105,11 @@ class SceneJob:
     been changed. ``span``: the scene frames ``(first, end)`` every character's motion covers.
     """
 
-    def __init__(self, context, pairs: list[Pair], *, report=print, chunk_frames: int = 2048):
+    def __init__(self, context, pairs: list[Pair], *, report=print, chunk_frames: int = 2048,
+                 look_at_speaker: bool = False):
+        if not isinstance(look_at_speaker, bool):
+            raise GestureError(f"look at speaker must be true or false, got {look_at_speaker!r}")
+        self.look_at_speaker = look_at_speaker
         if not pairs:
             raise GestureError("the scene has no pairs: add a sound strip and an armature per character")
         seen = {}
@@ -186,12 +203,39 @@ class SceneJob:
 
     def finish(self) -> list:
         """Write every character's keys (new actions named after their voices)."""
-        return [job.finish() for job in self.jobs]
+        yaws = self.head_yaws() if self.look_at_speaker else [None] * len(self.jobs)
+        return [job.finish(head_yaw20=yaw) for job, yaw in zip(self.jobs, yaws)]
+
+    def head_yaws(self) -> list:
+        """Per character ``(T,)`` radians at 20 fps: the head's turn towards whoever else speaks
+        (0 while it speaks itself or nobody else does), limited and smoothed; None for a rig
+        whose head bone does not point up (no yaw to give it)."""
+        places = [_head_and_forward(j.target) for j in self.jobs]
+        out = []
+        for k, job in enumerate(self.jobs):
+            if places[k] is None:
+                self.report(f"look at speaker: '{job.armature.name}' has no upright head bone; its head stays as generated")
+                out.append(None)
+                continue
+            head, forward = places[k]
+            n = len(job.voice)
+            target = np.zeros(n)
+            others = [j for j in range(len(self.jobs)) if j != k and places[j] is not None]
+            for j in reversed(others):  # the first listed speaker wins when several speak
+                to = places[j][0] - head
+                angle = math.atan2(forward[0] * to[1] - forward[1] * to[0], forward[0] * to[0] + forward[1] * to[1])
+                angle = max(-math.radians(LOOK_LIMIT_DEG), min(math.radians(LOOK_LIMIT_DEG), angle))
+                speaking = self.jobs[j].voice[:n]
+                target[:len(speaking)][speaking] = angle
+            target[job.voice] = 0.0
+            out.append(_follow(target, LOOK_HALFLIFE_S * 20.0))
+        return out
 
 
-def generate_scene(context, pairs: list[Pair], *, report=print, progress=None) -> SceneJob:
+def generate_scene(context, pairs: list[Pair], *, report=print, progress=None,
+                   look_at_speaker: bool = False) -> SceneJob:
     """Run a whole scene synchronously (background mode, scripts, tests); see :class:`SceneJob`."""
-    job = SceneJob(context, pairs, report=report)
+    job = SceneJob(context, pairs, report=report, look_at_speaker=look_at_speaker)
     while not job.step():
         if progress is not None:
             progress(job.progress)
@@ -200,3 +244,36 @@ def generate_scene(context, pairs: list[Pair], *, report=print, progress=None) -
     job.finish()
     return job
 
+
+
+def _head_and_forward(target):
+    """World XY position of the head and the unit direction the character faces (from its
+    shoulders: left - right, crossed with up), or None without an upright Head bone."""
+    arm, bones = target.armature, target.armature.data.bones
+    names = {j: target.resolution.mapping.get(j) for j in ("Head", "LeftArm", "RightArm")}
+    if any(b is None or b not in bones for b in names.values()):
+        return None
+    mw = arm.matrix_world
+    head = bones[names["Head"]]
+    axis = (mw.to_3x3() @ head.matrix_local.to_3x3()).col[1].normalized()
+    if axis.z < 0.5:  # the head bone must point up for a turn about it to be a yaw
+        return None
+    left, right = (mw @ bones[names[s]].head_local for s in ("LeftArm", "RightArm"))
+    side = np.array([left.x - right.x, left.y - right.y])
+    if np.linalg.norm(side) < 1e-6:
+        return None
+    forward = np.array([side[1], -side[0]]) / np.linalg.norm(side)  # (left - right) x up, in XY
+    h = mw @ head.head_local
+    return np.array([h.x, h.y]), forward
+
+
+def _follow(target: np.ndarray, halflife_frames: float) -> np.ndarray:
+    """A critically damped follow of ``target`` (per frame), starting at rest at 0."""
+    y = 2.0 * math.log(2.0) / max(halflife_frames, 1e-6)
+    x = v = 0.0
+    out = np.empty(len(target))
+    for t, goal in enumerate(target):  # semi-implicit Euler of x'' = -y^2 (x - goal) - 2y x'
+        v += (-y * y * (x - goal) - 2.0 * y * v)
+        x += v
+        out[t] = x
+    return out

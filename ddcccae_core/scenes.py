@@ -8,6 +8,7 @@ format; ``examples/dialogue.toml`` is one.
 
     [scene]
     fps = 25                     # optional, 1..1000 (default: the first rig's, else 24)
+    look_at_speaker = false      # optional: listeners turn their heads towards the speaker
 
     [[characters]]
     name = "Host"                # optional (default: the audio file's stem), unique
@@ -35,7 +36,7 @@ RIG_SUFFIXES = (".fbx", ".glb", ".gltf")
 MAX_CHARACTERS = 16
 #: metres from the origin a character may be placed (a room, not a city)
 MAX_DISTANCE_M = 1000.0
-_SCENE_KEYS = {"fps"}
+_SCENE_KEYS = {"fps", "look_at_speaker"}
 _CHARACTER_KEYS = {"name", "rig", "audio", "location", "rotation", "style", "library", "variety",
                    "seed", "amplitude", "rest", "pause_seconds", "bone_map"}
 _STYLES = ("matched", "model")
@@ -72,6 +73,7 @@ class Scene:
     path: Path
     fps: float | None
     characters: tuple[Character, ...]
+    look_at_speaker: bool = False
 
     def inputs(self) -> list[Path]:
         """Every file the scene reads (no output may be one of them)."""
@@ -137,7 +139,10 @@ def load_scene(path) -> Scene:
     head = data.get("scene", {})
     if not isinstance(head, dict) or set(head) - _SCENE_KEYS:
         bad = sorted(set(head) - _SCENE_KEYS)[0] if isinstance(head, dict) else head
-        raise SceneError(f"{path}: [scene]: unknown key {bad!r} (fps)")
+        raise SceneError(f"{path}: [scene]: unknown key {bad!r} (fps, look_at_speaker)")
+    look = head.get("look_at_speaker", False)
+    if not isinstance(look, bool):
+        raise SceneError(f"{path}: [scene]: look_at_speaker must be true or false, got {look!r}")
     fps = None
     if "fps" in head:
         fps = float(_number(path, "[scene]", head, "fps", None, limits.FPS_MIN, limits.FPS_MAX))
@@ -191,4 +196,4 @@ def load_scene(path) -> Scene:
             pause_seconds=float(_number(path, where, c, "pause_seconds", 0.7,
                                         limits.PAUSE_SECONDS_MIN, limits.PAUSE_SECONDS_MAX)),
             bone_map=c.get("bone_map", "")))
-    return Scene(path=path, fps=fps, characters=tuple(out))
+    return Scene(path=path, fps=fps, characters=tuple(out), look_at_speaker=look)

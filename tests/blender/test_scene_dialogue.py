@@ -175,3 +175,27 @@ def test_batch_scene_refuses_an_input_as_its_output(tmp_path):
         lines = done.stderr.strip().splitlines()
         assert done.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), done.stderr
     assert scene.read_bytes() == before and not (tmp_path / "x.blend").exists()
+
+
+def test_look_at_speaker_turns_the_listeners_head_towards_the_speaker(extension):
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene_mod, generate = extension.module("addon.scene"), extension.module("addon.generate")
+    host, guest = _character("Host"), _character("Guest")
+    host.location, guest.location = (-0.65, 0, 0), (0.65, 0, 0)  # side by side, both facing -Y
+    bpy.context.view_layer.update()
+    pairs = [scene_mod.Pair(host, generate.GenerateOptions(), audio_path=str(HOST)),
+             scene_mod.Pair(guest, generate.GenerateOptions(), audio_path=str(GUEST))]
+    job = scene_mod.SceneJob(bpy.context, pairs, report=lambda m: None, look_at_speaker=True)
+    while not job.step():
+        pass
+    yaw_host, yaw_guest = (np.degrees(y) for y in job.head_yaws())
+    host_voice, guest_voice = job.jobs[0].voice, job.jobs[1].voice
+    # the host listens while the guest speaks: it turns to its left (+), towards the guest at
+    # +X; the guest looks right (-) while the host speaks; within the natural range, smoothly
+    listening = guest_voice & ~host_voice
+    assert yaw_host[listening].max() > 15.0 and yaw_host.max() <= 25.0 + 1e-6 and yaw_host.min() > -1.0
+    assert yaw_guest[host_voice & ~guest_voice].min() < -15.0 and yaw_guest.min() >= -25.0 - 1e-6
+    assert np.abs(np.diff(yaw_host)).max() < 3.0  # degrees per 20 fps frame: no snap
+    assert abs(yaw_host[host_voice][5:]).mean() < 5.0  # looking ahead again while it speaks
+    actions = job.finish()
+    assert [a.name for a in actions] == ["dialogue_host", "dialogue_guest"]
