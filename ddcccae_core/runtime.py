@@ -212,24 +212,51 @@ def _int_field(meta_path: Path, d: dict, key: str, what: str, lo: int, hi: int) 
     return value
 
 
-def _vector(meta_path: Path, d: dict, key: str, dim: int) -> np.ndarray:
-    try:
-        v = np.asarray(d[key], dtype=np.float32)
-    except (KeyError, TypeError, ValueError):
-        raise _fail(meta_path, f"normalisation {key!r} missing or not a list of numbers") from None
+#: The largest magnitude a normalisation statistic may have: a motion mean or std beyond
+#: 10 m is no body in centimetres, and no speech feature (MFCC, log energy, samples at full
+#: scale) comes near it. A weight beyond 1e6 is a broken or hostile file, not a trained net.
+MAX_NORMALISATION = {"speech": 1e4, "motion": 1e3}
+MAX_WEIGHT = 1e6
+
+
+def _vector(meta_path: Path, d: dict, key: str, dim: int, what: str, bound: float) -> np.ndarray:
+    raw = d.get(key)
+    if not isinstance(raw, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in raw):
+        raise _fail(meta_path, f"{what} normalisation {key!r} missing or not a list of numbers")
+    v = np.asarray(raw, dtype=np.float64)
     if v.shape != (dim,) or not np.isfinite(v).all():
-        raise _fail(meta_path, f"normalisation {key!r} must be {dim} finite numbers, got shape {v.shape}")
-    return v
+        raise _fail(meta_path, f"{what} normalisation {key!r} must be {dim} finite numbers, got shape {v.shape}")
+    if np.abs(v).max() > bound:
+        raise _fail(meta_path, f"{what} normalisation {key!r} holds {np.abs(v).max():.3g}, beyond {bound:g} "
+                               f"({'a body in cm' if what == 'motion' else 'any speech feature'})")
+    return v.astype(np.float32)
 
 
-def _standardiser(meta_path: Path, section: dict, dim: int) -> features.Standardiser:
+def _standardiser(meta_path: Path, section: dict, dim: int, what: str) -> features.Standardiser:
     norm = section.get("normalisation") if isinstance(section, dict) else None
     if not isinstance(norm, dict):
-        raise _fail(meta_path, "normalisation statistics missing")
-    std = _vector(meta_path, norm, "std", dim)
+        raise _fail(meta_path, f"{what} normalisation statistics missing")
+    bound = MAX_NORMALISATION[what]
+    std = _vector(meta_path, norm, "std", dim, what, bound)
     if (std <= 0).any():
-        raise _fail(meta_path, "normalisation 'std' must be positive")
-    return features.Standardiser(mean=_vector(meta_path, norm, "mean", dim), std=std)
+        raise _fail(meta_path, f"{what} normalisation 'std' must be positive")
+    return features.Standardiser(mean=_vector(meta_path, norm, "mean", dim, what, bound), std=std)
+
+
+def _weight(path: Path, arrays: dict, key: str, shape: tuple) -> np.ndarray:
+    """One kernel or bias of ``weights.npz``, checked: shape, dtype, finite, magnitude."""
+    if key not in arrays:
+        raise _fail(path, f"array {key!r} missing")
+    arr = arrays[key]
+    if arr.shape != shape:
+        raise _fail(path, f"array {key!r} has shape {arr.shape}, expected {shape}")
+    if arr.dtype not in (np.float32, np.float64):
+        raise _fail(path, f"array {key!r} is {arr.dtype}; weights must be float32 or float64")
+    if not np.isfinite(arr).all():
+        raise _fail(path, f"array {key!r} holds NaN or Inf")
+    if arr.size and np.abs(arr).max() > MAX_WEIGHT:
+        raise _fail(path, f"array {key!r} holds {np.abs(arr).max():.3g}, beyond {MAX_WEIGHT:g}: not a trained network")
+    return np.ascontiguousarray(arr, dtype=np.float32)
 
 
 def load_model(model_dir: str | Path | None = None) -> GestureModel:
@@ -274,15 +301,7 @@ def load_model(model_dir: str | Path | None = None) -> GestureModel:
         kernels, biases = [], []
         for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
             for suffix, shape, bucket in (("kernel", (a, b), kernels), ("bias", (b,), biases)):
-                key = f"{name}.{i}.{suffix}"
-                if key not in arrays:
-                    raise _fail(weights_path, f"array {key!r} missing")
-                arr = arrays[key]
-                if arr.shape != shape:
-                    raise _fail(weights_path, f"array {key!r} has shape {arr.shape}, expected {shape}")
-                if not np.isfinite(arr).all():
-                    raise _fail(weights_path, f"array {key!r} holds NaN or Inf")
-                bucket.append(np.ascontiguousarray(arr, dtype=np.float32))
+                bucket.append(_weight(weights_path, arrays, f"{name}.{i}.{suffix}", shape))
         act = spec.get("activation", "tanh")
         if act not in ("tanh", "relu"):
             raise _fail(meta_path, f"network {name!r}: unknown activation {act!r}")
@@ -319,8 +338,8 @@ def load_model(model_dir: str | Path | None = None) -> GestureModel:
 
     return GestureModel(
         path=model_dir, meta=meta, system=system, speech_kind=kind, context=context,
-        speech_norm=_standardiser(meta_path, speech, dx),
-        motion_norm=_standardiser(meta_path, motion, MOTION_DIM),
+        speech_norm=_standardiser(meta_path, speech, dx, "speech"),
+        motion_norm=_standardiser(meta_path, motion, MOTION_DIM, "motion"),
         nets=nets, postfilter_window=pf_window, postfilter_hop=pf_hop, postfilter_residual=pf_residual,
     )
 
@@ -351,12 +370,7 @@ def read_network(model: GestureModel, name: str) -> Dense | None:
     kernels, biases = [], []
     for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
         for suffix, shape, bucket in (("kernel", (a, b), kernels), ("bias", (b,), biases)):
-            key = f"{name}.{i}.{suffix}"
-            if key not in arrays:
-                raise _fail(path, f"array {key!r} missing")
-            if arrays[key].shape != shape or not np.isfinite(arrays[key]).all():
-                raise _fail(path, f"array {key!r} has shape {arrays[key].shape} (expected {shape}) or non-finite values")
-            bucket.append(np.ascontiguousarray(arrays[key], dtype=np.float32))
+            bucket.append(_weight(path, arrays, f"{name}.{i}.{suffix}", shape))
     return Dense(tuple(kernels), tuple(biases), spec.get("activation", "tanh"))
 
 

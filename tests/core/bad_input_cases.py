@@ -324,6 +324,31 @@ case("generate/model-weights-pickled", "generate {d}/speech.wav --model {d}/mode
 case("generate/model-normalisation-nan", "generate {d}/speech.wav --model {d}/model -o {d}/out.bvh",
      _both(_speech, lambda d: model_copy(d, edit=lambda m: m["speech"]["normalisation"].update(std="NaN"))))
 
+
+def _weights_as(d: Path, change) -> None:
+    """The bundled weights with ``change(name, array) -> array`` applied to each, saved plainly."""
+    with np.load(MODEL / "weights.npz", allow_pickle=False) as npz:
+        arrays = {k: change(k, npz[k]) for k in npz.files}
+    np.savez(d / "model" / "weights.npz", **arrays)
+
+
+# absurd numbers: a body 1e38 cm from its hips, int8 weights, weights of 1e9 (each is named)
+for style in ("model", "matched"):
+    case(f"generate/model-motion-mean-1e38-{style}",
+         f"generate {{d}}/speech.wav --model {{d}}/model --style {style} -o {{d}}/out.bvh",
+         _both(_speech, lambda d: _out(d, "out.bvh"), lambda d: model_copy(d, edit=lambda m: m["motion"]["normalisation"].update(
+             mean=[1e38] * len(m["motion"]["normalisation"]["mean"])))))
+case("generate/model-speech-std-1e30", "generate {d}/speech.wav --model {d}/model -o {d}/out.bvh",
+     _both(_speech, lambda d: model_copy(d, edit=lambda m: m["speech"]["normalisation"].update(
+         std=[1e30] * len(m["speech"]["normalisation"]["std"])))))
+case("generate/model-normalisation-booleans", "generate {d}/speech.wav --model {d}/model -o {d}/out.bvh",
+     _both(_speech, lambda d: model_copy(d, edit=lambda m: m["motion"]["normalisation"].update(
+         std=[True] * len(m["motion"]["normalisation"]["std"])))))
+case("generate/model-weights-int8", "generate {d}/speech.wav --model {d}/model --style model -o {d}/out.bvh",
+     _both(_speech, lambda d: _out(d, "out.bvh"), lambda d: (model_copy(d), _weights_as(d, lambda k, a: a.astype(np.int8)))))
+case("generate/model-weights-1e9", "generate {d}/speech.wav --model {d}/model -o {d}/out.bvh",
+     _both(_speech, lambda d: (model_copy(d), _weights_as(d, lambda k, a: a * np.float32(4e9)))))
+
 # --- analyse / evaluate -----------------------------------------------------------------------
 case("analyse/data-missing", "analyse --data {d}/nocorpus --quiet")
 case("analyse/data-is-a-file", "analyse --data {d}/speech.wav --quiet", _speech)
