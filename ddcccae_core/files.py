@@ -46,6 +46,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """
     path = Path(path)
     tmp = _temporary_name(path)
+    path.parent.mkdir(parents=True, exist_ok=True)  # an output folder is made by its first file
     try:
         yield tmp
         if not tmp.exists():
@@ -130,7 +131,9 @@ def check_output_path(path: str | os.PathLike, *, what: str = "output",
 
     what: how the message names it (``--out``, ``-o`` ...). suffixes: the allowed suffixes
     (lower case, with the dot), None for any. inputs: paths the run reads, which the output
-    must not be. create_parent: make a missing parent folder (``mkdir -p``) instead of failing.
+    must not be. create_parent: a missing parent folder is fine (its nearest existing ancestor
+    is checked instead); the write makes it (:func:`atomic_path`), so a run refused later
+    leaves no empty folder.
     Raises OutputError with one line naming the path and the reason.
     """
     if path is None or str(path) == "":
@@ -151,10 +154,8 @@ def check_output_path(path: str | os.PathLike, *, what: str = "output",
     if not parent.exists():
         if not create_parent:
             raise OutputError(f"{what} {path}: the folder {parent} does not exist")
-        try:
-            parent.mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            raise OutputError(f"{what} {path}: cannot create the folder {parent} ({err.strerror or err})") from None
+        while not parent.exists() and parent != parent.parent:
+            parent = parent.parent
     if not parent.is_dir():
         raise OutputError(f"{what} {path}: {parent} is not a folder")
     if not os.access(parent, os.W_OK | os.X_OK):
@@ -166,17 +167,22 @@ def check_output_path(path: str | os.PathLike, *, what: str = "output",
 
 
 def check_output_dir(path: str | os.PathLike, *, what: str = "--out") -> Path:
-    """Check (and create) an output folder before any work; return it as a Path."""
+    """Check an output folder before any work; return it as a Path. A missing folder is not
+    made here: the first file written into it makes it (:func:`atomic_path`), so a run refused
+    after this check leaves no empty folder behind. Its nearest existing ancestor must be a
+    writable folder (tested by creating a file there)."""
     if path is None or str(path) == "":
         raise OutputError(f"{what}: no folder given")
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise OutputError(f"{what} {path} is a file, not a folder")
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise OutputError(f"{what} {path}: cannot create the folder ({err.strerror or err})") from None
-    if not os.access(path, os.W_OK | os.X_OK):
-        raise OutputError(f"{what} {path}: the folder is not writable")
-    _probe(path, what, path)
+    folder = path
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        raise OutputError(f"{what} {path}: cannot create the folder ({folder} is not a folder)")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise OutputError(f"{what} {path}: " + ("the folder is not writable" if folder == path
+                                                  else f"cannot create the folder ({folder} is not writable)"))
+    _probe(folder, what, path)
     return path

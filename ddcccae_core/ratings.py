@@ -395,7 +395,7 @@ def run_ratings(result_paths, *, key_path, out, alpha: float = ALPHA,
         limits.check_number(a, name, limits.ALPHA_MIN, limits.ALPHA_MAX)
     out = check_output_dir(out)  # before the work, not after it
     for name in ("table.md", "table.csv", "pairwise.md", "pairwise.csv", "boxplot.png", "summary.json"):
-        check_output_path(out / name, what="--out", inputs=[key_path, *result_paths])
+        check_output_path(out / name, what="--out", inputs=[key_path, *result_paths], create_parent=True)
     key = load_key(key_path)
     r = collect(result_paths, key)
     if not r.score:

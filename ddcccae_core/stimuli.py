@@ -871,7 +871,7 @@ def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", repor
     out = check_output_dir(out_dir)
     check_output_dir(out / "hemvip", what="--out")
     for name in ("jobs.json", "key.json", "key.csv", "rating_page.json", "rating_page.html"):
-        check_output_path(out / name, what="--out", inputs=[plan_path])
+        check_output_path(out / name, what="--out", inputs=[plan_path], create_parent=True)
     _write_json(out / "jobs.json", {"format": JOBS_FORMAT, "version": FORMAT_VERSION, "study": plan.name,
                                     "jobs": study.jobs})
     _write_json(out / "key.json", study.key)

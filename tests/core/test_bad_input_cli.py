@@ -48,6 +48,7 @@ def test_bad_input_gives_one_error_line_and_touches_nothing(case, tmp_path, caps
     d.mkdir()
     case.setup(d)
     before = snapshot(d)
+    folders = {p for p in d.rglob("*") if p.is_dir()}
     try:
         status = cli.main(case.args(d))
     except SystemExit as exc:  # argparse's own exits (usage mistakes) go through Parser.error
@@ -60,6 +61,7 @@ def test_bad_input_gives_one_error_line_and_touches_nothing(case, tmp_path, caps
     assert len(lines) == 1 and lines[0].startswith("error: "), err
     assert damage(before, snapshot(d), case.forbid) == []
     assert _leftovers(d) == []
+    assert sorted(str(p) for p in d.rglob("*") if p.is_dir() and p not in folders) == []  # no new folder
 
 
 # ----------------------------------------------------------------------------- failed writes

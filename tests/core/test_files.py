@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from ddcccae_core.errors import OutputError
-from ddcccae_core.files import atomic_path, check_output_dir, check_output_path, write_npy, writing
+from ddcccae_core.files import write_text, atomic_path, check_output_dir, check_output_path, write_npy, writing
 
 
 def test_write_npy_writes_exactly_the_given_path(tmp_path):
@@ -56,5 +56,8 @@ def test_check_output_dir_refuses_a_file_and_leaves_it(tmp_path):
     with pytest.raises(OutputError, match="is a file, not a folder"):
         check_output_dir(f)
     assert f.read_bytes() == b"keep"
-    assert check_output_dir(tmp_path / "new" / "folder").is_dir()
-    assert [p.name for p in (tmp_path / "new" / "folder").iterdir()] == []  # the probe is gone
+    new = check_output_dir(tmp_path / "new" / "folder")
+    assert new == tmp_path / "new" / "folder" and not (tmp_path / "new").exists()  # made by the first write
+    assert [p.name for p in tmp_path.iterdir()] == ["study"]  # the probe is gone
+    write_text(new / "a.txt", "x")
+    assert (new / "a.txt").read_text() == "x"
