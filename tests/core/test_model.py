@@ -1,5 +1,7 @@
 """The torch networks: what each system contains, shapes, configs that round-trip, exported kernels."""
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -7,6 +9,7 @@ import torch
 from ddcccae_core.errors import ModelFileError
 from ddcccae_core.model import (MLP, AutoencoderConfig, GestureModel, ModelConfig, PostFilterConfig, mlp_arrays,
                                 predict_sequence)
+from tests.rounding import U32, gamma
 
 SMALL = dict(speech_ae=AutoencoderConfig(hidden=(48, 24), embed=8), motion_ae=AutoencoderConfig(hidden=(40,), embed=6),
              postfilter=PostFilterConfig(hidden=(32,), embed=8, window=12, hop=4))
@@ -86,6 +89,25 @@ def test_residual_post_filter_starts_as_the_identity():
     assert not torch.allclose(plain.filter_windows(x), x)
 
 
+def _mse_shadow(mlp, z, target):
+    """Σ|terms| of ``mlp.mse(z, target)`` and of each of its gradients (see tests/rounding.py).
+
+    The same expanded loss on absolute values with every minus made a plus, in float64, with
+    the hidden layers linear on |weights|: |tanh(a)|, relu(a) <= |a| and their slopes are <= 1,
+    so this majorises every term of the float32 forward and backward passes.
+    """
+    params = [p.detach().double().abs().requires_grad_() for p in mlp.parameters()]
+    h = z0 = z.detach().double().abs().requires_grad_()
+    pairs = list(zip(params[0::2], params[1::2]))
+    for w, b in pairs[:-1]:
+        h = h @ w.T + b
+    (w, b), x = pairs[-1], target.detach().double().abs()
+    n, d = x.shape
+    total = (((h @ (w.T @ w) + 2 * (x @ w)) * h).sum() + 2 * (h.sum(dim=0) @ (w.T @ b)) + n * (b @ b)
+             + 2 * (b @ x.sum(dim=0)) + (x * x).sum()) / (n * d)
+    return total, torch.autograd.grad(total, [z0, *params])
+
+
 @pytest.mark.parametrize("sizes, activation, fit", [
     ([8, 24, 945], "tanh", False),  # a fresh decoder: error of the order of the target
     ([8, 24, 945], "tanh", True),  # a good fit: the loss is 1e-4 of the target's energy
@@ -98,14 +120,23 @@ def test_mlp_mse_equals_the_direct_loss_and_its_gradients(sizes, activation, fit
     z = torch.randn(300, sizes[0], requires_grad=True)
     with torch.no_grad():
         target = mlp(z) + (0.01 if fit else 1.0) * torch.randn(300, sizes[-1]) + 0.5
-    direct = torch.nn.functional.mse_loss(mlp(z), target)
-    grads = torch.autograd.grad(direct, [z, *mlp.parameters()])
     fused = mlp.mse(z, target)
     fused_grads = torch.autograd.grad(fused, [z, *mlp.parameters()])
     assert fused.dtype == torch.float32 and fused.shape == ()
-    assert abs(fused.item() - direct.item()) <= 1e-5 * direct.item()
-    for a, b in zip(fused_grads, grads):
-        assert torch.allclose(a, b, rtol=1e-4, atol=1e-5 * b.abs().max().item())
+    # Against the direct loss in float64 (its own error is ~1e-16 of the terms): the float32
+    # fused form is off by at most gamma(n)·Σ|terms| in any summation order, n the roundings
+    # along a term (the batch, each width forward and back, a few element-wise steps).
+    mlp64, z64 = copy.deepcopy(mlp).double(), z.detach().double().requires_grad_()
+    exact = torch.nn.functional.mse_loss(mlp64(z64), target.double())
+    exact_grads = torch.autograd.grad(exact, [z64, *mlp64.parameters()])
+    shadow, shadow_grads = _mse_shadow(mlp, z, target)
+    g = gamma(len(z) + 2 * sum(sizes) + 4 * len(sizes))
+    assert abs(fused.item() - exact.item()) <= g * shadow.item() + U32 * exact.item()  # + the cast to float32
+    assert g * shadow.item() < 2e-3 * exact.item()  # the bound is tight enough to catch a wrong term
+    for a, b, s in zip(fused_grads, exact_grads, shadow_grads):
+        assert a.dtype == torch.float32 and a.shape == b.shape
+        assert ((a.double() - b).abs() <= g * s).all()
+        assert g * s.max() < 0.05 * b.abs().max()
 
 
 def test_mlp_mse_matches_float64_better_than_a_float32_dot():
