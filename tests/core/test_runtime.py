@@ -1,5 +1,6 @@
 """The numpy runtime: equal to the torch forward, chunked, cancellable, and strict about its files."""
 
+import copy
 import json
 
 import numpy as np
@@ -9,6 +10,7 @@ import torch
 from ddcccae_core import audio, export, features, runtime
 from ddcccae_core.errors import AudioError, FeatureError, GestureError, ModelFileError
 from ddcccae_core.model import AutoencoderConfig, GestureModel, ModelConfig, PostFilterConfig, predict_sequence
+from tests.rounding import U32, gamma
 from tests.support import FIXTURES
 
 WAV = FIXTURES / "beat_scott" / "2_scott_0_1_1.wav"
@@ -42,6 +44,44 @@ def _export(tmp, system, speech, seed=0, residual=False):
     return net, out, feats, s_norm, m_norm
 
 
+def _rounding_tolerance(net, feats, s_norm, m_norm):
+    """Per-element bound (cm, ``(T, 45, 3)``) on |a float32 run of the whole chain - exact|, any summation order.
+
+    Every output passes at most n float32 roundings: the reductions of each layer of the
+    chain (7·Dx wide first), the 7-window and post-filter overlap-adds, a few element-wise
+    steps per layer. gamma(n) (tests/rounding.py) times the Σ|terms| of the post-filter's
+    output layer, in standardised units, times the motion std; then the float32 x·std + mean
+    (two roundings). Errors made in earlier layers reach the output through tanh (slope <= 1)
+    and weight rows of norm < 1, so they are no larger than what the last layer rounds.
+    Measured on every BLAS path tried (MKL default, 1 thread, MKL_CBWR=COMPATIBLE/AVX,
+    OpenBLAS SkylakeX/Haswell/Sandybridge kernels): 1 float32 ulp of the output, at most 5 %
+    of the bound (docs/model.md).
+    """
+    c = net.config
+    nets = net.networks()
+    chain = [nets[name] for name in (*runtime.CHAINS[c.system], "postfilter_encoder", "postfilter_decoder")]
+    n = sum(sum(m.sizes[:-1]) + 4 * len(m.sizes) for m in chain) + c.width + c.postfilter.window // c.postfilter.hop + 4
+    net64 = copy.deepcopy(net).double().eval()
+    with torch.no_grad():
+        windows = features.stack_context(s_norm.apply(feats).astype(np.float64), c.context)
+        y = net64.predict_windows(torch.from_numpy(windows.reshape(len(windows), -1))).numpy()
+        frames = features.unstack_context(y.reshape(len(windows), c.width, 135))
+        p = c.postfilter
+        stretches = features.frame_windows(frames, p.window, p.hop)
+        z = torch.from_numpy(stretches.reshape(len(stretches), -1))
+        dec = net64.postfilter.decoder
+        h = dec.hidden(net64.postfilter.encoder(z))
+        out = net64.filter_windows(z).numpy()
+        terms = (h.abs() @ dec.layers[-1].weight.abs().T + dec.layers[-1].bias.abs()).numpy()
+        if p.residual:
+            terms += np.abs(z.numpy())
+    y = features.overlap_add(out.reshape(stretches.shape), p.hop, len(frames))
+    terms = features.overlap_add(terms.reshape(stretches.shape), p.hop, len(frames))
+    std, mean = m_norm.std.astype(np.float64), m_norm.mean.astype(np.float64)
+    tol = std * gamma(n) * terms + 2 * U32 * (std * np.abs(y) + np.abs(y * std + mean))
+    return tol.reshape(-1, 45, 3)
+
+
 @pytest.mark.parametrize("system, residual", [("d-dcccae", False), ("d-dcccae", True), ("dcccae", False),
                                               ("mfcc", False)])
 def test_numpy_runtime_equals_torch_forward(tmp_path, speech, system, residual):
@@ -50,15 +90,21 @@ def test_numpy_runtime_equals_torch_forward(tmp_path, speech, system, residual):
     got = runtime.generate(model, *speech)
     want = m_norm.invert(predict_sequence(net, s_norm.apply(feats))).reshape(-1, 45, 3)
     assert got.shape == (len(feats), 45, 3) and got.dtype == np.float32
-    assert np.abs(got - want).max() <= 1e-5  # positions in cm
+    tol = _rounding_tolerance(net, feats, s_norm, m_norm)
+    assert tol.max() < 0.01  # cm: a wrong kernel layout, bias or glue step is off by far more
+    assert (np.abs(got - want) <= 2 * tol).all()  # two float32 runs, each within tol of the exact chain
 
 
 def test_chunked_generation_is_the_same_as_one_pass_and_repeatable(tmp_path, speech):
-    _, folder, _, _, _ = _export(tmp_path, "d-dcccae", speech)
+    net, folder, feats, s_norm, m_norm = _export(tmp_path, "d-dcccae", speech)
     model = runtime.load_model(folder)
     whole = runtime.generate(model, *speech, chunk_frames=100_000)
+    # Chunks change only the row count of each matrix product, and with it the BLAS kernel
+    # (gemv for one row, OpenBLAS's small-matrix path): other summation orders, not other
+    # terms. Measured: at most 1 float32 ulp of the output; bound: the chain's rounding bound.
+    tol = 2 * _rounding_tolerance(net, feats, s_norm, m_norm)
     for chunk in (1, 7, 37):
-        np.testing.assert_allclose(runtime.generate(model, *speech, chunk_frames=chunk), whole, atol=1e-5, rtol=0)  # 1-2 float32 ulps of cm
+        assert (np.abs(runtime.generate(model, *speech, chunk_frames=chunk) - whole) <= tol).all(), chunk
     again = runtime.generate(model, *speech, chunk_frames=37)
     assert np.array_equal(again, runtime.generate(model, *speech, chunk_frames=37))  # bit-identical
     assert whole.std(axis=0).mean() > 0  # not a constant pose
