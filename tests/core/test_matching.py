@@ -60,10 +60,22 @@ def test_matched_motion_is_real_capture_amplitude_and_deterministic_per_seed(mod
     assert metrics.wrist_amplitude(a) > 4 * metrics.wrist_amplitude(plain)
 
 
-def test_chunked_matching_equals_one_pass(model, bundled, kittens):
-    # The model stage is chunked (1-2 float32 ulps apart, docs/model.md); the search works in
-    # fixed blocks of decisions whatever the chunk, so the whole result is the same.
-    one = matching.run(matching.make_generation(model, kittens, library=bundled, chunk_frames=100_000))
+def test_chunked_matching_equals_one_pass(model, bundled, kittens, monkeypatch):
+    ref = matching.make_generation(model, kittens, library=bundled, chunk_frames=100_000)
+    one = matching.run(ref)
+    # The model stage is chunked too and is equal only up to float32 rounding (a chunk's row
+    # count picks the BLAS kernel; docs/model.md): a decision whose two best costs lie within
+    # that rounding could go the other way on some machine. Measured: no decision changes,
+    # here or with the query moved by 1e-4 of its spread (1e-3: 1 % of them do).
+    for chunk in (16, 333):
+        job = matching.make_generation(model, kittens, library=bundled, chunk_frames=chunk)
+        matching.run(job)
+        assert (job.path == ref.path).mean() >= 0.9, chunk
+    # Given the same model output, the search works in fixed blocks of decisions whatever the
+    # chunk (jitter from default_rng([seed, block])): bit-identical on every machine.
+    whole, embedding = runtime.Generation, matching._predicted_embedding
+    monkeypatch.setattr(runtime, "Generation", lambda m, speech, chunk_frames: whole(m, speech, chunk_frames=100_000))
+    monkeypatch.setattr(matching, "_predicted_embedding", lambda m, speech, chunk: embedding(m, speech, 100_000))
     for chunk in (16, 333):
         job = matching.make_generation(model, kittens, library=bundled, chunk_frames=chunk)
         assert np.array_equal(matching.run(job), one)
