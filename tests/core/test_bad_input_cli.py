@@ -127,19 +127,33 @@ def _sigint_as_in_a_terminal() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
+def _children_cpu_seconds() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def test_ctrl_c_exits_130_with_one_line_and_keeps_the_old_output(tmp_path):
     samples, sr = soundfile.read(SPEECH, dtype="float32")
+    # What the imports and start-up cost on this machine: the same command on 1 s of speech.
+    short_audio = tmp_path / "short.wav"
+    soundfile.write(short_audio, samples[:sr], sr)
+    before = _children_cpu_seconds()
+    assert subprocess.run([sys.executable, "-m", "ddcccae_core", "generate", str(short_audio), "-o",
+                           str(tmp_path / "short.npy")], cwd=ROOT, capture_output=True).returncode == 0
+    start_up = _children_cpu_seconds() - before
     long_audio = tmp_path / "long.wav"
-    soundfile.write(long_audio, np.tile(samples, 450), sr)  # 30 min: ~6 s of CPU time
+    soundfile.write(long_audio, np.tile(samples, 450), sr)  # 30 min: ~10x the start-up in CPU time
     existing = tmp_path / "existing.bvh"
     existing.write_bytes(SENTINEL)
     proc = subprocess.Popen([sys.executable, "-m", "ddcccae_core", "generate", str(long_audio), "-o", str(existing)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=_sigint_as_in_a_terminal)
     try:
-        # Interrupt once the imports are done (~0.9 s of CPU) and the generation is running.
-        deadline = time.monotonic() + 60
-        while _cpu_seconds(proc.pid) < 1.5 and proc.poll() is None and time.monotonic() < deadline:
+        # Interrupt once the imports are done and the generation is running: a fixed number of
+        # CPU seconds would be too early on a slow machine or after the end on a fast one.
+        deadline = time.monotonic() + 300
+        while (_cpu_seconds(proc.pid) < start_up * 1.2 + 0.1 and proc.poll() is None
+               and time.monotonic() < deadline):
             time.sleep(0.05)
         assert proc.poll() is None, "generation finished before it could be interrupted"
         sent = time.monotonic()
