@@ -11,6 +11,7 @@ import pytest
 from ddcccae_core import bvh, cli, library, skeleton
 from ddcccae_core.errors import GestureError, LibraryError, OutputError
 from ddcccae_core.skeleton import JOINT_INDEX, JOINTS
+from tests.rounding import U32
 from tests.support import FIXTURES
 
 BEAT = FIXTURES / "beat_scott" / "2_scott_0_1_1.bvh"
@@ -137,8 +138,13 @@ def test_mirror_doubles_the_clips_and_really_mirrors(mixed):
 
 
 def test_reproportioning_keeps_directions_and_sets_the_reference_lengths(mixed):
-    beat_lengths = library.bone_lengths(bvh.upper_body_positions(bvh.read_bvh(BEAT)))
-    assert np.allclose(mixed.bone_lengths, beat_lengths, rtol=1e-6)
+    beat = bvh.upper_body_positions(bvh.read_bvh(BEAT))
+    beat_lengths = library.bone_lengths(beat)
+    # One side measures the float32 positions, the other the positions before that rounding:
+    # each bone end differs by at most U32·|position|, then the length is cast to float32.
+    # (A 3.9 cm bone far from the Hips differs by 0.8e-6 of its length.)
+    rounding = U32 * (np.abs(beat_lengths) + 2 * np.abs(beat).max())
+    assert (np.abs(mixed.bone_lengths - beat_lengths) <= rounding).all()
     raw, mask, _ = library.source_positions(PYMO)
     clip = mixed.clip(2).astype(np.float64)
     carried = _idx(PYMO_CARRIED)
