@@ -61,15 +61,22 @@ def test_bundled_library_is_the_beat_take_and_its_mirror_and_matches_a_fresh_bui
     bundled = library.load()
     fresh = library.build([BEAT], mirror=True, licence=BEAT_LICENCE)
     assert library.BUNDLED_LIBRARY.stat().st_size < 5 * 1024 * 1024
-    for name in ("positions", "clip_starts", "joint_mask", "bone_lengths"):
+    for name in ("clip_starts", "joint_mask"):
         assert np.array_equal(getattr(bundled, name), getattr(fresh, name)), name
+    # The bundled file was built on another machine, whose float64 forward kinematics (libm's
+    # sin and cos) may differ in the last float64 bits: a float32 value then moves by at most
+    # one float32 ulp. (Measured: bit-identical here, with and without numpy's AVX-512 loops.)
+    for name in ("positions", "bone_lengths"):
+        got, want = getattr(bundled, name), getattr(fresh, name)
+        ulp = np.maximum(np.spacing(np.abs(got)), np.spacing(np.abs(want)))
+        assert got.dtype == want.dtype == np.float32 and (np.abs(got - want) <= ulp).all(), name
     assert [s["name"] for s in bundled.manifest["sources"]] == ["2_scott_0_1_1.bvh"] * 2
     assert [s["licence"] for s in bundled.manifest["sources"]] == [BEAT_LICENCE] * 2
     assert "CC BY-NC 4.0" in library.describe(bundled)
     # One source: it is the reference body, so its positions are stored exactly.
     assert bundled.n_clips == 2 and bundled.joint_mask.all()
-    assert np.array_equal(bundled.clip(0), beat_positions)
-    assert np.array_equal(bundled.clip(1), skeleton.mirror_positions(beat_positions))
+    assert np.array_equal(fresh.clip(0), beat_positions)
+    assert np.array_equal(fresh.clip(1), skeleton.mirror_positions(beat_positions))
 
 
 def test_model_card_names_the_bundled_library_and_its_command():
