@@ -165,13 +165,18 @@ def test_ctrl_c_during_the_preview_render_stops_at_once_and_keeps_the_old_files(
                                                               "--resolution", "640x360")],
                             cwd=folder, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
-        for line in proc.stdout:  # the render has started once this line is out
+        for line in proc.stdout:  # the render starts once this line is out
             if line.startswith("rendering"):
                 break
         else:
             pytest.fail(f"the preview render never started: {proc.stderr.read()[-2000:]}")
-        time.sleep(1.0)  # well inside the ~90-frame render
-        assert proc.poll() is None
+        # Inside the render once its video file is open (a fixed wait would be past the end of
+        # the ~90 frames on a machine with a GPU: 25 s here on software rendering).
+        deadline = time.monotonic() + 120
+        while not any(p.stat().st_size for p in folder.glob(".p.*.mp4")) and proc.poll() is None \
+                and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert proc.poll() is None and any(folder.glob(".p.*.mp4"))
         sent = time.monotonic()
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=30)
