@@ -74,9 +74,17 @@ def test_exported_kernels_reproduce_the_torch_layers():
     arrays = mlp_arrays("motion_decoder", model.motion_ae.decoder)
     assert arrays["motion_decoder.0.kernel"].shape == (6, 40) and arrays["motion_decoder.1.bias"].shape == (945,)
     z = torch.randn(4, 6)
-    h = np.tanh(z.numpy() @ arrays["motion_decoder.0.kernel"] + arrays["motion_decoder.0.bias"])
-    out = h @ arrays["motion_decoder.1.kernel"] + arrays["motion_decoder.1.bias"]
-    np.testing.assert_allclose(out, model.motion_ae.decoder(z).detach().numpy(), atol=1e-5)
+    (w0, b0), (w1, b1) = [(arrays[f"motion_decoder.{i}.kernel"], arrays[f"motion_decoder.{i}.bias"]) for i in (0, 1)]
+    h = np.tanh(z.numpy() @ w0 + b0)
+    out = h @ w1 + b1
+    # numpy and torch: two float32 runs, each within this of the exact layers. Per layer
+    # gamma(n)·Σ|terms| (tests/rounding.py); tanh adds up to 4 ulps and passes the first
+    # layer's error on with slope <= 1, the second layer through |weights|.
+    g = gamma(6 + 40 + 8)
+    first = g * (np.abs(z.numpy()) @ np.abs(w0) + np.abs(b0)) + 8 * U32 * np.abs(h)
+    bound = g * (np.abs(h) @ np.abs(w1) + np.abs(b1)) + first @ np.abs(w1)
+    assert (np.abs(out - model.motion_ae.decoder(z).detach().numpy()) <= 2 * bound).all()
+    assert 2 * bound.max() < 1e-3 * np.abs(out).max()  # a transposed or misplaced kernel is off by far more
 
 
 def test_residual_post_filter_starts_as_the_identity():
