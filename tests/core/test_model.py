@@ -148,7 +148,10 @@ def test_mlp_mse_equals_the_direct_loss_and_its_gradients(sizes, activation, fit
 
 
 def test_mlp_mse_matches_float64_better_than_a_float32_dot():
-    # The expanded form cancels terms ~1e4x the loss; its float64 accumulation must hold.
+    # The expanded form cancels terms 3.7e4x the loss; its float64 accumulation must hold.
+    # A measured bound, not a derived one: for this cancellation gamma(n)·Σ|terms| is 0.13
+    # of the loss, while the float32 products' errors average out over the 7 M terms.
+    # Measured 6e-6 (MKL default, 1 thread, MKL_CBWR=AVX) and 1.3e-5 (MKL_CBWR=COMPATIBLE).
     torch.manual_seed(7)
     mlp = MLP([16, 64, 3500], "tanh")
     z = torch.randn(2048, 16)
