@@ -82,6 +82,11 @@ def _renderers(pid: int) -> list[int]:
     return found
 
 
+def _cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+
+
 def _complete(out: Path, plan: Path) -> int:
     jobs = stimuli.expand(stimuli.load_plan(plan)).jobs
     return sum(video.is_complete(out / j["output"], duration_s=1.25, with_audio=AUDASPACE, fps=20) for j in jobs)
@@ -106,8 +111,12 @@ def study(tmp_path_factory):
         deadline = time.monotonic() + 300
         while not _renderers(proc.pid) and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.1)
-        time.sleep(1.0)  # inside its import or render
         victim = _renderers(proc.pid)[0]
+        # Past the interpreter's start (faulthandler is on from PYTHONFAULTHANDLER, ~0.02 s of
+        # CPU) and inside its import or render (importing bpy alone takes more): CPU time, not
+        # a fixed wait, which on a fast machine could outlast the whole 25-frame job.
+        while _cpu_seconds(victim) < 0.1 and time.monotonic() < deadline:
+            time.sleep(0.01)
         os.kill(victim, signal.SIGABRT)
         lines = []
         for line in proc.stdout:
