@@ -49,12 +49,13 @@ def _rounding_tolerance(net, feats, s_norm, m_norm):
 
     Every output passes at most n float32 roundings: the reductions of each layer of the
     chain (7·Dx wide first), the 7-window and post-filter overlap-adds, a few element-wise
-    steps per layer. gamma(n) (tests/rounding.py) times the Σ|terms| of the post-filter's
-    output layer, in standardised units, times the motion std; then the float32 x·std + mean
-    (two roundings). Errors made in earlier layers reach the output through tanh (slope <= 1)
-    and weight rows of norm < 1, so they are no larger than what the last layer rounds.
+    steps per layer. gamma(n) (tests/rounding.py) times the Σ|terms| of the two output
+    layers (the frame stage's, whose error the residual post-filter passes on unchanged, and
+    the post-filter's), in standardised units, times the motion std; then the float32
+    x·std + mean (two roundings). Errors made inside a stage reach its output through tanh
+    (slope <= 1) and weight rows of norm < 1, so they are no larger than what it rounds last.
     Measured on every BLAS path tried (MKL default, 1 thread, MKL_CBWR=COMPATIBLE/AVX,
-    OpenBLAS SkylakeX/Haswell/Sandybridge kernels): 1 float32 ulp of the output, at most 5 %
+    OpenBLAS SkylakeX/Haswell/Sandybridge kernels): 1 float32 ulp of the output, at most 3 %
     of the bound (docs/model.md).
     """
     c = net.config
@@ -62,21 +63,28 @@ def _rounding_tolerance(net, feats, s_norm, m_norm):
     chain = [nets[name] for name in (*runtime.CHAINS[c.system], "postfilter_encoder", "postfilter_decoder")]
     n = sum(sum(m.sizes[:-1]) + 4 * len(m.sizes) for m in chain) + c.width + c.postfilter.window // c.postfilter.hop + 4
     net64 = copy.deepcopy(net).double().eval()
+    nets64 = net64.networks()
+
+    def output_terms(mlp, x):  # Σ|terms| of the last layer's sums, ``(N, out)``
+        last = mlp.layers[-1]
+        return mlp.hidden(x).abs() @ last.weight.abs().T + last.bias.abs()
+
     with torch.no_grad():
         windows = features.stack_context(s_norm.apply(feats).astype(np.float64), c.context)
-        y = net64.predict_windows(torch.from_numpy(windows.reshape(len(windows), -1))).numpy()
-        frames = features.unstack_context(y.reshape(len(windows), c.width, 135))
+        x = torch.from_numpy(windows.reshape(len(windows), -1))
+        for name in runtime.CHAINS[c.system]:
+            frame_terms, x = output_terms(nets64[name], x), nets64[name](x)
+        frames = features.unstack_context(x.numpy().reshape(len(windows), c.width, 135))
+        frame_terms = features.unstack_context(frame_terms.numpy().reshape(len(windows), c.width, 135))
         p = c.postfilter
         stretches = features.frame_windows(frames, p.window, p.hop)
         z = torch.from_numpy(stretches.reshape(len(stretches), -1))
-        dec = net64.postfilter.decoder
-        h = dec.hidden(net64.postfilter.encoder(z))
         out = net64.filter_windows(z).numpy()
-        terms = (h.abs() @ dec.layers[-1].weight.abs().T + dec.layers[-1].bias.abs()).numpy()
+        terms = output_terms(net64.postfilter.decoder, net64.postfilter.encoder(z)).numpy()
         if p.residual:
             terms += np.abs(z.numpy())
     y = features.overlap_add(out.reshape(stretches.shape), p.hop, len(frames))
-    terms = features.overlap_add(terms.reshape(stretches.shape), p.hop, len(frames))
+    terms = features.overlap_add(terms.reshape(stretches.shape), p.hop, len(frames)) + frame_terms
     std, mean = m_norm.std.astype(np.float64), m_norm.mean.astype(np.float64)
     tol = std * gamma(n) * terms + 2 * U32 * (std * np.abs(y) + np.abs(y * std + mean))
     return tol.reshape(-1, 45, 3)
