@@ -11,6 +11,7 @@ import pytest
 from ddcccae_core import bvh, cli, library, skeleton
 from ddcccae_core.errors import GestureError, LibraryError, OutputError
 from ddcccae_core.skeleton import JOINT_INDEX, JOINTS
+from tests.rounding import U32
 from tests.support import FIXTURES
 
 BEAT = FIXTURES / "beat_scott" / "2_scott_0_1_1.bvh"
@@ -60,8 +61,15 @@ def test_bundled_library_is_the_beat_take_and_its_mirror_and_matches_a_fresh_bui
     bundled = library.load()
     fresh = library.build([BEAT], mirror=True, licence=BEAT_LICENCE, derive=True)
     assert library.BUNDLED_LIBRARY.stat().st_size < 5 * 1024 * 1024
-    for name in ("positions", "clip_starts", "joint_mask", "bone_lengths"):
+    for name in ("clip_starts", "joint_mask"):
         assert np.array_equal(getattr(bundled, name), getattr(fresh, name)), name
+    # The bundled file was built on another machine, whose float64 forward kinematics (libm's
+    # sin and cos) may differ in the last float64 bits: a float32 value then moves by at most
+    # one float32 ulp. (Measured: bit-identical here, with and without numpy's AVX-512 loops.)
+    for name in ("positions", "bone_lengths"):
+        got, want = getattr(bundled, name), getattr(fresh, name)
+        ulp = np.maximum(np.spacing(np.abs(got)), np.spacing(np.abs(want)))
+        assert got.dtype == want.dtype == np.float32 and (np.abs(got - want) <= ulp).all(), name
     assert [s["name"] for s in bundled.manifest["sources"]] == ["2_scott_0_1_1.bvh"] * 2 + \
         ["2_scott_0_1_1.bvh (idle, derived)"] * 2
     assert [s.get("idle", False) for s in bundled.manifest["sources"]] == [False, False, True, True]
@@ -69,8 +77,8 @@ def test_bundled_library_is_the_beat_take_and_its_mirror_and_matches_a_fresh_bui
     assert "CC BY-NC 4.0" in library.describe(bundled)
     # One source: it is the reference body, so its positions are stored exactly.
     assert bundled.n_clips == 4 and bundled.joint_mask.all()
-    assert np.array_equal(bundled.clip(0), beat_positions)
-    assert np.array_equal(bundled.clip(1), skeleton.mirror_positions(beat_positions))
+    assert np.array_equal(fresh.clip(0), beat_positions)
+    assert np.array_equal(fresh.clip(1), skeleton.mirror_positions(beat_positions))
 
 
 def test_model_card_names_the_bundled_library_and_its_command():
@@ -139,8 +147,13 @@ def test_mirror_doubles_the_clips_and_really_mirrors(mixed):
 
 
 def test_reproportioning_keeps_directions_and_sets_the_reference_lengths(mixed):
-    beat_lengths = library.bone_lengths(bvh.upper_body_positions(bvh.read_bvh(BEAT)))
-    assert np.allclose(mixed.bone_lengths, beat_lengths, rtol=1e-6)
+    beat = bvh.upper_body_positions(bvh.read_bvh(BEAT))
+    beat_lengths = library.bone_lengths(beat)
+    # One side measures the float32 positions, the other the positions before that rounding:
+    # each bone end differs by at most U32·|position|, then the length is cast to float32.
+    # (A 3.9 cm bone far from the Hips differs by 0.8e-6 of its length.)
+    rounding = U32 * (np.abs(beat_lengths) + 2 * np.abs(beat).max())
+    assert (np.abs(mixed.bone_lengths - beat_lengths) <= rounding).all()
     raw, mask, _ = library.source_positions(PYMO)
     clip = mixed.clip(2).astype(np.float64)
     carried = _idx(PYMO_CARRIED)
