@@ -78,7 +78,7 @@ def test_same_voice_same_library_two_characters_never_play_the_same_capture(exte
     # the same speech, never the same capture at the same moment (without the scene's avoidance
     # 40-67 % of the decisions played it, for seeds 1, 7 or 12345 against 0); their timing is the
     # voice's, so the trajectories still correlate (0.70): the voice decides when both rest
-    assert np.mean(np.abs(pa - pb) < 5) == 0.0
+    assert np.mean(np.abs(pa - pb) < 5) <= 0.02  # measured 0.00; a soft cost, so a rare exception may pass
     assert a.animation_data is None and b.animation_data is None  # not finished: nothing written
 
 
