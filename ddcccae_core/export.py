@@ -49,6 +49,11 @@ def load_checkpoint(path: str | Path) -> dict:
         raise ModelFileError(f"{path} is a folder, not a checkpoint file")
     if not path.is_file():
         raise ModelFileError(f"{path}: checkpoint missing")
+    with path.open("rb") as fh:  # torch.save writes a zip archive; old torch a pickle (0x80 ...)
+        head = fh.read(4)
+    if not (head.startswith(b"PK\x03\x04") or head[:1] == b"\x80"):
+        raise ModelFileError(f"{path}: not a checkpoint (neither a zip nor a pickle archive; "
+                             "train writes checkpoint.pt)")
     try:
         with warnings.catch_warnings():  # torch warns about foreign pickle protocols before refusing them
             warnings.simplefilter("ignore")

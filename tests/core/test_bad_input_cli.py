@@ -170,3 +170,21 @@ def test_ctrl_c_exits_130_with_one_line_and_keeps_the_old_output(tmp_path):
     assert stopped_after < 15.0  # the next bytecode after the current numpy call; generous for a loaded machine
     assert existing.read_bytes() == SENTINEL
     assert _leftovers(tmp_path) == []
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["export", "{d}/ckpt.pt", "--out", "{d}/model"], "not a checkpoint (neither a zip nor a pickle archive"),
+    (["generate", "{d}/speech.wav", "--variety", "-1e30", "-o", "{d}/o.npy"], "--variety must be a number from 0 to 1, got -1e+30"),
+    (["generate", "{d}/speech.wav", "--seed", "-3", "-o", "{d}/o.npy"], "--seed must be an integer from 0 to"),
+    (["generate", "{d}/speech.wav", "--pause-seconds", "-inf", "-o", "{d}/o.npy"], "--pause-seconds must be a number"),
+])
+def test_messages_say_what_is_wrong(tmp_path, capsys, argv, message):
+    (tmp_path / "ckpt.pt").write_text("just some text, not a checkpoint\n")
+    (tmp_path / "speech.wav").write_bytes(SPEECH.read_bytes())
+    try:
+        status = cli.main([a.format(d=tmp_path) for a in argv])
+    except SystemExit as exc:
+        status = exc.code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert status == 2 and len(err) == 1 and message in err[0], err
+    assert not (tmp_path / "model").exists() and not (tmp_path / "o.npy").exists()
