@@ -11,7 +11,8 @@
 - ``networks``: name -> {``sizes``: [in, hidden..., out], ``activation``}: those the
   runtime runs (speech_encoder, regression, motion_decoder, postfilter_encoder/decoder),
   plus motion_encoder for d-dcccae (used only by the evaluation's Table 1 rows);
-- ``training``: the training configuration, data provenance, epochs per stage, seed;
+- ``training``: the training configuration, data provenance, epochs per stage, seed, and
+  ``manifest``: the takes and seconds trained on (``runtime.training_manifest``);
 - ``metrics``: held-out metrics when the trainer computed them; ``card``: free-form notes.
 
 ``weights.npz``: float32 arrays ``{network}.{layer}.kernel`` ``(in, out)`` and
@@ -31,7 +32,8 @@ import torch
 from .errors import ModelFileError
 from .files import check_output_dir, writing
 from .model import MOTION_DIM, GestureModel, ModelConfig, json_ready, mlp_arrays
-from .runtime import CHAINS, FORMAT, FORMAT_VERSION, MODEL_JSON, WEIGHTS_NPZ, read_model_json, read_weights
+from .runtime import (CHAINS, FORMAT, FORMAT_VERSION, MODEL_JSON, WEIGHTS_NPZ, read_model_json, read_weights,
+                      training_manifest)
 from .skeleton import JOINTS
 
 CHECKPOINT_FORMAT = "ddcccae-checkpoint"
@@ -94,6 +96,14 @@ def build_model_json(model: GestureModel, ckpt: dict, card: dict | None = None) 
     if c.system == "d-dcccae":
         wanted.append("motion_encoder")  # not run at inference; evaluate's Table 1 correlates f(X) with g(Y)
     norm = ckpt["normalisation"]
+    training = {"config": ckpt.get("config", {}).get("train", {}), "data": ckpt.get("data", {}),
+                "epochs": ckpt.get("progress", {}).get("epochs", {}),
+                "final_losses": ckpt.get("final_losses", {})}
+    # The training manifest (takes and seconds trained on; runtime.training_manifest): recorded
+    # by train, or derived here for checkpoints written before it was.
+    manifest = training_manifest({"training": json_ready(training)})
+    if manifest is not None:
+        training["manifest"] = manifest
     return json_ready({
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -106,9 +116,7 @@ def build_model_json(model: GestureModel, ckpt: dict, card: dict | None = None) 
                    "units": ckpt.get("data", {}).get("units", "corpus units (cm for Trinity and BEAT)"),
                    "normalisation": {"mean": list(norm["motion"]["mean"]), "std": list(norm["motion"]["std"])}},
         "networks": {name: {"sizes": nets[name].sizes, "activation": nets[name].activation} for name in wanted},
-        "training": {"config": ckpt.get("config", {}).get("train", {}), "data": ckpt.get("data", {}),
-                     "epochs": ckpt.get("progress", {}).get("epochs", {}),
-                     "final_losses": ckpt.get("final_losses", {})},
+        "training": training,
         "metrics": ckpt.get("metrics", {}),
         "card": card if card is not None else ckpt.get("card", {}),
     })

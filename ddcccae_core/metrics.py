@@ -446,3 +446,28 @@ def speech_following(positions, energy) -> dict:
     ss = float(v[~pause].mean()) if (~pause).any() else float("nan")
     return {"pause_ratio": sp / ss if pause.any() and ss > 0 else float("nan"),
             "energy_correlation": r, "pause_speed": sp, "speech_speed": ss}
+
+
+def same_moment_fraction(generated: np.ndarray, natural: np.ndarray, first_frame: int, *,
+                         within: int = 10) -> float:
+    """How much of ``generated`` replays the capture of the same moment (docs/stimuli.md,
+    "Leakage"): the fraction of its frames whose nearest frame of ``natural`` (Euclidean
+    over all joints) lies within ``within`` frames of the same time.
+
+    generated: ``(T, 45, 3)`` motion whose frame ``i`` shows time ``first_frame + i`` of
+    ``natural`` ``(N, 45, 3)`` (the whole take, same rate and space). A matcher that does
+    not see the answer scores about ``(2 within + 1) / N`` (chance); one replaying the
+    capture, near 1.
+    """
+    g = np.asarray(generated, dtype=np.float64).reshape(len(generated), -1)
+    n = np.asarray(natural, dtype=np.float64).reshape(len(natural), -1)
+    if len(g) == 0 or len(n) == 0 or g.shape[1] != n.shape[1]:
+        raise FeatureError(f"same_moment_fraction needs two non-empty motions of one skeleton, got "
+                           f"{np.shape(generated)} and {np.shape(natural)}")
+    nearest = np.empty(len(g), np.int64)
+    nn = (n ** 2).sum(axis=1)
+    for a in range(0, len(g), 2048):  # bounded (chunk x N) distance blocks
+        block = g[a:a + 2048]
+        nearest[a:a + 2048] = (nn[None, :] - 2.0 * block @ n.T).argmin(axis=1)
+    moment = int(first_frame) + np.arange(len(g))
+    return float(np.mean(np.abs(nearest - moment) <= int(within)))

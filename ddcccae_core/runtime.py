@@ -197,6 +197,75 @@ def read_model_json(model_dir: str | Path) -> dict:
     return meta
 
 
+def split_ranges(n_frames: int, validation_seconds: float, fps: float = FPS) -> tuple[list[list[int]], list[list[int]]]:
+    """The paper's split of one take of ``n_frames`` frames (``dataset.split_take``, repeated
+    here so that reading a model needs no dataset code): ``(train, valid)`` frame ranges
+    ``[[first, end), ...]``; a take shorter than twice the validation part stays whole in
+    training."""
+    v = int(round(validation_seconds * fps))
+    if v <= 0 or n_frames < 2 * v:
+        return [[0, int(n_frames)]], []
+    begin = (n_frames - v) // 2
+    return [[0, begin], [begin + v, int(n_frames)]], [[begin, begin + v]]
+
+
+def training_manifest(meta: dict) -> dict | None:
+    """What a model was trained on: ``{"takes": [{"name", "train_s": [[start, end], ...] or
+    None}], "mirrored", "source"}`` (seconds on each take's timeline; ``train_s`` None: the
+    ranges are unknown and the whole take counts as trained on), or None when ``model.json``
+    does not say which takes.
+
+    ``training.manifest`` when the export wrote one; otherwise derived from
+    ``training.data`` (takes, frame counts) and ``training.config.validation_seconds``:
+    exact for one take (its length is train + validation frames), whole takes for several.
+    """
+    training = meta.get("training") if isinstance(meta, dict) else None
+    if not isinstance(training, dict):
+        return None
+    if isinstance(training.get("manifest"), dict):
+        return training["manifest"]
+    data = training.get("data") if isinstance(training.get("data"), dict) else {}
+    takes = data.get("takes")
+    if not isinstance(takes, list) or not takes or not all(isinstance(t, str) for t in takes):
+        return None
+    trained_on = data.get("trained_on")
+    mirror = bool(data.get("mirror", False))
+    fps = float(data.get("fps", FPS))
+    if isinstance(trained_on, list):  # recorded by train since the manifest exists
+        return {"takes": trained_on, "mirrored": mirror, "fps": fps, "source": "training.data.trained_on"}
+    seconds = (training.get("config") or {}).get("validation_seconds")
+    tf, vf = data.get("train_frames"), data.get("valid_frames")
+    if len(takes) == 1 and isinstance(seconds, (int, float)) and isinstance(tf, int) and isinstance(vf, int):
+        n = tf // (2 if mirror else 1) + vf  # training frames count the mirror images too
+        train, valid = split_ranges(n, float(seconds), fps)
+        if sum(b - a for a, b in valid) == vf:
+            return {"takes": [{"name": takes[0], "frames": n,
+                               "train_s": [[round(a / fps, 6), round(b / fps, 6)] for a, b in train],
+                               "valid_s": [[round(a / fps, 6), round(b / fps, 6)] for a, b in valid]}],
+                    "mirrored": mirror, "fps": fps,
+                    "source": "derived from training.data (one take: train + validation frames) and "
+                              "training.config.validation_seconds"}
+    return {"takes": [{"name": t, "train_s": None} for t in takes], "mirrored": mirror, "fps": fps,
+            "source": "training.data.takes; the ranges are not recorded: every take counts as trained on whole"}
+
+
+def trained_seconds(manifest: dict | None, take: str, start_s: float, end_s: float) -> float:
+    """Seconds of ``[start_s, end_s]`` of take ``take`` (a file stem) that ``manifest``
+    (:func:`training_manifest`) says the model was trained on."""
+    if not isinstance(manifest, dict):
+        return 0.0
+    total = 0.0
+    for entry in manifest.get("takes") or []:
+        if not isinstance(entry, dict) or entry.get("name") != take:
+            continue
+        ranges = entry.get("train_s")
+        if ranges is None:
+            return float(end_s - start_s)
+        for a, b in ranges:
+            total += max(0.0, min(float(b), end_s) - max(float(a), start_s))
+    return total
+
+
 def _section(meta_path: Path, meta: dict, name: str) -> dict:
     value = meta.get(name)
     if not isinstance(value, dict):

@@ -549,6 +549,18 @@ def plot_losses(history: list[list[float]], stage: str, system: str, path: Path)
 # entry point
 
 
+
+def _trained_on(take, validation_seconds: float) -> dict:
+    """One take's entry of the training manifest: the seconds trained on and held out
+    (the split of ``dataset.split_take``, as ``runtime.split_ranges`` gives it)."""
+    from .runtime import split_ranges
+
+    train, valid = split_ranges(take.n_frames, validation_seconds, take.fps)
+    return {"name": take.name, "frames": int(take.n_frames),
+            "train_s": [[round(a / take.fps, 6), round(b / take.fps, 6)] for a, b in train],
+            "valid_s": [[round(a / take.fps, 6), round(b / take.fps, 6)] for a, b in valid]}
+
+
 def train(config: str | Path | tuple[ModelConfig, TrainConfig], data: str | Path, out: str | Path, *,
           system: str | None = None, resume: bool = True, progress: bool = True,
           log: Callable[[str], None] = print) -> Path:
@@ -570,7 +582,10 @@ def train(config: str | Path | tuple[ModelConfig, TrainConfig], data: str | Path
     info = {"corpus": str(Path(data)), "takes": [t.name for t in takes],
             "train_frames": int(sum(t.n_frames for t in train_takes)),
             "valid_frames": int(sum(t.n_frames for t in valid_takes)),
-            "mirror": train_cfg.mirror, "fps": 20}
+            "mirror": train_cfg.mirror, "fps": 20,
+            # The training manifest (runtime.training_manifest): which seconds of which take
+            # the model saw, so a study on the same takes can say so (docs/stimuli.md, "Leakage").
+            "trained_on": [_trained_on(t, train_cfg.validation_seconds) for t in takes]}
     trainer = Trainer(model_cfg, train_cfg, train_takes, valid_takes, out, data_info=info, card=card,
                       progress=progress, log=log)
     ckpt = Path(out) / CHECKPOINT

@@ -559,3 +559,55 @@ def test_derived_idle_motion_is_the_captures_rest_pose_drifting_slowly(beat_posi
     # the hands hang: the capture's own lowest calm pose, lower than in 80 % of its frames
     # (measured: 91 %; the median frame holds them 19 cm higher)
     assert idle[:, hands, 1].mean() < np.percentile(beat_positions[:, hands, 1].mean(axis=1), 20)
+
+
+def test_without_frames_splits_the_clip_and_its_mirror_and_keeps_the_manifest_consistent(tmp_path):
+    lib = library.load()  # the BEAT take, its mirror, derived idle motion and its mirror
+    out = library.without_frames(lib, [(0, 200, 400)], reason="test")
+    # The take and its mirror lose the same 200 frames, each split in two; idle clips stay.
+    assert out.n_frames == lib.n_frames - 400 and out.n_clips == lib.n_clips + 2
+    src = out.manifest["sources"]
+    assert [(s["mirrored"], s.get("excerpt"), s.get("idle", False)) for s in src] == [
+        (False, [0, 200], False), (False, [400, 1275], False), (True, [0, 200], False), (True, [400, 1275], False),
+        (False, None, True), (True, None, True)]
+    np.testing.assert_array_equal(out.clip(0), lib.clip(0)[:200])
+    np.testing.assert_array_equal(out.clip(1), lib.clip(0)[400:])
+    np.testing.assert_array_equal(out.clip(3), lib.clip(1)[400:])
+    np.testing.assert_array_equal(out.clip(4), lib.clip(2))
+    assert [s["frames"] for s in src] == np.diff(out.clip_starts).tolist()
+    assert out.manifest["frames"] == out.n_frames and out.manifest["clips"] == out.n_clips
+    assert out.manifest["excluded"] == [{"name": "2_scott_0_1_1.bvh", "mirrored": m, "frames": [200, 400],
+                                         "reason": "test"} for m in (False, True)]
+    np.testing.assert_array_equal(out.bone_lengths, lib.bone_lengths)
+    again = library.load(library.save(out, tmp_path / "cut.npz"))  # a valid library file
+    np.testing.assert_array_equal(again.positions, out.positions)
+    assert again.manifest == out.manifest
+    # Excluding again from an excerpt counts frames of the original clip; the mirror follows.
+    twice = library.without_frames(out, [(1, 0, 100)])
+    assert [s.get("excerpt") for s in twice.manifest["sources"][:4]] == [[0, 200], [500, 1275], [0, 200], [500, 1275]]
+    assert twice.manifest["excluded"][-1] == {"name": "2_scott_0_1_1.bvh", "mirrored": True, "frames": [400, 500]}
+    # mirror=False leaves the mirror whole; a range past a clip's end is clamped.
+    one = library.without_frames(lib, [(1, 1200, 5000)], mirror=False)
+    assert np.diff(one.clip_starts).tolist() == [1275, 1200, 600, 600]
+    assert library.without_frames(lib, []) is lib
+    with pytest.raises(LibraryError, match="empty"):
+        library.without_frames(lib, [(c, 0, 2000) for c in range(lib.n_clips)])
+    with pytest.raises(LibraryError, match="clip 9 out of range"):
+        library.without_frames(lib, [(9, 0, 10)])
+
+
+def test_frames_near_finds_the_capture_and_not_another_take(beat_positions):
+    lib = library.load()
+    seg = beat_positions[300:340]
+    lf, qf = library.frames_near(lib, seg)
+    clips = lib.clip_index()[lf]
+    assert set(clips.tolist()) == {0}                        # the mirror is another pose, the idle clips too
+    exact = lf[lf - qf == 300]
+    assert len(exact) == 40                                   # every frame finds itself (distance 0)
+    trinity = library.build([FIXTURES / "trinity" / "gesticulator_output_trinity_skeleton.bvh"])
+    assert len(library.frames_near(trinity, seg)[0]) == 0
+    # the 1 cm tolerance is a real threshold: 2 cm of noise on every joint is not the capture
+    rng = np.random.default_rng(0)
+    noisy = seg + rng.normal(0, 2.0, seg.shape).astype(np.float32)
+    assert len(library.frames_near(lib, noisy)[0]) == 0
+    assert len(library.frames_near(lib, noisy, tolerance_cm=5.0)[0]) > 0

@@ -53,6 +53,13 @@ def test_exported_tiny_model_moves_for_speech_it_never_saw(tiny_run, tmp_path):
     assert motion.shape == (features.n_frames(10 * sr, sr), 45, 3) and np.isfinite(motion).all()
     assert motion.std(axis=0).max() > 0.1  # cm: not a frozen pose
     assert model.meta["training"]["data"]["takes"] == ["2_scott_0_1_1"]
+    # the training manifest: the seconds trained on, recorded by train (the middle 25 s held out)
+    manifest = model.meta["training"]["manifest"]
+    assert manifest["takes"] == [{"name": "2_scott_0_1_1", "frames": 1275, "train_s": [[0.0, 19.35], [44.35, 63.75]],
+                                  "valid_s": [[19.35, 44.35]]}]
+    assert manifest["source"] == "training.data.trained_on"
+    assert runtime.trained_seconds(manifest, "2_scott_0_1_1", 9.5, 18.0) == 8.5
+    assert runtime.trained_seconds(manifest, "2_scott_0_1_1", 20.0, 30.0) == 0.0
 
 
 def test_same_config_and_data_give_the_same_weights_and_resume_equals_one_run(tmp_path, monkeypatch):
@@ -218,3 +225,22 @@ def test_paper_preset_trains_from_the_genea_2020_release_layout(tmp_path):
     samples, sr = audio.load_audio(UNSEEN)
     motion = runtime.generate(model, samples[: 3 * sr], sr)
     assert motion.shape[1:] == (45, 3) and np.isfinite(motion).all()
+
+
+def test_the_training_manifest_of_a_model_exported_before_it_existed_is_derived_the_same():
+    from ddcccae_core import dataset
+
+    take = dataset.load_corpus(DATA, kind="mfcc")[0]
+    parts, held_out = dataset.split_take(take, 25.0)
+    train_ranges, valid_ranges = runtime.split_ranges(take.n_frames, 25.0)
+    assert train_ranges == [[p.start, p.start + p.n_frames] for p in parts]     # the dataset's split
+    assert valid_ranges == [[held_out.start, held_out.start + held_out.n_frames]]
+    meta = runtime.read_model_json(ROOT / "ddcccae_core" / "models" / "default")
+    recorded = meta["training"]["manifest"]                     # the bundled model: written at export
+    old = json.loads(json.dumps(meta))
+    del old["training"]["manifest"]
+    derived = runtime.training_manifest(old)                    # from takes, frame counts, validation_seconds
+    assert derived["takes"] == recorded["takes"] == [train._trained_on(take, 25.0)]
+    # several takes without ranges: each counts as trained on whole
+    old["training"]["data"]["takes"] = ["a", "b"]
+    assert runtime.trained_seconds(runtime.training_manifest(old), "b", 3.0, 5.0) == 2.0
