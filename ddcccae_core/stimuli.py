@@ -81,7 +81,10 @@ MOTION_KINDS = {
     "model": "{'model': absolute model folder, 'context_s', 'style', 'library'}: generate from the "
              "job's audio; run on up to context_s extra seconds either side, then cut to the audio "
              "range. style: 'matched' (motion matching on 'library', an absolute .npz path or null "
-             "for the bundled one) or 'model' (the model's output; also what a job without style is)",
+             "for the bundled one) or 'model' (the model's output; also what a job without style is). "
+             "Matched jobs whose library holds the segment's own capture carry 'exclude': "
+             "[{'clip', 'name', 'mirrored', 'frames': [first, end)}], library frames the search goes "
+             "without (docs/stimuli.md, Leakage)",
     "mean_pose": "{'bvh': path} or {'model': folder}: one static pose held for the whole video, the "
                  "mean upper-body joint positions of that BVH or the model's training motion mean",
 }
@@ -91,7 +94,8 @@ _STUDY_KEYS = {"name", "seed", "with_audio", "question", "instructions"}
 _RENDER_KEYS = {"character", "bonemap", "camera", "resolution", "fps", "engine", "lead_in_s"}
 _CAMERA_KEYS = {"framing", "margin", "location", "look_at", "lens_mm"}
 _SEGMENT_KEYS = {"audio", "bvh", "bvh_offset_s", "start_s", "end_s", "split_s", "first_s", "max_segments"}
-_CONDITION_KEYS = {"name", "kind", "bvh", "model", "context_s", "style", "library", "rest", "pause_seconds"}
+_CONDITION_KEYS = {"name", "kind", "bvh", "model", "context_s", "style", "library", "rest", "pause_seconds",
+                   "allow_overlap"}
 _PARTICIPANT_KEYS = {"count", "pages", "prefix"}
 _ATTENTION_KEYS = {"per_participant", "pool", "tolerance", "text"}
 
@@ -129,6 +133,7 @@ class Condition:
     library: Path | None = None  # matched conditions: a library .npz (None: the bundled one)
     rest: bool = True  # matched conditions: rest in pauses (matching.MatchOptions.rest)
     pause_seconds: float = 0.7  # matched conditions: the shortest pause the hands settle in
+    allow_overlap: bool = False  # matched conditions: keep the segment's own capture in the library
 
 
 @dataclass
@@ -152,6 +157,7 @@ class Plan:
     attention_text: str = DEFAULT_ATTENTION_TEXT
     source: str = "<plan>"
     durations: dict = field(default_factory=dict)  # path -> seconds, measured once
+    cache: dict = field(default_factory=dict, repr=False)  # natural motion, libraries: read once
 
 
 # ----------------------------------------------------------------------------- reading
@@ -261,15 +267,18 @@ def _wav_duration(path: Path) -> float:
     return n_data / byte_rate
 
 
-def _bvh_duration(path: Path) -> float:
+def _bvh_duration(path: Path, cache: dict | None = None) -> float:
     from . import bvh  # the parser checks the file; its errors name the line
 
-    return bvh.read_bvh(path).duration  # time of the last frame
+    motion = bvh.read_bvh(path)
+    if cache is not None:  # the leakage check needs its motion: parse it once
+        cache[("bvh", path)] = motion
+    return motion.duration  # time of the last frame
 
 
-def _duration(plan_durations: dict, path: Path, kind: str) -> float:
+def _duration(plan_durations: dict, path: Path, kind: str, cache: dict | None = None) -> float:
     if path not in plan_durations:
-        plan_durations[path] = audio_duration(path) if kind == "audio" else _bvh_duration(path)
+        plan_durations[path] = audio_duration(path) if kind == "audio" else _bvh_duration(path, cache)
     return plan_durations[path]
 
 
@@ -403,19 +412,22 @@ def _parse_conditions(items, base: Path, source: str) -> list[Condition]:
             raise _fail(source, f"{where} ({name})", f"style applies to model conditions only, not {kind}")
         if kind == "model" and style not in STYLES:
             raise _fail(source, f"{where} ({name})", f"unknown style {style!r} (one of {', '.join(STYLES)})")
-        for key in ("library", "rest", "pause_seconds"):
+        for key in ("library", "rest", "pause_seconds", "allow_overlap"):
             if key in c and style != "matched":
                 raise _fail(source, f"{where} ({name})", f"{key} applies to style = \"matched\" only")
         rest = c.get("rest", True)
         if not isinstance(rest, bool):
             raise _fail(source, f"{where} ({name})", f"rest must be true or false, got {rest!r}")
+        allow_overlap = c.get("allow_overlap", False)
+        if not isinstance(allow_overlap, bool):
+            raise _fail(source, f"{where} ({name})", f"allow_overlap must be true or false, got {allow_overlap!r}")
         from .matching import PAUSE_SECONDS_MAX, PAUSE_SECONDS_MIN
         pause_seconds = _bounded(c, "pause_seconds", source, where, 0.7, PAUSE_SECONDS_MIN, PAUSE_SECONDS_MAX)
         cond = Condition(name=name, kind=kind, bvh=_path(c, "bvh", base, source, where),
                          model=_path(c, "model", base, source, where, directory=True),
                          context_s=_bounded(c, "context_s", source, where, 2.0, 0.0, limits.MAX_CONTEXT_S),
                          style=style, library=_path(c, "library", base, source, where),
-                         rest=rest, pause_seconds=pause_seconds)
+                         rest=rest, pause_seconds=pause_seconds, allow_overlap=allow_overlap)
         if cond.library is not None:
             from . import library  # checks the library file now, not at render time
 
@@ -456,7 +468,7 @@ def _parse_segments(items, base: Path, source: str, plan: Plan) -> list[Segment]
         bvh_path = _path(s, "bvh", base, source, where)
         offset = _number(s, "bvh_offset_s", source, where, 0.0)
         audio_len = _duration(plan.durations, audio, "audio")
-        bvh_len = _duration(plan.durations, bvh_path, "bvh") if bvh_path else None
+        bvh_len = _duration(plan.durations, bvh_path, "bvh", plan.cache) if bvh_path else None
         if "split_s" in s:
             if "start_s" in s or "end_s" in s:
                 raise _fail(source, where, "give either start_s/end_s or split_s, not both")
@@ -540,6 +552,245 @@ def rng(seed: int, purpose: str) -> random.Random:
 
 def _segment_text(seg: Segment) -> str:
     return f"{seg.audio.name}|{seg.start_s:.3f}|{seg.end_s:.3f}"
+
+
+# ----------------------------------------------------------------------------- leakage
+
+#: A library frame within this distance of one of a segment's natural poses (cm, mean over
+#: the library's carried joints of the joint distance) is taken for the segment's own capture.
+LEAK_TOLERANCE_CM = 1.0
+
+
+def _natural(plan: Plan, path: Path) -> np.ndarray:
+    """``(T, 45, 3)`` float32 upper-body positions of a BVH at 20 fps (read once per plan)."""
+    from . import bvh
+
+    key = ("natural", path)
+    if key not in plan.cache:
+        motion = plan.cache.get(("bvh", path))
+        motion = bvh.read_bvh(path) if motion is None else motion
+        plan.cache[key] = bvh.upper_body_positions(motion, fps=LIBRARY_FPS)
+    return plan.cache[key]
+
+
+def _plan_library(plan: Plan, path: Path | None):
+    from . import library
+
+    key = ("library", path)
+    if key not in plan.cache:
+        plan.cache[key] = library.load(path)
+    return plan.cache[key]
+
+
+LIBRARY_FPS = 20.0  # the library's frame rate (library.FPS; fixed by the library format)
+
+
+def _merge(ranges: list[tuple[int, int]]) -> list[tuple[int, int]]:
+    out: list[list[int]] = []
+    for a, b in sorted(ranges):
+        if out and a <= out[-1][1]:
+            out[-1][1] = max(out[-1][1], b)
+        else:
+            out.append([a, b])
+    return [(a, b) for a, b in out]
+
+
+def library_overlap(plan: Plan, seg: Segment, cond: Condition) -> dict:
+    """Does the library of matched condition ``cond`` hold ``seg``'s own capture, and which
+    of its frames must the search then go without (docs/stimuli.md, "Leakage")?
+
+    The range a job's search may not use is the segment's video range widened by the
+    condition's context and one matching window on each side (seconds on the segment's BVH
+    timeline: ``[start_s - lead_in_s - context_s - window, end_s + context_s + window]``
+    + ``bvh_offset_s``). It is found two ways:
+
+    - by source: a clip whose manifest ``name`` or ``path`` has the stem of the segment's
+      BVH or audio file (idle motion *derived* from a take is not that take's moment and
+      is left alone); its frames of that range, frame = 20 · seconds;
+    - by content: library frames within :data:`LEAK_TOLERANCE_CM` of the segment's natural
+      motion over the generation's range, or of its mirror image
+      (``library.frames_near``); each such frame aligns the clip with the take, and the
+      range is excluded at that alignment.
+
+    The mirror image of every excluded range is excluded too (``library.mirror_partner``).
+    Returns ``{"found_by": [...], "exclude": [{"clip", "name", "mirrored", "frames":
+    [first, end)}]}`` (clip indices and frames of the library as loaded; empty when the
+    library does not hold the segment).
+    """
+    from . import library as library_module, skeleton
+    from .matching import MatchOptions
+
+    lib = _plan_library(plan, cond.library)
+    fps, lead = LIBRARY_FPS, plan.render["lead_in_s"]
+    offset = seg.bvh_offset_s if seg.bvh is not None else 0.0
+    margin = cond.context_s + MatchOptions().window / fps
+    lo_f = math.floor((seg.start_s - lead - margin + offset) * fps + 1e-9)
+    hi_f = math.ceil((seg.end_s + margin + offset) * fps - 1e-9)
+    sources = lib.manifest.get("sources") or []
+    lengths = np.diff(lib.clip_starts)
+    ranges: dict[int, list[tuple[int, int]]] = {}
+    found: list[str] = []
+
+    stems = {seg.audio.stem} | ({seg.bvh.stem} if seg.bvh is not None else set())
+    for c, entry in enumerate(sources):
+        if not isinstance(entry, dict) or entry.get("derived_from"):
+            continue
+        names = {Path(str(entry.get("name", ""))).stem} | ({Path(str(entry["path"])).stem} if entry.get("path") else set())
+        if names & stems:
+            first = int((entry.get("excerpt") or [0, 0])[0])  # an excerpt's frame 0 is the take's frame `first`
+            a, b = max(0, lo_f - first), min(int(lengths[c]), hi_f - first)
+            if a < b:
+                ranges.setdefault(c, []).append((a, b))
+                if "source" not in found:
+                    found.append("source")
+
+    if seg.bvh is not None:
+        natural = _natural(plan, seg.bvh)
+        n0 = max(0, math.floor((seg.start_s - lead - cond.context_s + offset) * fps))
+        n1 = min(len(natural), math.ceil((seg.end_s + cond.context_s + offset) * fps))
+        if n1 > n0:
+            # Every hop-th natural frame: the search plays at least hop frames in a row, so any
+            # copy it could play holds one of them (and the product is hop times smaller).
+            step = MatchOptions().hop
+            part = natural[n0:n1:step]
+            query = np.concatenate([part, skeleton.mirror_positions(part).astype(np.float32)])
+            lf, qi = library_module.frames_near(lib, query, tolerance_cm=LEAK_TOLERANCE_CM)
+            if len(lf):
+                found.append("content")
+                clip = lib.clip_index()[lf]
+                shift = (lf - lib.clip_starts[clip]) - (n0 + step * (qi % len(part)))  # clip frame of take frame 0
+                for c, d in set(zip(clip.tolist(), shift.tolist())):
+                    a, b = max(0, lo_f + d), min(int(lengths[c]), hi_f + d)
+                    if a < b:
+                        ranges.setdefault(c, []).append((a, b))
+    for c in list(ranges):  # the mirror image is the same moment
+        partner = library_module.mirror_partner(lib, c)
+        if partner is not None:
+            ranges.setdefault(partner, []).extend(ranges[c])
+    exclude = []
+    for c in sorted(ranges):
+        entry = sources[c] if c < len(sources) and isinstance(sources[c], dict) else {}
+        for a, b in _merge(ranges[c]):
+            exclude.append({"clip": c, "name": entry.get("name"), "mirrored": bool(entry.get("mirrored")),
+                            "frames": [int(a), int(b)]})
+    return {"found_by": found, "exclude": exclude}
+
+
+def _where(exclude: list[dict]) -> str:
+    """'2_scott_0_1_1.bvh 7.00-20.50 s (and its mirror)' for messages."""
+    parts = []
+    for e in exclude:
+        if e["mirrored"] and any(not o["mirrored"] and o["name"] == e["name"] and o["frames"] == e["frames"]
+                                 for o in exclude):
+            continue
+        mirror = any(o["mirrored"] != e["mirrored"] and o["name"] == e["name"] and o["frames"] == e["frames"]
+                     for o in exclude)
+        a, b = (f / LIBRARY_FPS for f in e["frames"])
+        parts.append(f"{e['name']}{' (mirror)' if e['mirrored'] else ''} {a:.2f}-{b:.2f} s"
+                     + (" and its mirror" if mirror else ""))
+    return ", ".join(parts)
+
+
+def apply_exclusion(lib, exclude: list[dict], where: str = "job"):
+    """``lib`` without the frames a job's ``motion.exclude`` lists (:func:`library_overlap`);
+    StudyError if the library no longer has the clips the plan saw (planned on another
+    library file: plan again)."""
+    from . import library as library_module
+
+    sources = lib.manifest.get("sources") or []
+    for e in exclude:
+        c = e.get("clip")
+        if not isinstance(c, int) or not 0 <= c < len(sources) or sources[c].get("name") != e.get("name") \
+                or bool(sources[c].get("mirrored")) != bool(e.get("mirrored")):
+            raise StudyError(f"{where}: the motion library is not the one the study was planned with "
+                             f"(its clip {c!r} is not {e.get('name')!r}); plan the study again")
+    return library_module.without_frames(lib, [(e["clip"], *e["frames"]) for e in exclude], mirror=False,
+                                         reason="the rated segment's own capture (docs/stimuli.md, Leakage)")
+
+
+def _model_label(path: Path) -> str:
+    try:
+        return str(path.relative_to(Path.cwd()))
+    except ValueError:
+        return str(path)
+
+
+def leakage(plan: Plan) -> tuple[dict, list[str]]:
+    """Leakage of every model condition on every segment (docs/stimuli.md, "Leakage").
+
+    Returns ``(records, warnings)``: ``records[(segment index, condition index)]`` for model
+    conditions, ``{"library": None (style "model") or {"holds_segment", "found_by",
+    "excluded", "allow_overlap", "ranges": [{"name", "mirrored", "frames", "seconds"}]},
+    "model_trained_on_s": seconds of the video's range the model was trained on (None: the
+    model does not say), "exclude": the job's motion.exclude list}``; ``warnings``: one
+    ``warning:`` line per (model, segment) trained on and per segment a condition with
+    ``allow_overlap = true`` keeps. StudyError (one line naming the plan, condition and
+    segment) when excluding the segment leaves the library without a clip of one matching
+    window.
+    """
+    from . import runtime
+    from .errors import LibraryError
+    from .matching import MatchOptions
+
+    lead, window = plan.render["lead_in_s"], MatchOptions().window
+    records, warnings = {}, []
+    manifests = {}
+    for cond in plan.conditions:
+        if cond.kind == "model" and cond.model not in manifests:
+            manifests[cond.model] = runtime.training_manifest(runtime.read_model_json(cond.model))
+    for si, seg in enumerate(plan.segments):
+        trained = {}
+        for model, manifest in manifests.items():
+            if manifest is None:
+                trained[model] = None
+                continue
+            takes = [seg.bvh.stem] if seg.bvh is not None else []
+            takes += [seg.audio.stem] if seg.audio.stem not in takes else []
+            off = seg.bvh_offset_s if seg.bvh is not None else 0.0
+            trained[model] = max(runtime.trained_seconds(manifest, t, seg.start_s - lead + off, seg.end_s + off)
+                                 for t in takes)
+            if trained[model] > 0:
+                names = ", ".join(c.name for c in plan.conditions if c.kind == "model" and c.model == model)
+                warnings.append(f"warning: {plan.source}: model {_model_label(model)} (condition "
+                                f"{names}) was trained on {seg.label}: {trained[model]:.2f} of the video's "
+                                f"{seg.duration_s + lead:.2f} s are its training data (model.json "
+                                "training.manifest); its ratings there are not a test on unseen speech")
+        for ci, cond in enumerate(plan.conditions):
+            if cond.kind != "model":
+                continue
+            rec = {"library": None, "model_trained_on_s": None if trained[cond.model] is None
+                   else round(trained[cond.model], 3), "exclude": []}
+            records[(si, ci)] = rec
+            if cond.style != "matched":
+                continue
+            found = library_overlap(plan, seg, cond)
+            holds = bool(found["exclude"])
+            rec["library"] = {"holds_segment": holds, "found_by": found["found_by"],
+                              "excluded": holds and not cond.allow_overlap, "allow_overlap": cond.allow_overlap,
+                              "ranges": [dict(e, seconds=[round(f / LIBRARY_FPS, 3) for f in e["frames"]])
+                                         for e in found["exclude"]]}
+            if not holds:
+                continue
+            where = f"{plan.source}: condition {cond.name}, {seg.label}"
+            if cond.allow_overlap:
+                warnings.append(f"warning: {where}: the library holds the segment's own capture "
+                                f"({_where(found['exclude'])}; found by {' and '.join(found['found_by'])}) and "
+                                "allow_overlap = true: the matched motion may replay the natural motion")
+                continue
+            lib = _plan_library(plan, cond.library)
+            try:
+                left = apply_exclusion(lib, found["exclude"], where)
+            except LibraryError:
+                left = None
+            lengths = [] if left is None else [
+                n for n, e in zip(np.diff(left.clip_starts).tolist(), left.manifest["sources"]) if not e.get("idle")]
+            if not lengths or max(lengths) < window:
+                what = "empty" if not lengths else f"without a clip of {window} frames (one matching window)"
+                raise StudyError(f"{where}: the library holds the segment's own capture "
+                                 f"({_where(found['exclude'])}), and without it the library is {what}; "
+                                 "use a library of other takes, or allow_overlap = true")
+            rec["exclude"] = found["exclude"]
+    return records, warnings
 
 
 # ----------------------------------------------------------------------------- expansion
@@ -638,23 +889,31 @@ class Study:
     jobs: list[dict]
     key: dict
     pages: dict  # participant id -> [{"id": "page-01", "videos": [ids in viewing order]}, ...]
+    warnings: list = field(default_factory=list)  # "warning: ..." lines (leakage) for plan to print
 
 
 def expand(plan: Plan) -> Study:
     """Expand a plan into its jobs, key and participant pages (deterministic given the seed)."""
     donors = _mismatch(plan) if any(c.kind == "mismatched" for c in plan.conditions) else None
+    leaks, warnings = leakage(plan)
     jobs, stimuli, ids_by_segment = [], {}, []
     framings = []
     for si, seg in enumerate(plan.segments):
         ids = []
         framing = _framing(plan, seg, plan.segments[donors[si]] if donors else None)
         framings.append(framing)
-        for cond in plan.conditions:
+        for ci, cond in enumerate(plan.conditions):
             vid = blinded_id(plan.seed, f"stimulus|{_segment_text(seg)}|{cond.name}")
             donor = plan.segments[donors[si]] if donors and cond.kind == "mismatched" else None
-            jobs.append(_job(plan, vid, seg, _motion(plan, seg, cond, donor), None, framing))
+            motion = _motion(plan, seg, cond, donor)
+            leak = leaks.get((si, ci))
+            if leak is not None and leak["exclude"]:
+                motion["exclude"] = leak["exclude"]  # the search goes without the segment's own capture
+            jobs.append(_job(plan, vid, seg, motion, None, framing))
             stimuli[vid] = {"segment": si + 1, "audio": seg.audio.name, "start_s": seg.start_s,
                             "end_s": seg.end_s, "condition": cond.name, "attention_check": None}
+            if leak is not None:
+                stimuli[vid]["leakage"] = {k: v for k, v in leak.items() if k != "exclude"}
             if donor is not None:
                 stimuli[vid]["motion_from_segment"] = donors[si] + 1
             ids.append(vid)
@@ -680,11 +939,14 @@ def expand(plan: Plan) -> Study:
             stimuli[vid] = {"segment": si + 1, "audio": seg.audio.name, "start_s": seg.start_s,
                             "end_s": seg.end_s, "condition": cond.name,
                             "attention_check": {"expected": score, "tolerance": plan.attention_tolerance}}
+            if "leakage" in stimuli[base["id"]]:
+                stimuli[vid]["leakage"] = stimuli[base["id"]]["leakage"]
             pool.append((si, vid))
 
     key = {"format": KEY_FORMAT, "version": FORMAT_VERSION, "study": plan.name,
-           "conditions": [c.name for c in plan.conditions], "stimuli": stimuli}
-    return Study(plan=plan, jobs=jobs, key=key, pages=_pages(plan, ids_by_segment, pool))
+           "conditions": [c.name for c in plan.conditions], "stimuli": stimuli,
+           "leakage_warnings": warnings}
+    return Study(plan=plan, jobs=jobs, key=key, pages=_pages(plan, ids_by_segment, pool), warnings=warnings)
 
 
 def plan_jobs(plan: Plan) -> list[dict]:
@@ -761,9 +1023,13 @@ def job_positions(job: dict, *, samples=None, sr: int | None = None, fps: float 
 
         options = matching.MatchOptions(rest=bool(motion.get("rest", True)),
                                         pause_seconds=float(motion.get("pause_seconds", 0.7)))
+        lib = motion.get("library") or None
+        if motion.get("exclude") and motion.get("style") == "matched":
+            from . import library as library_module
+
+            lib = apply_exclusion(library_module.load(lib), motion["exclude"], f"job {job.get('id')}")
         pos = matching.generate(model, np.asarray(samples[int(round(lo * sr)):int(round(hi * sr))]), sr,
-                                style=motion.get("style", "model"), library=motion.get("library") or None,
-                                options=options)
+                                style=motion.get("style", "model"), library=lib, options=options)
         if fps != runtime.FPS:
             pos = bvh.resample_positions(pos, runtime.FPS, fps)
         out = pos[int(round((start - lo) * fps)):][:n]
@@ -858,16 +1124,19 @@ def _write_json(path: Path, data) -> None:
     write_text(path, json.dumps(data, indent=2, ensure_ascii=False) + "\n")
 
 
-def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", report=print) -> Study:
+def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", report=print, warn=None) -> Study:
     """``python -m ddcccae_core plan``: write a study's files into ``out_dir``.
 
     ``jobs.json`` (render list), ``key.json`` + ``key.csv`` (keep these from participants),
     ``hemvip/<participant>.json`` and ``rating_page.html`` (offline page; the renderer puts the
     videos in ``videos/`` beside it). Participants get only ``rating_page.html`` + ``videos/``.
+    warn(line): each leakage warning (default: printed to stderr), before anything is written.
     """
     check_video_url(video_url)
     plan = load_plan(plan_path)
     study = expand(plan)
+    for line in study.warnings:
+        (warn or _stderr)(line)
     out = check_output_dir(out_dir)
     check_output_dir(out / "hemvip", what="--out")
     for name in ("jobs.json", "key.json", "key.csv", "rating_page.json", "rating_page.html"):
@@ -886,6 +1155,12 @@ def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", repor
     report(f"wrote {out}: {len(study.jobs)} jobs ({len(plan.segments)} segments × {len(plan.conditions)} "
            f"conditions + {n_att} attention checks), key, {len(study.pages)} participant pages, rating_page.html")
     return study
+
+
+def _stderr(line: str) -> None:
+    import sys
+
+    print(line, file=sys.stderr)
 
 
 def read_json(path: Path, what: str):

@@ -437,6 +437,21 @@ case("plan/output-equals-plan", "plan {d}/study/key.json --out {d}/study",
      lambda d: write(d, "study/key.json", plan_toml()))
 case("plan/video-url-without-id", "plan {d}/p.toml --out {d}/study --video-url videos/x.mp4",
      lambda d: write(d, "p.toml", plan_toml()))
+_SM = f'name = "SM"\nkind = "model"\nmodel = "{MODEL}"\nstyle = "matched"'
+case("plan/allow-overlap-a-string", "plan {d}/p.toml --out {d}/study",
+     lambda d: write(d, "p.toml", plan_toml(conditions=_SM + '\nallow_overlap = "yes"')))
+
+
+def _segment_only_library(d: Path) -> None:
+    """A library holding nothing but segment 1's capture: empty once it is excluded."""
+    from ddcccae_core import bvh, library
+
+    natural = bvh.upper_body_positions(bvh.read_bvh(SCOTT_BVH), fps=20)
+    library.save(library.from_clips([natural[150:320]], names=["piece"]), d / "only.npz")
+    write(d, "p.toml", plan_toml(conditions=_SM + f'\nlibrary = "{d}/only.npz"'))
+
+
+case("plan/library-empty-after-exclusion", "plan {d}/p.toml --out {d}/study", _segment_only_library)
 
 # --- ratings ----------------------------------------------------------------------------------
 def _ratings(results=None, key=None, *, extra=None):
