@@ -726,7 +726,9 @@ def frames_near(library: MotionLibrary, positions: np.ndarray, *, tolerance_cm: 
     body, a few hundredths of a cm); the poses of another take are centimetres away.
     """
     joints = np.flatnonzero(library.joint_mask)
-    q = np.asarray(positions, dtype=np.float32)[:, joints]
+    every = len(joints) == N_JOINTS  # no copy of the library's positions to drop joints
+    q = np.asarray(positions, dtype=np.float32)
+    q = q if every else q[:, joints]
     J = len(joints)
     qf = q.reshape(len(q), -1)
     qn = np.einsum("ij,ij->i", qf, qf)
@@ -736,7 +738,8 @@ def frames_near(library: MotionLibrary, positions: np.ndarray, *, tolerance_cm: 
     bound = 1.01 * (J * float(tolerance_cm)) ** 2 + 1.0
     out_l, out_q = [], []
     for a in range(0, library.n_frames, chunk):
-        lib = library.positions[a:a + chunk][:, joints]
+        lib = library.positions[a:a + chunk]
+        lib = lib if every else lib[:, joints]
         lf = lib.reshape(len(lib), -1)
         d2 = np.einsum("ij,ij->i", lf, lf)[:, None] + qn[None, :] - 2.0 * (lf @ qf.T)
         li, qi = np.nonzero(d2 <= bound)
