@@ -157,7 +157,7 @@ class Plan:
     attention_text: str = DEFAULT_ATTENTION_TEXT
     source: str = "<plan>"
     durations: dict = field(default_factory=dict)  # path -> seconds, measured once
-    cache: dict = field(default_factory=dict, repr=False)  # natural motion, libraries: read once
+    cache: dict = field(default_factory=dict, repr=False, compare=False)  # natural motion, libraries: read once
 
 
 # ----------------------------------------------------------------------------- reading
@@ -1152,8 +1152,11 @@ def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", repor
     _write_json(out / "rating_page.json", page_config)
     rating_page.write_page(out / "rating_page.html", page_config)
     n_att = sum(1 for s in study.key["stimuli"].values() if s["attention_check"])
+    n_excl = sum(1 for j in study.jobs if j["motion"].get("exclude") and j["overlay"] is None)
     report(f"wrote {out}: {len(study.jobs)} jobs ({len(plan.segments)} segments × {len(plan.conditions)} "
-           f"conditions + {n_att} attention checks), key, {len(study.pages)} participant pages, rating_page.html")
+           f"conditions + {n_att} attention checks), key, {len(study.pages)} participant pages, rating_page.html"
+           + (f"; {n_excl} matched stimuli search their library without the segment's own capture "
+              "(key: leakage)" if n_excl else ""))
     return study
 
 
