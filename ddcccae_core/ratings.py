@@ -376,6 +376,35 @@ def box_plot(r: Ratings, path, *, title: str = "") -> Path:
     return path
 
 
+def leakage_notes(key: dict) -> list[str]:
+    """What the key says about leakage (``stimuli.leakage``, docs/stimuli.md), one line per
+    condition and finding: segments whose library held the rated capture (excluded from the
+    search, or kept with ``allow_overlap``) and segments the model was trained on. Empty
+    for keys written before the check existed or without model conditions."""
+    per: dict[str, dict[int, dict]] = {}
+    for info in key.get("stimuli", {}).values():
+        if isinstance(info, dict) and info.get("attention_check") is None and isinstance(info.get("leakage"), dict):
+            per.setdefault(info["condition"], {})[info.get("segment")] = info["leakage"]
+    lines = []
+    for cond, segs in per.items():
+        n = len(segs)
+        lib = [s["library"] for s in segs.values() if isinstance(s.get("library"), dict)]
+        held = [x for x in lib if x.get("holds_segment")]
+        excluded = sum(1 for x in held if x.get("excluded"))
+        if excluded:
+            lines.append(f"{cond}: its library held the rated segment's own capture in {excluded} of {n} "
+                         "segments; the search went without it")
+        if len(held) > excluded:
+            lines.append(f"{cond}: its library held the rated segment's own capture in {len(held) - excluded} of "
+                         f"{n} segments and kept it (allow_overlap): its ratings there may be of replayed capture")
+        trained = [s.get("model_trained_on_s") for s in segs.values()]
+        hit = [t for t in trained if isinstance(t, (int, float)) and t > 0]
+        if hit:
+            lines.append(f"{cond}: its model was trained on {len(hit)} of {n} segments "
+                         f"({sum(hit):.2f} s of their videos): not a test on unseen speech there")
+    return lines
+
+
 def _no_nan(v):
     """NaN -> null, so summary.json is strict JSON."""
     if isinstance(v, float) and math.isnan(v):
@@ -403,14 +432,16 @@ def run_ratings(result_paths, *, key_path, out, alpha: float = ALPHA,
                          f"({len(r.participants_dropped)} dropped)")
     table = summary_table(r, alpha)
     tests = pairwise_tests(r, alpha_pairwise)
-    write_text(out / "table.md", table_markdown(table, alpha))
+    notes = leakage_notes(key)
+    write_text(out / "table.md", table_markdown(table, alpha)
+               + ("\nLeakage (docs/stimuli.md):\n\n" + "".join(f"- {n}\n" for n in notes) if notes else ""))
     write_text(out / "table.csv", table_csv(table))
     write_text(out / "pairwise.md", pairwise_markdown(tests, alpha_pairwise))
     write_text(out / "pairwise.csv", pairwise_csv(tests))
     box_plot(r, out / "boxplot.png", title=f"{key.get('study', 'study')}: {len(r.participants_kept)} participants")
     summary = {"study": key.get("study"), "participants_kept": r.participants_kept,
                "participants_dropped": r.participants_dropped, "alpha": alpha, "alpha_pairwise": alpha_pairwise,
-               "table": table, "pairwise": tests}
+               "table": table, "pairwise": tests, "leakage": notes}
     write_text(out / "summary.json", json.dumps(_no_nan(summary), indent=2) + "\n")
     report(table_markdown(table, alpha).rstrip())
     report(f"{len(r.participants_kept)} participants kept, {len(r.participants_dropped)} dropped; "

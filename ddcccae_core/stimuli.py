@@ -595,6 +595,49 @@ def _merge(ranges: list[tuple[int, int]]) -> list[tuple[int, int]]:
     return [(a, b) for a, b in out]
 
 
+def _generation_frames(plan: Plan, seg: Segment, cond: Condition, n_natural: int) -> tuple[int, int]:
+    """Frames ``[n0, n1)`` of the segment's BVH (20 fps) the model condition runs on: the
+    video plus ``context_s`` on each side."""
+    offset = seg.bvh_offset_s
+    lo = math.floor((seg.start_s - plan.render["lead_in_s"] - cond.context_s + offset) * LIBRARY_FPS)
+    return max(0, lo), min(n_natural, math.ceil((seg.end_s + cond.context_s + offset) * LIBRARY_FPS))
+
+
+def _content_pairs(plan: Plan, library_path: Path | None, bvh_path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """``(library frames, take frames)``: every pair within :data:`LEAK_TOLERANCE_CM` of a
+    library and the natural motion (or its mirror image) of one BVH, for the frames any
+    matched condition on that library runs on in any segment of that BVH. One search per
+    (library, BVH), however many segments and conditions share them.
+
+    Every hop-th take frame is compared: the search plays at least ``hop`` frames in a row,
+    so any copy it could play holds one of them (and the product is hop times smaller)."""
+    from . import library as library_module, skeleton
+    from .matching import MatchOptions
+
+    key = ("pairs", library_path, bvh_path)
+    if key not in plan.cache:
+        natural = _natural(plan, bvh_path)
+        need = np.zeros(len(natural), bool)
+        for seg in plan.segments:
+            if seg.bvh != bvh_path:
+                continue
+            for cond in plan.conditions:
+                if cond.kind == "model" and cond.style == "matched" and cond.library == library_path:
+                    n0, n1 = _generation_frames(plan, seg, cond, len(natural))
+                    need[n0:n1] = True
+        step = MatchOptions().hop
+        grid = np.flatnonzero(need[::step]) * step
+        if len(grid) == 0:
+            plan.cache[key] = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+        else:
+            part = natural[grid]
+            query = np.concatenate([part, skeleton.mirror_positions(part).astype(np.float32)])
+            lf, qi = library_module.frames_near(_plan_library(plan, library_path), query,
+                                                tolerance_cm=LEAK_TOLERANCE_CM)
+            plan.cache[key] = (lf, grid[qi % len(grid)])
+    return plan.cache[key]
+
+
 def library_overlap(plan: Plan, seg: Segment, cond: Condition) -> dict:
     """Does the library of matched condition ``cond`` hold ``seg``'s own capture, and which
     of its frames must the search then go without (docs/stimuli.md, "Leakage")?
@@ -617,7 +660,7 @@ def library_overlap(plan: Plan, seg: Segment, cond: Condition) -> dict:
     [first, end)}]}`` (clip indices and frames of the library as loaded; empty when the
     library does not hold the segment).
     """
-    from . import library as library_module, skeleton
+    from . import library as library_module
     from .matching import MatchOptions
 
     lib = _plan_library(plan, cond.library)
@@ -646,23 +689,18 @@ def library_overlap(plan: Plan, seg: Segment, cond: Condition) -> dict:
 
     if seg.bvh is not None:
         natural = _natural(plan, seg.bvh)
-        n0 = max(0, math.floor((seg.start_s - lead - cond.context_s + offset) * fps))
-        n1 = min(len(natural), math.ceil((seg.end_s + cond.context_s + offset) * fps))
-        if n1 > n0:
-            # Every hop-th natural frame: the search plays at least hop frames in a row, so any
-            # copy it could play holds one of them (and the product is hop times smaller).
-            step = MatchOptions().hop
-            part = natural[n0:n1:step]
-            query = np.concatenate([part, skeleton.mirror_positions(part).astype(np.float32)])
-            lf, qi = library_module.frames_near(lib, query, tolerance_cm=LEAK_TOLERANCE_CM)
-            if len(lf):
-                found.append("content")
-                clip = lib.clip_index()[lf]
-                shift = (lf - lib.clip_starts[clip]) - (n0 + step * (qi % len(part)))  # clip frame of take frame 0
-                for c, d in set(zip(clip.tolist(), shift.tolist())):
-                    a, b = max(0, lo_f + d), min(int(lengths[c]), hi_f + d)
-                    if a < b:
-                        ranges.setdefault(c, []).append((a, b))
+        n0, n1 = _generation_frames(plan, seg, cond, len(natural))
+        lf, take = _content_pairs(plan, cond.library, seg.bvh)
+        mine = (take >= n0) & (take < n1)
+        lf, take = lf[mine], take[mine]
+        if len(lf):
+            found.append("content")
+            clip = lib.clip_index()[lf]
+            shift = (lf - lib.clip_starts[clip]) - take  # the clip's frame of the take's frame 0
+            for c, d in set(zip(clip.tolist(), shift.tolist())):
+                a, b = max(0, lo_f + d), min(int(lengths[c]), hi_f + d)
+                if a < b:
+                    ranges.setdefault(c, []).append((a, b))
     for c in list(ranges):  # the mirror image is the same moment
         partner = library_module.mirror_partner(lib, c)
         if partner is not None:

@@ -262,3 +262,27 @@ def test_bad_files_on_the_command_line(tmp_path):
         done = subprocess.run([sys.executable, "-m", "ddcccae_core", "ratings", *args, "--out", str(tmp_path / "o")],
                               cwd=ROOT, capture_output=True, text=True)
         assert done.returncode == 2 and message in done.stderr and done.stderr.count("\n") == 1, done.stderr
+
+
+def test_the_analysis_reports_the_keys_leakage(tmp_path):
+    from ddcccae_core import stimuli
+
+    plan_key = stimuli.expand(stimuli.load_plan(ROOT / "presets" / "stimuli" / "example.toml")).key
+    notes = ratings.leakage_notes(plan_key)
+    assert notes == [
+        "SB: its model was trained on 2 of 2 segments (12.15 s of their videos): not a test on unseen speech there",
+        "SM: its library held the rated segment's own capture in 2 of 2 segments; the search went without it",
+        "SM: its model was trained on 2 of 2 segments (12.15 s of their videos): not a test on unseen speech there"]
+    assert ratings.leakage_notes(make_key()) == []              # keys from before the check: nothing to say
+    # and it reaches table.md and summary.json
+    key = make_key()
+    for vid, info in key["stimuli"].items():
+        if info["condition"] == "SB" and info["attention_check"] is None:
+            info["leakage"] = {"library": {"holds_segment": True, "excluded": False, "allow_overlap": True},
+                               "model_trained_on_s": None}
+    key_path = write(tmp_path, "key.json", key)
+    paths = [write(tmp_path, f"r{i}.json", s) for i, s in enumerate(make_sessions(key, n_participants=10))]
+    summary = ratings.run_ratings(paths, key_path=key_path, out=tmp_path / "out", report=lambda m: None)
+    assert summary["leakage"] == ["SB: its library held the rated segment's own capture in 6 of 6 segments and "
+                                  "kept it (allow_overlap): its ratings there may be of replayed capture"]
+    assert "Leakage (docs/stimuli.md):\n\n- SB: its library held" in (tmp_path / "out" / "table.md").read_text()

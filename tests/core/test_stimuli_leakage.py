@@ -232,3 +232,25 @@ def test_a_model_without_a_training_manifest_warns_of_nothing(tmp_path):
     study = stimuli.expand(stimuli.load_plan(path))
     job = _by_condition(study, "SM")[0]
     assert study.warnings == [] and study.key["stimuli"][job["id"]]["leakage"]["model_trained_on_s"] is None
+
+
+def test_a_segment_without_capture_is_matched_to_the_library_by_its_audio_name(tmp_path):
+    path = _plan(tmp_path, _matched()).read_text().replace(f'bvh = "{BVH}"\n', "").replace(
+        '[[conditions]]\nname = "N"\nkind = "natural"\n', "")
+    (tmp_path / "speech_only.toml").write_text(path)
+    study = stimuli.expand(stimuli.load_plan(tmp_path / "speech_only.toml"))
+    job = _by_condition(study, "SM")[0]
+    leak = study.key["stimuli"][job["id"]]["leakage"]["library"]
+    assert leak["found_by"] == ["source"]                    # no natural motion to compare
+    assert [e["frames"] for e in job["motion"]["exclude"]] == [[140, 410], [140, 410]]
+
+
+def test_two_matched_conditions_on_one_library_share_one_content_search(tmp_path, monkeypatch):
+    calls = []
+    real = library.frames_near
+    monkeypatch.setattr(library, "frames_near", lambda *a, **k: calls.append(1) or real(*a, **k))
+    path = _plan(tmp_path, _matched("SM") + _matched("SR", "rest = false"))
+    study = stimuli.expand(stimuli.load_plan(path))
+    assert len(calls) == 1
+    sm, sr = (_by_condition(study, n)[0]["motion"]["exclude"] for n in ("SM", "SR"))
+    assert sm == sr and sm
