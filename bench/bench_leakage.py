@@ -7,7 +7,8 @@ Targets (issue 17), on ``presets/stimuli/example.toml``:
   the same moment (``metrics.same_moment_fraction``) <= 3 %;
 - the exclusion costs <= 10 % more planning and rendering time.
 
-Measured in this run, on this machine, as ratios: planning (``load_plan`` + ``expand``) with
+Measured in this run, on this machine, as ratios of the fastest of ``--repeats`` alternating
+runs: planning (``load_plan`` + ``expand``) with
 the leakage check against the same code with the check replaced by a no-op, and each SM
 job's motion (``stimuli.job_positions``, the only part of rendering the exclusion touches:
 the frames, retargeting and encoding are the same) with and without its ``motion.exclude``.
@@ -21,7 +22,6 @@ ratio.
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -34,13 +34,17 @@ from ddcccae_core import bvh, metrics, stimuli  # noqa: E402
 EXAMPLE = ROOT / "presets" / "stimuli" / "example.toml"
 
 
-def _median_time(fn, repeats: int) -> float:
-    times = []
+def _pair_times(a, b, repeats: int) -> tuple[float, float]:
+    """Fastest of ``repeats`` runs of each of two functions, run alternately: on a machine
+    shared with other work the fastest run is the one least disturbed, and alternating
+    gives both the same disturbance."""
+    ta, tb = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        for fn, times in ((a, ta), (b, tb)):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+    return min(ta), min(tb)
 
 
 def main(argv=None) -> int:
@@ -56,12 +60,15 @@ def main(argv=None) -> int:
 
     study = plan()
     check = stimuli.leakage
-    with_check = _median_time(plan, args.repeats)
-    stimuli.leakage = lambda p: ({}, [])  # the plan as it was before the check
-    try:
-        without_check = _median_time(plan, args.repeats)
-    finally:
-        stimuli.leakage = check
+
+    def plan_without_check():
+        stimuli.leakage = lambda p: ({}, [])  # the plan as it was before the check
+        try:
+            plan()
+        finally:
+            stimuli.leakage = check
+
+    with_check, without_check = _pair_times(plan, plan_without_check, args.repeats)
 
     natural = bvh.upper_body_positions(bvh.read_bvh(study.plan.segments[0].bvh), fps=20)
     print(f"{'segment':>8} {'same moment, whole library':>27} {'excluded':>9} "
@@ -70,8 +77,11 @@ def main(argv=None) -> int:
     model_jobs = [j for j in study.jobs if j["motion"]["kind"] == "model"]
     for job in model_jobs:
         whole = dict(job, motion={k: v for k, v in job["motion"].items() if k != "exclude"})
-        t_ex = _median_time(lambda: stimuli.job_positions(job), args.repeats)
-        t_in = _median_time(lambda: stimuli.job_positions(whole), args.repeats) if "exclude" in job["motion"] else t_ex
+        if "exclude" in job["motion"]:
+            t_ex, t_in = _pair_times(lambda: stimuli.job_positions(job), lambda: stimuli.job_positions(whole),
+                                     args.repeats)
+        else:  # nothing excluded (style "model"): the same time either way
+            t_ex = t_in = _pair_times(lambda: stimuli.job_positions(job), lambda: None, args.repeats)[0]
         motion_ex += t_ex
         motion_in += t_in
         if "exclude" not in job["motion"] or job["overlay"] is not None:
