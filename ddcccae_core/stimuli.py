@@ -559,6 +559,7 @@ def _segment_text(seg: Segment) -> str:
 #: A library frame within this distance of one of a segment's natural poses (cm, mean over
 #: the library's carried joints of the joint distance) is taken for the segment's own capture.
 LEAK_TOLERANCE_CM = 1.0
+LIBRARY_FPS = 20.0  # a library's frame rate (library.FPS, fixed by the format; numbers frames here)
 
 
 def _natural(plan: Plan, path: Path) -> np.ndarray:
@@ -580,9 +581,6 @@ def _plan_library(plan: Plan, path: Path | None):
     if key not in plan.cache:
         plan.cache[key] = library.load(path)
     return plan.cache[key]
-
-
-LIBRARY_FPS = 20.0  # the library's frame rate (library.FPS; fixed by the library format)
 
 
 def _merge(ranges: list[tuple[int, int]]) -> list[tuple[int, int]]:
@@ -784,8 +782,9 @@ def leakage(plan: Plan) -> tuple[dict, list[str]]:
                 continue
             takes = [seg.bvh.stem] if seg.bvh is not None else []
             takes += [seg.audio.stem] if seg.audio.stem not in takes else []
-            off = seg.bvh_offset_s if seg.bvh is not None else 0.0
-            trained[model] = max(runtime.trained_seconds(manifest, t, seg.start_s - lead + off, seg.end_s + off)
+            # Training pairs a take's speech and motion frame by frame from 0: its seconds are
+            # the audio's, and the model hears the segment's audio range.
+            trained[model] = max(runtime.trained_seconds(manifest, t, seg.start_s - lead, seg.end_s)
                                  for t in takes)
             if trained[model] > 0:
                 names = ", ".join(c.name for c in plan.conditions if c.kind == "model" and c.model == model)
