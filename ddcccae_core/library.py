@@ -910,7 +910,8 @@ def without_frames(library: MotionLibrary, ranges: Iterable[tuple[int, int, int]
     manifest.update(frames=total, clips=len(out_sources), seconds=round(total / FPS, 3),
                     sources=out_sources, excluded=excluded)
     return MotionLibrary(np.ascontiguousarray(library.positions[keep]), np.asarray(starts, dtype=np.int64),
-                         np.array(library.joint_mask), manifest, np.array(library.bone_lengths))
+                         np.array(library.joint_mask), manifest, np.array(library.bone_lengths),
+                         None if library.speech is None else np.ascontiguousarray(library.speech[keep]))
 
 
 # ---------------------------------------------------------------------------------------
