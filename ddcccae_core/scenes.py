@@ -29,7 +29,7 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from . import limits
+from . import limits, rig_files
 from .errors import GestureError
 
 RIG_SUFFIXES = (".fbx", ".glb", ".gltf")
@@ -163,6 +163,10 @@ def load_scene(path) -> Scene:
             if key not in c:
                 raise _fail(path, where, f"{key} is required")
         rig = _file(path, where, c["rig"], "rig", RIG_SUFFIXES)
+        try:  # a broken or hostile rig is refused before Blender's importer reads it
+            rig_files.check_rig_file(rig)
+        except rig_files.RigFileError as err:
+            raise _fail(path, where, f"rig {err}") from None
         audio = _file(path, where, c["audio"], "audio")
         name = c.get("name", audio.stem)
         if not isinstance(name, str) or not name.strip() or len(name) > 60:

@@ -35,6 +35,7 @@ CHAR = f'[[characters]]\nrig = "{GENEA2020_FBX}"\naudio = "{AUDIO}"\n'
     (f'[[characters]]\nrig = "missing.fbx"\naudio = "{AUDIO}"\n', r"rig .*missing.fbx: file not found"),
     (f'[[characters]]\nrig = "{AUDIO}"\naudio = "{AUDIO}"\n', r"must end in .fbx or .glb or .gltf"),
     (CHAR + "location = [0, 1]\n", r"location must be three numbers"),
+    (f'[[characters]]\nrig = "{AUDIO.with_suffix(".fbx")}"\naudio = "{AUDIO}"\n', r"rig .*: file not found"),
     (CHAR + 'location = [0, "a", 1]\n', r"location must be three numbers"),
     (CHAR + "rotation = [0, 0, nan]\n", r"rotation must be three numbers"),
     (CHAR + "seed = -1\n", r"seed must be an integer from 0 to 4294967295"),
@@ -52,3 +53,16 @@ def test_mistakes_are_one_line_naming_the_file_and_character(tmp_path, body, mes
     with pytest.raises(scenes.SceneError, match=message) as err:
         scenes.load_scene(path)
     assert str(err.value).startswith(str(path)) and "\n" not in str(err.value)
+
+
+def test_a_hostile_rig_is_refused_before_any_import(tmp_path):
+    import os
+    import struct
+
+    from ddcccae_core import rig_files
+
+    evil = tmp_path / "evil.fbx"
+    evil.write_bytes(rig_files.FBX_MAGIC + struct.pack("<I", 7400) + os.urandom(3000))
+    path = _scene(tmp_path, f'[[characters]]\nrig = "{evil}"\naudio = "{AUDIO}"\n')
+    with pytest.raises(scenes.SceneError, match=r"\[\[characters\]\] 1: rig .*evil.fbx: "):
+        scenes.load_scene(path)
