@@ -439,6 +439,13 @@ def _parse_conditions(items, base: Path, source: str) -> list[Condition]:
                 raise _fail(source, f"{where} ({name})", f"library: {err}") from None
         if kind == "model" and cond.model is None:
             raise _fail(source, f"{where} ({name})", "a model condition needs model = <model folder>")
+        if cond.model is not None:  # every check of the model's files now, not at render time
+            from . import runtime
+
+            try:
+                runtime.load_model(cond.model)
+            except GestureError as err:
+                raise _fail(source, f"{where} ({name})", f"model: {err}") from None
         if kind == "model" and cond.bvh:
             raise _fail(source, f"{where} ({name})", "a model condition takes model, not bvh")
         if kind == "mean_pose" and cond.bvh and cond.model:

@@ -432,6 +432,15 @@ case("plan/plan-binary", "plan {d}/p.toml --out {d}/study",
 case("plan/out-is-a-file", "plan {d}/p.toml --out {d}/study",
      lambda d: (write(d, "p.toml", plan_toml()), write(d, "study", SENTINEL)))
 case("plan/out-in-proc", "plan {d}/p.toml --out /proc/study", lambda d: write(d, "p.toml", plan_toml()))
+# a model folder whose weights are broken is refused at plan time, not 17 s into rendering
+case("plan/model-weights-broken", "plan {d}/p.toml --out {d}/study",
+     lambda d: (model_copy(d, weights=b"PK\3\4" + b"\0" * 100),
+                write(d, "p.toml", plan_toml(conditions=f'name = "N"\nkind = "natural"\n\n[[conditions]]\n'
+                                                         f'name = "SB"\nkind = "model"\nmodel = "{d}/model"'))))
+case("plan/model-weights-int8", "plan {d}/p.toml --out {d}/study",
+     lambda d: (model_copy(d), _weights_as(d, lambda k, a: a.astype(np.int8)),
+                write(d, "p.toml", plan_toml(conditions=f'name = "N"\nkind = "natural"\n\n[[conditions]]\n'
+                                                         f'name = "SB"\nkind = "model"\nmodel = "{d}/model"'))))
 case("plan/hemvip-is-a-file", "plan {d}/p.toml --out {d}/study",
      lambda d: (write(d, "p.toml", plan_toml()), write(d, "study/hemvip", SENTINEL)))
 case("plan/participants-100000000", "plan {d}/p.toml --out {d}/study",
