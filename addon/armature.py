@@ -8,13 +8,17 @@ The math lives in ``ddcccae_core.retarget`` (numpy only); this module only talks
   written back to the bones until Edit Mode is left).
 * :func:`read_rig` reads the rest pose (``Bone.matrix_local``, lengths, parents) and each
   pose bone's rotation mode and current ``matrix_basis`` (kept for every bone not driven).
-* :func:`detect_bone_map` picks the preset (bundled + the user's) that maps the most bones.
+* :func:`detect_bone_map` picks the preset (bundled + the user's) that maps the most bones;
+  :func:`resolve_bone_map` chooses the map generation uses (a named preset, the map edited
+  in the Gesture Bone Map panel, else the detected one).
 * :func:`solve` runs the solver on an object; :func:`apply_frame` writes one solved frame
   into the pose bones (keys are written by ``addon.keyframes``).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from pathlib import Path
 
 import bpy
@@ -80,6 +84,39 @@ def detect_bone_map(obj, presets=None) -> tuple[bonemap.Resolution, list[bonemap
     """(best, ranking): the preset mapping the most joints onto ``obj``'s bones, with its
     score and unmapped joints. BoneMapError when no preset matches a single bone."""
     return bonemap.detect(bone_names(obj), load_presets([]) if presets is None else presets)
+
+
+def _edited_map(obj) -> bonemap.Resolution | None:
+    """The map the user edited in the armature's Gesture Bone Map panel, if any."""
+    pg = getattr(obj.data, "ddcccae_bonemap", None)  # absent when the add-on is not registered
+    mapping = {r.joint: r.bone for r in pg.rows if r.bone} if pg is not None else {}
+    if not mapping:
+        return None
+    preset = bonemap.preset_from_mapping(f"{obj.name} (edited)", mapping)
+    res = bonemap.resolve(preset, bone_names(obj), strict=True)  # names missing bones
+    mapped = set(res.mapping.values())
+    companions = {b: tuple(c) for b, c in json.loads(pg.companions or "{}").items() if b in mapped}
+    return dataclasses.replace(res, mapped_parents=pg.mapped_parents, companions=companions)
+
+
+def resolve_bone_map(obj, preset_name: str = "") -> bonemap.Resolution:
+    """The bone map to use on ``obj``: a preset by name or by .json file path; else the map
+    edited in the armature's Gesture Bone Map panel; else the best auto-detected preset."""
+    if preset_name.lower().endswith(".json"):
+        chosen = bonemap.load_preset(bpy.path.abspath(preset_name))
+        presets = [chosen]
+    else:
+        presets = load_presets([])
+        if not preset_name:
+            return _edited_map(obj) or detect_bone_map(obj, presets)[0]
+        chosen = next((p for p in presets if p.name == preset_name), None)
+    if chosen is None:
+        raise BoneMapError(f"no bone map preset named '{preset_name}' "
+                           f"(have: {', '.join(p.name for p in presets)})")
+    resolution = bonemap.resolve(chosen, bone_names(obj))
+    if not resolution.mapping:
+        raise BoneMapError(f"bone map '{preset_name}' maps no bone of armature '{obj.name}'")
+    return resolution
 
 
 def prepare_rig(obj, resolution: bonemap.Resolution) -> list[str]:

@@ -16,7 +16,6 @@ and keyed from the strip's first audible frame (or the start-frame override) on.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 from dataclasses import dataclass
@@ -123,39 +122,6 @@ class GenerateOptions:
             raise GestureError(f"a library is used by style 'matched' only, not by {self.style!r}")
 
 
-def _edited_map(obj) -> bonemap.Resolution | None:
-    """The map the user edited in the armature's Gesture Bone Map panel, if any."""
-    pg = getattr(obj.data, "ddcccae_bonemap", None)  # absent when the add-on is not registered
-    mapping = {r.joint: r.bone for r in pg.rows if r.bone} if pg is not None else {}
-    if not mapping:
-        return None
-    preset = bonemap.preset_from_mapping(f"{obj.name} (edited)", mapping)
-    res = bonemap.resolve(preset, rig_io.bone_names(obj), strict=True)  # names missing bones
-    mapped = set(res.mapping.values())
-    companions = {b: tuple(c) for b, c in json.loads(pg.companions or "{}").items() if b in mapped}
-    return dataclasses.replace(res, mapped_parents=pg.mapped_parents, companions=companions)
-
-
-def resolve_bone_map(obj, preset_name: str = "") -> bonemap.Resolution:
-    """The bone map to use on ``obj``: a preset by name or by .json file path; else the map
-    edited in the armature's Gesture Bone Map panel; else the best auto-detected preset."""
-    if preset_name.lower().endswith(".json"):
-        chosen = bonemap.load_preset(bpy.path.abspath(preset_name))
-        presets = [chosen]
-    else:
-        presets = rig_io.load_presets([])
-        if not preset_name:
-            return _edited_map(obj) or rig_io.detect_bone_map(obj, presets)[0]
-        chosen = next((p for p in presets if p.name == preset_name), None)
-    if chosen is None:
-        raise BoneMapError(f"no bone map preset named '{preset_name}' "
-                           f"(have: {', '.join(p.name for p in presets)})")
-    resolution = bonemap.resolve(chosen, rig_io.bone_names(obj))
-    if not resolution.mapping:
-        raise BoneMapError(f"bone map '{preset_name}' maps no bone of armature '{obj.name}'")
-    return resolution
-
-
 def read_audio_file(path: str, rate: int = strip_audio.READ_RATE) -> tuple[np.ndarray, int]:
     """Mono float32 samples of an audio file, for scripts without a sound strip.
 
@@ -246,7 +212,7 @@ class RigTarget:
         rig_io.check_armature(armature)
         if bones not in BONE_SETS:
             raise GestureError(f"bones must be one of {', '.join(BONE_SETS)}, not {bones!r}")
-        resolution = resolve_bone_map(armature, bone_map)
+        resolution = rig_io.resolve_bone_map(armature, bone_map)
         keep = set(BONE_SETS[bones])
         chosen = {j: b for j, b in resolution.mapping.items() if j in keep}
         if not chosen:

@@ -35,7 +35,7 @@ from ..ddcccae_core.errors import GestureError, LibraryError
 from ..ddcccae_core.files import check_output_path
 from ..ddcccae_core.retarget import model_to_armature
 from . import armature as rig_io
-from . import compat, generate, library_files, strip_audio
+from . import compat, library_files, strip_audio
 
 #: Joints a library source must carry: the arm chains (the search matches on them).
 ARM_JOINTS = tuple(f"{side}{part}" for side in ("Left", "Right") for part in ("Arm", "ForeArm", "Hand"))
@@ -144,7 +144,7 @@ class ActionSampler:
             raise LibraryError(f"choose at least one action of '{armature.name}' to build a library from")
         if len({a.name for a in actions}) != len(actions):
             raise LibraryError("an action is chosen twice")
-        resolution = generate.resolve_bone_map(armature, bone_map)
+        resolution = rig_io.resolve_bone_map(armature, bone_map)
         mapping = dict(resolution.mapping)
         missing = [j for j in ARM_JOINTS if j not in mapping]
         if missing:

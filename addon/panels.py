@@ -10,7 +10,7 @@ import os
 import bpy
 
 from ..ddcccae_core.errors import GestureError
-from . import generate, operators, preferences, properties
+from . import armature, operators, preferences, properties
 
 
 _SUMMARY_CACHE: dict[tuple, str] = {}
@@ -25,7 +25,7 @@ def bone_map_summary(obj) -> str:
     key = (obj.name, len(obj.data.bones), edited)
     if key not in _SUMMARY_CACHE:
         try:
-            res = generate.resolve_bone_map(obj)
+            res = armature.resolve_bone_map(obj)
             unmapped = (", ".join(res.unmapped[:6]) + (" …" if len(res.unmapped) > 6 else "")
                         if res.unmapped else "none")
             text = f"Bone map: {res.preset}, {res.score}/45 joints (unmapped: {unmapped})"
