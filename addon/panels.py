@@ -13,27 +13,45 @@ from ..ddcccae_core.errors import GestureError
 from . import armature, operators, preferences, properties
 
 
-_SUMMARY_CACHE: dict[tuple, str] = {}
+#: Bone-map lookups per armature state (the panels redraw often and detection reads the
+#: preset files); a scene shows several armatures at once, so several are kept.
+_MAP_CACHE: dict[tuple, tuple] = {}
+_MAP_CACHE_SIZE = 64
+
+
+def _bone_map(obj) -> tuple:
+    """``(resolution, None)`` or ``(None, error text)`` for the map Generate uses on ``obj``."""
+    pg = getattr(obj.data, "ddcccae_bonemap", None)
+    edited = tuple((r.joint, r.bone) for r in pg.rows if r.bone) if pg is not None else ()
+    key = (obj.name, obj.data.name, len(obj.data.bones), edited)
+    if key not in _MAP_CACHE:
+        try:
+            found = (armature.resolve_bone_map(obj), None)
+        except GestureError as err:
+            found = (None, str(err))
+        if len(_MAP_CACHE) >= _MAP_CACHE_SIZE:
+            _MAP_CACHE.clear()
+        _MAP_CACHE[key] = found
+    return _MAP_CACHE[key]
 
 
 def bone_map_summary(obj) -> str:
     """One line on the bone map Generate Gestures will use on ``obj``: the preset (or the
-    edited map), its score out of 45 and the joints left unmapped. Cached per armature
-    state (the panel redraws often; detection reads the preset files)."""
-    pg = getattr(obj.data, "ddcccae_bonemap", None)
-    edited = tuple((r.joint, r.bone) for r in pg.rows if r.bone) if pg is not None else ()
-    key = (obj.name, len(obj.data.bones), edited)
-    if key not in _SUMMARY_CACHE:
-        try:
-            res = armature.resolve_bone_map(obj)
-            unmapped = (", ".join(res.unmapped[:6]) + (" …" if len(res.unmapped) > 6 else "")
-                        if res.unmapped else "none")
-            text = f"Bone map: {res.preset}, {res.score}/45 joints (unmapped: {unmapped})"
-        except GestureError as err:
-            text = f"Bone map: {err}"
-        _SUMMARY_CACHE.clear()
-        _SUMMARY_CACHE[key] = text
-    return _SUMMARY_CACHE[key]
+    edited map), its score out of 45 and the joints left unmapped."""
+    res, error = _bone_map(obj)
+    if res is None:
+        return f"Bone map: {error}"
+    unmapped = (", ".join(res.unmapped[:6]) + (" …" if len(res.unmapped) > 6 else "")
+                if res.unmapped else "none")
+    return f"Bone map: {res.preset}, {res.score}/45 joints (unmapped: {unmapped})"
+
+
+def bone_map_brief(obj) -> tuple[str, bool]:
+    """``(text, ok)`` for a list row: "preset, 45/45", or "no bone map" when none maps."""
+    res, _error = _bone_map(obj)
+    if res is None:
+        return "no bone map", False
+    return f"{res.preset}, {res.score}/45", True
 
 
 def _draw_bone_map(layout, context) -> None:

@@ -2,7 +2,8 @@
 """The extension's per-scene settings: one property group at ``Scene.ddcccae``.
 
 Everything the Gestures panel shows and the Generate operator reads lives in
-:class:`DDCCCAE_PG_settings`; ``unregister`` removes the pointer, so disabling the extension
+:class:`DDCCCAE_PG_settings`, the Scene panel's rows too (``scene_pairs``, each a
+:class:`DDCCCAE_PG_scene_pair`: sound strip -> armature and the options the row sets itself); ``unregister`` removes the pointer, so disabling the extension
 leaves no RNA properties behind (values stored in .blend files stay as ID properties and
 come back when the extension is enabled again).
 """
@@ -47,6 +48,78 @@ def _set_library_choice(self, value: int) -> None:
         if number == value:
             self.library = "" if number == _BUNDLED else ident
             return
+
+
+STYLE_ITEMS = (
+    ('MATCHED', "Matched", "The model's output rendered from captured motion of a library "
+                           "(motion matching): moves like real capture"),
+    ('MODEL', "Model Only", "The D-DCCCAE model's output as it is (the paper's method)"),
+)
+
+#: What a scene row can set for itself (else the scene's settings apply): row toggle ->
+#: the settings' properties it copies when switched on.
+PAIR_OVERRIDES = {
+    "use_style": ("style",),
+    "use_library": ("library", "library_file"),
+    "use_variety": ("variety",),
+    "use_amplitude": ("amplitude",),
+    "use_seed": ("seed",),
+}
+
+
+def _override_toggled(name):
+    def update(pair, _context):
+        # Switching a row's own value on starts it from the scene's, so nothing jumps.
+        if getattr(pair, name):
+            props = settings(pair.id_data)
+            for prop in PAIR_OVERRIDES[name]:
+                setattr(pair, prop, getattr(props, prop))
+    return update
+
+
+class DDCCCAE_PG_scene_pair(bpy.types.PropertyGroup):
+    """One character of a scene (Gestures > Scene): a sound strip, the armature it drives,
+    and the options this row sets for itself (the others come from the scene's settings)."""
+
+    sound_strip: bpy.props.StringProperty(
+        name="Sound Strip", description="Sound strip whose speech this character speaks")
+    armature: bpy.props.PointerProperty(
+        name="Armature", type=bpy.types.Object, poll=_is_armature,
+        description="The character's armature (one row per armature)")
+    use_style: bpy.props.BoolProperty(
+        name="Own Style", update=_override_toggled("use_style"),
+        description="Use this row's style instead of the scene's")
+    style: bpy.props.EnumProperty(name="Style", description="How this character's gestures are made",
+                                  items=STYLE_ITEMS, default='MATCHED')
+    use_library: bpy.props.BoolProperty(
+        name="Own Library", update=_override_toggled("use_library"),
+        description="Use this row's motion library instead of the scene's")
+    library: bpy.props.StringProperty(name="Library Name", options={'HIDDEN'})
+    library_choice: bpy.props.EnumProperty(
+        name="Library", description="Motion library this character's Matched style draws from",
+        items=library_items, get=_get_library_choice, set=_set_library_choice)
+    library_file: bpy.props.StringProperty(
+        name="Library File", subtype='FILE_PATH', options=compat.BLEND_RELATIVE_PATH_OPTIONS,
+        description="A library .npz to use instead of the one chosen above (empty: the choice above)")
+    use_variety: bpy.props.BoolProperty(
+        name="Own Variety", update=_override_toggled("use_variety"),
+        description="Use this row's variety instead of the scene's")
+    variety: bpy.props.FloatProperty(
+        name="Variety", subtype='FACTOR', default=0.5, min=0.0, max=1.0,
+        description="0: long continuous stretches of captured motion, 1: frequent cuts")
+    use_amplitude: bpy.props.BoolProperty(
+        name="Own Amplitude", update=_override_toggled("use_amplitude"),
+        description="Use this row's amplitude instead of the scene's")
+    amplitude: bpy.props.FloatProperty(
+        name="Amplitude", description="Scale of this character's motion around the mean pose",
+        default=1.0, min=0.0, soft_max=2.0)
+    use_seed: bpy.props.BoolProperty(
+        name="Own Seed", update=_override_toggled("use_seed"),
+        description="Use this row's seed instead of the scene's")
+    seed: bpy.props.IntProperty(
+        name="Seed", default=0, min=0,
+        description="Seed of this character's library search; characters sharing a library "
+                    "add their order among them, so no two play the same capture in sync")
 
 
 class DDCCCAE_PG_settings(bpy.types.PropertyGroup):
@@ -102,13 +175,7 @@ class DDCCCAE_PG_settings(bpy.types.PropertyGroup):
         default=0, min=0,
     )
     style: bpy.props.EnumProperty(
-        name="Style", description="How the gestures are made",
-        items=(
-            ('MATCHED', "Matched", "The model's output rendered from captured motion of a library "
-                                   "(motion matching): moves like real capture"),
-            ('MODEL', "Model Only", "The D-DCCCAE model's output as it is (the paper's method)"),
-        ),
-        default='MATCHED',
+        name="Style", description="How the gestures are made", items=STYLE_ITEMS, default='MATCHED',
     )
     library: bpy.props.StringProperty(
         name="Library Name", options={'HIDDEN'},
@@ -144,6 +211,11 @@ class DDCCCAE_PG_settings(bpy.types.PropertyGroup):
         name="Pause", default=0.7, min=0.3, max=10.0, unit='TIME_ABSOLUTE', precision=2,
         description="The shortest pause (seconds) in which the hands settle to rest",
     )
+    scene_pairs: bpy.props.CollectionProperty(
+        type=DDCCCAE_PG_scene_pair, name="Scene Pairs",
+        description="The characters of the scene: sound strip -> armature (Gestures > Scene)",
+    )
+    scene_pair_index: bpy.props.IntProperty(name="Active Pair", default=0, min=0)
 
 
 def settings(scene: bpy.types.Scene) -> DDCCCAE_PG_settings:
@@ -192,6 +264,7 @@ def draw_settings(layout: bpy.types.UILayout, scene: bpy.types.Scene) -> None:
 
 
 def register() -> None:
+    bpy.utils.register_class(DDCCCAE_PG_scene_pair)
     bpy.utils.register_class(DDCCCAE_PG_settings)
     bpy.types.Scene.ddcccae = bpy.props.PointerProperty(type=DDCCCAE_PG_settings)
 
@@ -199,3 +272,4 @@ def register() -> None:
 def unregister() -> None:
     del bpy.types.Scene.ddcccae
     bpy.utils.unregister_class(DDCCCAE_PG_settings)
+    bpy.utils.unregister_class(DDCCCAE_PG_scene_pair)
