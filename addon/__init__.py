@@ -6,7 +6,7 @@ in this order and unregistered in reverse. To add a module, import it and add it
 tuple (properties first: panels and operators read ``Scene.ddcccae``).
 """
 
-from . import bonemap_ui, library_ui, operators, panels, preferences, properties
+from . import bonemap_ui, library_ui, operators, panels, preferences, properties, scene_ui
 
 SUBMODULES = (
     properties,
@@ -14,6 +14,7 @@ SUBMODULES = (
     operators,
     panels,
     library_ui,  # after panels: its panels are sub-panels of the Gestures panels
+    scene_ui,  # likewise
     bonemap_ui,
 )
 
