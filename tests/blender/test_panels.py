@@ -34,6 +34,12 @@ class Layout:
     def label(self, text="", **k):
         self.log.append(("label", text))
 
+    def template_list(self, listtype, list_id, data, propname, *a, **k):
+        self.log.append(("list", listtype))
+
+    def separator(self, **k):
+        pass
+
 
 @pytest.fixture
 def panels(extension):
@@ -92,3 +98,40 @@ def test_motion_library_panel_lists_libraries_and_builds(extension, which):
                    "ddcccae.library_from_files", "ddcccae.library_from_actions"]
     assert {"library_new_name", "library_mirror"} <= {x for k, x in log if k == "prop"}
     assert any(t == f"Folder: {folder}" for k, t in log if k == "label")
+
+
+@pytest.mark.parametrize("which", ["DDCCCAE_PT_scene_view3d", "DDCCCAE_PT_scene_sequencer"])
+def test_scene_panel_lists_pairs_with_their_bone_maps_and_generates_all(extension, which, genea2020_rig):
+    ui = extension.module("addon.scene_ui")
+    props = bpy.context.scene.ddcccae
+    odd = bpy.data.objects.new("odd", bpy.data.armatures.new("odd"))  # no bones: no bone map
+    bpy.context.scene.collection.objects.link(odd)
+    for strip, arm in (("anna.wav", genea2020_rig), ("bob.wav", odd)):
+        row = props.scene_pairs.add()
+        row.sound_strip, row.armature = strip, arm
+    props.scene_pair_index = 0
+    panel = getattr(ui, which)
+    assert panel.bl_parent_id.startswith("DDCCCAE_PT_gestures_") and panel.bl_category == "Gestures"
+    log = _draw(panel)
+    assert ("list", "DDCCCAE_UL_scene_pairs") in log
+    ops = [x for k, x in log if k == "operator"]
+    assert ops == ["ddcccae.scene_pair_add", "ddcccae.scene_pair_remove", "ddcccae.scene_fill",
+                   "ddcccae.generate_scene"]
+    props_drawn = [x for k, x in log if k == "prop"]
+    # The active row: its strip and armature, and each option with its own-value toggle.
+    assert {"sound_strip", "armature", "use_style", "style", "use_library", "library_choice",
+            "library_file", "use_variety", "variety", "use_amplitude", "amplitude", "use_seed",
+            "seed"} <= set(props_drawn)
+    labels = [x for k, x in log if k == "label"]
+    assert "Bone map: Trinity / GENEA 2020, 45/45 joints (unmapped: none)" in labels
+
+    # Each row of the list shows its strip, its armature and the armature's bone map.
+    rows = []
+    for i, item in enumerate(props.scene_pairs):
+        row_log = []
+        ui.DDCCCAE_UL_scene_pairs.draw_item(None, bpy.context, Layout(row_log), props, item, 0, props,
+                                            "scene_pair_index", i)
+        rows.append(row_log)
+    assert [x for k, x in rows[0] if k == "prop"] == ["sound_strip", "armature"]
+    assert ("label", "Trinity / GENEA 2020, 45/45") in rows[0]
+    assert ("label", "no bone map") in rows[1]
