@@ -223,13 +223,11 @@ class RigTarget:
         # bones are keyed.
         return cls(armature, resolution, chosen, rig, model_to_armature(rig, resolution.mapping))
 
-    def key(self, positions20: np.ndarray, *, start_frame: float, fps: float, action_name: str,
-            keep_previous: str = "NLA") -> bpy.types.Action:
-        """Positions ``(T, 45, 3)`` at 20 fps (model space) -> keys at the scene rate ``fps``
-        from ``start_frame`` on, in a new Action called ``action_name``."""
+    def solve_keys(self, positions20: np.ndarray, *, start_frame: float, fps: float) -> tuple:
+        """Positions ``(T, 45, 3)`` at 20 fps (model space) -> ``(bone names (B), scene
+        frames (T',) from start_frame on at the rate fps, quaternions (T', B, 4))``; nothing
+        is changed (the solver reads the rest pose taken in :meth:`prepare`)."""
         pos = positions20 if abs(fps - 20.0) < 1e-9 else bvh.resample_positions(positions20, 20.0, fps)
-        if rig_io.prepare_rig(self.armature, self.resolution):  # e.g. Rigify's limbs to FK
-            bpy.context.view_layer.update()
         driven = set(self.bone_map.values())
         companions = {b: c for b, c in self.resolution.companions.items() if b in driven}
         # Solved in chunks: the solver's per-frame matrices for every bone of the rig would
@@ -243,8 +241,22 @@ class RigTarget:
             parts.append(result.quaternions[:, index])
         quats = np.concatenate(parts, axis=0)
         frames = float(start_frame) + np.arange(len(pos), dtype=np.float64)
+        return bones, frames, quats
+
+    def write_keys(self, keys: tuple, *, action_name: str, keep_previous: str = "NLA") -> bpy.types.Action:
+        """Write :meth:`solve_keys`' answer into a new Action called ``action_name``."""
+        bones, frames, quats = keys
+        if rig_io.prepare_rig(self.armature, self.resolution):  # e.g. Rigify's limbs to FK
+            bpy.context.view_layer.update()
         return keyframes.write_rotation_keys(self.armature, action_name, bones, frames, quats,
                                              keep_previous=keep_previous)
+
+    def key(self, positions20: np.ndarray, *, start_frame: float, fps: float, action_name: str,
+            keep_previous: str = "NLA") -> bpy.types.Action:
+        """Positions ``(T, 45, 3)`` at 20 fps (model space) -> keys at the scene rate ``fps``
+        from ``start_frame`` on, in a new Action called ``action_name``."""
+        return self.write_keys(self.solve_keys(positions20, start_frame=start_frame, fps=fps),
+                               action_name=action_name, keep_previous=keep_previous)
 
 
 class GestureJob:
@@ -301,6 +313,7 @@ class GestureJob:
                                           rest=options.rest, pause_seconds=float(options.pause_seconds)),
             chunk_frames=chunk_frames, voice=voice)
         self.duration = len(samples) / sr
+        self._keys = None  # (bones, frames, quaternions) once solved
 
     @property
     def progress(self) -> float:
@@ -318,11 +331,20 @@ class GestureJob:
             raise GestureError("the generation has not finished")
         return matching.apply_amplitude(pos, self.generation.mean_pose, self.options.amplitude)
 
+    def solve(self) -> tuple:
+        """Retarget the finished motion onto the armature and check the keys (every check of
+        :func:`keyframes.write_rotation_keys`), changing nothing; :meth:`finish` writes them.
+        A scene solves every character before it keys any (all or nothing)."""
+        if self._keys is None:
+            keys = self.target.solve_keys(self.positions(), start_frame=self.start_frame, fps=self.fps)
+            keyframes.check_rotation_keys(self.armature, *keys, keep_previous=self.options.keep_previous)
+            self._keys = keys
+        return self._keys
+
     def finish(self) -> bpy.types.Action:
         """Retarget onto the armature and write the keys into a new Action."""
-        action = self.target.key(self.positions(), start_frame=self.start_frame, fps=self.fps,
-                                 action_name=self.options.action_name or self.name,
-                                 keep_previous=self.options.keep_previous)
+        action = self.target.write_keys(self.solve(), action_name=self.options.action_name or self.name,
+                                        keep_previous=self.options.keep_previous)
         bones = self.target.bone_map
         frames = action.frame_range
         resolution = self.target.resolution

@@ -46,22 +46,8 @@ def write_rotation_keys(obj: bpy.types.Object, action_name: str, bone_names, fra
     (edit mode, linked from a library), GestureError for bad arrays/options; nothing has
     changed when it raises.
     """
-    bones = _check_bones(obj, bone_names)
-    frames = _check_frames(frames)
-    rotations = np.asarray(rotations, dtype=np.float64)
-    if rotations.ndim != 3 or rotations.shape[:2] != (len(frames), len(bones)) \
-            or rotations.shape[2] not in (3, 4):
-        raise GestureError(f"rotations for {obj.name!r} must be (T={len(frames)}, B={len(bones)}, 4) "
-                           f"quaternions or (T, B, 3) Euler angles, got shape {rotations.shape}")
-    if not np.isfinite(rotations).all():
-        t, b = np.argwhere(~np.isfinite(rotations).all(axis=2))[0]
-        raise GestureError(f"rotation of bone {bones[b].name!r} at frame {frames[t]:g} is not finite")
-    if keep_previous not in ("NLA", "FAKE_USER"):
-        raise GestureError(f"keep_previous must be 'NLA' or 'FAKE_USER', not {keep_previous!r}")
-    if interpolation not in INTERPOLATIONS:
-        raise GestureError(f"interpolation must be one of {INTERPOLATIONS}, not {interpolation!r}")
-    channels = [_bone_channels(bone, rotations[:, i]) for i, bone in enumerate(bones)]
-
+    bones, frames, channels = check_rotation_keys(obj, bone_names, frames, rotations,
+                                                  keep_previous=keep_previous, interpolation=interpolation)
     _keep_previous_action(obj, keep_previous)
     action = bpy.data.actions.new(action_name)
     slot = compat.assign_action(obj, action)
@@ -82,6 +68,31 @@ def write_rotation_keys(obj: bpy.types.Object, action_name: str, bone_names, fra
         if progress is not None:
             progress(done / len(bones))
     return action
+
+
+def check_rotation_keys(obj: bpy.types.Object, bone_names, frames, rotations, *,
+                        keep_previous: str = "NLA", interpolation: str = "LINEAR") -> tuple:
+    """Every check :func:`write_rotation_keys` makes (same arguments, same errors), changing
+    nothing, so several armatures can be checked before any is keyed. Returns ``(pose bones,
+    frames (T,) float64, [(property name, (T, C) values)] per bone)``."""
+    bones = _check_bones(obj, bone_names)
+    frames = _check_frames(frames)
+    rotations = np.asarray(rotations, dtype=np.float64)
+    if rotations.ndim != 3 or rotations.shape[:2] != (len(frames), len(bones)) \
+            or rotations.shape[2] not in (3, 4):
+        raise GestureError(f"rotations for {obj.name!r} must be (T={len(frames)}, B={len(bones)}, 4) "
+                           f"quaternions or (T, B, 3) Euler angles, got shape {rotations.shape}")
+    if not np.isfinite(rotations).all():
+        t, b = np.argwhere(~np.isfinite(rotations).all(axis=2))[0]
+        raise GestureError(f"rotation of bone {bones[b].name!r} at frame {frames[t]:g} is not finite")
+    if keep_previous not in ("NLA", "FAKE_USER"):
+        raise GestureError(f"keep_previous must be 'NLA' or 'FAKE_USER', not {keep_previous!r}")
+    if interpolation not in INTERPOLATIONS:
+        raise GestureError(f"interpolation must be one of {INTERPOLATIONS}, not {interpolation!r}")
+    anim = obj.animation_data
+    if anim is not None and anim.action is not None and anim.use_tweak_mode:
+        raise GestureError(f"armature {obj.name!r} is in NLA tweak mode; leave it to write keys")
+    return bones, frames, [_bone_channels(bone, rotations[:, i]) for i, bone in enumerate(bones)]
 
 
 def _check_bones(obj, bone_names) -> list:
