@@ -7,8 +7,8 @@ pair is one :class:`generate.GestureJob`, and every job covers the *whole* scene
 where the others speak, so it rests there (``matching``'s rest in pauses) instead of
 holding its last pose. :class:`SceneJob` builds every job first, so every check of every
 pair (bone map, audio, library, options) runs before anything is changed; then it steps
-them in turn (one progress for all; cancelling between steps changes nothing) and writes
-every character's keys at the end.
+them in turn (one progress for all; cancelling between steps changes nothing), retargets
+and checks every character's keys, and only then writes them.
 
 Characters that draw from the same library get different seeds (``seed + index``), so two
 characters never play the same capture in sync.
@@ -169,7 +169,14 @@ class SceneJob:
         return True
 
     def finish(self) -> list:
-        """Write every character's keys (new actions named after their voices)."""
+        """Write every character's keys (new actions named after their voices). Every
+        character is retargeted and its keys checked first, so a failure there (a GestureError
+        naming the pair) still changes no armature."""
+        for i, (p, job) in enumerate(zip(self.pairs, self.jobs)):
+            try:
+                job.solve()
+            except GestureError as err:
+                raise type(err)(f"{self._label(p, i)}: {err}") from None
         return [job.finish() for job in self.jobs]
 
 

@@ -404,3 +404,23 @@ def test_a_scene_from_files_not_finished_or_refused_changes_nothing(scn, compat,
     with pytest.raises(gen.BoneMapError, match=r"pair 2 \(.*arctic_a0009.wav' -> 'odd'\)"):
         scn.SceneJob(ctx, pairs, report=lambda *_: None)
     assert _everything(compat, ["Anna", "Bob"]) == before and odd.animation_data is None
+
+
+def test_a_failure_while_keying_one_character_keys_neither(scn, compat, extension):
+    """Every character is retargeted and its keys checked before any is written: a bone of
+    the second renamed after the checks (its keys would fail) leaves both as they were."""
+    anna, bob = _characters()
+    _hand_made(compat, anna)
+    gen = extension.module("addon.generate")
+    ctx = bpy.context
+    ctx.scene.render.fps = FPS
+    pairs = [scn.Pair(armature=anna, options=gen.GenerateOptions(), audio_path=str(FIRST)),
+             scn.Pair(armature=bob, options=gen.GenerateOptions(), audio_path=str(SECOND))]
+    job = scn.SceneJob(ctx, pairs, report=lambda *_: None)
+    while not job.step():
+        pass
+    bob.data.bones["RightHand"].name = "RightHand renamed"
+    before = _everything(compat, ["Anna", "Bob"])
+    with pytest.raises(gen.BoneMapError, match=r"pair 2 \(.*-> 'Bob'\): armature 'Bob' has no bone.*RightHand"):
+        job.finish()
+    assert _everything(compat, ["Anna", "Bob"]) == before
