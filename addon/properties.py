@@ -3,9 +3,10 @@
 
 Everything the Gestures panel shows and the Generate operator reads lives in
 :class:`DDCCCAE_PG_settings`, the Scene panel's rows too (``scene_pairs``, each a
-:class:`DDCCCAE_PG_scene_pair`: sound strip -> armature and the options the row sets itself); ``unregister`` removes the pointer, so disabling the extension
-leaves no RNA properties behind (values stored in .blend files stay as ID properties and
-come back when the extension is enabled again).
+:class:`DDCCCAE_PG_scene_pair`: sound strip -> armature and the options the row sets
+itself); ``unregister`` removes the pointer, so disabling the extension leaves no RNA
+properties behind (values stored in .blend files stay as ID properties and come back when
+the extension is enabled again).
 """
 
 import bpy
