@@ -281,15 +281,22 @@ class DDCCCAE_UL_scene_pairs(bpy.types.UIList):
 
 
 def _own_or_scene(layout, row, props, toggle: str, names: tuple[str, ...]) -> None:
-    """A row's own value (editable) when its toggle is on, else the scene's (greyed): what
-    Generate All will use is always what is shown."""
-    line = layout.row(align=True)
-    line.prop(row, toggle, text="")
-    col = line.column(align=True)
-    source = row if getattr(row, toggle) else props
-    col.enabled = source is row
-    for name in names:
-        col.prop(source, name)
+    """The row's own value (editable) when its toggle is on, else the scene's (greyed): what
+    Generate All will use is what is shown. The toggle sits before the first value, as the
+    main panel's start-frame override does."""
+    own = getattr(row, toggle)
+    source = row if own else props
+    for k, name in enumerate(names):
+        if k == 0:
+            line = layout.row(heading=source.bl_rna.properties[name].name)
+            line.prop(row, toggle, text="")
+            sub = line.row()
+            sub.enabled = own
+            sub.prop(source, name, text="")
+        else:
+            sub = layout.row()
+            sub.enabled = own
+            sub.prop(source, name)
 
 
 def draw_scene_panel(layout, context) -> None:
