@@ -62,13 +62,16 @@ def row_options(base, props, row):
 
 def pairs_from_rows(context) -> list[scene.Pair]:
     """The rows as :class:`scene.Pair` s. GestureError naming the row for a strip name that
-    is not in the sequencer; every other check is :class:`scene.SceneJob`'s."""
+    is not in the sequencer or an armature no longer in the scene (deleted: the row still
+    holds it); every other check is :class:`scene.SceneJob`'s."""
     props = properties.settings(context.scene)
     base = operators.options_from_scene(context)
     strips = {s.name: s for s in compat.sequencer_strips(context.scene, include_meta_children=True)}
     pairs = []
     for i, row in enumerate(props.scene_pairs):
         label = row_label(i, row)
+        if row.armature is not None and context.scene.objects.get(row.armature.name) != row.armature:
+            raise GestureError(f"{label}: armature '{row.armature.name}' is not in this scene")
         strip = None
         if row.sound_strip:
             strip = strips.get(row.sound_strip)

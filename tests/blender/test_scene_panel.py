@@ -373,6 +373,10 @@ def test_generate_all_needs_rows(ui):
     assert bpy.ops.ddcccae.generate_scene.poll()
     with pytest.raises(RuntimeError, match=r"row 1 \('no strip' -> 'no armature'\): no armature"):
         bpy.ops.ddcccae.generate_scene()
+    gone = bpy.data.objects.new("gone", bpy.data.armatures.new("gone"))  # never in the scene
+    bpy.context.scene.ddcccae.scene_pairs[0].armature = gone
+    with pytest.raises(RuntimeError, match=r"row 1 \('no strip' -> 'gone'\): armature 'gone' is not in this scene"):
+        bpy.ops.ddcccae.generate_scene()
 
 
 def test_a_scene_from_files_not_finished_or_refused_changes_nothing(scn, compat, extension):
