@@ -16,7 +16,6 @@ and keyed from the strip's first audible frame (or the start-frame override) on.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 from dataclasses import dataclass
@@ -123,39 +122,6 @@ class GenerateOptions:
             raise GestureError(f"a library is used by style 'matched' only, not by {self.style!r}")
 
 
-def _edited_map(obj) -> bonemap.Resolution | None:
-    """The map the user edited in the armature's Gesture Bone Map panel, if any."""
-    pg = getattr(obj.data, "ddcccae_bonemap", None)  # absent when the add-on is not registered
-    mapping = {r.joint: r.bone for r in pg.rows if r.bone} if pg is not None else {}
-    if not mapping:
-        return None
-    preset = bonemap.preset_from_mapping(f"{obj.name} (edited)", mapping)
-    res = bonemap.resolve(preset, rig_io.bone_names(obj), strict=True)  # names missing bones
-    mapped = set(res.mapping.values())
-    companions = {b: tuple(c) for b, c in json.loads(pg.companions or "{}").items() if b in mapped}
-    return dataclasses.replace(res, mapped_parents=pg.mapped_parents, companions=companions)
-
-
-def resolve_bone_map(obj, preset_name: str = "") -> bonemap.Resolution:
-    """The bone map to use on ``obj``: a preset by name or by .json file path; else the map
-    edited in the armature's Gesture Bone Map panel; else the best auto-detected preset."""
-    if preset_name.lower().endswith(".json"):
-        chosen = bonemap.load_preset(bpy.path.abspath(preset_name))
-        presets = [chosen]
-    else:
-        presets = rig_io.load_presets([])
-        if not preset_name:
-            return _edited_map(obj) or rig_io.detect_bone_map(obj, presets)[0]
-        chosen = next((p for p in presets if p.name == preset_name), None)
-    if chosen is None:
-        raise BoneMapError(f"no bone map preset named '{preset_name}' "
-                           f"(have: {', '.join(p.name for p in presets)})")
-    resolution = bonemap.resolve(chosen, rig_io.bone_names(obj))
-    if not resolution.mapping:
-        raise BoneMapError(f"bone map '{preset_name}' maps no bone of armature '{obj.name}'")
-    return resolution
-
-
 def read_audio_file(path: str, rate: int = strip_audio.READ_RATE) -> tuple[np.ndarray, int]:
     """Mono float32 samples of an audio file, for scripts without a sound strip.
 
@@ -246,7 +212,7 @@ class RigTarget:
         rig_io.check_armature(armature)
         if bones not in BONE_SETS:
             raise GestureError(f"bones must be one of {', '.join(BONE_SETS)}, not {bones!r}")
-        resolution = resolve_bone_map(armature, bone_map)
+        resolution = rig_io.resolve_bone_map(armature, bone_map)
         keep = set(BONE_SETS[bones])
         chosen = {j: b for j, b in resolution.mapping.items() if j in keep}
         if not chosen:
@@ -257,15 +223,14 @@ class RigTarget:
         # bones are keyed.
         return cls(armature, resolution, chosen, rig, model_to_armature(rig, resolution.mapping))
 
-    def key(self, positions20: np.ndarray, *, start_frame: float, fps: float, action_name: str,
-            keep_previous: str = "NLA", head_yaw20: np.ndarray | None = None) -> bpy.types.Action:
-        """Positions ``(T, 45, 3)`` at 20 fps (model space) -> keys at the scene rate ``fps``
-        from ``start_frame`` on, in a new Action called ``action_name``. head_yaw20: ``(T,)``
-        radians at 20 fps, a turn of the head bone about its own axis (Y, along the bone) on
-        top of the retargeted motion (a listener looking at the speaker; ``addon/scene.py``)."""
+    def solve_keys(self, positions20: np.ndarray, *, start_frame: float, fps: float,
+                   head_yaw20: np.ndarray | None = None) -> tuple:
+        """Positions ``(T, 45, 3)`` at 20 fps (model space) -> ``(bone names (B), scene
+        frames (T',) from start_frame on at the rate fps, quaternions (T', B, 4))``; nothing
+        is changed (the solver reads the rest pose taken in :meth:`prepare`). head_yaw20:
+        ``(T,)`` radians at 20 fps, a turn of the head bone about its own axis (Y, along the
+        bone) on top of the retargeted motion (a listener looking at the speaker; ``addon/scene.py``)."""
         pos = positions20 if abs(fps - 20.0) < 1e-9 else bvh.resample_positions(positions20, 20.0, fps)
-        if rig_io.prepare_rig(self.armature, self.resolution):  # e.g. Rigify's limbs to FK
-            bpy.context.view_layer.update()
         driven = set(self.bone_map.values())
         companions = {b: c for b, c in self.resolution.companions.items() if b in driven}
         # Solved in chunks: the solver's per-frame matrices for every bone of the rig would
@@ -286,8 +251,22 @@ class RigTarget:
             i = bones.index(head)
             quats[:, i] = quat_mul(quats[:, i].astype(np.float64), turn)
         frames = float(start_frame) + np.arange(len(pos), dtype=np.float64)
+        return bones, frames, quats
+
+    def write_keys(self, keys: tuple, *, action_name: str, keep_previous: str = "NLA") -> bpy.types.Action:
+        """Write :meth:`solve_keys`' answer into a new Action called ``action_name``."""
+        bones, frames, quats = keys
+        if rig_io.prepare_rig(self.armature, self.resolution):  # e.g. Rigify's limbs to FK
+            bpy.context.view_layer.update()
         return keyframes.write_rotation_keys(self.armature, action_name, bones, frames, quats,
                                              keep_previous=keep_previous)
+
+    def key(self, positions20: np.ndarray, *, start_frame: float, fps: float, action_name: str,
+            keep_previous: str = "NLA") -> bpy.types.Action:
+        """Positions ``(T, 45, 3)`` at 20 fps (model space) -> keys at the scene rate ``fps``
+        from ``start_frame`` on, in a new Action called ``action_name``."""
+        return self.write_keys(self.solve_keys(positions20, start_frame=start_frame, fps=fps),
+                               action_name=action_name, keep_previous=keep_previous)
 
 
 class GestureJob:
@@ -346,6 +325,7 @@ class GestureJob:
                                           rest=options.rest, pause_seconds=float(options.pause_seconds)),
             chunk_frames=chunk_frames, voice=voice)
         self.duration = len(samples) / sr
+        self._keys = None  # (bones, frames, quaternions) once solved
 
     @property
     def progress(self) -> float:
@@ -363,12 +343,22 @@ class GestureJob:
             raise GestureError("the generation has not finished")
         return matching.apply_amplitude(pos, self.generation.mean_pose, self.options.amplitude)
 
+    def solve(self, head_yaw20: np.ndarray | None = None) -> tuple:
+        """Retarget the finished motion onto the armature and check the keys (every check of
+        :func:`keyframes.write_rotation_keys`), changing nothing; :meth:`finish` writes them.
+        A scene solves every character before it keys any (all or nothing). head_yaw20: see
+        :meth:`RigTarget.solve_keys` (given on the first call; later calls return its keys)."""
+        if self._keys is None:
+            keys = self.target.solve_keys(self.positions(), start_frame=self.start_frame, fps=self.fps,
+                                          head_yaw20=head_yaw20)
+            keyframes.check_rotation_keys(self.armature, *keys, keep_previous=self.options.keep_previous)
+            self._keys = keys
+        return self._keys
+
     def finish(self, head_yaw20: np.ndarray | None = None) -> bpy.types.Action:
-        """Retarget onto the armature and write the keys into a new Action (head_yaw20: see
-        :meth:`RigTarget.key`)."""
-        action = self.target.key(self.positions(), start_frame=self.start_frame, fps=self.fps,
-                                 action_name=self.options.action_name or self.name,
-                                 keep_previous=self.options.keep_previous, head_yaw20=head_yaw20)
+        """Retarget onto the armature and write the keys into a new Action."""
+        action = self.target.write_keys(self.solve(head_yaw20), action_name=self.options.action_name or self.name,
+                                        keep_previous=self.options.keep_previous)
         bones = self.target.bone_map
         frames = action.frame_range
         resolution = self.target.resolution

@@ -7,8 +7,8 @@ pair is one :class:`generate.GestureJob`, and every job covers the *whole* scene
 where the others speak, so it rests there (``matching``'s rest in pauses) instead of
 holding its last pose. :class:`SceneJob` builds every job first, so every check of every
 pair (bone map, audio, library, options) runs before anything is changed; then it steps
-them in turn (one progress for all; cancelling between steps changes nothing) and writes
-every character's keys at the end.
+them in turn (one progress for all; cancelling between steps changes nothing), retargets
+and checks every character's keys, and only then writes them.
 
 **Look at speaker** (off by default): a listener's head turns towards whoever speaks, within
 ``LOOK_LIMIT_DEG`` of straight ahead, smoothly (a critically damped follow with half-life
@@ -202,9 +202,16 @@ class SceneJob:
         gen.set_avoid(paths)
 
     def finish(self) -> list:
-        """Write every character's keys (new actions named after their voices)."""
+        """Write every character's keys (new actions named after their voices). Every
+        character is retargeted and its keys checked first, so a failure there (a GestureError
+        naming the pair) still changes no armature."""
         yaws = self.head_yaws() if self.look_at_speaker else [None] * len(self.jobs)
-        return [job.finish(head_yaw20=yaw) for job, yaw in zip(self.jobs, yaws)]
+        for i, (p, job, yaw) in enumerate(zip(self.pairs, self.jobs, yaws)):
+            try:
+                job.solve(yaw)
+            except GestureError as err:
+                raise type(err)(f"{self._label(p, i)}: {err}") from None
+        return [job.finish() for job in self.jobs]
 
     def head_yaws(self) -> list:
         """Per character ``(T,)`` radians at 20 fps: the head's turn towards whoever else speaks
