@@ -217,6 +217,11 @@ class DDCCCAE_PG_settings(bpy.types.PropertyGroup):
         description="The characters of the scene: sound strip -> armature (Gestures > Scene)",
     )
     scene_pair_index: bpy.props.IntProperty(name="Active Pair", default=0, min=0)
+    scene_look_at_speaker: bpy.props.BoolProperty(
+        name="Look at Speaker", default=False,
+        description="Generate All: a listener's head turns towards whoever speaks (within 25 degrees, smoothly, "
+                    "on top of its own motion)",
+    )
 
 
 def settings(scene: bpy.types.Scene) -> DDCCCAE_PG_settings:

@@ -187,7 +187,8 @@ class DDCCCAE_OT_generate_scene(bpy.types.Operator):
         return True
 
     def _start(self, context) -> scene.SceneJob:
-        return scene.SceneJob(context, pairs_from_rows(context), report=self._info)
+        return scene.SceneJob(context, pairs_from_rows(context), report=self._info,
+                              look_at_speaker=bool(properties.settings(context.scene).scene_look_at_speaker))
 
     def _info(self, message):
         self.report({'INFO'}, message)
@@ -334,6 +335,7 @@ def draw_scene_panel(layout, context) -> None:
         _own_or_scene(box, pair, props, "use_seed", ("seed",))
     if not props.rest_in_pauses:
         layout.label(text="Rest in Pauses is off: listeners keep gesturing", icon='INFO')
+    layout.prop(props, "scene_look_at_speaker")
     col = layout.column(align=True)
     col.scale_y = 1.3
     col.operator(DDCCCAE_OT_generate_scene.bl_idname, icon='COMMUNITY')

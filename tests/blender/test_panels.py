@@ -121,7 +121,7 @@ def test_scene_panel_lists_pairs_with_their_bone_maps_and_generates_all(extensio
     # The active row: its strip and armature, and each option with its own-value toggle.
     assert {"sound_strip", "armature", "use_style", "style", "use_library", "library_choice",
             "library_file", "use_variety", "variety", "use_amplitude", "amplitude", "use_seed",
-            "seed"} <= set(props_drawn)
+            "seed", "scene_look_at_speaker"} <= set(props_drawn)
     labels = [x for k, x in log if k == "label"]
     assert "Bone map: Trinity / GENEA 2020, 45/45 joints (unmapped: none)" in labels
 
