@@ -234,7 +234,10 @@ def test_library_from_bvh_files_through_the_operator(lib):
     assert result == {'FINISHED'}
     library = lib.core.load(lib.files.user_library_path("beat"))
     assert library.n_clips == 1 and library.manifest["sources"][0]["name"] == BEAT_BVH.name
-    assert abs(library.seconds - lib.core.load().seconds / 2) < 0.2  # the bundled one is it + mirror
+    bundled = lib.core.load()  # the take, its mirror, and idle motion derived from it (+ mirror)
+    ulp = np.spacing(np.abs(bundled.clip(0)))  # the shipped file was built on another machine
+    assert library.positions.shape == bundled.clip(0).shape
+    assert (np.abs(library.positions - bundled.clip(0)) <= ulp).all()
 
 
 # --------------------------------------------------------------------------------- bad input
