@@ -260,6 +260,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--resolution", type=_resolution, default=(640, 360),
                    help="preview size, e.g. 640x360 (even, %d to %d each)" % RESOLUTION_RANGE)
     g.add_argument("--engine", choices=["WORKBENCH", "EEVEE", "CYCLES"], default="WORKBENCH")
+    g.add_argument("--quality", type=_LIMITS.check_quality, default=_LIMITS.DEFAULT_QUALITY,
+                   help="preview anti-aliasing: draft (none), standard (FXAA, default), high (8 samples, "
+                        "the look of earlier versions) or a sample count of %s"
+                        % ", ".join(map(str, _LIMITS.RENDER_SAMPLES)))
     st = sub.add_parser("stimuli", help="render every stimulus of a study plan (MUSHRA-style test)")
     st.add_argument("plan", help="study plan TOML (see presets/stimuli/example.toml)")
     st.add_argument("--out", required=True, help="study folder: jobs, key, pages and videos/")
@@ -461,7 +465,8 @@ def cmd_generate(args) -> int:
             _core("bvh_export").write_positions_bvh(output(paths.bvh), job.positions(), fps=20.0)
         if paths.preview:
             _addon("render").render_preview(bpy.context, output(paths.preview), armature=armature,
-                                            resolution=args.resolution, engine=args.engine)
+                                            resolution=args.resolution, engine=args.engine,
+                                            quality=args.quality)
     for path in (paths.out, paths.bvh, paths.preview):
         if path:
             print(f"wrote {path}")

@@ -10,6 +10,8 @@ Measured on the bpy wheels 4.2.23 and 5.0.1 (see docs/blender.md):
 - The Video Sequencer's collections: ``sequence_editor.strips`` / ``strips_all`` from 4.4
   (5.0 has only these); ``sequences`` / ``sequences_all`` before.
 - The EEVEE render engine id: ``BLENDER_EEVEE_NEXT`` in 4.2-4.5, ``BLENDER_EEVEE`` in 5.0.
+- Compositing: 5.0 keeps it in a node group (``scene.compositing_node_group``); 4.2-4.5 in
+  the scene's embedded ``node_tree`` (``use_nodes``).
 - Video output: 5.0 wants ``image_settings.media_type = 'VIDEO'`` before ``file_format = 'FFMPEG'``.
 - File-path properties of add-on property groups take ``//`` (relative to the .blend) only
   with the option ``PATH_SUPPORTS_BLEND_RELATIVE`` from 4.5 (else a warning on every set);
@@ -180,3 +182,33 @@ def set_ffmpeg_output(scene: bpy.types.Scene, *, container: str = 'MPEG4', codec
     ffmpeg.codec = codec
     ffmpeg.audio_codec = audio_codec
     ffmpeg.audio_channels = audio_channels
+
+
+def antialias_compositor(scene: bpy.types.Scene):
+    """Make ``scene``'s compositor run Blender's Anti-Aliasing node (SMAA, on the CPU) on its
+    render, replacing whatever compositing it had. Returns the node group made for it on
+    5.0 (``scene.compositing_node_group``, an ID of its own the caller removes afterwards),
+    None before (4.2-4.5 keep an embedded ``scene.node_tree``, which goes with the scene).
+
+    ``scene`` must be a scene of its own (a ``Scene.copy()``), never the user's: on 4.2-4.5
+    its node tree is edited in place."""
+    if hasattr(scene, "compositing_node_group"):  # 5.0: compositing is a node group asset
+        tree = bpy.data.node_groups.new("DDCCCAE anti-aliasing", "CompositorNodeTree")
+        tree.interface.new_socket("Image", in_out="OUTPUT", socket_type="NodeSocketColor")
+        out = tree.nodes.new("NodeGroupOutput")
+        scene.compositing_node_group = tree
+        made = tree
+    else:
+        scene.use_nodes = True
+        tree = scene.node_tree
+        for node in list(tree.nodes):
+            tree.nodes.remove(node)
+        out = tree.nodes.new("CompositorNodeComposite")
+        made = None
+    layers = tree.nodes.new("CompositorNodeRLayers")
+    layers.scene = scene
+    aa = tree.nodes.new("CompositorNodeAntiAliasing")
+    tree.links.new(layers.outputs["Image"], aa.inputs["Image"])
+    tree.links.new(aa.outputs["Image"], out.inputs[0])
+    scene.render.use_compositing = True
+    return made

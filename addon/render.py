@@ -28,6 +28,7 @@ import bpy
 import numpy as np
 from mathutils import Matrix, Vector
 
+from ..ddcccae_core import limits
 from ..ddcccae_core.errors import GestureError
 from . import compat
 
@@ -246,14 +247,18 @@ def place_camera(cam_obj, box: tuple[Vector, Vector], aspect: float, margin: flo
 
 def render_preview(context, filepath, *, armature=None, resolution=(640, 360), fps=None,
                    engine="WORKBENCH", frame_start=None, frame_end=None, audio=True,
-                   use_scene_camera=False, report=print):
+                   use_scene_camera=False, quality=limits.DEFAULT_QUALITY, report=print):
     """Render ``context.scene`` to ``filepath`` (MP4, H.264, + AAC of the sound strips if
     ``audio`` and the Blender build has audio support).
 
     resolution: (width, height) pixels, both even. fps: output frame rate (default: the
     scene's; a different rate keeps the animation's timing via frame remapping).
     engine: 'WORKBENCH' (default), 'EEVEE' or 'CYCLES'. frame_start/frame_end: default the
-    scene range. Returns the written path. Raises RenderError on bad options.
+    scene range. quality: Workbench's anti-aliasing, 'draft' (none), 'standard' (the
+    compositor's SMAA on a render without any, the default), 'high' (8 samples, Blender's
+    own default, which earlier versions used) or a sample count of
+    :data:`limits.RENDER_SAMPLES` as a string (see :func:`limits.check_quality`).
+    Returns the written path. Raises RenderError on bad options.
     """
     scene = context.scene
     width, height = (int(v) for v in resolution)
@@ -261,6 +266,10 @@ def render_preview(context, filepath, *, armature=None, resolution=(640, 360), f
         raise RenderError(f"resolution must be even and at least 16×16 pixels, got {width}×{height}")
     if engine not in ENGINES:
         raise RenderError(f"unknown render engine {engine!r}; choose one of {', '.join(ENGINES)}")
+    try:
+        render_aa, smaa = limits.render_settings(quality)
+    except GestureError as err:
+        raise RenderError(str(err).replace("--quality", "quality", 1)) from None
     if armature is None:
         armature = context.active_object if context.active_object and context.active_object.type == "ARMATURE" else None
     if armature is None and not (use_scene_camera and scene.camera):
@@ -285,7 +294,7 @@ def render_preview(context, filepath, *, armature=None, resolution=(640, 360), f
     copy = scene.copy()
     copy.name = f"{scene.name} (preview)"
     made = []
-    world = None
+    world = group = None
     try:
         for obj in hidden:
             obj.hide_render = True
@@ -298,6 +307,11 @@ def render_preview(context, filepath, *, armature=None, resolution=(640, 360), f
             copy.cycles.device = "CPU"
         r.resolution_x, r.resolution_y, r.resolution_percentage = width, height, 100
         r.use_stamp = False
+        # Workbench's anti-aliasing is most of a frame's cost (8 samples: ~6x the frame
+        # without any); measured choices in docs/blender.md, "Render quality".
+        copy.display.render_aa = render_aa
+        if smaa and engine == "WORKBENCH":
+            group = compat.antialias_compositor(copy)
         copy.frame_start, copy.frame_end = f0, f1
         if fps is not None and abs(float(fps) - scene_fps) > 1e-6:
             _retime(copy, scene_fps, float(fps))
@@ -324,6 +338,8 @@ def render_preview(context, filepath, *, armature=None, resolution=(640, 360), f
         for obj, flag in hidden.items():
             obj.hide_render = flag
         bpy.data.scenes.remove(copy)
+        if group is not None:
+            bpy.data.node_groups.remove(group)
         if world is not None:
             bpy.data.worlds.remove(world)
         for obj in made:

@@ -48,6 +48,14 @@ ALPHA_MIN, ALPHA_MAX = 1e-6, 0.5
 AMPLITUDE_MIN, AMPLITUDE_MAX = 0.0, 10.0  # motion scale around the mean pose (the panel's soft max is 2)
 START_FRAME_MIN, START_FRAME_MAX = -1_048_574, 1_048_574  # Blender's MINAFRAME..MAXFRAME
 MAX_JOBS = 64  # renderer processes in parallel
+# Render quality: a name, or one of Blender's own Workbench sample counts (the same
+# ``scene.display.render_aa`` enum in the 4.2, 4.5 and 5.0 wheels). Each name is
+# (render_aa, SMAA in the compositor afterwards); measured in docs/blender.md ("Render quality"):
+# Workbench's own FXAA and sample modes cost 3-8x a frame without them on software OpenGL,
+# the compositor's CPU SMAA about 2x, for the same SSIM.
+QUALITIES = {"draft": ("OFF", False), "standard": ("OFF", True), "high": ("8", False)}
+DEFAULT_QUALITY = "standard"
+RENDER_SAMPLES = (5, 8, 11, 16, 32)
 
 
 def _fmt(v: float) -> str:
@@ -84,6 +92,25 @@ def option(what: str, lo: float, hi: float, *, integer: bool = False, lo_open: b
             value = text
         return check_number(value, what, lo, hi, integer=integer, lo_open=lo_open)
     return parse
+
+
+def check_quality(value, what: str = "--quality") -> str:
+    """A render quality as stored in study files and passed to the renderer: one of
+    :data:`QUALITIES` (``draft``, ``standard``, ``high``) or a sample count of Blender's
+    (:data:`RENDER_SAMPLES`) as its decimal string ("16"). RangeError with one line otherwise.
+    Also an argparse ``type=`` (a string in, the same string out)."""
+    text = str(value).strip().lower() if isinstance(value, (str, int)) and not isinstance(value, bool) else None
+    if text in QUALITIES or (text is not None and text.isdigit() and int(text) in RENDER_SAMPLES):
+        return str(int(text)) if text.isdigit() else text
+    counts = ", ".join(str(n) for n in RENDER_SAMPLES)
+    raise RangeError(f"{what} must be draft, standard, high or a sample count of {counts}, got {value!r}")
+
+
+def render_settings(quality: str) -> tuple[str, bool]:
+    """(Blender's ``scene.display.render_aa``, whether the compositor's SMAA runs after the
+    render) for a quality; RangeError for an unknown one."""
+    quality = check_quality(quality)
+    return QUALITIES.get(quality, (quality, False))
 
 
 def check_frames(n: int, what: str) -> int:
