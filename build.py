@@ -5,7 +5,8 @@
     python3 build.py test       set up if needed, then run every test tier
     python3 build.py bench      run the benchmarks in bench/ (ratios against a baseline in the same run)
     python3 build.py demo       the main job on the embedded default -> demo/demo.blend, demo.mp4,
-                                demo.bvh, contact_sheet.png (--out DIR: another folder)
+                                demo.bvh, contact_sheet.png (--out DIR: another folder;
+                                --quality draft|standard|high)
     python3 build.py extension  build dist/<id>-<version>.zip with Blender's own tool and validate it
 
 Test tiers:
@@ -228,6 +229,14 @@ def cmd_demo(args=None) -> int:
     DIR/demo.blend, a preview DIR/demo.mp4, the motion as DIR/demo.bvh and a contact sheet
     of the preview (one frame a second) as DIR/contact_sheet.png; DIR is ``--out``
     (default demo/). The character's FBX file is only read."""
+    from ddcccae_core.errors import GestureError  # standard library only, like this file
+    from ddcccae_core.limits import DEFAULT_QUALITY, check_quality
+
+    try:  # checked before the folder is made; batch.py checks it again
+        quality = check_quality(getattr(args, "quality", None) or DEFAULT_QUALITY)
+    except GestureError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     out = Path(getattr(args, "out", None) or ROOT / "demo").resolve()
     if out.exists() and not out.is_dir():
         print(f"error: --out {out} is a file, not a folder", file=sys.stderr)
@@ -244,7 +253,7 @@ def cmd_demo(args=None) -> int:
     cmd = [str(venv_python(".venv")), str(ROOT / "addon" / "batch.py"), "generate",
            "--audio", str(DEMO_SPEECH), "--rig", str(DEMO_RIG), "--fps", "25",
            "--out", str(out / "demo.blend"), "--preview", str(out / "demo.mp4"),
-           "--bvh", str(out / "demo.bvh")]
+           "--bvh", str(out / "demo.bvh"), "--quality", quality]
     log(" ".join(cmd))
     status = subprocess.run(cmd, cwd=ROOT).returncode
     if status != 0:
@@ -273,6 +282,8 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("extension", help="build and validate the extension zip in dist/")
     p_demo = sub.add_parser("demo", help="the main job on the embedded speech sample and character -> demo/")
     p_demo.add_argument("--out", help="folder to write the demo files into (default: demo/)")
+    p_demo.add_argument("--quality", help="preview anti-aliasing: draft, standard (default) or high "
+                                          "(8 samples, the look of earlier versions)")
     args = parser.parse_args(argv)
     if args.command == "setup":
         cmd_setup()

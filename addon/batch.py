@@ -560,8 +560,9 @@ def cmd_stimuli(args) -> int:
 
     pending = [j for j in jobs if not complete(j)]
     total = len(jobs)
+    quality = jobs[0]["render"]["quality"] if jobs else "-"
     print(f"stimuli: shard {i}/{n}: {total} jobs, {total - len(pending)} already complete, "
-          f"{len(pending)} to render with {args.jobs} process(es)", flush=True)
+          f"{len(pending)} to render with {args.jobs} process(es) at quality {quality}", flush=True)
     cmd = _worker_command(bpy, out)
     env = dict(os.environ)
     # Share the cores between the renderers instead of oversubscribing them: Mesa's software

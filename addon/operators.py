@@ -227,6 +227,7 @@ class DDCCCAE_OT_render_preview(bpy.types.Operator):
                 render.render_preview(context, tmp, armature=arm,
                                       resolution=(self.resolution_x, self.resolution_y),
                                       fps=self.fps or None, engine=self.engine,
+                                      quality=properties.settings(context.scene).render_quality,
                                       report=lambda m: self.report({'INFO'}, m))
             out = path
         except (GestureError, OSError, RuntimeError) as err:

@@ -135,6 +135,15 @@ class DDCCCAE_PG_settings(bpy.types.PropertyGroup):
         name="Variety", subtype='FACTOR', default=0.5, min=0.0, max=1.0,
         description="0: long continuous stretches of captured motion, 1: frequent cuts",
     )
+    render_quality: bpy.props.EnumProperty(
+        name="Quality", description="Anti-aliasing of Render Preview (docs/blender.md, \"Render quality\")",
+        items=(
+            ('draft', "Draft", "No anti-aliasing: the fastest readable picture, jagged edges"),
+            ('standard', "Standard", "Smoothed edges (SMAA after the render), about 3x faster than High"),
+            ('high', "High", "8 samples per pixel, Blender's default and the look of earlier versions"),
+        ),
+        default='standard',
+    )
 
 
 def settings(scene: bpy.types.Scene) -> DDCCCAE_PG_settings:
@@ -176,6 +185,7 @@ def draw_settings(layout: bpy.types.UILayout, scene: bpy.types.Scene) -> None:
     sub.active = props.use_start_frame
     sub.prop(props, "start_frame", text="")
     layout.prop(props, "keep_previous")
+    layout.prop(props, "render_quality")
 
 
 def register() -> None:

@@ -33,7 +33,7 @@ import numpy as np
 from mathutils import Vector
 
 from ..ddcccae_core import video
-from ..ddcccae_core.stimuli import StudyError, job_positions
+from ..ddcccae_core.stimuli import LEGACY_QUALITY, StudyError, job_positions
 from . import compat, generate, render, strip_audio
 
 FPS_MODEL = 20.0
@@ -233,6 +233,7 @@ def render_job(job: dict, out_dir, *, report=print) -> Path:
     partial.unlink(missing_ok=True)
     render.render_preview(bpy.context, partial, armature=stage.armature, resolution=(width, height),
                           engine=r.get("engine", "WORKBENCH"), audio=with_audio,
+                          quality=r.get("quality", LEGACY_QUALITY),  # a job without one predates it
                           use_scene_camera=True, report=lambda *_: None)
     wav.unlink(missing_ok=True)
     if not video.is_complete(partial, duration_s=n_frames / fps, with_audio=with_audio, fps=fps):

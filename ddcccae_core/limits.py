@@ -102,7 +102,7 @@ def check_quality(value, what: str = "--quality") -> str:
     text = str(value).strip().lower() if isinstance(value, (str, int)) and not isinstance(value, bool) else None
     if text in QUALITIES or (text is not None and text.isdigit() and int(text) in RENDER_SAMPLES):
         return str(int(text)) if text.isdigit() else text
-    counts = ", ".join(str(n) for n in RENDER_SAMPLES)
+    counts = ", ".join(str(n) for n in RENDER_SAMPLES[:-1]) + f" or {RENDER_SAMPLES[-1]}"
     raise RangeError(f"{what} must be draft, standard, high or a sample count of {counts}, got {value!r}")
 
 

@@ -70,7 +70,8 @@ JOB_FIELDS = {
     "with_audio": "true: mux the speech (AAC) into the MP4; false: silent video (human-likeness)",
     "motion": "{'kind': 'bvh' | 'model' | 'mean_pose', ...}: see MOTION_KINDS",
     "overlay": "null, or {'text', 'start_s', 'end_s'} (seconds from the video's start): attention checks",
-    "render": "{'character', 'bonemap', 'camera', 'resolution', 'fps', 'engine', 'lead_in_s'}, same for every job",
+    "render": "{'character', 'bonemap', 'camera', 'resolution', 'fps', 'engine', 'lead_in_s', 'quality'}, same "
+              "for every job; quality: 'draft', 'standard', 'high' or a sample count (limits.check_quality)",
     "framing": "[motion, ...]: the captured motions (natural, mismatched donor, mean pose) of the job's "
                "segment, the same list for every condition of it; the camera frames the character over "
                "all of them, so each condition of a segment is seen through the identical camera",
@@ -88,7 +89,7 @@ MOTION_KINDS = {
 
 _PLAN_KEYS = {"study", "render", "segments", "conditions", "participants", "attention"}
 _STUDY_KEYS = {"name", "seed", "with_audio", "question", "instructions"}
-_RENDER_KEYS = {"character", "bonemap", "camera", "resolution", "fps", "engine", "lead_in_s"}
+_RENDER_KEYS = {"character", "bonemap", "camera", "resolution", "fps", "engine", "lead_in_s", "quality"}
 _CAMERA_KEYS = {"framing", "margin", "location", "look_at", "lens_mm"}
 _SEGMENT_KEYS = {"audio", "bvh", "bvh_offset_s", "start_s", "end_s", "split_s", "first_s", "max_segments"}
 _CONDITION_KEYS = {"name", "kind", "bvh", "model", "context_s", "style", "library"}
@@ -353,6 +354,10 @@ def _parse_render(r: dict, base: Path, source: str) -> dict:
     engine = r.get("engine", "WORKBENCH")
     if engine not in ENGINES:
         raise _fail(source, where, f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+    try:
+        quality = limits.check_quality(r.get("quality", limits.DEFAULT_QUALITY), "quality")
+    except GestureError as err:
+        raise _fail(source, where, str(err)) from None
     cam = _table(r.get("camera", {}), source, "[render.camera]", _CAMERA_KEYS)
     fixed = [k for k in ("location", "look_at", "lens_mm") if k in cam]
     if fixed:
@@ -378,6 +383,7 @@ def _parse_render(r: dict, base: Path, source: str) -> dict:
         "resolution": [int(res[0]), int(res[1])],
         "fps": _bounded(r, "fps", source, where, 20.0, limits.FPS_MIN, limits.FPS_MAX), "engine": engine,
         "lead_in_s": _bounded(r, "lead_in_s", source, where, 0.5, 0.0, limits.MAX_LEAD_IN_S),
+        "quality": quality,
     }
 
 
@@ -857,6 +863,7 @@ def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", repor
     check_output_dir(out / "hemvip", what="--out")
     for name in ("jobs.json", "key.json", "key.csv", "rating_page.json", "rating_page.html"):
         check_output_path(out / name, what="--out", inputs=[plan_path])
+    check_same_quality(out, plan.render["quality"])
     _write_json(out / "jobs.json", {"format": JOBS_FORMAT, "version": FORMAT_VERSION, "study": plan.name,
                                     "jobs": study.jobs})
     _write_json(out / "key.json", study.key)
@@ -871,6 +878,29 @@ def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", repor
     report(f"wrote {out}: {len(study.jobs)} jobs ({len(plan.segments)} segments × {len(plan.conditions)} "
            f"conditions + {n_att} attention checks), key, {len(study.pages)} participant pages, rating_page.html")
     return study
+
+
+#: The quality of a study whose jobs.json predates the setting: Blender's default 8 samples.
+LEGACY_QUALITY = "high"
+
+
+def check_same_quality(out_dir, quality: str) -> None:
+    """Refuse to (re)write a study folder whose ``jobs.json`` records another render quality
+    than ``quality``: every stimulus of one study must look alike, and a resumed or sharded
+    run renders only the videos still missing. StudyError naming both; nothing if the folder
+    holds no readable job list yet."""
+    path = Path(out_dir) / "jobs.json"
+    if not path.is_file():
+        return
+    try:
+        jobs = read_jobs(path)
+    except StudyError:
+        return  # not a job list of ours: write_study's own checks and overwrite apply
+    before = {str(j.get("render", {}).get("quality", LEGACY_QUALITY)) for j in jobs if isinstance(j, dict)}
+    if before and before != {quality}:
+        old = ", ".join(sorted(before))
+        raise StudyError(f"{path}: this study was started with render quality {old!r}, the plan now says "
+                         f"{quality!r}; set [render] quality = \"{old}\" to resume it, or use a new --out folder")
 
 
 def read_json(path: Path, what: str):
