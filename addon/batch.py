@@ -142,6 +142,93 @@ class _Run:
 RUN = _Run()
 
 
+class _Console:
+    """The user's terminal, kept apart from Blender's own messages (``Video append frame``,
+    the FBX importer's warnings, Mesa's ``EGL Error``), which :meth:`capture` sends to a log
+    file: Blender prints them from C and from Python to file descriptors 1 and 2, so those
+    are redirected and the user's messages go to duplicates of the original ones."""
+
+    def __init__(self):
+        self.log: Path | None = None
+
+    @property
+    def out(self):
+        return getattr(self, "_out", sys.stdout)
+
+    @property
+    def err(self):
+        return getattr(self, "_err", sys.stderr)
+
+    def capture(self, log: Path) -> None:
+        """From now on fds 1 and 2 (and sys.stdout/stderr) write to ``log``. Not with
+        DDCCCAE_DEBUG set, which shows everything as it comes."""
+        if os.environ.get("DDCCCAE_DEBUG") or self.log is not None:
+            return
+        sys.stdout.flush()
+        sys.stderr.flush()
+        self._out = os.fdopen(os.dup(1), "w", buffering=1, encoding="utf-8", errors="replace")
+        self._err = os.fdopen(os.dup(2), "w", buffering=1, encoding="utf-8", errors="replace")
+        fd = os.open(RUN.add_file(log), os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        os.dup2(fd, 1)
+        os.dup2(fd, 2)
+        os.close(fd)
+        self.log = log
+
+    def flush_log(self) -> None:
+        """Write out what Blender's C code still buffers for the log (os._exit would drop it)."""
+        with contextlib.suppress(Exception):
+            sys.stdout.flush()
+            sys.stderr.flush()
+            import ctypes
+
+            ctypes.CDLL(None).fflush(None)
+
+
+CONSOLE = _Console()
+
+
+def say(*args, err: bool = False, **kwargs) -> None:
+    """print() to the user (not to Blender's log)."""
+    print(*args, file=CONSOLE.err if err else CONSOLE.out, flush=True, **kwargs)
+
+
+class _Progress:
+    """One progress line for a stage: rewritten in place on a terminal; elsewhere (a log, a
+    pipe) a plain line at most every 10 s and one at the end."""
+
+    def __init__(self, stage: str, unit: str = ""):
+        self.stage, self.unit = stage, unit
+        self.tty = CONSOLE.out.isatty()
+        self.t0 = self.last = time.monotonic()
+        self.width = 0
+
+    def _line(self, done: float, total: float) -> str:
+        if self.unit:
+            text = f"{self.stage}: {done:.0f}/{total:.0f} {self.unit}"
+        else:
+            text = f"{self.stage}: {100 * done / max(total, 1e-9):3.0f} %"
+        elapsed = time.monotonic() - self.t0
+        if 0 < done < total and elapsed > 1.0:
+            text += f", about {elapsed / done * (total - done):.0f} s left"
+        return text
+
+    def update(self, done: float, total: float) -> None:
+        now = time.monotonic()
+        if self.tty:
+            text = self._line(done, total)
+            say("\r" + text.ljust(self.width), end="")
+            self.width = len(text)
+        elif now - self.last >= 10.0 and done < total:
+            say(self._line(done, total))
+        else:
+            return
+        self.last = now
+
+    def close(self, note: str = "") -> None:
+        text = f"{self.stage}: done in {time.monotonic() - self.t0:.1f} s{note}"
+        say(("\r" + text.ljust(self.width)) if self.tty else text)
+
+
 def _import_bpy():
     """``import bpy``, and note Blender's session temporary folder (``blender_XXXXXX`` in the
     system temp dir), which Blender removes only on its own clean exit and this script's
@@ -181,8 +268,8 @@ def _watch_signals() -> None:
         with RUN.lock:  # held to the end: the main thread makes nothing new after the clean-up
             RUN.cleanup()
             with contextlib.suppress(Exception):
-                print(flush=True)  # ends a "generating: … %" progress line
-            print(word, file=sys.stderr, flush=True)
+                say()  # ends a progress line
+            say(word, err=True)
             os._exit(status)
 
     threading.Thread(target=watch, name="batch-signal-watch", daemon=True).start()
@@ -416,6 +503,11 @@ def _sound_strip(bpy, compat, scene, audio: Path, frame: int):
 
 def cmd_generate(args) -> int:
     paths = check_generate(args)
+    # Blender's own messages go to <out>.log beside the .blend (a temporary name until the
+    # run has succeeded, like every output).
+    log = paths.out.with_suffix(".log")
+    log_tmp = paths.out.parent / f".{log.name}.{os.getpid()}.tmp"
+    CONSOLE.capture(log_tmp)
     bpy = _import_bpy()
     generate, compat, strip_audio = _addon("generate"), _addon("compat"), _addon("strip_audio")
     errors = _core("errors")
@@ -439,17 +531,19 @@ def cmd_generate(args) -> int:
         scene.render.fps, scene.render.fps_base = _addon("render").fps_fraction(args.fps)
     start = int(args.start_frame) if args.start_frame is not None else scene.frame_start
 
+    generating = _Progress("generating")
+
     def progress(fraction):
-        print(f"\rgenerating: {100 * fraction:5.1f} %", end="", flush=True)
+        generating.update(fraction, 1.0)
 
     if strip_audio.has_audio_support():
         strip = _sound_strip(bpy, compat, scene, paths.audio, start)
         job = generate.generate_gestures(bpy.context, armature=armature, strip=strip,
-                                         options=options, progress=progress)
+                                         options=options, progress=progress, report=say)
     else:
         job = generate.generate_gestures(bpy.context, armature=armature, audio_path=str(paths.audio),
-                                         options=options, progress=progress)
-    print()
+                                         options=options, progress=progress, report=say)
+    generating.close()
     first, last = job.action.frame_range
     if last > FRAME_RANGE[1]:
         raise errors.GestureError(f"the motion ends at frame {last:.0f}, past Blender's last frame "
@@ -464,13 +558,23 @@ def cmd_generate(args) -> int:
         if paths.bvh:
             _core("bvh_export").write_positions_bvh(output(paths.bvh), job.positions(), fps=20.0)
         if paths.preview:
+            rendering = _Progress(f"rendering {args.resolution[0]}x{args.resolution[1]} {args.quality}",
+                                  "frames")
             _addon("render").render_preview(bpy.context, output(paths.preview), armature=armature,
                                             resolution=args.resolution, engine=args.engine,
-                                            quality=args.quality)
+                                            quality=args.quality, report=lambda *_: None,
+                                            progress=rendering.update)
+            rendering.close()
     for path in (paths.out, paths.bvh, paths.preview):
         if path:
-            print(f"wrote {path}")
-    print(f"done in {time.monotonic() - t0:.1f} s")
+            say(f"wrote {path}")
+    if CONSOLE.log is not None:
+        CONSOLE.flush_log()
+        with RUN.lock:
+            os.replace(log_tmp, log)
+            RUN.files.discard(log_tmp)
+        say(f"Blender's messages: {log}")
+    say(f"done in {time.monotonic() - t0:.1f} s")
     return 0
 
 
@@ -561,9 +665,13 @@ def cmd_stimuli(args) -> int:
     pending = [j for j in jobs if not complete(j)]
     total = len(jobs)
     quality = jobs[0]["render"]["quality"] if jobs else "-"
-    print(f"stimuli: shard {i}/{n}: {total} jobs, {total - len(pending)} already complete, "
-          f"{len(pending)} to render with {args.jobs} process(es) at quality {quality}", flush=True)
+    say(f"stimuli: shard {i}/{n}: {total} jobs, {total - len(pending)} already complete, "
+        f"{len(pending)} to render with {args.jobs} process(es) at quality {quality}")
     cmd = _worker_command(bpy, out)
+    log = out / ("blender.log" if n == 1 else f"blender-shard{i}of{n}.log")
+    log.write_text("")
+    progress = _Progress(f"stimuli, shard {i}/{n}", "videos rendered")
+    already = total - len(pending)
     env = dict(os.environ)
     # Share the cores between the renderers instead of oversubscribing them: Mesa's software
     # OpenGL (llvmpipe, what Workbench uses without a GPU) starts a thread per core in every
@@ -583,8 +691,11 @@ def cmd_stimuli(args) -> int:
             # and go with it even when the renderer is killed.
             tmpdir = RUN.add_dir(tempfile.mkdtemp(prefix=f"ddcccae-render-{job['id']}-"))
             partial = tuple(RUN.add_file(out / ".partial" / f"{job['id']}{ext}") for ext in (".mp4", ".wav"))
-            proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                    text=True, env=dict(env, TMPDIR=str(tmpdir)))
+            # Its output into a file, not a pipe: Blender prints a line per frame, and a pipe
+            # nobody reads until the exit fills up (64 KiB) and stalls a long render.
+            with open(tmpdir / "output.log", "w+b") as output:
+                proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=output, stderr=subprocess.STDOUT,
+                                        text=True, env=dict(env, TMPDIR=str(tmpdir)))
             RUN.procs.add(proc)
         proc.stdin.write(json.dumps(job))
         proc.stdin.close()
@@ -608,11 +719,9 @@ def cmd_stimuli(args) -> int:
             if proc.poll() is None:
                 continue
             running.remove(attempt)
-            # Small outputs (a job's log is a few lines), so reading after the exit cannot block.
-            proc.stdout.read()
-            stderr = proc.stderr.read()
-            proc.stdout.close()
-            proc.stderr.close()
+            stderr = (attempt.tmpdir / "output.log").read_text(encoding="utf-8", errors="replace")
+            with open(log, "a", encoding="utf-8") as f:  # Blender's messages, job by job
+                f.write(f"===== {job['id']} (attempt {attempt.number}, exit {proc.returncode})\n{stderr}\n")
             took = time.monotonic() - attempt.started
             error_line = next((ln for ln in reversed(stderr.splitlines()) if ln.startswith("error:")), None)
             status, note = "done", ""
@@ -627,8 +736,9 @@ def cmd_stimuli(args) -> int:
             elif error_line is None and attempt.number <= RETRIES:
                 how = _signal_name(proc.returncode) if proc.returncode < 0 else f"exit {proc.returncode}"
                 tail = "\n".join(f"    | {ln}" for ln in _stderr_tail(stderr))
-                print(f"[{finished}/{total}] {job['id']}: renderer died ({how}) after {took:.1f} s; "
-                      f"retrying ({attempt.number + 1} of {RETRIES + 1}); from its stderr:\n{tail}", flush=True)
+                say(("\n" if progress.tty else "")
+                    + f"[{finished}/{total}] {job['id']}: renderer died ({how}) after {took:.1f} s; "
+                      f"retrying ({attempt.number + 1} of {RETRIES + 1}); from its stderr:\n{tail}")
                 forget(attempt)
                 queue.insert(0, (job, attempt.number + 1))
                 continue
@@ -643,12 +753,18 @@ def cmd_stimuli(args) -> int:
             durations.append(took)
             left = len(queue) + len(running)
             eta = (sum(durations) / len(durations)) * left / args.jobs
-            print(f"[{finished}/{total}] {job['id']} {status} in {took:.1f} s{note}; about {eta:.0f} s left",
-                  flush=True)
-    print(f"stimuli: {total - len(failed)}/{total} complete in {time.monotonic() - t0:.1f} s -> {out / 'videos'}")
+            if progress.tty and not note and status == "done":  # in place: frames done, time left
+                progress.update(finished - already, len(pending))
+            else:
+                say(("\n" if progress.tty else "")
+                    + f"[{finished}/{total}] {job['id']} {status} in {took:.1f} s{note}; about {eta:.0f} s left")
+    if progress.tty:
+        say()
+    say(f"stimuli: {total - len(failed)}/{total} complete in {time.monotonic() - t0:.1f} s -> {out / 'videos'}")
+    say(f"Blender's messages: {log}")
     if failed:
         for line in failed:
-            print(f"failed: {line}", file=sys.stderr)
+            say(f"failed: {line}", err=True)
         raise StimuliFailed(f"{len(failed)} of {total} stimuli failed")
     return 0
 
@@ -683,12 +799,12 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(_argv() if argv is None else argv)
         return COMMANDS[args.command](args)
     except KeyboardInterrupt:  # only before the watcher runs, or when main() is called in a thread
-        print("interrupted", file=sys.stderr)
+        say("interrupted", err=True)
         return 130
     except Exception as err:
         if os.environ.get("DDCCCAE_DEBUG"):
             raise
-        print(f"error: {_one_line(err)}", file=sys.stderr)
+        say(f"error: {_one_line(err)}", err=True)
         return 2 if isinstance(err, (UsageError, _core("errors").GestureError)) else 1
     finally:
         RUN.cleanup()

@@ -247,7 +247,7 @@ def place_camera(cam_obj, box: tuple[Vector, Vector], aspect: float, margin: flo
 
 def render_preview(context, filepath, *, armature=None, resolution=(640, 360), fps=None,
                    engine="WORKBENCH", frame_start=None, frame_end=None, audio=True,
-                   use_scene_camera=False, quality=limits.DEFAULT_QUALITY, report=print):
+                   use_scene_camera=False, quality=limits.DEFAULT_QUALITY, report=print, progress=None):
     """Render ``context.scene`` to ``filepath`` (MP4, H.264, + AAC of the sound strips if
     ``audio`` and the Blender build has audio support).
 
@@ -258,6 +258,7 @@ def render_preview(context, filepath, *, armature=None, resolution=(640, 360), f
     compositor's SMAA on a render without any, the default), 'high' (8 samples, Blender's
     own default, which earlier versions used) or a sample count of
     :data:`limits.RENDER_SAMPLES` as a string (see :func:`limits.check_quality`).
+    progress: called as ``progress(done, total)`` (frames) after each frame is written.
     Returns the written path. Raises RenderError on bad options.
     """
     scene = context.scene
@@ -333,7 +334,20 @@ def render_preview(context, filepath, *, armature=None, resolution=(640, 360), f
             copy.collection.objects.link(sun)
             sun.rotation_euler = (math.radians(50), 0, math.radians(30))
         report(f"rendering {copy.frame_end - copy.frame_start + 1} frames at {width}×{height} to {out}")
-        bpy.ops.render.render(animation=True, scene=copy.name)
+        total = copy.frame_end - copy.frame_start + 1
+        done = [0]
+
+        def frame_written(*_):
+            done[0] += 1
+            progress(min(done[0], total), total)
+
+        if progress is not None:
+            bpy.app.handlers.render_write.append(frame_written)
+        try:
+            bpy.ops.render.render(animation=True, scene=copy.name)
+        finally:
+            if frame_written in bpy.app.handlers.render_write:
+                bpy.app.handlers.render_write.remove(frame_written)
     finally:
         for obj, flag in hidden.items():
             obj.hide_render = flag
