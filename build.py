@@ -221,7 +221,7 @@ DEMO_RIG = ROOT / "examples" / "genea2020_gesturer.fbx"
 
 
 #: What ``build.py demo`` writes into its folder.
-DEMO_FILES = ("demo.blend", "demo.mp4", "demo.bvh", "contact_sheet.png")
+DEMO_FILES = ("demo.blend", "demo.mp4", "demo.bvh", "contact_sheet.png", "demo.log")
 
 
 def cmd_demo(args=None) -> int:

@@ -194,13 +194,14 @@ def say(*args, err: bool = False, **kwargs) -> None:
 
 class _Progress:
     """One progress line for a stage: rewritten in place on a terminal; elsewhere (a log, a
-    pipe) a plain line at most every 10 s and one at the end."""
+    pipe) a plain line at the first update, then at most every 10 s, and one at the end."""
 
     def __init__(self, stage: str, unit: str = ""):
         self.stage, self.unit = stage, unit
         self.tty = CONSOLE.out.isatty()
         self.t0 = self.last = time.monotonic()
         self.width = 0
+        self.updates = 0
 
     def _line(self, done: float, total: float) -> str:
         if self.unit:
@@ -218,10 +219,12 @@ class _Progress:
             text = self._line(done, total)
             say("\r" + text.ljust(self.width), end="")
             self.width = len(text)
-        elif now - self.last >= 10.0 and done < total:
+        elif (self.updates == 0 or now - self.last >= 10.0) and done < total:
             say(self._line(done, total))
         else:
+            self.updates += 1
             return
+        self.updates += 1
         self.last = now
 
     def close(self, note: str = "") -> None:

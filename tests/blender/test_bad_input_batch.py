@@ -95,6 +95,9 @@ CASES = {
     "resolution huge": (gen("--resolution", "100000x100000"), "--resolution|7680"),
     "resolution text": (gen("--resolution", "big"), "--resolution|640x360"),
     "engine unknown": (gen("--engine", "POVRAY"), "--engine|invalid choice"),
+    "quality unknown": (gen("--quality", "ultra", "--preview", "p.mp4"), "--quality|draft, standard, high|'ultra'"),
+    "quality samples outside Blender's range": (gen("--quality", "64"), "--quality|5, 8, 11, 16 or 32|'64'"),
+    "quality empty": (gen("--quality", ""), "--quality"),
     "bones unknown": (gen("--bones", "LEGS"), "--bones|invalid choice"),
     "audio missing": (gen(audio="missing.wav"), "--audio|missing.wav|not found"),
     "audio is a directory": (gen(audio="dir.wav"), "--audio|is a directory"),
@@ -195,7 +198,8 @@ def test_a_good_run_leaves_only_its_outputs(folder):
     done = run_batch(folder, gen("--bvh", "o.bvh"))
     assert done.returncode == 0, done.stderr[-2000:]
     after = snapshot(folder)
-    assert set(after) == set(before)
+    assert set(after) == set(before) | {"o.log"}  # o.log: Blender's own messages of the run
+    assert b"User property type" in after["o.log"]  # the FBX importer's, not on the terminal
     assert after["o.bvh"].startswith(b"HIERARCHY")
     bpy.ops.wm.open_mainfile(filepath=str(folder / "o.blend"))  # a whole .blend with the keys
     assert any(o.type == "ARMATURE" and o.animation_data and o.animation_data.action for o in bpy.data.objects)

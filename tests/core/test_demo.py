@@ -88,3 +88,16 @@ def test_demo_bvh_is_genea_compatible(demo):
     assert motion.n_frames == pytest.approx(12.0 * 20, abs=3)
     pos = bvh.upper_body_positions(motion)
     assert pos.std(axis=0).max() > 0.5  # it moves (cm)
+
+
+def test_demo_output_is_a_few_progress_lines_and_blenders_messages_go_to_a_log(demo):
+    """What a user sees while waiting: a line per stage, none of Blender's per-frame lines,
+    the FBX importer's warnings or Mesa's EGL errors (those are in demo.log, which it names)."""
+    folder, stdout = demo
+    lines = stdout.splitlines()
+    assert len(lines) <= 15, stdout
+    for noise in ("Video append frame", "User property type", "EGL Error", "%generating"):
+        assert noise not in stdout, noise
+    assert any(ln.startswith("rendering 640x360 standard: done in") for ln in lines), stdout
+    assert f"Blender's messages: {folder / 'demo.log'}" in stdout
+    assert "Video append frame" in (folder / "demo.log").read_text()

@@ -366,6 +366,12 @@ BAD = [
      r"\[\[segments\]\] 1: unknown key 'strat_s'"),
     ("no lead-in room", lambda t: t.replace("start_s = 10.0", "start_s = 0.2"),
      r"start_s = 0\.2 s leaves no room for the 0\.5 s lead-in"),
+    ("unknown quality", lambda t: t.replace("fps = 20", 'fps = 20\nquality = "ultra"'),
+     r"\[render\]: quality must be draft, standard, high or a sample count of 5, 8, 11, 16 or 32, got 'ultra'"),
+    ("samples outside Blender's range", lambda t: t.replace("fps = 20", "fps = 20\nquality = 64"),
+     r"\[render\]: quality must be .* 32, got 64"),
+    ("quality of the wrong type", lambda t: t.replace("fps = 20", "fps = 20\nquality = true"),
+     r"\[render\]: quality must be .*, got True"),
 ]
 
 
@@ -405,3 +411,33 @@ def test_mismatched_needs_two_segments(tmp_path, model_dir):
     one = f'[[segments]]\naudio = "{WAV}"\nbvh = "{BVH}"\nstart_s = 10.0\nend_s = 18.0\n'
     with pytest.raises(StudyError, match=r"condition M \(mismatched\): needs at least two segments"):
         stimuli.load_plan(write_plan(tmp_path, plan_text(model_dir, segments=one)))
+
+
+def test_a_study_records_its_render_quality_and_refuses_to_resume_with_another(tmp_path, model_dir):
+    """Every video of a study has the anti-aliasing its jobs.json records (the default is
+    'standard'); the same folder written again with another quality is refused with one line
+    naming both, and its files stay as they were."""
+    out = tmp_path / "study"
+    plan = write_plan(tmp_path, plan_text(model_dir))
+    stimuli.write_study(plan, out, report=lambda *_: None)
+    jobs = stimuli.read_jobs(out / "jobs.json")
+    assert {j["render"]["quality"] for j in jobs} == {"standard"}
+    stimuli.write_study(plan, out, report=lambda *_: None)  # a resume with the same plan is fine
+    high = write_plan(tmp_path, plan_text(model_dir).replace("fps = 20", 'fps = 20\nquality = "high"'), "high.toml")
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    done = subprocess.run([sys.executable, "-m", "ddcccae_core", "plan", str(high), "--out", str(out)],
+                          cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+    assert "started with render quality 'standard'" in done.stderr and "now says 'high'" in done.stderr
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    # A job list from before the setting: its videos have Blender's default 8 samples.
+    data = json.loads((out / "jobs.json").read_text())
+    for job in data["jobs"]:
+        del job["render"]["quality"]
+    (out / "jobs.json").write_text(json.dumps(data))
+    with pytest.raises(StudyError, match="started with render quality 'high', the plan now says 'standard'"):
+        stimuli.write_study(plan, out, report=lambda *_: None)
+    stimuli.write_study(high, out, report=lambda *_: None)
+    # A sample count is a quality of its own, stored as Blender's enum value.
+    sixteen = write_plan(tmp_path, plan_text(model_dir).replace("fps = 20", "fps = 20\nquality = 16"), "16.toml")
+    assert stimuli.load_plan(sixteen).render["quality"] == "16"
