@@ -184,6 +184,14 @@ def set_ffmpeg_output(scene: bpy.types.Scene, *, container: str = 'MPEG4', codec
     ffmpeg.audio_channels = audio_channels
 
 
+#: The Anti-Aliasing node's edge threshold and contrast limit, the same on every version: the
+#: defaults differ (4.2: 1.0 and 0.2, which leave most edges jagged; 5.0: 0.2 and 2.0). 0.1
+#: finds more of the character's edges for the same cost (SSIM against 8 samples, glTF robot
+#: preview: 0.9918 at 4.2's default, 0.9931 at 0.2, 0.9942 at 0.1).
+SMAA_THRESHOLD = 0.1
+SMAA_CONTRAST_LIMIT = 2.0
+
+
 def antialias_compositor(scene: bpy.types.Scene):
     """Make ``scene``'s compositor run Blender's Anti-Aliasing node (SMAA, on the CPU) on its
     render, replacing whatever compositing it had. Returns the node group made for it on
@@ -208,6 +216,11 @@ def antialias_compositor(scene: bpy.types.Scene):
     layers = tree.nodes.new("CompositorNodeRLayers")
     layers.scene = scene
     aa = tree.nodes.new("CompositorNodeAntiAliasing")
+    if hasattr(aa, "threshold"):  # 4.2-4.5: node properties
+        aa.threshold, aa.contrast_limit = SMAA_THRESHOLD, SMAA_CONTRAST_LIMIT
+    else:  # 5.0: node inputs
+        aa.inputs["Threshold"].default_value = SMAA_THRESHOLD
+        aa.inputs["Contrast Limit"].default_value = SMAA_CONTRAST_LIMIT
     tree.links.new(layers.outputs["Image"], aa.inputs["Image"])
     tree.links.new(aa.outputs["Image"], out.inputs[0])
     scene.render.use_compositing = True
