@@ -247,7 +247,8 @@ def place_camera(cam_obj, box: tuple[Vector, Vector], aspect: float, margin: flo
 
 def render_preview(context, filepath, *, armature=None, resolution=(640, 360), fps=None,
                    engine="WORKBENCH", frame_start=None, frame_end=None, audio=True,
-                   use_scene_camera=False, quality=limits.DEFAULT_QUALITY, report=print, progress=None):
+                   use_scene_camera=False, quality=limits.DEFAULT_QUALITY, report=print, progress=None,
+                   threads=None):
     """Render ``context.scene`` to ``filepath`` (MP4, H.264, + AAC of the sound strips if
     ``audio`` and the Blender build has audio support).
 
@@ -259,6 +260,8 @@ def render_preview(context, filepath, *, armature=None, resolution=(640, 360), f
     own default, which earlier versions used) or a sample count of
     :data:`limits.RENDER_SAMPLES` as a string (see :func:`limits.check_quality`).
     progress: called as ``progress(done, total)`` (frames) after each frame is written.
+    threads: CPU threads for Blender's own share of the render (the compositor's SMAA);
+    None: one per core. Parallel renderers give each its share of the cores.
     Returns the written path. Raises RenderError on bad options.
     """
     scene = context.scene
@@ -311,6 +314,8 @@ def render_preview(context, filepath, *, armature=None, resolution=(640, 360), f
         # Workbench's anti-aliasing is most of a frame's cost (8 samples: ~6x the frame
         # without any); measured choices in docs/blender.md, "Render quality".
         copy.display.render_aa = render_aa
+        if threads:
+            r.threads_mode, r.threads = "FIXED", max(1, min(1024, int(threads)))
         if smaa and engine == "WORKBENCH":
             group = compat.antialias_compositor(copy)
         copy.frame_start, copy.frame_end = f0, f1

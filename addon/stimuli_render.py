@@ -234,6 +234,8 @@ def render_job(job: dict, out_dir, *, report=print) -> Path:
     render.render_preview(bpy.context, partial, armature=stage.armature, resolution=(width, height),
                           engine=r.get("engine", "WORKBENCH"), audio=with_audio,
                           quality=r.get("quality", LEGACY_QUALITY),  # a job without one predates it
+                          # The renderer's share of the cores, as its parent gave Mesa's llvmpipe.
+                          threads=int(os.environ["LP_NUM_THREADS"]) if os.environ.get("LP_NUM_THREADS", "").isdigit() else None,
                           use_scene_camera=True, report=lambda *_: None)
     wav.unlink(missing_ok=True)
     if not video.is_complete(partial, duration_s=n_frames / fps, with_audio=with_audio, fps=fps):
