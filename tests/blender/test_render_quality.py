@@ -150,10 +150,10 @@ def test_batch_generate_shows_a_few_progress_lines_and_logs_blenders_messages(tm
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     lines = done.stdout.splitlines()
     assert len(lines) <= 10 and not done.stderr.strip(), done.stdout + done.stderr
-    for noise in ("Append frame", "User property type", "EGL Error"):
-        assert noise not in done.stdout + done.stderr
+    for noise in ("append frame", "user property type", "egl error"):  # 4.2: "Append frame N"
+        assert noise not in (done.stdout + done.stderr).lower()
     assert any(ln.startswith("rendering 320x180 draft: done in") for ln in lines), done.stdout
     assert f"Blender's messages: {tmp_path / 'o.log'}" in lines
     log = (tmp_path / "o.log").read_text()
-    assert "Append frame" in log and "User property type" in log  # 4.2 says "Append frame N"
+    assert "append frame" in log.lower() and "User property type" in log
     assert sorted(p.name for p in tmp_path.iterdir()) == ["o.blend", "o.log", "o.mp4"]
