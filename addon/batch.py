@@ -351,8 +351,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="preview size, e.g. 640x360 (even, %d to %d each)" % RESOLUTION_RANGE)
     g.add_argument("--engine", choices=["WORKBENCH", "EEVEE", "CYCLES"], default="WORKBENCH")
     g.add_argument("--quality", type=_LIMITS.check_quality, default=_LIMITS.DEFAULT_QUALITY,
-                   help="preview anti-aliasing: draft (none), standard (FXAA, default), high (8 samples, "
-                        "the look of earlier versions) or a sample count of %s"
+                   help="preview anti-aliasing: draft (none), standard (SMAA after an unsampled render, "
+                        "default), high (8 samples, the look of earlier versions) or a sample count of %s"
                         % ", ".join(map(str, _LIMITS.RENDER_SAMPLES)))
     st = sub.add_parser("stimuli", help="render every stimulus of a study plan (MUSHRA-style test)")
     st.add_argument("plan", help="study plan TOML (see presets/stimuli/example.toml)")
@@ -672,7 +672,8 @@ def cmd_stimuli(args) -> int:
         f"{len(pending)} to render with {args.jobs} process(es) at quality {quality}")
     cmd = _worker_command(bpy, out)
     log = out / ("blender.log" if n == 1 else f"blender-shard{i}of{n}.log")
-    log.write_text("")
+    with open(log, "a", encoding="utf-8") as f:  # appended: a resumed study keeps the earlier runs' messages
+        f.write(f"===== batch.py stimuli {plan} (shard {i}/{n}), {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
     progress = _Progress(f"stimuli, shard {i}/{n}", "videos rendered")
     already = total - len(pending)
     env = dict(os.environ)

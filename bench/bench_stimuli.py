@@ -162,19 +162,27 @@ def main() -> int:
                 s = 1.0 if q == "high" else ssim(outs[q], outs["high"])
                 print(f"  {name:24} {q:9} {m[q]:9.1f}s {m[q] / m['high']:7.2f}x {s:13.4f}")
 
-        # 3. Throughput at the default quality: 4 stimuli with one process, then with two.
+        # 3. Throughput at the default quality: 4 stimuli with one process, then with two; with
+        # the default thread policy (each renderer gets cores / --jobs threads), then with one
+        # thread per job in both runs (process scaling alone).
         many = tmp / "many.toml"
         many.write_text(plan_text(args.seconds, 4, "standard"))
-        t1s, t2s = [], []
-        for k in range(args.repeats):
-            t1s.append(timed_run(stimuli_cmd(many, tmp / f"serial{k}", 1)))
-            t2s.append(timed_run(stimuli_cmd(many, tmp / f"parallel{k}", 2)))
-        t1, t2 = statistics.median(t1s), statistics.median(t2s)
-        print(f"4 stimuli of {args.seconds:g} s at quality standard:")
-        print(f"  --jobs 1 {t1:7.1f} s   --jobs 2 {t2:7.1f} s   throughput {t1 / t2:5.2f}x (target >= 1.70)")
-        print(f"  projected {args.videos} videos of {args.seconds:g} s with --jobs 2: "
+        t2_default = None
+        for label, env in (("default threads", {}), ("1 thread per job", {"LP_NUM_THREADS": "1"})):
+            t1s, t2s = [], []
+            for k in range(args.repeats):
+                t1s.append(timed_run(stimuli_cmd(many, tmp / f"serial{k}{len(env)}", 1), env))
+                t2s.append(timed_run(stimuli_cmd(many, tmp / f"parallel{k}{len(env)}", 2), env))
+            t1, t2 = statistics.median(t1s), statistics.median(t2s)
+            t2_default = t2 if t2_default is None else t2_default
+            print(f"4 stimuli of {args.seconds:g} s at quality standard, {label}:")
+            print(f"  --jobs 1 {t1:7.1f} s   --jobs 2 {t2:7.1f} s   throughput {t1 / t2:5.2f}x (target >= 1.70)")
+        t2 = t2_default
+        print(f"projected {args.videos} videos of {args.seconds:g} s with --jobs 2 (default threads): "
               f"{args.videos * t2 / 4 / 60:.0f} min (target <= 60); at quality high "
               f"(same scaling, from part 1): {args.videos * t2 / 4 * med['high'] / med['standard'] / 60:.0f} min")
+        print(f"load average at the end: {', '.join(f'{v:.1f}' for v in os.getloadavg())} "
+              f"on {os.cpu_count()} cores (other work on the machine slows the parallel runs most)")
     return 0
 
 
