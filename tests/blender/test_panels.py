@@ -54,7 +54,7 @@ def test_panel_shows_settings_bone_map_model_and_buttons(panels, which, genea202
     assert ops == ["ddcccae.generate_gestures", "ddcccae.export_bvh", "ddcccae.render_preview"]
     props = {x for k, x in log if k == "prop"}
     assert {"sound_strip", "armature", "bones", "amplitude", "smoothing", "keep_previous",
-            "style", "library_choice", "library_file", "variety"} <= props
+            "style", "library_choice", "library_file", "variety", "render_quality"} <= props
     labels = [x for k, x in log if k == "label"]
     assert "Bone map: Trinity / GENEA 2020, 45/45 joints (unmapped: none)" in labels
     assert any(t.startswith("Model: bundled") for t in labels)

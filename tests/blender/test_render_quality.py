@@ -157,3 +157,18 @@ def test_batch_generate_shows_a_few_progress_lines_and_logs_blenders_messages(tm
     log = (tmp_path / "o.log").read_text()
     assert "append frame" in log.lower() and "User property type" in log
     assert sorted(p.name for p in tmp_path.iterdir()) == ["o.blend", "o.log", "o.mp4"]
+
+
+def test_render_preview_button_renders_at_the_panels_quality(extension, genea2020_rig, tmp_path):
+    """The panel's Quality reaches the render the Render Preview button makes; default standard."""
+    scene = bpy.context.scene
+    scene.frame_start, scene.frame_end = 1, 3
+    assert scene.ddcccae.render_quality == "standard"
+    seen = []
+    for quality in ("draft", "high"):
+        scene.ddcccae.render_quality = quality
+        with SettingsSpy() as spy:
+            assert bpy.ops.ddcccae.render_preview(filepath=str(tmp_path / f"{quality}.mp4"),
+                                                  resolution_x=160, resolution_y=90) == {"FINISHED"}
+        seen.append(spy.seen[0][0])
+    assert seen == ["OFF", "8"]
