@@ -227,6 +227,12 @@ class _Progress:
         self.updates += 1
         self.last = now
 
+    def note(self, message: str) -> None:
+        """A line of its own while the stage runs (on a terminal: over the progress line,
+        which the next update writes again below it)."""
+        say(("\r" + message.ljust(self.width)) if self.tty else message)
+        self.width = 0
+
     def close(self, note: str = "") -> None:
         text = f"{self.stage}: done in {time.monotonic() - self.t0:.1f} s{note}"
         say(("\r" + text.ljust(self.width)) if self.tty else text)
@@ -542,10 +548,10 @@ def cmd_generate(args) -> int:
     if strip_audio.has_audio_support():
         strip = _sound_strip(bpy, compat, scene, paths.audio, start)
         job = generate.generate_gestures(bpy.context, armature=armature, strip=strip,
-                                         options=options, progress=progress, report=say)
+                                         options=options, progress=progress, report=generating.note)
     else:
         job = generate.generate_gestures(bpy.context, armature=armature, audio_path=str(paths.audio),
-                                         options=options, progress=progress, report=say)
+                                         options=options, progress=progress, report=generating.note)
     generating.close()
     first, last = job.action.frame_range
     if last > FRAME_RANGE[1]:
