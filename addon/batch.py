@@ -86,7 +86,8 @@ def _addon(name: str):
 _LIMITS = _core("limits")
 FPS_RANGE = (_LIMITS.FPS_MIN, _LIMITS.FPS_MAX)  # frames per second
 AMPLITUDE_RANGE = (0.0, 10.0)  # motion scale around the mean pose
-FRAME_RANGE = (0, 1_048_574)  # first keyed frame; the last one must fit too
+FRAME_RANGE = (0, 1_048_574)  # a scene frame; the last keyed one must fit too
+START_FRAME_RANGE = (_LIMITS.START_FRAME_MIN, _LIMITS.START_FRAME_MAX)  # negative frames are Blender's too
 RESOLUTION_RANGE = (16, _LIMITS.MAX_RESOLUTION)  # preview width and height, pixels, even
 JOBS_RANGE = (1, 64)  # renderer processes at once (each a Blender of ~0.3-1 GB)
 #: A stimulus job whose renderer process dies (a signal, or an exit without an ``error:``
@@ -146,6 +147,102 @@ class _Run:
 RUN = _Run()
 
 
+class _Console:
+    """The user's terminal, kept apart from Blender's own messages (``Video append frame``,
+    the FBX importer's warnings, Mesa's ``EGL Error``), which :meth:`capture` sends to a log
+    file: Blender prints them from C and from Python to file descriptors 1 and 2, so those
+    are redirected and the user's messages go to duplicates of the original ones."""
+
+    def __init__(self):
+        self.log: Path | None = None
+
+    @property
+    def out(self):
+        return getattr(self, "_out", sys.stdout)
+
+    @property
+    def err(self):
+        return getattr(self, "_err", sys.stderr)
+
+    def capture(self, log: Path) -> None:
+        """From now on fds 1 and 2 (and sys.stdout/stderr) write to ``log``. Not with
+        DDCCCAE_DEBUG set, which shows everything as it comes."""
+        if os.environ.get("DDCCCAE_DEBUG") or self.log is not None:
+            return
+        sys.stdout.flush()
+        sys.stderr.flush()
+        self._out = os.fdopen(os.dup(1), "w", buffering=1, encoding="utf-8", errors="replace")
+        self._err = os.fdopen(os.dup(2), "w", buffering=1, encoding="utf-8", errors="replace")
+        fd = os.open(RUN.add_file(log), os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        os.dup2(fd, 1)
+        os.dup2(fd, 2)
+        os.close(fd)
+        self.log = log
+
+    def flush_log(self) -> None:
+        """Write out what Blender's C code still buffers for the log (os._exit would drop it)."""
+        with contextlib.suppress(Exception):
+            sys.stdout.flush()
+            sys.stderr.flush()
+            import ctypes
+
+            ctypes.CDLL(None).fflush(None)
+
+
+CONSOLE = _Console()
+
+
+def say(*args, err: bool = False, **kwargs) -> None:
+    """print() to the user (not to Blender's log)."""
+    print(*args, file=CONSOLE.err if err else CONSOLE.out, flush=True, **kwargs)
+
+
+class _Progress:
+    """One progress line for a stage: rewritten in place on a terminal; elsewhere (a log, a
+    pipe) a plain line at the first update, then at most every 10 s, and one at the end."""
+
+    def __init__(self, stage: str, unit: str = ""):
+        self.stage, self.unit = stage, unit
+        self.tty = CONSOLE.out.isatty()
+        self.t0 = self.last = time.monotonic()
+        self.width = 0
+        self.updates = 0
+
+    def _line(self, done: float, total: float) -> str:
+        if self.unit:
+            text = f"{self.stage}: {done:.0f}/{total:.0f} {self.unit}"
+        else:
+            text = f"{self.stage}: {100 * done / max(total, 1e-9):3.0f} %"
+        elapsed = time.monotonic() - self.t0
+        if 0 < done < total and elapsed > 1.0:
+            text += f", about {elapsed / done * (total - done):.0f} s left"
+        return text
+
+    def update(self, done: float, total: float) -> None:
+        now = time.monotonic()
+        if self.tty:
+            text = self._line(done, total)
+            say("\r" + text.ljust(self.width), end="")
+            self.width = len(text)
+        elif (self.updates == 0 or now - self.last >= 10.0) and done < total:
+            say(self._line(done, total))
+        else:
+            self.updates += 1
+            return
+        self.updates += 1
+        self.last = now
+
+    def note(self, message: str) -> None:
+        """A line of its own while the stage runs (on a terminal: over the progress line,
+        which the next update writes again below it)."""
+        say(("\r" + message.ljust(self.width)) if self.tty else message)
+        self.width = 0
+
+    def close(self, note: str = "") -> None:
+        text = f"{self.stage}: done in {time.monotonic() - self.t0:.1f} s{note}"
+        say(("\r" + text.ljust(self.width)) if self.tty else text)
+
+
 def _import_bpy():
     """``import bpy``, and note Blender's session temporary folder (``blender_XXXXXX`` in the
     system temp dir), which Blender removes only on its own clean exit and this script's
@@ -185,8 +282,8 @@ def _watch_signals() -> None:
         with RUN.lock:  # held to the end: the main thread makes nothing new after the clean-up
             RUN.cleanup()
             with contextlib.suppress(Exception):
-                print(flush=True)  # ends a "generating: … %" progress line
-            print(word, file=sys.stderr, flush=True)
+                say()  # ends a progress line
+            say(word, err=True)
             os._exit(status)
 
     threading.Thread(target=watch, name="batch-signal-watch", daemon=True).start()
@@ -249,7 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--bone-map", default="", help="bone map preset name or .json file (default: auto-detect)")
     g.add_argument("--fps", type=float, help="scene frame rate, %g to %g (default: the scene's)" % FPS_RANGE)
     g.add_argument("--start-frame", type=float,
-                   help="first keyed frame, %d to %d (default: the scene start)" % FRAME_RANGE)
+                   help="first keyed frame, %d to %d (default: the scene start)" % START_FRAME_RANGE)
     g.add_argument("--amplitude", type=float, default=1.0,
                    help="motion scale around the mean pose, %g to %g (default 1)" % AMPLITUDE_RANGE)
     g.add_argument("--no-smoothing", action="store_true", help="skip the post-filter")
@@ -268,12 +365,18 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--resolution", type=_resolution, default=(640, 360),
                    help="preview size, e.g. 640x360 (even, %d to %d each)" % RESOLUTION_RANGE)
     g.add_argument("--engine", choices=["WORKBENCH", "EEVEE", "CYCLES"], default="WORKBENCH")
+    g.add_argument("--quality", type=_LIMITS.check_quality, default=_LIMITS.DEFAULT_QUALITY,
+                   help="preview anti-aliasing: draft (none), standard (SMAA after an unsampled render, "
+                        "default), high (8 samples, the look of earlier versions) or a sample count of %s"
+                        % ", ".join(map(str, _LIMITS.RENDER_SAMPLES)))
     sc = sub.add_parser("scene", help="several characters, each its own voice -> one .blend (+ MP4)")
     sc.add_argument("scene", help="scene file (TOML; see examples/dialogue.toml, docs/blender.md)")
     sc.add_argument("--out", required=True, help="the .blend to write")
     sc.add_argument("--preview", help="also render a preview MP4 of every character here")
     sc.add_argument("--resolution", type=_resolution, default=(640, 360),
                     help="preview size, e.g. 640x360 (even, %d to %d each)" % RESOLUTION_RANGE)
+    sc.add_argument("--quality", type=_LIMITS.check_quality, default=_LIMITS.DEFAULT_QUALITY,
+                    help="preview anti-aliasing: draft, standard (default) or high, as for generate")
     st = sub.add_parser("stimuli", help="render every stimulus of a study plan (MUSHRA-style test)")
     st.add_argument("plan", help="study plan TOML (see presets/stimuli/example.toml)")
     st.add_argument("--out", required=True, help="study folder: jobs, key, pages and videos/")
@@ -352,7 +455,7 @@ def check_generate(args) -> GeneratePaths:
     GestureError (OutputError for outputs) with one line naming the option."""
     errors = _core("errors")
     _in_range(args.fps, "--fps", *FPS_RANGE, " frames per second")
-    _in_range(args.start_frame, "--start-frame", *FRAME_RANGE)
+    _in_range(args.start_frame, "--start-frame", *START_FRAME_RANGE)
     _in_range(args.amplitude, "--amplitude", *AMPLITUDE_RANGE)
     width, height = args.resolution
     lo, hi = RESOLUTION_RANGE
@@ -363,9 +466,19 @@ def check_generate(args) -> GeneratePaths:
     if audio.stat().st_size == 0:
         raise errors.GestureError(f"--audio {audio}: the file is empty")
     blend = _input_file(args.blend, "--blend", (".blend",)) if args.blend else None
+    rig_files = _core("rig_files")
+    if blend:
+        try:
+            rig_files.check_blend(blend)
+        except rig_files.RigFileError as err:
+            raise errors.GestureError(f"--blend {err}") from None
     rig_file = None
     if Path(args.rig).suffix.lower() in RIG_SUFFIXES:
         rig_file = _input_file(args.rig, "--rig", RIG_SUFFIXES)
+        try:  # a broken or hostile file never reaches Blender's importer (an FBX of random bytes
+            rig_files.check_rig_file(rig_file)  # made it allocate 8 GB)
+        except rig_files.RigFileError as err:
+            raise errors.GestureError(f"--rig {err}") from None
     elif not args.rig.strip():
         raise errors.GestureError("--rig: give an armature object name or a rig file")
     inputs = [audio, blend, rig_file]
@@ -426,6 +539,12 @@ def _sound_strip(bpy, compat, scene, audio: Path, frame: int):
 
 def cmd_generate(args) -> int:
     paths = check_generate(args)
+    # Blender's own messages go to <out>.log beside the .blend (a temporary name until the
+    # run has succeeded, like every output).
+    log = paths.out.with_suffix(".log")
+    paths.out.parent.mkdir(parents=True, exist_ok=True)  # every check has passed
+    log_tmp = paths.out.parent / f".{log.name}.{os.getpid()}.tmp"
+    CONSOLE.capture(log_tmp)
     bpy = _import_bpy()
     generate, compat, strip_audio = _addon("generate"), _addon("compat"), _addon("strip_audio")
     errors = _core("errors")
@@ -450,17 +569,19 @@ def cmd_generate(args) -> int:
         scene.render.fps, scene.render.fps_base = _addon("render").fps_fraction(args.fps)
     start = int(args.start_frame) if args.start_frame is not None else scene.frame_start
 
+    generating = _Progress("generating")
+
     def progress(fraction):
-        print(f"\rgenerating: {100 * fraction:5.1f} %", end="", flush=True)
+        generating.update(fraction, 1.0)
 
     if strip_audio.has_audio_support():
         strip = _sound_strip(bpy, compat, scene, paths.audio, start)
         job = generate.generate_gestures(bpy.context, armature=armature, strip=strip,
-                                         options=options, progress=progress)
+                                         options=options, progress=progress, report=generating.note)
     else:
         job = generate.generate_gestures(bpy.context, armature=armature, audio_path=str(paths.audio),
-                                         options=options, progress=progress)
-    print()
+                                         options=options, progress=progress, report=generating.note)
+    generating.close()
     first, last = job.action.frame_range
     if last > FRAME_RANGE[1]:
         raise errors.GestureError(f"the motion ends at frame {last:.0f}, past Blender's last frame "
@@ -475,12 +596,23 @@ def cmd_generate(args) -> int:
         if paths.bvh:
             _core("bvh_export").write_positions_bvh(output(paths.bvh), job.positions(), fps=20.0)
         if paths.preview:
+            rendering = _Progress(f"rendering {args.resolution[0]}x{args.resolution[1]} {args.quality}",
+                                  "frames")
             _addon("render").render_preview(bpy.context, output(paths.preview), armature=armature,
-                                            resolution=args.resolution, engine=args.engine)
+                                            resolution=args.resolution, engine=args.engine,
+                                            quality=args.quality, report=lambda *_: None,
+                                            progress=rendering.update)
+            rendering.close()
     for path in (paths.out, paths.bvh, paths.preview):
         if path:
-            print(f"wrote {path}")
-    print(f"done in {time.monotonic() - t0:.1f} s")
+            say(f"wrote {path}")
+    if CONSOLE.log is not None:
+        CONSOLE.flush_log()
+        with RUN.lock:
+            os.replace(log_tmp, log)
+            RUN.files.discard(log_tmp)
+        say(f"Blender's messages: {log}")
+    say(f"done in {time.monotonic() - t0:.1f} s")
     return 0
 
 
@@ -533,6 +665,10 @@ def _place(bpy, objects, location, rotation_deg) -> None:
 
 def cmd_scene(args) -> int:
     plan, out, preview = check_scene(args)
+    log = out.with_suffix(".log")  # Blender's own messages, as for generate
+    out.parent.mkdir(parents=True, exist_ok=True)  # every check has passed
+    log_tmp = out.parent / f".{log.name}.{os.getpid()}.tmp"
+    CONSOLE.capture(log_tmp)
     bpy = _import_bpy()
     generate, compat, strip_audio, scene_mod = (_addon("generate"), _addon("compat"),
                                                 _addon("strip_audio"), _addon("scene"))
@@ -565,12 +701,14 @@ def cmd_scene(args) -> int:
         else:
             jobs.append(scene_mod.Pair(armature, options, audio_path=str(c.audio), label=f"character {c.name!r}"))
 
-    def progress(fraction):
-        print(f"\rgenerating: {100 * fraction:5.1f} %", end="", flush=True)
+    generating = _Progress(f"generating {len(jobs)} characters")
 
-    job = scene_mod.generate_scene(bpy.context, jobs, report=print, progress=progress,
+    def progress(fraction):
+        generating.update(fraction, 1.0)
+
+    job = scene_mod.generate_scene(bpy.context, jobs, report=generating.note, progress=progress,
                                    look_at_speaker=plan.look_at_speaker)
-    print()
+    generating.close()
     first = min(a.frame_range[0] for a in (j.action for j in job.jobs))
     last = max(a.frame_range[1] for a in (j.action for j in job.jobs))
     scene.frame_start, scene.frame_end = int(first), int(round(last))
@@ -581,12 +719,21 @@ def cmd_scene(args) -> int:
         except RuntimeError as err:
             raise _core("errors").OutputError(f"cannot write {out}: {str(err).strip().splitlines()[0]}") from None
         if preview:
+            rendering = _Progress(f"rendering {args.resolution[0]}x{args.resolution[1]} {args.quality}", "frames")
             _addon("render").render_preview(bpy.context, output(preview), armatures=armatures,
-                                            resolution=args.resolution)
+                                            resolution=args.resolution, quality=args.quality,
+                                            report=lambda *_: None, progress=rendering.update)
+            rendering.close()
     for path in (out, preview):
         if path:
-            print(f"wrote {path}")
-    print(f"done in {time.monotonic() - t0:.1f} s")
+            say(f"wrote {path}")
+    if CONSOLE.log is not None:
+        CONSOLE.flush_log()
+        with RUN.lock:
+            os.replace(log_tmp, log)
+            RUN.files.discard(log_tmp)
+        say(f"Blender's messages: {log}")
+    say(f"done in {time.monotonic() - t0:.1f} s")
     return 0
 
 
@@ -676,9 +823,15 @@ def cmd_stimuli(args) -> int:
 
     pending = [j for j in jobs if not complete(j)]
     total = len(jobs)
-    print(f"stimuli: shard {i}/{n}: {total} jobs, {total - len(pending)} already complete, "
-          f"{len(pending)} to render with {args.jobs} process(es)", flush=True)
+    quality = jobs[0]["render"]["quality"] if jobs else "-"
+    say(f"stimuli: shard {i}/{n}: {total} jobs, {total - len(pending)} already complete, "
+        f"{len(pending)} to render with {args.jobs} process(es) at quality {quality}")
     cmd = _worker_command(bpy, out)
+    log = out / ("blender.log" if n == 1 else f"blender-shard{i}of{n}.log")
+    with open(log, "a", encoding="utf-8") as f:  # appended: a resumed study keeps the earlier runs' messages
+        f.write(f"===== batch.py stimuli {plan} (shard {i}/{n}), {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
+    progress = _Progress(f"stimuli, shard {i}/{n}", "videos rendered")
+    already = total - len(pending)
     env = dict(os.environ)
     # Share the cores between the renderers instead of oversubscribing them: Mesa's software
     # OpenGL (llvmpipe, what Workbench uses without a GPU) starts a thread per core in every
@@ -698,8 +851,11 @@ def cmd_stimuli(args) -> int:
             # and go with it even when the renderer is killed.
             tmpdir = RUN.add_dir(tempfile.mkdtemp(prefix=f"ddcccae-render-{job['id']}-"))
             partial = tuple(RUN.add_file(out / ".partial" / f"{job['id']}{ext}") for ext in (".mp4", ".wav"))
-            proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                    text=True, env=dict(env, TMPDIR=str(tmpdir)))
+            # Its output into a file, not a pipe: Blender prints a line per frame, and a pipe
+            # nobody reads until the exit fills up (64 KiB) and stalls a long render.
+            with open(tmpdir / "output.log", "w+b") as output:
+                proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=output, stderr=subprocess.STDOUT,
+                                        text=True, env=dict(env, TMPDIR=str(tmpdir)))
             RUN.procs.add(proc)
         proc.stdin.write(json.dumps(job))
         proc.stdin.close()
@@ -723,11 +879,9 @@ def cmd_stimuli(args) -> int:
             if proc.poll() is None:
                 continue
             running.remove(attempt)
-            # Small outputs (a job's log is a few lines), so reading after the exit cannot block.
-            proc.stdout.read()
-            stderr = proc.stderr.read()
-            proc.stdout.close()
-            proc.stderr.close()
+            stderr = (attempt.tmpdir / "output.log").read_text(encoding="utf-8", errors="replace")
+            with open(log, "a", encoding="utf-8") as f:  # Blender's messages, job by job
+                f.write(f"===== {job['id']} (attempt {attempt.number}, exit {proc.returncode})\n{stderr}\n")
             took = time.monotonic() - attempt.started
             error_line = next((ln for ln in reversed(stderr.splitlines()) if ln.startswith("error:")), None)
             status, note = "done", ""
@@ -742,8 +896,9 @@ def cmd_stimuli(args) -> int:
             elif error_line is None and attempt.number <= RETRIES:
                 how = _signal_name(proc.returncode) if proc.returncode < 0 else f"exit {proc.returncode}"
                 tail = "\n".join(f"    | {ln}" for ln in _stderr_tail(stderr))
-                print(f"[{finished}/{total}] {job['id']}: renderer died ({how}) after {took:.1f} s; "
-                      f"retrying ({attempt.number + 1} of {RETRIES + 1}); from its stderr:\n{tail}", flush=True)
+                say(("\n" if progress.tty else "")
+                    + f"[{finished}/{total}] {job['id']}: renderer died ({how}) after {took:.1f} s; "
+                      f"retrying ({attempt.number + 1} of {RETRIES + 1}); from its stderr:\n{tail}")
                 forget(attempt)
                 queue.insert(0, (job, attempt.number + 1))
                 continue
@@ -758,12 +913,18 @@ def cmd_stimuli(args) -> int:
             durations.append(took)
             left = len(queue) + len(running)
             eta = (sum(durations) / len(durations)) * left / args.jobs
-            print(f"[{finished}/{total}] {job['id']} {status} in {took:.1f} s{note}; about {eta:.0f} s left",
-                  flush=True)
-    print(f"stimuli: {total - len(failed)}/{total} complete in {time.monotonic() - t0:.1f} s -> {out / 'videos'}")
+            if progress.tty and not note and status == "done":  # in place: frames done, time left
+                progress.update(finished - already, len(pending))
+            else:
+                say(("\n" if progress.tty else "")
+                    + f"[{finished}/{total}] {job['id']} {status} in {took:.1f} s{note}; about {eta:.0f} s left")
+    if progress.tty:
+        say()
+    say(f"stimuli: {total - len(failed)}/{total} complete in {time.monotonic() - t0:.1f} s -> {out / 'videos'}")
+    say(f"Blender's messages: {log}")
     if failed:
         for line in failed:
-            print(f"failed: {line}", file=sys.stderr)
+            say(f"failed: {line}", err=True)
         raise StimuliFailed(f"{len(failed)} of {total} stimuli failed")
     return 0
 
@@ -798,12 +959,12 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(_argv() if argv is None else argv)
         return COMMANDS[args.command](args)
     except KeyboardInterrupt:  # only before the watcher runs, or when main() is called in a thread
-        print("interrupted", file=sys.stderr)
+        say("interrupted", err=True)
         return 130
     except Exception as err:
         if os.environ.get("DDCCCAE_DEBUG"):
             raise
-        print(f"error: {_one_line(err)}", file=sys.stderr)
+        say(f"error: {_one_line(err)}", err=True)
         return 2 if isinstance(err, (UsageError, _core("errors").GestureError)) else 1
     finally:
         RUN.cleanup()

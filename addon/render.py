@@ -28,6 +28,7 @@ import bpy
 import numpy as np
 from mathutils import Matrix, Vector
 
+from ..ddcccae_core import limits
 from ..ddcccae_core.errors import GestureError
 from . import compat
 
@@ -246,16 +247,24 @@ def place_camera(cam_obj, box: tuple[Vector, Vector], aspect: float, margin: flo
 
 def render_preview(context, filepath, *, armature=None, resolution=(640, 360), fps=None,
                    engine="WORKBENCH", frame_start=None, frame_end=None, audio=True,
-                   use_scene_camera=False, report=print, armatures=None):
+                   use_scene_camera=False, quality=limits.DEFAULT_QUALITY, report=print, progress=None,
+                   threads=None, armatures=None):
     """Render ``context.scene`` to ``filepath`` (MP4, H.264, + AAC of the sound strips if
     ``audio`` and the Blender build has audio support).
 
     resolution: (width, height) pixels, both even. fps: output frame rate (default: the
     scene's; a different rate keeps the animation's timing via frame remapping).
     engine: 'WORKBENCH' (default), 'EEVEE' or 'CYCLES'. frame_start/frame_end: default the
-    scene range. armatures: several characters to frame together (a scene with several
-    speakers: the box holding every character's). Returns the written path. Raises
-    RenderError on bad options.
+    scene range. quality: Workbench's anti-aliasing, 'draft' (none), 'standard' (the
+    compositor's SMAA on a render without any, the default), 'high' (8 samples, Blender's
+    own default, which earlier versions used) or a sample count of
+    :data:`limits.RENDER_SAMPLES` as a string (see :func:`limits.check_quality`).
+    progress: called as ``progress(done, total)`` (frames) after each frame is written.
+    threads: CPU threads for Blender's own share of the render (the compositor's SMAA);
+    None: one per core. Parallel renderers give each its share of the cores.
+    armatures: several characters to frame together (a scene with several speakers: the
+    box holding every character's). Returns the written path. Raises RenderError on bad
+    options.
     """
     scene = context.scene
     width, height = (int(v) for v in resolution)
@@ -263,6 +272,10 @@ def render_preview(context, filepath, *, armature=None, resolution=(640, 360), f
         raise RenderError(f"resolution must be even and at least 16×16 pixels, got {width}×{height}")
     if engine not in ENGINES:
         raise RenderError(f"unknown render engine {engine!r}; choose one of {', '.join(ENGINES)}")
+    try:
+        render_aa, smaa = limits.render_settings(quality)
+    except GestureError as err:
+        raise RenderError(str(err).replace("--quality", "quality", 1)) from None
     if armatures:
         armature = armatures[0]
     if armature is None:
@@ -289,7 +302,7 @@ def render_preview(context, filepath, *, armature=None, resolution=(640, 360), f
     copy = scene.copy()
     copy.name = f"{scene.name} (preview)"
     made = []
-    world = None
+    world = group = None
     try:
         for obj in hidden:
             obj.hide_render = True
@@ -302,6 +315,13 @@ def render_preview(context, filepath, *, armature=None, resolution=(640, 360), f
             copy.cycles.device = "CPU"
         r.resolution_x, r.resolution_y, r.resolution_percentage = width, height, 100
         r.use_stamp = False
+        # Workbench's anti-aliasing is most of a frame's cost (8 samples: ~6x the frame
+        # without any); measured choices in docs/blender.md, "Render quality".
+        copy.display.render_aa = render_aa
+        if threads:
+            r.threads_mode, r.threads = "FIXED", max(1, min(1024, int(threads)))
+        if smaa and engine == "WORKBENCH":
+            group = compat.antialias_compositor(copy)
         copy.frame_start, copy.frame_end = f0, f1
         if fps is not None and abs(float(fps) - scene_fps) > 1e-6:
             _retime(copy, scene_fps, float(fps))
@@ -323,11 +343,26 @@ def render_preview(context, filepath, *, armature=None, resolution=(640, 360), f
             copy.collection.objects.link(sun)
             sun.rotation_euler = (math.radians(50), 0, math.radians(30))
         report(f"rendering {copy.frame_end - copy.frame_start + 1} frames at {width}×{height} to {out}")
-        bpy.ops.render.render(animation=True, scene=copy.name)
+        total = copy.frame_end - copy.frame_start + 1
+        done = [0]
+
+        def frame_written(*_):
+            done[0] += 1
+            progress(min(done[0], total), total)
+
+        if progress is not None:
+            bpy.app.handlers.render_write.append(frame_written)
+        try:
+            bpy.ops.render.render(animation=True, scene=copy.name)
+        finally:
+            if frame_written in bpy.app.handlers.render_write:
+                bpy.app.handlers.render_write.remove(frame_written)
     finally:
         for obj, flag in hidden.items():
             obj.hide_render = flag
         bpy.data.scenes.remove(copy)
+        if group is not None:
+            bpy.data.node_groups.remove(group)
         if world is not None:
             bpy.data.worlds.remove(world)
         for obj in made:
