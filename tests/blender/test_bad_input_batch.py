@@ -8,7 +8,9 @@ system temp dir (``TMPDIR``), so that anything a run leaves behind shows.
 """
 
 import os
+import random
 import resource
+import struct
 import signal
 import subprocess
 import sys
@@ -40,6 +42,16 @@ def folder(tmp_path):
     (tmp_path / "dir.toml").mkdir()
     (tmp_path / "rig.bvh").write_bytes(b"HIERARCHY\n")
     (tmp_path / "garbage.fbx").write_bytes(b"this is not an FBX file\n" * 10)
+    # The FBX magic, version 7400 and 3000 random bytes (Blender's importer took 8 GB on it),
+    # the real character cut mid-way, an ASCII FBX, broken glTF/GLB, random bytes as a .blend
+    (tmp_path / "hostile.fbx").write_bytes(b"Kaydara FBX Binary  \x00\x1a\x00" + struct.pack("<I", 7400)
+                                           + random.Random(7).randbytes(3000))
+    real = GENEA2020_FBX.read_bytes()
+    (tmp_path / "cut.fbx").write_bytes(real[:len(real) // 2])
+    (tmp_path / "ascii.fbx").write_text("; FBX 7.4.0 project file\nFBXHeaderExtension:  {\n")
+    (tmp_path / "broken.gltf").write_text("{ not json")
+    (tmp_path / "cut.glb").write_bytes((FIXTURES / "rigs" / "RobotExpressive.glb").read_bytes()[:9000])
+    (tmp_path / "random.blend").write_bytes(random.Random(3).randbytes(4000))
     (tmp_path / "plan.toml").write_text("[study]\nname = 'x'\n")
     (tmp_path / "systmp").mkdir()
     return tmp_path
@@ -84,8 +96,8 @@ CASES = {
     "fps huge": (gen("--fps", "1e9"), "--fps|1 to 1000"),
     "fps nan": (gen("--fps", "nan"), "--fps"),
     "fps text": (gen("--fps", "fast"), "--fps|invalid"),
-    "start frame huge": (gen("--start-frame", "1e12"), "--start-frame|0 to 1048574"),
-    "start frame negative": (gen("--start-frame", "-1"), "--start-frame"),
+    "start frame huge": (gen("--start-frame", "1e12"), "--start-frame|-1048574 to 1048574"),
+    "start frame far negative": (gen("--start-frame", "-2e6"), "--start-frame|-1048574 to 1048574"),
     "start frame inf": (gen("--start-frame", "inf"), "--start-frame"),
     "amplitude inf": (gen("--amplitude", "inf"), "--amplitude|0 to 10"),
     "amplitude negative": (gen("--amplitude", "-1"), "--amplitude"),
@@ -134,8 +146,18 @@ CASES = {
     "plan without segments": (["stimuli", "plan.toml", "--out", "study"], "plan.toml"),
     # These get as far as Blender (bpy imported, its temp folder made): ~2 s each.
     "rig object not in the file": (gen(rig="NoSuchArmature"), "--rig|NoSuchArmature"),
-    "rig file that is not an FBX": (gen(rig="garbage.fbx"), "--rig|garbage.fbx"),
 }
+# Rig and .blend files whose structure is broken: refused from their structure before bpy is
+# imported (rig_files.py), so fast and small whatever their length fields say.
+CASES.update({
+    "rig file that is not an FBX": (gen(rig="garbage.fbx"), "--rig|garbage.fbx|not an FBX"),
+    "rig FBX with random records": (gen(rig="hostile.fbx"), "--rig|hostile.fbx|outside the file"),
+    "rig FBX cut mid-way": (gen(rig="cut.fbx"), "--rig|cut.fbx"),
+    "rig ASCII FBX": (gen(rig="ascii.fbx"), "--rig|ascii.fbx|ASCII FBX"),
+    "rig glTF that is not JSON": (gen(rig="broken.gltf"), "--rig|broken.gltf|JSON"),
+    "rig GLB cut off": (gen(rig="cut.glb"), "--rig|cut.glb|cut off"),
+    "blend of random bytes": (gen("--blend", "random.blend"), "--blend|random.blend|not a .blend"),
+})
 
 
 @pytest.mark.parametrize("name", list(CASES))
@@ -144,6 +166,23 @@ def test_bad_input_is_refused_with_one_line(folder, name):
     before = snapshot(folder)
     done = run_batch(folder, args)
     assert_refused(done, folder, before, 2, words)
+
+
+def test_a_hostile_fbx_is_refused_in_seconds_and_little_memory(folder):
+    """The 3 kB file that took Blender's importer 17 s and 8 GB: refused before any import."""
+    before = snapshot(folder)
+    t0 = time.monotonic()
+    # a small parent that reports its own child's peak memory (RUSAGE_CHILDREN of this
+    # process would include every Blender this test session started)
+    probe = ("import resource, subprocess, sys; r = subprocess.run(sys.argv[1:]); "
+             "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss); sys.exit(r.returncode)")
+    done = subprocess.run([sys.executable, "-c", probe, sys.executable, str(BATCH), *gen(rig="hostile.fbx")],
+                          cwd=folder, capture_output=True, text=True, timeout=300,
+                          env=dict(os.environ, TMPDIR=str(folder / "systmp")))
+    took = time.monotonic() - t0
+    peak_kb = int(done.stdout.strip().splitlines()[-1])
+    assert_refused(done, folder, before, 2, "--rig|hostile.fbx")
+    assert took < 60 and peak_kb < 1_000_000, (took, peak_kb)  # measured 0.3 s, 60 MB
 
 
 def test_a_failed_write_leaves_the_old_blend_whole(folder):
