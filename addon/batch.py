@@ -320,6 +320,11 @@ class StimuliFailed(Exception):
 
 
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        # a negative number is a value (--start-frame -2e6, --amplitude -1e30), refused by its range
+        self._negative_number_matcher = _LIMITS.NEGATIVE_NUMBER
+
     def error(self, message):  # argparse prints the usage and exits; one line is the rule here
         raise UsageError(f"{self.prog}: {message}")
 

@@ -28,7 +28,6 @@ damaged by a failed or interrupted run.
 from __future__ import annotations
 
 import argparse
-import re
 import signal
 import sys
 import threading
@@ -41,10 +40,6 @@ from .errors import GestureError
 from .files import check_output_dir, check_output_path, write_npy
 
 
-#: What argparse must read as a negative number, not an option: -3, -1.5, -.5, -1e30, -inf.
-NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|infinity|nan)$", re.IGNORECASE)
-
-
 class Parser(argparse.ArgumentParser):
     """argparse with the project's contract: a usage mistake is one ``error:`` line, exit 2
     (the default prints the whole usage text first). A negative number is a value
@@ -52,7 +47,7 @@ class Parser(argparse.ArgumentParser):
 
     def __init__(self, *args, **kw):
         super().__init__(*args, **kw)
-        self._negative_number_matcher = NEGATIVE_NUMBER
+        self._negative_number_matcher = limits.NEGATIVE_NUMBER
 
     def error(self, message: str):
         command = self.prog.removeprefix("python -m ddcccae_core").strip()

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import re
 
 from .errors import RangeError
 
@@ -59,6 +60,11 @@ PAUSE_SECONDS_MIN, PAUSE_SECONDS_MAX = 0.3, 10.0
 QUALITIES = {"draft": ("OFF", False), "standard": ("OFF", True), "high": ("8", False)}
 DEFAULT_QUALITY = "standard"
 RENDER_SAMPLES = (5, 8, 11, 16, 32)
+
+
+#: What a command line reads as a negative number, not an option (argparse's own pattern
+#: misses -1e30 and -inf): -3, -1.5, -.5, -1e30, -inf. Its range check then refuses it.
+NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|infinity|nan)$", re.IGNORECASE)
 
 
 def _fmt(v: float) -> str:
