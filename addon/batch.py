@@ -244,9 +244,16 @@ class _Progress:
 
 
 def _import_bpy():
-    """``import bpy``, and note Blender's session temporary folder (``blender_XXXXXX`` in the
-    system temp dir), which Blender removes only on its own clean exit and this script's
-    ``os._exit`` skips."""
+    """``import bpy``, and note Blender's session temporary folder (``blender_XXXXXX``),
+    which Blender removes only on its own clean exit and this script's ``os._exit`` skips.
+    Blender makes it inside a folder of this run's own (TMPDIR, set before the import), so
+    that an interrupt during the import, before Blender has said where it is, still removes it."""
+    import tempfile
+
+    if "bpy" not in sys.modules:
+        with RUN.lock:
+            own = RUN.add_dir(tempfile.mkdtemp(prefix="ddcccae-batch-"))
+        os.environ["TMPDIR"] = str(own)
     import bpy
 
     tempdir = getattr(bpy.app, "tempdir", "")
@@ -802,6 +809,17 @@ class _Attempt:
 
 
 def cmd_stimuli(args) -> int:
+    """:func:`_stimuli`, and the study's ``.partial`` folder removed when it is left empty
+    (a failed or refused run leaves no empty folder; a folder with another renderer's files
+    in it, a shard running beside this one, stays)."""
+    try:
+        return _stimuli(args)
+    finally:
+        with contextlib.suppress(OSError):
+            (Path(args.out).absolute() / ".partial").rmdir()
+
+
+def _stimuli(args) -> int:
     """Render every job of a study plan (or of one shard), ``--jobs`` at a time.
 
     A job whose renderer process dies (a signal, or an exit without an ``error:`` line) is
