@@ -235,6 +235,27 @@ def test_ctrl_c_during_the_preview_render_stops_at_once_and_keeps_the_old_files(
     assert not list((folder / "systmp").iterdir())
 
 
+@pytest.mark.parametrize("after", [0.2, 0.6, 1.5])
+def test_ctrl_c_while_blender_starts_leaves_no_temp_folder(folder, after):
+    """SIGINT while bpy is being imported (Blender makes its blender_XXXXXX session folder
+    then, before it says where): the run's own temp folder goes, Blender's with it."""
+    before = snapshot(folder)
+    env = dict(os.environ, TMPDIR=str(folder / "systmp"))
+    proc = subprocess.Popen([sys.executable, str(BATCH), *gen()], cwd=folder, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        time.sleep(after)
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode in (130, 0), proc.stderr.read()[-2000:]  # 0: it finished first
+    assert not list((folder / "systmp").iterdir())
+    if proc.returncode == 130:
+        assert snapshot(folder) == before
+
+
 def test_a_good_run_leaves_only_its_outputs(folder):
     """The outputs replace the earlier ones; nothing else appears (no temporary files, and
     Blender's own temp folder is gone although the script ends with os._exit)."""
