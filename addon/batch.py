@@ -661,7 +661,8 @@ def check_scene(args):
 def _scene_options(generate, c):
     return generate.GenerateOptions(amplitude=c.amplitude, style=c.style, library=c.library,
                                     variety=c.variety, seed=c.seed, rest=c.rest,
-                                    pause_seconds=c.pause_seconds, bone_map=c.bone_map)
+                                    pause_seconds=c.pause_seconds, bone_map=c.bone_map,
+                                    action_name=c.name)  # named after the character, strip or not
 
 
 def _place(bpy, objects, location, rotation_deg) -> None:
