@@ -549,6 +549,21 @@ def _sound_strip(bpy, compat, scene, audio: Path, frame: int):
     return compat.new_sound_strip(scene, audio.stem, str(audio), channel=channel, frame_start=frame)
 
 
+def _done(outputs, log_tmp: Path, log: Path, t0: float) -> int:
+    """The end of a good run: say what was written, move Blender's log into place, exit 0."""
+    for path in outputs:
+        if path:
+            say(f"wrote {path}")
+    if CONSOLE.log is not None:
+        CONSOLE.flush_log()
+        with RUN.lock:
+            os.replace(log_tmp, log)
+            RUN.files.discard(log_tmp)
+        say(f"Blender's messages: {log}")
+    say(f"done in {time.monotonic() - t0:.1f} s")
+    return 0
+
+
 def cmd_generate(args) -> int:
     paths = check_generate(args)
     # Blender's own messages go to <out>.log beside the .blend (a temporary name until the
@@ -615,17 +630,7 @@ def cmd_generate(args) -> int:
                                             quality=args.quality, report=lambda *_: None,
                                             progress=rendering.update)
             rendering.close()
-    for path in (paths.out, paths.bvh, paths.preview):
-        if path:
-            say(f"wrote {path}")
-    if CONSOLE.log is not None:
-        CONSOLE.flush_log()
-        with RUN.lock:
-            os.replace(log_tmp, log)
-            RUN.files.discard(log_tmp)
-        say(f"Blender's messages: {log}")
-    say(f"done in {time.monotonic() - t0:.1f} s")
-    return 0
+    return _done([paths.out, paths.bvh, paths.preview], log_tmp, log, t0)
 
 
 # ----------------------------------------------------------------------------- scene
@@ -737,17 +742,7 @@ def cmd_scene(args) -> int:
                                             resolution=args.resolution, quality=args.quality,
                                             report=lambda *_: None, progress=rendering.update)
             rendering.close()
-    for path in (out, preview):
-        if path:
-            say(f"wrote {path}")
-    if CONSOLE.log is not None:
-        CONSOLE.flush_log()
-        with RUN.lock:
-            os.replace(log_tmp, log)
-            RUN.files.discard(log_tmp)
-        say(f"Blender's messages: {log}")
-    say(f"done in {time.monotonic() - t0:.1f} s")
-    return 0
+    return _done([out, preview], log_tmp, log, t0)
 
 
 # ----------------------------------------------------------------------------- stimuli
