@@ -73,42 +73,26 @@ def options_from_scene(context) -> generate.GenerateOptions:
         variety=props.variety, rest=props.rest_in_pauses, pause_seconds=props.pause_seconds)
 
 
-class DDCCCAE_OT_generate_gestures(bpy.types.Operator):
-    """Generate upper-body gesture keys for the armature from the speech of the sound strip, in a new Action"""
-
-    bl_idname = "ddcccae.generate_gestures"
-    bl_label = "Generate Gestures"
-    bl_options = {'REGISTER', 'UNDO'}
+class ModalJobOperator:
+    """What Generate Gestures and Generate All share: a job with ``step() -> bool``,
+    ``progress`` and ``finish()``, run at once in background mode and from scripts
+    (``execute``), modal with a timer in the UI (progress bar, status text, ESC cancels and
+    changes nothing). A subclass gives ``_start(context)``, ``_done(job)``, ``_status(job)``,
+    ``_label`` (the console's progress line) and ``_cancelled`` (the ESC report)."""
 
     _timer = None
     _job = None
-
-    @classmethod
-    def poll(cls, context):
-        if chosen_strip(context) is None:
-            cls.poll_message_set("No sound strip: add one in the Video Sequencer and make it active, "
-                                 "or choose it in the Gestures panel")
-            return False
-        if chosen_armature(context) is None:
-            cls.poll_message_set("No armature: select the character's armature, or choose it in the panel")
-            return False
-        return True
-
-    def _start(self, context):
-        return generate.GestureJob(context, armature=chosen_armature(context), strip=chosen_strip(context),
-                                   options=options_from_scene(context), report=self._info)
+    _label = ""
+    _cancelled = ""
 
     def _info(self, message):
         self.report({'INFO'}, message)
-
-    def _done(self, job):
-        LAST_MOTION[job.armature.name] = job.positions()
 
     def execute(self, context):
         try:
             job = self._start(context)
             while not job.step():
-                print(f"\rGenerate Gestures: {100 * job.progress:5.1f} %", end="", flush=True)
+                print(f"\r{self._label}: {100 * job.progress:5.1f} %", end="", flush=True)
             print()
             job.finish()
         except GestureError as err:
@@ -137,12 +121,13 @@ class DDCCCAE_OT_generate_gestures(bpy.types.Operator):
             wm.event_timer_remove(self._timer)
             self._timer = None
         wm.progress_end()
-        context.workspace.status_text_set(None)
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
 
     def modal(self, context, event):
         if event.type == 'ESC':
             self._stop(context)
-            self.report({'WARNING'}, "Generate Gestures cancelled: nothing was changed")
+            self.report({'WARNING'}, self._cancelled)
             return {'CANCELLED'}
         if event.type != 'TIMER':
             return {'PASS_THROUGH'}
@@ -150,8 +135,8 @@ class DDCCCAE_OT_generate_gestures(bpy.types.Operator):
         try:
             finished = job.step()
             context.window_manager.progress_update(int(100 * job.progress))
-            context.workspace.status_text_set(
-                f"Generating gestures from '{job.name}': {100 * job.progress:.0f} %  (Esc to cancel)")
+            if context.workspace is not None:
+                context.workspace.status_text_set(self._status(job))
             if not finished:
                 return {'RUNNING_MODAL'}
             job.finish()
@@ -162,6 +147,37 @@ class DDCCCAE_OT_generate_gestures(bpy.types.Operator):
         self._stop(context)
         self._done(job)
         return {'FINISHED'}
+
+
+class DDCCCAE_OT_generate_gestures(ModalJobOperator, bpy.types.Operator):
+    """Generate upper-body gesture keys for the armature from the speech of the sound strip, in a new Action"""
+
+    bl_idname = "ddcccae.generate_gestures"
+    bl_label = "Generate Gestures"
+    bl_options = {'REGISTER', 'UNDO'}
+    _label = "Generate Gestures"
+    _cancelled = "Generate Gestures cancelled: nothing was changed"
+
+    @classmethod
+    def poll(cls, context):
+        if chosen_strip(context) is None:
+            cls.poll_message_set("No sound strip: add one in the Video Sequencer and make it active, "
+                                 "or choose it in the Gestures panel")
+            return False
+        if chosen_armature(context) is None:
+            cls.poll_message_set("No armature: select the character's armature, or choose it in the panel")
+            return False
+        return True
+
+    def _start(self, context):
+        return generate.GestureJob(context, armature=chosen_armature(context), strip=chosen_strip(context),
+                                   options=options_from_scene(context), report=self._info)
+
+    def _status(self, job) -> str:
+        return f"Generating gestures from '{job.name}': {100 * job.progress:.0f} %  (Esc to cancel)"
+
+    def _done(self, job):
+        LAST_MOTION[job.armature.name] = job.positions()
 
 
 class DDCCCAE_OT_export_bvh(bpy.types.Operator):

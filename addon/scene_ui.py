@@ -25,7 +25,6 @@ import dataclasses
 import bpy
 
 from ..ddcccae_core.errors import GestureError
-from ..ddcccae_core.runtime import GenerationCancelled
 from . import compat, operators, panels, properties, scene
 
 
@@ -169,15 +168,14 @@ class DDCCCAE_OT_scene_pair_remove(bpy.types.Operator):
         return {'FINISHED'}
 
 
-class DDCCCAE_OT_generate_scene(bpy.types.Operator):
+class DDCCCAE_OT_generate_scene(operators.ModalJobOperator, bpy.types.Operator):
     """Generate gestures for every row of the scene, each armature from its own sound strip, in new actions named after the strips (one undo step)"""
 
     bl_idname = "ddcccae.generate_scene"
     bl_label = "Generate All"
     bl_options = {'REGISTER', 'UNDO'}
-
-    _timer = None
-    _job = None
+    _label = "Generate All"
+    _cancelled = "Generate All cancelled: no armature was changed"
 
     @classmethod
     def poll(cls, context):
@@ -190,8 +188,10 @@ class DDCCCAE_OT_generate_scene(bpy.types.Operator):
         return scene.SceneJob(context, pairs_from_rows(context), report=self._info,
                               look_at_speaker=bool(properties.settings(context.scene).scene_look_at_speaker))
 
-    def _info(self, message):
-        self.report({'INFO'}, message)
+    def _status(self, job) -> str:
+        current = next((j for j in job.jobs if j.generation.result is None), job.jobs[-1])
+        return (f"Generating the scene ({len(job.jobs)} characters), '{current.armature.name}' "
+                f"from '{current.name}': {100 * job.progress:.0f} %  (Esc to cancel)")
 
     def _done(self, job):
         for character in job.jobs:
@@ -199,69 +199,6 @@ class DDCCCAE_OT_generate_scene(bpy.types.Operator):
         first, end = job.span
         self.report({'INFO'}, f"Scene: keyed {len(job.jobs)} characters over frames {first:g}–{end:g}: "
                     + ", ".join(f"'{j.armature.name}' <- '{j.action.name}'" for j in job.jobs))
-
-    def execute(self, context):
-        try:
-            job = self._start(context)
-            while not job.step():
-                print(f"\rGenerate All: {100 * job.progress:5.1f} %", end="", flush=True)
-            print()
-            job.finish()
-        except GestureError as err:
-            self.report({'ERROR'}, str(err))
-            return {'CANCELLED'}
-        self._done(job)
-        return {'FINISHED'}
-
-    def invoke(self, context, event):
-        if bpy.app.background:
-            return self.execute(context)
-        try:
-            self._job = self._start(context)
-        except GestureError as err:
-            self.report({'ERROR'}, str(err))
-            return {'CANCELLED'}
-        wm = context.window_manager
-        wm.progress_begin(0, 100)
-        self._timer = wm.event_timer_add(0.01, window=context.window)
-        wm.modal_handler_add(self)
-        return {'RUNNING_MODAL'}
-
-    def _stop(self, context):
-        wm = context.window_manager
-        if self._timer is not None:
-            wm.event_timer_remove(self._timer)
-            self._timer = None
-        wm.progress_end()
-        if context.workspace is not None:
-            context.workspace.status_text_set(None)
-
-    def modal(self, context, event):
-        if event.type == 'ESC':
-            self._stop(context)
-            self.report({'WARNING'}, "Generate All cancelled: no armature was changed")
-            return {'CANCELLED'}
-        if event.type != 'TIMER':
-            return {'PASS_THROUGH'}
-        job = self._job
-        try:
-            finished = job.step()
-            context.window_manager.progress_update(int(100 * job.progress))
-            if context.workspace is not None:
-                current = next((j for j in job.jobs if j.generation.result is None), job.jobs[-1])
-                context.workspace.status_text_set(
-                    f"Generating the scene ({len(job.jobs)} characters), '{current.armature.name}' "
-                    f"from '{current.name}': {100 * job.progress:.0f} %  (Esc to cancel)")
-            if not finished:
-                return {'RUNNING_MODAL'}
-            job.finish()
-        except (GestureError, GenerationCancelled) as err:
-            self._stop(context)
-            self.report({'ERROR'}, str(err))
-            return {'CANCELLED'}
-        self._stop(context)
-        self._done(job)
-        return {'FINISHED'}
 
 
 class DDCCCAE_UL_scene_pairs(bpy.types.UIList):

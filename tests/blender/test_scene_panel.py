@@ -213,6 +213,7 @@ def _modal_driver(ui, job):
         _timer = None
         _job = job
         _stop, _done, _info, modal = op._stop, op._done, op._info, op.modal
+        _status, _cancelled = op._status, op._cancelled
 
         def __init__(self):
             self.reports = []
