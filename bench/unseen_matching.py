@@ -30,7 +30,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ddcccae_core import audio, bvh, library, matching, metrics, runtime  # noqa: E402
+from ddcccae_core import audio, bvh, library, matching, metrics, runtime, vad  # noqa: E402
 
 SPEECH = ROOT / "tests" / "fixtures" / "speech"
 FILES = sorted(p for p in SPEECH.glob("*.wav") if p.name != "espeak_pauses.wav") + \
@@ -91,7 +91,6 @@ def main() -> int:
         speech = model.speech_features(samples, rate)
         T = len(speech)
         energy = metrics.log_energy(samples, rate, T)
-        from ddcccae_core import vad
         voice = vad.voice_activity(samples, rate).speech
         same = np.mean([metrics.wrist_amplitude(natural[a:a + T]) for a in range(0, max(1, len(natural) - T + 1), 5)])
         ref = metrics.wrist_amplitude(natural)

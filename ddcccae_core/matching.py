@@ -43,7 +43,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import features, limits, runtime
+from . import features, limits, metrics, runtime, vad
 from .errors import GestureError, LibraryError
 from .skeleton import JOINT_INDEX, N_JOINTS
 
@@ -447,8 +447,6 @@ def rest_frames(voice: np.ndarray, pause_seconds: float) -> np.ndarray:
     frames of ``voice`` ``(T,)`` bool, 20 fps) of at least ``pause_seconds``, from
     ``RETRACT_S`` after the voice stops to ``PREPARE_S`` before it starts (a pause at the start
     or end of the audio rests from its edge)."""
-    from . import vad
-
     voice = np.asarray(voice, bool)
     T = len(voice)
     out = np.zeros(T, bool)
@@ -465,16 +463,6 @@ def _window_speed(speed: np.ndarray, first: np.ndarray, last: np.ndarray, window
     """Mean of ``speed`` (N,) over frames ``first .. first + window - 1`` (held at ``last``)."""
     idx = np.minimum(first[:, None] + np.arange(window)[None, :], last[:, None])
     return speed[idx].mean(axis=1)
-
-
-def _wrist_speed(pos: np.ndarray) -> np.ndarray:
-    """(T,) mean speed of both wrists, cm per frame (frame 0 takes frame 1's)."""
-    w = pos[:, [JOINT_INDEX["RightHand"], JOINT_INDEX["LeftHand"]]].astype(np.float64)
-    out = np.zeros(len(pos))
-    if len(pos) > 1:
-        out[1:] = np.sqrt(((w[1:] - w[:-1]) ** 2).sum(axis=2)).mean(axis=1)
-        out[0] = out[1]
-    return out
 
 
 class _Activity:
@@ -501,7 +489,9 @@ class _Activity:
         eps_l = 0.05 * float(np.median(lib_speed[moving])) + 1e-6
         self.lib_log = np.log(lib_speed + eps_l)
         mu_l, sd_l = float(self.lib_log[moving].mean()), float(self.lib_log[moving].std()) + 1e-6
-        q_speed = _window_speed(_wrist_speed(query), dec, np.full(len(dec), T - 1), w)
+        v = metrics.wrist_speed(query) if T > 1 else np.zeros(0)  # (T-1,): frame 0 takes frame 1's
+        v = np.concatenate([v[:1], v]) if len(v) else np.zeros(T)
+        q_speed = _window_speed(v, dec, np.full(len(dec), T - 1), w)
         speaking = ~self.rest if (~self.rest).any() else np.ones(len(dec), bool)
         eps_q = 0.05 * float(np.median(q_speed[speaking])) + 1e-9
         q_log = np.log(q_speed + eps_q)
@@ -839,8 +829,6 @@ def _load_library(library):
 
 def _check_voice(voice, n_frames: int) -> np.ndarray:
     """The voice activity as ``(n_frames,)`` bool (None: speech throughout)."""
-    from . import vad
-
     if voice is None:
         return np.ones(n_frames, bool)
     v = np.asarray(voice)
@@ -901,8 +889,6 @@ def generate(model: runtime.GestureModel, samples: np.ndarray, sr: int, *, style
              cancel: Callable[[], bool] | None = None) -> np.ndarray:
     """Mono audio ``(n,)`` float32 at ``sr`` Hz -> positions ``(T, 45, 3)`` float32 at 20 fps
     (the voice activity of the same audio decides the pauses, ``vad.voice_activity``)."""
-    from . import vad
-
     speech = model.speech_features(samples, sr)
     voice = vad.voice_activity(samples, sr).speech if style == "matched" else None
     mfcc = features.mfcc(samples, sr) if style == "matched" and options.speech_weight > 0 else None

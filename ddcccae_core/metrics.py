@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import FeatureError
+from . import vad
 from .skeleton import JOINT_INDEX
 
 #: Default local-CCA segment length in frames (10 s at 20 fps).
@@ -390,13 +391,7 @@ def longest_still(positions, moving, *, threshold: float = 1e-3) -> int:
     moves less than ``threshold`` cm per frame: a frozen pose shows as a long run."""
     p = _as_positions("positions", positions, min_frames=2).astype(np.float64)
     still = np.sqrt((np.diff(p, axis=0) ** 2).sum(axis=2))[:, np.asarray(moving, bool)] < threshold
-    worst = 0
-    for col in still.T:
-        m = np.concatenate([[False], col, [False]])
-        edges = np.flatnonzero(m[1:] != m[:-1])
-        if len(edges):
-            worst = max(worst, int((edges[1::2] - edges[::2]).max()))
-    return worst
+    return max((b - a for col in still.T for a, b in vad.runs(col)), default=0)
 
 
 def log_energy(samples, sr: int, n_frames: int) -> np.ndarray:
@@ -417,11 +412,8 @@ def energy_pauses(energy) -> np.ndarray:
     e = np.asarray(energy, dtype=np.float64)
     low = e < np.percentile(e, 95.0) - PAUSE_BELOW
     out = np.zeros(len(e), bool)
-    m = np.concatenate([[False], low, [False]])
-    edges = np.flatnonzero(m[1:] != m[:-1])
-    for a, b in zip(edges[::2], edges[1::2]):
-        if b - a >= PAUSE_MIN_S * 20:
-            out[a:b] = True
+    for a, b in vad.pauses(~low, PAUSE_MIN_S):  # runs of low frames, 1 s and longer
+        out[a:b] = True
     return out
 
 
