@@ -116,6 +116,13 @@ def _probe(folder: Path, what: str, shown: Path) -> None:
     os.unlink(name)
 
 
+def _nearest_existing(path: Path) -> Path:
+    """``path`` or its nearest ancestor that exists: where a missing output folder would be made."""
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    return path
+
+
 def _same_file(a: Path, b: Path) -> bool:
     try:
         return a.resolve() == b.resolve() or (a.exists() and b.exists() and os.path.samefile(a, b))
@@ -154,8 +161,7 @@ def check_output_path(path: str | os.PathLike, *, what: str = "output",
     if not parent.exists():
         if not create_parent:
             raise OutputError(f"{what} {path}: the folder {parent} does not exist")
-        while not parent.exists() and parent != parent.parent:
-            parent = parent.parent
+        parent = _nearest_existing(parent)
     if not parent.is_dir():
         raise OutputError(f"{what} {path}: {parent} is not a folder")
     if not os.access(parent, os.W_OK | os.X_OK):
@@ -176,9 +182,7 @@ def check_output_dir(path: str | os.PathLike, *, what: str = "--out") -> Path:
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise OutputError(f"{what} {path} is a file, not a folder")
-    folder = path
-    while not folder.exists() and folder != folder.parent:
-        folder = folder.parent
+    folder = _nearest_existing(path)
     if not folder.is_dir():
         raise OutputError(f"{what} {path}: cannot create the folder ({folder} is not a folder)")
     if not os.access(folder, os.W_OK | os.X_OK):
