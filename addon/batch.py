@@ -617,7 +617,7 @@ def cmd_generate(args) -> int:
     with _outputs() as output:
         blend_tmp = output(paths.out)
         try:  # a copy: the open file keeps its name, and relative paths stay right (same folder)
-            bpy.ops.wm.save_as_mainfile(filepath=str(blend_tmp), copy=True)
+            compat.save_copy(str(blend_tmp))
         except RuntimeError as err:
             raise errors.OutputError(f"cannot write {paths.out}: {str(err).strip().splitlines()[0]}") from None
         if paths.bvh:
@@ -733,7 +733,7 @@ def cmd_scene(args) -> int:
     with _outputs() as output:
         blend_tmp = output(out)
         try:
-            bpy.ops.wm.save_as_mainfile(filepath=str(blend_tmp), copy=True)
+            compat.save_copy(str(blend_tmp))
         except RuntimeError as err:
             raise _core("errors").OutputError(f"cannot write {out}: {str(err).strip().splitlines()[0]}") from None
         if preview:

@@ -162,6 +162,29 @@ def push_action_to_nla(obj: bpy.types.ID, *, track_name: str | None = None):
 
 
 # ---------------------------------------------------------------------------------------------
+# Files
+
+def save_copy(filepath: str) -> None:
+    """Save the open file as a copy at ``filepath`` (it keeps its own name), without
+    evaluating the scene first.
+
+    ``bpy.ops`` updates the view layer before and after every operator. After a long
+    generation that evaluation copies the new Action into the evaluated scene: about 60 bytes
+    a key, 2.7 GB for 3 h of motion (46.6 million keys), which the file does not need (it
+    stores the original data). The operator is therefore called through the function the
+    ``bpy.ops`` wrapper itself calls (``_bpy.ops.call``: the same in 4.2, 4.5 and 5.0);
+    a Blender without it gets the wrapper. Raises RuntimeError as ``bpy.ops`` does."""
+    op = bpy.ops.wm.save_as_mainfile
+    try:
+        from _bpy import ops as _ops
+        call = _ops.call
+    except (ImportError, AttributeError):  # pragma: no cover - every supported version has it
+        op(filepath=filepath, copy=True)
+        return
+    call(op.idname_py(), {"filepath": filepath, "copy": True})
+
+
+# ---------------------------------------------------------------------------------------------
 # Rendering
 
 def eevee_engine_id() -> str:

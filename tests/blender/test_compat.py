@@ -113,3 +113,44 @@ def test_assign_action_picks_the_slot_named_after_the_object(compat):
     own = action.slots.new(id_type='OBJECT', name="Empty")
     assert compat.assign_action(obj, action) == own
     assert obj.animation_data.action_slot == own
+
+
+def _anonymous_mb() -> float:
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("RssAnon")) / 1024
+
+
+def test_save_copy_writes_the_keys_without_evaluating_them(compat, extension, genea2020_rig, tmp_path):
+    """A long take saved as bpy.ops saves it would first be evaluated, and the evaluated scene
+    holds a copy of every key (about 60 bytes a key on 4.2, 4.5 and 5.0: 2.7 GB for 3 h).
+    save_copy writes the same file without it."""
+    keyframes, rig = extension.module("addon.keyframes"), genea2020_rig
+    bones = [b.name for b in rig.pose.bones][:45]
+    for name in bones:
+        rig.pose.bones[name].rotation_mode = 'QUATERNION'
+    bpy.context.view_layer.update()
+    frames = 20_000
+    rng = np.random.default_rng(0)
+    quats = rng.normal(size=(frames, len(bones), 4))
+    quats /= np.linalg.norm(quats, axis=2, keepdims=True)
+    keyframes.write_rotation_keys(rig, "long take", bones, np.arange(1.0, frames + 1), quats)
+    del quats
+    keys_mb = frames * len(bones) * 4 * 60 / 2 ** 20  # what an evaluated copy would take: 206 MB
+    before = _anonymous_mb()
+    path = tmp_path / "take.blend"
+    compat.save_copy(str(path))
+    grown = _anonymous_mb() - before
+    assert grown < 0.25 * keys_mb, f"saving grew the process by {grown:.0f} MB ({keys_mb:.0f} MB of keys)"
+    # The control: evaluating the scene, as bpy.ops does around every operator, makes the copy
+    # this test would see if save_copy evaluated.
+    bpy.context.view_layer.update()
+    assert _anonymous_mb() - before > 0.5 * keys_mb
+    assert bpy.data.filepath == ""  # a copy: the open file keeps its (lack of a) name
+    name = rig.name
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    rig = bpy.data.objects[name]
+    action = rig.animation_data.action
+    assert action.name == "long take"
+    curves = compat.action_fcurves(action, compat.active_slot(rig))
+    assert len(curves) == 4 * len(bones)
+    assert all(len(fc.keyframe_points) == frames for fc in curves)
