@@ -40,6 +40,7 @@ import contextlib
 import importlib.util
 import math
 import os
+import re
 import shutil
 import signal
 import socket
@@ -94,6 +95,14 @@ JOBS_RANGE = (1, 64)  # renderer processes at once (each a Blender of ~0.3-1 GB)
 #: line) is started again at most this many times.
 RETRIES = 2
 RIG_SUFFIXES = (".fbx", ".glb", ".gltf", ".bvh")
+#: What Blender's importers may allocate (address space) on top of an empty Blender, while a
+#: rig or --blend file is first read in a child process (docs/limits.md): this much, plus so
+#: many bytes per byte it reads (``rig_files.import_size``). A hostile file that claims
+#: gigabytes fails there with a MemoryError; the GENEA 2020 character (2 MB) needs about 150 MB.
+IMPORT_MEMORY = 512 * 2 ** 20
+IMPORT_MEMORY_PER_BYTE = 32
+#: ... and so many seconds, plus 10 s per MB it reads.
+IMPORT_SECONDS = 60.0
 
 
 def _argv() -> list[str]:
@@ -397,6 +406,9 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--shard", help="render only shard I of N, e.g. 2/4 (SLURM: $SLURM_ARRAY_TASK_ID/N)")
     rj = sub.add_parser("render-job", help=argparse.SUPPRESS)
     rj.add_argument("--out", required=True)
+    ci = sub.add_parser("check-import", help=argparse.SUPPRESS)
+    ci.add_argument("--result", required=True)
+    ci.add_argument("files", nargs="+")
     return parser
 
 
@@ -517,21 +529,151 @@ def check_generate(args) -> GeneratePaths:
 # ----------------------------------------------------------------------------- generate
 
 
+def _read_file(bpy, path: Path) -> None:
+    """Blender's importer for a rig file (by its suffix), or open a .blend."""
+    ext = path.suffix.lower()
+    if ext == ".blend":
+        bpy.ops.wm.open_mainfile(filepath=str(path))
+    elif ext == ".fbx":
+        bpy.ops.import_scene.fbx(filepath=str(path))
+    elif ext in (".glb", ".gltf"):
+        bpy.ops.import_scene.gltf(filepath=str(path))
+    else:
+        bpy.ops.import_anim.bvh(filepath=str(path))
+
+
+_EXCEPTION_LINE = re.compile(r"^[A-Za-z_][\w.]*(Error|error|Exception)(: .*)?$")
+
+
+def _import_reason(text: str, budget: int | None = None) -> str:
+    """What an importer's failure says, in a few words: its exception's last line (a report
+    such as ``Error: Couldn't open file 'x' ()`` says less than the traceback beside it)."""
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    if any("MemoryError" in ln or "Unable to allocate" in ln for ln in lines):
+        more = f"more than {budget / 2 ** 20:.0f} MB" if budget else "too much"
+        return f"it asks for {more} of memory: a broken or hostile file"
+    found = [ln for ln in lines if _EXCEPTION_LINE.match(ln)]
+    if found:
+        return found[-1][:300]
+    return (lines[0].removeprefix("Error: ") if lines else "import failed")[:300]
+
+
+class _Heard:
+    """sys.stderr, and a copy of what is written to it (an importer's printed traceback)."""
+
+    def __init__(self, stream):
+        self.stream, self.parts = stream, []
+
+    def write(self, text):
+        self.parts.append(text)
+        return self.stream.write(text)
+
+    def __getattr__(self, name):
+        return getattr(self.stream, name)
+
+
+def _vm_size() -> int | None:
+    """This process's address space, bytes (None where /proc does not tell)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            return next(int(ln.split()[1]) * 1024 for ln in f if ln.startswith("VmSize:"))
+    except (OSError, StopIteration, ValueError):
+        return None
+
+
+def cmd_check_import(args) -> int:
+    """Child of generate and scene (:func:`_check_imports`): read each file with Blender's
+    importer into an empty scene, its address space limited to what it has plus
+    :data:`IMPORT_MEMORY` (and :data:`IMPORT_MEMORY_PER_BYTE` per byte it reads). Before
+    each file its index goes to ``--result``; a file that fails leaves ``index<TAB>reason``
+    there (exit 2). The importers' own messages go to this process's stdout/stderr (the
+    parent's log)."""
+    import resource
+
+    bpy = _import_bpy()
+    result = Path(args.result)
+    soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+    for index, name in enumerate(args.files):
+        path = Path(name)
+        result.write_text(f"{index}\t\n", encoding="utf-8")
+        bpy.ops.wm.read_homefile(use_empty=True)
+        size = _vm_size()
+        budget = (IMPORT_MEMORY + IMPORT_MEMORY_PER_BYTE * _core("rig_files").import_size(path)
+                  if size is not None else None)
+        print(f"===== batch.py check-import: {path}"
+              + (f", at most {budget / 2 ** 20:.0f} MB more memory" if budget else ""), flush=True)
+        heard = sys.stderr = _Heard(sys.stderr)
+        try:
+            if budget is not None:
+                limit = size + budget
+                resource.setrlimit(resource.RLIMIT_AS, (limit if hard == resource.RLIM_INFINITY
+                                                        else min(limit, hard), hard))
+            _read_file(bpy, path)
+            problem = None
+        except MemoryError:
+            problem = _import_reason("MemoryError", budget)
+        except RuntimeError as err:  # the importer's report (and its traceback, if it printed one)
+            problem = _import_reason(f"{err}\n{''.join(heard.parts)}", budget)
+        finally:
+            resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+            sys.stderr = heard.stream
+        if problem:
+            result.write_text(f"{index}\t{problem}\n", encoding="utf-8")
+            return 2
+    result.write_text("", encoding="utf-8")
+    return 0
+
+
+def _check_imports(files: list[tuple[str, Path]]) -> None:
+    """Read every ``(label, path)`` file first in a child process (:func:`cmd_check_import`)
+    with a bounded address space and time, before this process imports bpy: a file that
+    passes rig_files' structure checks but is still broken or hostile (nested records that
+    claim gigabytes, a cut file) fails there. The importer's messages go to the run's log;
+    a failure raises GestureError ``<label>: <reason>`` (a crash of the importer too)."""
+    import subprocess
+    import tempfile
+
+    errors = _core("errors")
+    if not files:
+        return
+    seconds = IMPORT_SECONDS + sum(10.0 * _core("rig_files").import_size(path) / 1e6 for _, path in files)
+    with RUN.lock:  # its own temp folder: Blender's session folder goes with it even when killed
+        tmpdir = RUN.add_dir(tempfile.mkdtemp(prefix="ddcccae-import-"))
+        result = tmpdir / "result.txt"
+        proc = subprocess.Popen(_batch_command(["check-import", "--result", str(result),
+                                                *(str(path) for _, path in files)]),
+                                stdin=subprocess.DEVNULL, env=dict(os.environ, TMPDIR=str(tmpdir)))
+        RUN.procs.add(proc)
+    try:
+        status = proc.wait(timeout=seconds)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        status = None
+    with RUN.lock:
+        RUN.procs.discard(proc)
+        index, _, reason = (result.read_text(encoding="utf-8") if result.exists() else "").partition("\t")
+        shutil.rmtree(tmpdir, ignore_errors=True)
+        RUN.dirs.discard(tmpdir)
+    if status == 0:
+        return
+    label = files[int(index)][0] if index.strip().isdigit() else " / ".join(label for label, _ in files)
+    if status is None:
+        reason = f"Blender's importer did not finish reading it in {seconds:.0f} s"
+    elif not reason.strip():
+        how = _signal_name(status) if status < 0 else f"exit {status}"
+        reason = f"Blender's importer died reading it ({how})"
+    raise errors.GestureError(f"{label}: Blender cannot read it: {reason.strip()}")
+
+
 def _import_rig(bpy, rig: str, rig_file: Path | None):
     errors = _core("errors")
     if rig_file is not None:
         before = set(bpy.data.objects)
-        ext = rig_file.suffix.lower()
         try:
-            if ext == ".fbx":
-                bpy.ops.import_scene.fbx(filepath=str(rig_file))
-            elif ext in (".glb", ".gltf"):
-                bpy.ops.import_scene.gltf(filepath=str(rig_file))
-            else:
-                bpy.ops.import_anim.bvh(filepath=str(rig_file))
+            _read_file(bpy, rig_file)
         except RuntimeError as err:  # the importer's report, e.g. a file that is not an FBX
-            reason = str(err).strip().splitlines()[0] if str(err).strip() else "import failed"
-            raise errors.GestureError(f"--rig {rig_file}: cannot import it ({reason})") from None
+            raise errors.GestureError(f"--rig {rig_file}: Blender cannot read it: {_import_reason(str(err))}") from None
         new = [o for o in bpy.data.objects if o not in before and o.type == "ARMATURE"]
         if not new:
             raise errors.GestureError(f"--rig {rig_file} holds no armature")
@@ -572,6 +714,8 @@ def cmd_generate(args) -> int:
     paths.out.parent.mkdir(parents=True, exist_ok=True)  # every check has passed
     log_tmp = paths.out.parent / f".{log.name}.{os.getpid()}.tmp"
     CONSOLE.capture(log_tmp)
+    _check_imports([(f"{option} {path}", path) for option, path in (("--blend", paths.blend),
+                                                                     ("--rig", paths.rig_file)) if path])
     bpy = _import_bpy()
     generate, compat, strip_audio = _addon("generate"), _addon("compat"), _addon("strip_audio")
     errors = _core("errors")
@@ -585,7 +729,10 @@ def cmd_generate(args) -> int:
     if options.style == "matched":  # a missing or corrupt library, too (kept loaded for the run)
         generate.library_files.load_library(options.library)
     if paths.blend:
-        bpy.ops.wm.open_mainfile(filepath=str(paths.blend))
+        try:
+            _read_file(bpy, paths.blend)
+        except RuntimeError as err:
+            raise errors.GestureError(f"--blend {paths.blend}: Blender cannot read it: {_import_reason(str(err))}") from None
     elif not bpy.data.filepath:
         # No .blend was opened: start from an empty scene, so that Blender's factory cube,
         # camera and light never reach the saved file or the preview (they hid the character).
@@ -646,6 +793,7 @@ def check_scene(args):
         raise errors.GestureError(f"--resolution must be even and from {lo} to {hi} pixels each, "
                                   f"got {width}x{height}")
     plan = _core("scenes").load_scene(_input_file(args.scene, "scene", (".toml",)))
+    _import_bpy()  # (the options' checks need bpy) with Blender's temp folder in the run's own
     generate = _addon("generate")
     for c in plan.characters:  # the options as batch.py generate checks them, named per character
         try:
@@ -687,6 +835,8 @@ def cmd_scene(args) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)  # every check has passed
     log_tmp = out.parent / f".{log.name}.{os.getpid()}.tmp"
     CONSOLE.capture(log_tmp)
+    _check_imports([(f"{plan.path}: character {c.name!r}: {c.rig}", Path(c.rig)) for c in plan.characters
+                    if Path(c.rig).suffix.lower() in RIG_SUFFIXES])
     bpy = _import_bpy()
     generate, compat, strip_audio, scene_mod = (_addon("generate"), _addon("compat"),
                                                 _addon("strip_audio"), _addon("scene"))
@@ -748,13 +898,19 @@ def cmd_scene(args) -> int:
 # ----------------------------------------------------------------------------- stimuli
 
 
+def _batch_command(args: list[str]) -> list[str]:
+    """How to start this script again with ``args``: inside a Blender executable, Blender
+    itself; else this Python (with the bpy wheel)."""
+    script = str(Path(__file__).resolve())
+    binary = getattr(sys.modules["bpy"].app, "binary_path", "") if "bpy" in sys.modules else ""
+    if binary:
+        return [binary, "-b", "--factory-startup", "-P", script, "--", *args]
+    return [sys.executable, script, *args]
+
+
 def _worker_command(bpy, out: Path) -> list[str]:
     """How to start one more renderer like this one: Blender itself, or this Python with bpy."""
-    script = str(Path(__file__).resolve())
-    if bpy.app.binary_path:  # inside a Blender executable
-        return [bpy.app.binary_path, "-b", "--factory-startup", "-P", script, "--",
-                "render-job", "--out", str(out)]
-    return [sys.executable, script, "render-job", "--out", str(out)]
+    return _batch_command(["render-job", "--out", str(out)])
 
 
 def check_stimuli(args) -> tuple[Path, Path, int, int]:
@@ -963,7 +1119,8 @@ def cmd_render_job(args) -> int:
 
 # ----------------------------------------------------------------------------- main
 
-COMMANDS = {"generate": cmd_generate, "scene": cmd_scene, "stimuli": cmd_stimuli, "render-job": cmd_render_job}
+COMMANDS = {"generate": cmd_generate, "scene": cmd_scene, "stimuli": cmd_stimuli, "render-job": cmd_render_job,
+            "check-import": cmd_check_import}
 
 
 def _one_line(err: BaseException) -> str:

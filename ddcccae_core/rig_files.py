@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import struct
 from pathlib import Path
+from urllib.parse import unquote
 
 from .errors import GestureError
 
@@ -122,3 +123,27 @@ def check_rig_file(path) -> None:
         check_fbx(path)
     elif ext in (".gltf", ".glb"):
         check_gltf(path)
+
+
+def import_size(path) -> int:
+    """The bytes Blender's importer reads for a rig or scene file: the file, and for a
+    ``.gltf`` the files its buffers and images name beside it (what a memory bound for the
+    import scales with)."""
+    path = Path(path)
+    size = path.stat().st_size
+    if path.suffix.lower() != ".gltf" or size > MAX_GLTF_JSON:
+        return size
+    try:
+        data = json.loads(path.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, ValueError, OSError):
+        return size
+    if not isinstance(data, dict):
+        return size
+    uris = {item.get("uri") for key in ("buffers", "images") if isinstance(data.get(key), list)
+            for item in data[key] if isinstance(item, dict)}
+    for uri in uris:
+        if isinstance(uri, str) and uri and not uri.startswith("data:") and ":" not in uri.split("/")[0]:
+            other = path.parent / unquote(uri)
+            if other.is_file():
+                size += other.stat().st_size
+    return size
