@@ -7,6 +7,7 @@ already holds outputs of an earlier run (``o.blend``, ``p.mp4``, ``o.bvh``) and 
 system temp dir (``TMPDIR``), so that anything a run leaves behind shows.
 """
 
+import contextlib
 import os
 import random
 import resource
@@ -20,6 +21,7 @@ from pathlib import Path
 import bpy
 import pytest
 
+from tests.blender import hostile_files
 from tests.support import FIXTURES, GENEA2020_FBX, ROOT
 
 BATCH = ROOT / "addon" / "batch.py"
@@ -53,8 +55,39 @@ def folder(tmp_path):
     (tmp_path / "cut.glb").write_bytes((FIXTURES / "rigs" / "RobotExpressive.glb").read_bytes()[:9000])
     (tmp_path / "random.blend").write_bytes(random.Random(3).randbytes(4000))
     (tmp_path / "plan.toml").write_text("[study]\nname = 'x'\n")
+    # Hostile files that pass those structure checks: what only Blender's importer finds out
+    for name, data in HOSTILE_FILES.items():
+        (tmp_path / name).write_bytes(data() if callable(data) else data)
+    (tmp_path / "hostile_scene.toml").write_text(
+        f"[[characters]]\nname = 'Host'\nrig = '{GENEA2020_FBX}'\naudio = '{SPEECH}'\n\n"
+        f"[[characters]]\nname = 'Guest'\nrig = 'nested_props.fbx'\naudio = '{SPEECH}'\n")
     (tmp_path / "systmp").mkdir()
     return tmp_path
+
+
+def _real_blend() -> bytes:
+    """The character saved as an uncompressed .blend by this Blender (cached)."""
+    if not hasattr(_real_blend, "data"):
+        import tempfile
+
+        bpy.ops.wm.read_homefile(use_empty=True)
+        bpy.ops.import_scene.fbx(filepath=str(GENEA2020_FBX))
+        with tempfile.TemporaryDirectory() as tmp:
+            bpy.ops.wm.save_as_mainfile(filepath=f"{tmp}/real.blend", copy=True, compress=False)
+            _real_blend.data = Path(f"{tmp}/real.blend").read_bytes()
+        bpy.ops.wm.read_homefile(use_empty=True)
+    return _real_blend.data
+
+
+HOSTILE_FILES = {
+    "nested_props.fbx": hostile_files.fbx_huge_property_count,
+    "nested_array.fbx": hostile_files.fbx_huge_array,
+    "nested_past_end.fbx": hostile_files.fbx_nested_past_the_end,
+    "cut_mended.fbx": lambda: hostile_files.fbx_cut_and_mended(GENEA2020_FBX.read_bytes(), 0.1),
+    "huge_accessor.gltf": hostile_files.gltf_huge_accessor,
+    "huge_buffer.gltf": hostile_files.gltf_huge_buffer,
+    "huge_block.blend": lambda: hostile_files.blend_block_claims_huge(_real_blend()),
+}
 
 
 def snapshot(folder: Path) -> dict:
@@ -68,6 +101,27 @@ def run_batch(folder: Path, args, **kwargs):
     env.pop("DDCCCAE_DEBUG", None)
     return subprocess.run([sys.executable, str(BATCH), *args], cwd=folder, capture_output=True, text=True,
                           timeout=300, env=env, **kwargs)
+
+
+#: A small parent that runs its arguments and prints the peak memory (kB) of the largest
+#: process of that tree (RUSAGE_CHILDREN of the test's own process would include every
+#: Blender this test session started).
+PEAK_PROBE = ("import resource, subprocess, sys; r = subprocess.run(sys.argv[1:]); "
+              "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss); sys.exit(r.returncode)")
+
+
+def run_measured(folder: Path, args):
+    """run_batch with its time (s) and the peak memory (kB) of its largest process."""
+    env = dict(os.environ, TMPDIR=str(folder / "systmp"))
+    env.pop("DDCCCAE_DEBUG", None)
+    t0 = time.monotonic()
+    done = subprocess.run([sys.executable, "-c", PEAK_PROBE, sys.executable, str(BATCH), *args], cwd=folder,
+                          capture_output=True, text=True, timeout=300, env=env)
+    took = time.monotonic() - t0
+    lines = done.stdout.strip().splitlines()
+    peak_kb = int(lines[-1])
+    done.stdout = "\n".join(lines[:-1])
+    return done, took, peak_kb
 
 
 def assert_refused(done, folder: Path, before: dict, status: int, words: str):
@@ -151,7 +205,6 @@ CASES = {
 # imported (rig_files.py), so fast and small whatever their length fields say.
 CASES.update({
     "rig file that is not an FBX": (gen(rig="garbage.fbx"), "--rig|garbage.fbx|not an FBX"),
-    "rig FBX with random records": (gen(rig="hostile.fbx"), "--rig|hostile.fbx|outside the file"),
     "rig FBX cut mid-way": (gen(rig="cut.fbx"), "--rig|cut.fbx"),
     "rig ASCII FBX": (gen(rig="ascii.fbx"), "--rig|ascii.fbx|ASCII FBX"),
     "rig glTF that is not JSON": (gen(rig="broken.gltf"), "--rig|broken.gltf|JSON"),
@@ -168,21 +221,41 @@ def test_bad_input_is_refused_with_one_line(folder, name):
     assert_refused(done, folder, before, 2, words)
 
 
-def test_a_hostile_fbx_is_refused_in_seconds_and_little_memory(folder):
-    """The 3 kB file that took Blender's importer 17 s and 8 GB: refused before any import."""
+# Hostile rig and .blend files, each bounded in time and memory. The first is refused from its
+# structure before any import; the others pass those checks (a valid header and top-level
+# chain, JSON with an asset) and only Blender's importer, run in a child process with a
+# bounded address space, finds out. Before that child: nested_props.fbx took 11.8 s and
+# 9.7 GB, huge_accessor.gltf 28 s and 10 GB; now each takes about 1 s and 0.3 GB.
+HOSTILE = {
+    "rig FBX with random records": (gen(rig="hostile.fbx"), "--rig|hostile.fbx|outside the file"),
+    "rig FBX whose nested record claims 2**30 properties":
+        (gen(rig="nested_props.fbx"), "--rig|nested_props.fbx|memory"),
+    "rig FBX whose nested array claims 16 GB": (gen(rig="nested_array.fbx"), "--rig|nested_array.fbx|memory"),
+    "rig FBX whose nested record ends past the file":
+        (gen(rig="nested_past_end.fbx"), "--rig|nested_past_end.fbx|cannot read it"),
+    "rig FBX cut mid-way with its top level mended":
+        (gen(rig="cut_mended.fbx"), "--rig|cut_mended.fbx|failed to read complete nested block"),
+    "rig glTF whose accessor claims 500 million vertices":
+        (gen(rig="huge_accessor.gltf"), "--rig|huge_accessor.gltf|memory"),
+    "rig glTF whose buffer claims 1 TB": (gen(rig="huge_buffer.gltf"), "--rig|huge_buffer.gltf|memory"),
+    "blend whose data block claims 1 TB": (gen("--blend", "huge_block.blend"), "--blend|huge_block.blend|cannot read it"),
+    "scene whose character is a hostile FBX":
+        (["scene", "hostile_scene.toml", "--out", "o.blend"], "hostile_scene.toml|'Guest'|nested_props.fbx|memory"),
+}
+
+
+@pytest.mark.parametrize("name", list(HOSTILE))
+def test_a_hostile_rig_is_one_line_in_seconds_and_little_memory(folder, name):
+    """The importer's traceback and warnings never reach the user (they go to the run's log,
+    which a refused run does not keep); no process of the run grows past 1 GB (at most two
+    live at once: batch.py and its import check)."""
+    args, words = HOSTILE[name]
     before = snapshot(folder)
-    t0 = time.monotonic()
-    # a small parent that reports its own child's peak memory (RUSAGE_CHILDREN of this
-    # process would include every Blender this test session started)
-    probe = ("import resource, subprocess, sys; r = subprocess.run(sys.argv[1:]); "
-             "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss); sys.exit(r.returncode)")
-    done = subprocess.run([sys.executable, "-c", probe, sys.executable, str(BATCH), *gen(rig="hostile.fbx")],
-                          cwd=folder, capture_output=True, text=True, timeout=300,
-                          env=dict(os.environ, TMPDIR=str(folder / "systmp")))
-    took = time.monotonic() - t0
-    peak_kb = int(done.stdout.strip().splitlines()[-1])
-    assert_refused(done, folder, before, 2, "--rig|hostile.fbx")
-    assert took < 60 and peak_kb < 1_000_000, (took, peak_kb)  # measured 0.3 s, 60 MB
+    done, took, peak_kb = run_measured(folder, args)
+    assert_refused(done, folder, before, 2, words)
+    assert done.stderr.strip().startswith("error:") and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert not done.stdout.strip(), done.stdout
+    assert took < 5.0 and 2 * peak_kb < 1_000_000, (took, peak_kb)  # measured about 1 s, 280 MB
 
 
 def test_a_failed_write_leaves_the_old_blend_whole(folder):
@@ -270,3 +343,115 @@ def test_a_good_run_leaves_only_its_outputs(folder):
     assert any(o.type == "ARMATURE" and o.animation_data and o.animation_data.action for o in bpy.data.objects)
     assert after["p.mp4"] == before["p.mp4"]  # not asked for: untouched
     assert not list((folder / "systmp").iterdir())
+
+
+STUDY_PLAN = """
+[study]
+name = "broken character"
+seed = 3
+with_audio = false
+
+[render]
+character = "{character}"
+resolution = [160, 90]
+fps = 20
+lead_in_s = 0.25
+
+[[segments]]
+audio = "{fixtures}/beat_scott/2_scott_0_1_1.wav"
+bvh = "{fixtures}/beat_scott/2_scott_0_1_1.bvh"
+start_s = 12.0
+end_s = 13.0
+
+[[conditions]]
+name = "N"
+kind = "natural"
+
+[[conditions]]
+name = "MP"
+kind = "mean_pose"
+
+[participants]
+count = 1
+
+[attention]
+per_participant = 0
+"""
+
+
+def _renderer_jobs(pid: int) -> dict[int, str]:
+    """The renderer processes of ``batch.py stimuli`` (process ``pid``): {pid: the temp folder
+    its parent gave it, which names its job}."""
+    found = {}
+    for kid in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
+        try:
+            if b"render-job" in Path(f"/proc/{kid}/cmdline").read_bytes():
+                env = dict(item.split(b"=", 1) for item in Path(f"/proc/{kid}/environ").read_bytes().split(b"\0")
+                           if b"=" in item)
+                found[int(kid)] = env.get(b"TMPDIR", b"").decode()
+        except OSError:
+            pass
+    return found
+
+
+@pytest.mark.parametrize("failure", ["character is not an FBX", "character cut mid-way", "renderer keeps dying"])
+def test_a_failed_stimuli_run_leaves_no_partial_folder_and_keeps_complete_videos(folder, failure):
+    """A study run that fails: every job's character is one Blender's importer cannot read
+    (planning does not import it; one video is complete from an earlier run), or one job's
+    renderer is killed at every attempt while the other job renders (so the renderers made
+    ``.partial``). Exit 1 with one error line; complete videos and an earlier broken one
+    stay byte for byte; no ``.partial`` folder, no temp folder; only the renderers' log and
+    the video rendered are new."""
+    from ddcccae_core import stimuli
+
+    character = {"character is not an FBX": "garbage.fbx", "character cut mid-way": "cut_mended.fbx"}.get(failure)
+    plan = folder / "study.toml"
+    plan.write_text(STUDY_PLAN.format(character=folder / character if character else GENEA2020_FBX,
+                                      fixtures=FIXTURES))
+    out = folder / "study"
+    jobs = stimuli.write_study(plan, out, report=lambda *_: None).jobs
+    assert len(jobs) == 2
+    failing, other = jobs
+    (out / failing["output"]).parent.mkdir(parents=True, exist_ok=True)
+    (out / failing["output"]).write_bytes(b"an earlier, broken video")
+    if character:  # the other video is complete already
+        subprocess.run(["ffmpeg", "-v", "error", "-f", "lavfi", "-i", "color=c=gray:s=160x90:r=20",
+                        "-frames:v", str(round(other["duration_s"] * 20)), "-c:v", "libx264",
+                        "-pix_fmt", "yuv420p", str(out / other["output"])], check=True, timeout=120)
+    before = snapshot(folder)
+    env = dict(os.environ, TMPDIR=str(folder / "systmp"))
+    env.pop("DDCCCAE_DEBUG", None)
+    proc = subprocess.Popen([sys.executable, str(BATCH), "stimuli", str(plan), "--out", str(out)], cwd=folder,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        if not character:  # kill the failing job's renderer at each of its attempts
+            killed = set()
+            while proc.poll() is None:
+                for kid, tmpdir in _renderer_jobs(proc.pid).items():
+                    if f"ddcccae-render-{failing['id']}-" in tmpdir and kid not in killed:
+                        with contextlib.suppress(OSError):
+                            os.kill(kid, signal.SIGKILL)
+                        killed.add(kid)
+                time.sleep(0.01)
+        stdout, stderr = proc.communicate(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    error_lines = [ln for ln in stderr.splitlines() if ln.startswith("error:")]
+    assert proc.returncode == 1, stdout[-2000:] + stderr[-2000:]
+    assert error_lines == ["error: 1 of 2 stimuli failed"], stderr[-2000:]
+    assert "Traceback" not in stderr and "Traceback" not in stdout
+    after = snapshot(folder)
+    new = {"study/blender.log"} | ({"study/" + other["output"]} if not character else set())
+    assert set(after) == set(before) | new, set(after) ^ set(before)
+    assert {k: v for k, v in after.items() if k not in new} == before
+    if not character:
+        assert "renderer died (SIGKILL)" in stdout and stimuli_video_complete(out / other["output"], other)
+    assert not (out / ".partial").exists()
+    assert not list((folder / "systmp").iterdir())
+
+
+def stimuli_video_complete(path: Path, job: dict) -> bool:
+    from ddcccae_core import video
+
+    return video.is_complete(path, duration_s=round(job["duration_s"] * 20) / 20, with_audio=False, fps=20)
