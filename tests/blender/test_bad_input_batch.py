@@ -310,8 +310,9 @@ def test_ctrl_c_during_the_preview_render_stops_at_once_and_keeps_the_old_files(
 
 @pytest.mark.parametrize("after", [0.2, 0.6, 1.5])
 def test_ctrl_c_while_blender_starts_leaves_no_temp_folder(folder, after):
-    """SIGINT while bpy is being imported (Blender makes its blender_XXXXXX session folder
-    then, before it says where): the run's own temp folder goes, Blender's with it."""
+    """SIGINT while bpy is being imported, in batch.py or in the child that reads the rig
+    first (Blender makes its blender_XXXXXX session folder then, before it says where): the
+    run's own temp folders go, Blender's with them."""
     before = snapshot(folder)
     env = dict(os.environ, TMPDIR=str(folder / "systmp"))
     proc = subprocess.Popen([sys.executable, str(BATCH), *gen()], cwd=folder, stdout=subprocess.PIPE,

@@ -77,3 +77,20 @@ def test_blend_magic(tmp_path):
     bad.write_bytes(os.urandom(200))
     with pytest.raises(rig_files.RigFileError, match="not a .blend file"):
         rig_files.check_blend(bad)
+
+
+def test_import_size_counts_what_the_importer_reads(tmp_path):
+    """The bound on an import's memory scales with this: a .gltf with its buffer and image
+    files, not with a data: URI, a missing file or a URL; any other file its own size."""
+    assert rig_files.import_size(GENEA2020_FBX) == GENEA2020_FBX.stat().st_size
+    assert rig_files.import_size(GLB) == GLB.stat().st_size
+    beside = sum((GLTF.parent / n).stat().st_size for n in ("GENEA_Model.gltf", "GENEA_Model.bin", "Albedo.png"))
+    assert rig_files.import_size(GLTF) == beside
+    (tmp_path / "a b.bin").write_bytes(bytes(1000))
+    gltf = tmp_path / "x.gltf"
+    gltf.write_text('{"asset": {"version": "2.0"}, "buffers": [{"uri": "a%20b.bin"}, {"uri": "missing.bin"}, '
+                    '{"uri": "data:application/octet-stream;base64,AAAA"}, {"uri": "https://example.org/c.bin"}], '
+                    '"images": [{"uri": "a%20b.bin"}]}')
+    assert rig_files.import_size(gltf) == gltf.stat().st_size + 1000
+    gltf.write_text("[1, 2]")
+    assert rig_files.import_size(gltf) == 6
