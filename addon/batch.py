@@ -98,9 +98,10 @@ RIG_SUFFIXES = (".fbx", ".glb", ".gltf", ".bvh")
 #: What Blender's importers may allocate (address space) on top of an empty Blender, while a
 #: rig or --blend file is first read in a child process (docs/limits.md): this much, plus so
 #: many bytes per byte it reads (``rig_files.import_size``). A hostile file that claims
-#: gigabytes fails there with a MemoryError; the GENEA 2020 character (2 MB) needs about 150 MB.
+#: gigabytes fails there with a MemoryError; the GENEA 2020 character (2 MB) needs about
+#: 150 MB, an FBX of a million-vertex mesh (29 MB, zlib-compressed arrays) 1.7 GB (60x).
 IMPORT_MEMORY = 512 * 2 ** 20
-IMPORT_MEMORY_PER_BYTE = 32
+IMPORT_MEMORY_PER_BYTE = 128
 #: ... and so many seconds, plus 10 s per MB it reads.
 IMPORT_SECONDS = 60.0
 
@@ -636,7 +637,8 @@ def _check_imports(files: list[tuple[str, Path]]) -> None:
     errors = _core("errors")
     if not files:
         return
-    seconds = IMPORT_SECONDS + sum(10.0 * _core("rig_files").import_size(path) / 1e6 for _, path in files)
+    sizes = [_core("rig_files").import_size(path) for _, path in files]
+    seconds = IMPORT_SECONDS + sum(10.0 * size / 1e6 for size in sizes)
     with RUN.lock:  # its own temp folder: Blender's session folder goes with it even when killed
         tmpdir = RUN.add_dir(tempfile.mkdtemp(prefix="ddcccae-import-"))
         result = tmpdir / "result.txt"
@@ -657,12 +659,15 @@ def _check_imports(files: list[tuple[str, Path]]) -> None:
         RUN.dirs.discard(tmpdir)
     if status == 0:
         return
-    label = files[int(index)][0] if index.strip().isdigit() else " / ".join(label for label, _ in files)
+    at = int(index) if index.strip().isdigit() else None
+    label = files[at][0] if at is not None else " / ".join(label for label, _ in files)
     if status is None:
         reason = f"Blender's importer did not finish reading it in {seconds:.0f} s"
-    elif not reason.strip():
+    elif not reason.strip():  # a crash, e.g. an allocation in Blender's C code that the limit refused
         how = _signal_name(status) if status < 0 else f"exit {status}"
-        reason = f"Blender's importer died reading it ({how})"
+        budget = IMPORT_MEMORY + IMPORT_MEMORY_PER_BYTE * (sizes[at] if at is not None else max(sizes))
+        reason = (f"Blender's importer died reading it ({how}) with at most {budget / 2 ** 20:.0f} MB "
+                  "of memory: a broken or hostile file, or one that needs more")
     raise errors.GestureError(f"{label}: Blender cannot read it: {reason.strip()}")
 
 
