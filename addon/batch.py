@@ -18,6 +18,13 @@ Stimuli for a perceptual test (docs/stimuli.md)::
 
     .venv/bin/python addon/batch.py stimuli PLAN.toml --out DIR [--jobs N] [--shard I/N]
 
+On a SLURM cluster: write (and with --submit, submit) an array job of N tasks, one shard
+each; --status lists the videos still missing (docs/stimuli.md, "On a cluster")::
+
+    .venv/bin/python addon/batch.py stimuli PLAN.toml --out DIR --slurm N [--partition P] \\
+        [--time HH:MM:SS] [--cpus-per-task C] [--mem M] [--blender PATH] [--submit]
+    .venv/bin/python addon/batch.py stimuli PLAN.toml --out DIR --status
+
 ``--rig`` is the name of an armature object in the open .blend, or an FBX / glTF / GLB /
 BVH file to import. Without a .blend (``--blend`` or ``blender -b scene.blend``) the run
 starts from an empty scene: the saved file holds only the rig, its keys and the speech.
@@ -395,6 +402,23 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--jobs", type=int, default=1,
                     help="renderer processes in parallel, %d to %d (default 1)" % JOBS_RANGE)
     st.add_argument("--shard", help="render only shard I of N, e.g. 2/4 (SLURM: $SLURM_ARRAY_TASK_ID/N)")
+    _SLURM = _core("slurm")
+    st.add_argument("--slurm", type=_LIMITS.option("--slurm", 1, _LIMITS.MAX_SLURM_TASKS, integer=True),
+                    metavar="N", help="render nothing here: write DIR/slurm/render.sbatch, a SLURM array of N "
+                                      "tasks (1 to %d, at most the study's jobs), task I rendering shard I/N"
+                                      % _LIMITS.MAX_SLURM_TASKS)
+    st.add_argument("--partition", type=_SLURM.parse_partition, help="--slurm: the partition(s) to run on")
+    st.add_argument("--time", type=_SLURM.parse_time,
+                    help="--slurm: time limit per task, MINUTES, HH:MM:SS or D-HH:MM:SS (1 minute to 365 days)")
+    st.add_argument("--cpus-per-task", type=_SLURM.parse_cpus, default=None,
+                    help="--slurm: CPUs per task, 1 to %d (default 1); the renderer's threads"
+                         % _LIMITS.MAX_CPUS_PER_TASK)
+    st.add_argument("--mem", type=_SLURM.parse_mem, help="--slurm: memory per task, e.g. 4G (1M to 16T)")
+    st.add_argument("--blender", help="--slurm: the Blender executable the tasks run "
+                                      "(default: the Blender or Python running this command)")
+    st.add_argument("--submit", action="store_true", help="--slurm: also submit the array with sbatch")
+    st.add_argument("--status", action="store_true",
+                    help="render nothing: list the study's videos that are not complete (exit 1 if any)")
     rj = sub.add_parser("render-job", help=argparse.SUPPRESS)
     rj.add_argument("--out", required=True)
     return parser
@@ -757,12 +781,23 @@ def _worker_command(bpy, out: Path) -> list[str]:
     return [sys.executable, script, "render-job", "--out", str(out)]
 
 
+_SLURM_ONLY = ("partition", "time", "cpus_per_task", "mem", "blender", "submit")
+
+
 def check_stimuli(args) -> tuple[Path, Path, int, int]:
     """stimuli's options and paths before anything is written: (plan, out, shard i, n)."""
     errors, stimuli = _core("errors"), _core("stimuli")
     if not JOBS_RANGE[0] <= args.jobs <= JOBS_RANGE[1]:
         raise errors.GestureError(f"--jobs must be from {JOBS_RANGE[0]} to {JOBS_RANGE[1]} renderer "
                                   f"processes, got {args.jobs}")
+    if args.slurm is None:
+        for name in _SLURM_ONLY:
+            if getattr(args, name) not in (None, False):
+                raise errors.GestureError(f"--{name.replace('_', '-')} needs --slurm N")
+    elif args.shard is not None:
+        raise errors.GestureError("--shard and --slurm: each task of the array renders its own shard")
+    if args.status and args.submit:
+        raise errors.GestureError("--status and --submit: --status only reports, run it on its own")
     i, n = stimuli.parse_shard(args.shard) if args.shard is not None else (1, 1)
     plan = _input_file(args.plan, "plan", (".toml",))
     out = Path(args.out).absolute()
@@ -774,6 +809,86 @@ def check_stimuli(args) -> tuple[Path, Path, int, int]:
     if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
         raise errors.OutputError(f"--out {out}: {folder} is not a writable folder")
     return plan, out, i, n
+
+
+def _task_command(args, plan: Path, out: Path) -> list[str]:
+    """What each task of a SLURM array runs, before its ``--shard I/N``: ``--blender``, or
+    the Blender executable running this command, or this same Python (the bpy wheel)."""
+    script = str(Path(__file__).resolve())
+    tail = ["stimuli", str(plan), "--out", str(out), "--jobs", str(args.jobs)]
+    bpy = sys.modules.get("bpy")
+    blender = args.blender or (getattr(bpy.app, "binary_path", "") if bpy is not None else "")
+    if blender:
+        return [str(Path(blender).absolute()), "-b", "--factory-startup", "-P", script, "--", *tail]
+    return [sys.executable, script, *tail]
+
+
+def _stimuli_slurm(args, plan: Path, out: Path) -> int:
+    """``--slurm N``: check every option and path, then write the study files and
+    ``out/slurm/render.sbatch``; with ``--submit`` submit it (``sbatch --parsable``) and print
+    the job id, else print the command that submits it. Renders nothing."""
+    import subprocess
+
+    errors, files, slurm, stimuli = _core("errors"), _core("files"), _core("slurm"), _core("stimuli")
+    if args.blender is not None:
+        blender = Path(args.blender)
+        if not blender.is_file() or not os.access(blender, os.X_OK):
+            raise errors.GestureError(f"--blender {blender}: " + ("not an executable file" if blender.exists()
+                                                                   else "not found"))
+    sbatch = shutil.which("sbatch") if args.submit else None
+    if args.submit and sbatch is None:
+        raise errors.GestureError("--submit: sbatch is not on the PATH (run this where SLURM's commands are, "
+                                  "or leave out --submit and submit DIR/slurm/render.sbatch there)")
+    slurm.check_script_path(out, "--out")
+    study_plan = stimuli.load_plan(plan)
+    n_jobs = len(stimuli.expand(study_plan).jobs)
+    tasks = slurm.check_tasks(args.slurm, n_jobs)
+    files.check_output_dir(out)
+    path = out / "slurm" / slurm.SCRIPT
+    files.check_output_path(path, what="--out", create_parent=True)
+    text = slurm.script(_task_command(args, plan, out), out=out, tasks=tasks,
+                        name=f"stimuli-{study_plan.name}", cpus=args.cpus_per_task or 1,
+                        partition=args.partition, time=args.time, mem=args.mem)
+    stimuli.write_study(plan, out)
+    files.write_text(path, text)
+    path.chmod(0o755)
+    say(f"stimuli: wrote {path}: {tasks} tasks of about {n_jobs / tasks:.1f} videos each, "
+        f"{args.cpus_per_task or 1} CPU(s) a task; the tasks log to {path.parent}")
+    if not args.submit:
+        say(f"submit it with: sbatch {path}")
+        return 0
+    done = subprocess.run([sbatch, "--parsable", str(path)], capture_output=True, text=True, timeout=120)
+    if done.returncode != 0:
+        lines = (done.stderr.strip() or done.stdout.strip() or f"exit {done.returncode}").splitlines()
+        raise StimuliFailed(f"sbatch refused {path}: {lines[-1]}")
+    job_id = done.stdout.strip().split(";")[0]
+    say(f"submitted array job {job_id} ({tasks} tasks); watch it with: squeue -j {job_id}; "
+        f"when it ends: batch.py stimuli {plan} --out {out} --status")
+    print(job_id, flush=True)
+    return 0
+
+
+def _stimuli_status(plan: Path, out: Path, tasks: int | None) -> int:
+    """``--status``: every video of the study checked as the renderer checks it
+    (:func:`stimuli.video_complete`); the missing ones listed with the shard of ``tasks``
+    (``--slurm N``, else the N of ``out/slurm/render.sbatch``) that renders them. Writes
+    nothing; 0 when all are complete, 1 otherwise."""
+    errors, slurm, stimuli = _core("errors"), _core("slurm"), _core("stimuli")
+    if not (out / "jobs.json").is_file():
+        raise errors.GestureError(f"--out {out}: no study there yet (no jobs.json)")
+    jobs = stimuli.expand(stimuli.load_plan(plan)).jobs
+    tasks = tasks or slurm.tasks_of_script(out)
+    missing = [(k, job) for k, job in enumerate(jobs) if not stimuli.video_complete(job, out)]
+    say(f"stimuli: {out}: {len(jobs) - len(missing)}/{len(jobs)} videos complete and verified"
+        + (f", {len(missing)} missing" if missing else ""))
+    for k, job in missing:
+        where = f", shard {slurm.shard_of(k, tasks)}/{tasks}" if tasks else ""
+        say(f"missing: {job['id']} ({job['output']}{where})")
+    if missing and tasks:
+        shards = sorted({slurm.shard_of(k, tasks) for k, _ in missing})
+        say(f"render them: sbatch --array={','.join(map(str, shards))} {out / 'slurm' / slurm.SCRIPT} "
+            "(or submit the whole array again: complete videos are skipped)")
+    return 1 if missing else 0
 
 
 def _signal_name(returncode: int) -> str:
@@ -802,6 +917,7 @@ class _Attempt:
     started: float
     tmpdir: Path
     partial: tuple[Path, ...]
+    claim: object  # files.Claim, held while the renderer runs
 
 
 def cmd_stimuli(args) -> int:
@@ -828,17 +944,17 @@ def _stimuli(args) -> int:
     import tempfile
 
     plan, out, i, n = check_stimuli(args)
-    stimuli, video = _core("stimuli"), _core("video")
+    if args.status:
+        return _stimuli_status(plan, out, args.slurm)
+    if args.slurm is not None:
+        return _stimuli_slurm(args, plan, out)
+    stimuli, files = _core("stimuli"), _core("files")
     study = stimuli.write_study(plan, out)
     jobs = stimuli.shard(study.jobs, i, n)
     bpy = _import_bpy()
 
-    def frames_s(job) -> float:
-        return round(job["duration_s"] * job["render"]["fps"]) / job["render"]["fps"]
-
     def complete(job, path=None) -> bool:
-        return video.is_complete(path or out / job["output"], duration_s=frames_s(job),
-                                 with_audio=job["with_audio"], fps=job["render"]["fps"])
+        return stimuli.video_complete(job, out, path)
 
     pending = [j for j in jobs if not complete(j)]
     total = len(jobs)
@@ -854,8 +970,11 @@ def _stimuli(args) -> int:
     env = dict(os.environ)
     # Share the cores between the renderers instead of oversubscribing them: Mesa's software
     # OpenGL (llvmpipe, what Workbench uses without a GPU) starts a thread per core in every
-    # process. A rate set by the user wins.
-    env.setdefault("LP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // args.jobs)))
+    # process. The cores are the CPUs SLURM gave this task (SLURM_CPUS_PER_TASK), else the
+    # machine's. A rate set by the user wins.
+    slurm_cpus = os.environ.get("SLURM_CPUS_PER_TASK", "")
+    cores = int(slurm_cpus) if slurm_cpus.isdigit() and int(slurm_cpus) > 0 else (os.cpu_count() or 1)
+    env.setdefault("LP_NUM_THREADS", str(max(1, cores // args.jobs)))
     env["PYTHONFAULTHANDLER"] = "1"  # a renderer that crashes names the Python line it was on
     running: list[_Attempt] = []
     failed: list[str] = []
@@ -863,8 +982,16 @@ def _stimuli(args) -> int:
     t0 = time.monotonic()
     durations: list[float] = []
     queue = [(job, 1) for job in pending]
+    # Jobs another process holds the claim of (a second run of the same shard, as SLURM's
+    # --requeue can start): tried again every second, after this run's own jobs.
+    busy: list[tuple[dict, int]] = []
+    retry_at = 0.0
+    told: set[str] = set()
 
-    def start(job, number):
+    def claim_path(job) -> Path:
+        return out / ".partial" / f"{job['id']}.lock"
+
+    def start(job, number, claim):
         with RUN.lock:  # nothing is made between an interrupt's clean-up and the exit
             # Its own temporary folder: Blender's session folder (and a crash log) land there
             # and go with it even when the renderer is killed.
@@ -873,15 +1000,19 @@ def _stimuli(args) -> int:
             # Its output into a file, not a pipe: Blender prints a line per frame, and a pipe
             # nobody reads until the exit fills up (64 KiB) and stalls a long render.
             with open(tmpdir / "output.log", "w+b") as output:
+                # The renderer holds the job's claim too: if this process is killed
+                # (SIGKILL, a node failure) the claim lasts until the renderer has gone.
                 proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=output, stderr=subprocess.STDOUT,
-                                        text=True, env=dict(env, TMPDIR=str(tmpdir)))
+                                        text=True, env=dict(env, TMPDIR=str(tmpdir)),
+                                        pass_fds=() if claim.fd is None else (claim.fd,))
             RUN.procs.add(proc)
         proc.stdin.write(json.dumps(job))
         proc.stdin.close()
-        running.append(_Attempt(proc, job, number, time.monotonic(), tmpdir, partial))
+        running.append(_Attempt(proc, job, number, time.monotonic(), tmpdir, partial, claim))
 
     def forget(attempt):
         with RUN.lock:
+            attempt.claim.release()  # after the renderer has ended: its partial files are its own
             RUN.procs.discard(attempt.proc)
             shutil.rmtree(attempt.tmpdir, ignore_errors=True)
             RUN.dirs.discard(attempt.tmpdir)
@@ -889,9 +1020,28 @@ def _stimuli(args) -> int:
                 path.unlink(missing_ok=True)
                 RUN.files.discard(path)
 
-    while queue or running:
+    while queue or running or busy:
+        if not queue and busy and time.monotonic() >= retry_at:
+            queue, busy = busy, []
         while queue and len(running) < args.jobs:
-            start(*queue.pop(0))
+            job, number = queue.pop(0)
+            # Claimed before it starts, so that two runs of one shard never render one video
+            # at once (both would write DIR/.partial/<id>.mp4).
+            claim = files.Claim.take(claim_path(job))
+            if claim is None:
+                if job["id"] not in told:
+                    told.add(job["id"])
+                    progress.note(f"{job['id']}: another process is rendering it; waiting for that one")
+                busy.append((job, number))
+                retry_at = time.monotonic() + 1.0
+                continue
+            if complete(job):  # the other process finished it meanwhile
+                claim.release()
+                finished += 1
+                say(("\n" if progress.tty else "")
+                    + f"[{finished}/{total}] {job['id']} done by another process")
+                continue
+            start(job, number, claim)
         time.sleep(0.2)
         for attempt in list(running):
             proc, job = attempt.proc, attempt.job
@@ -930,7 +1080,7 @@ def _stimuli(args) -> int:
             forget(attempt)
             finished += 1
             durations.append(took)
-            left = len(queue) + len(running)
+            left = len(queue) + len(running) + len(busy)
             eta = (sum(durations) / len(durations)) * left / args.jobs
             if progress.tty and not note and status == "done":  # in place: frames done, time left
                 progress.update(finished - already, len(pending))

@@ -105,6 +105,52 @@ def writing(path: str | os.PathLike) -> Iterator[Path]:
         raise OutputError(f"cannot write {path}: {err.strerror or err}") from None
 
 
+class Claim:
+    """An exclusive claim on a piece of work between processes, on one machine or several
+    sharing a folder (NFS, Lustre, GPFS take ``flock``): ``claim = Claim.take(path)`` gives
+    a held claim or None when another process holds it. The kernel releases it when the
+    last process holding its file descriptor ends, however it ends (SIGKILL, a node that
+    reboots releases its NFS locks on recovery), so a claim is never stale. A child process
+    started with ``pass_fds=[claim.fd]`` holds it too, until it ends. :meth:`release` removes
+    the file and lets go. Where ``fcntl`` is missing (Windows) every claim is granted."""
+
+    def __init__(self, path: Path, fd: int | None):
+        self.path, self.fd = path, fd
+
+    @classmethod
+    def take(cls, path: str | os.PathLike) -> "Claim | None":
+        path = Path(path)
+        try:
+            import fcntl
+        except ImportError:
+            return cls(path, None)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        while True:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                return None
+            # The holder before us may have removed the file (release) after we opened it:
+            # then our lock is on a file nobody else will open; take the one at the path.
+            try:
+                if os.stat(path).st_ino == os.fstat(fd).st_ino:
+                    return cls(path, fd)
+            except FileNotFoundError:
+                pass
+            os.close(fd)
+
+    def release(self) -> None:
+        if self.fd is None:
+            return
+        try:
+            self.path.unlink(missing_ok=True)  # still held: nobody takes the removed file's lock
+        finally:
+            os.close(self.fd)
+            self.fd = None
+
+
 def _probe(folder: Path, what: str, shown: Path) -> None:
     # os.access says yes to root everywhere, even in /proc or on a read-only mount: only
     # creating a file proves that the outputs can be written.

@@ -49,6 +49,13 @@ ALPHA_MIN, ALPHA_MAX = 1e-6, 0.5
 AMPLITUDE_MIN, AMPLITUDE_MAX = 0.0, 10.0  # motion scale around the mean pose (the panel's soft max is 2)
 START_FRAME_MIN, START_FRAME_MAX = -1_048_574, 1_048_574  # Blender's MINAFRAME..MAXFRAME
 MAX_JOBS = 64  # renderer processes in parallel
+# SLURM array jobs (batch.py stimuli --slurm N): Slurm's default MaxArraySize (1001) allows
+# task ids up to 1000; --cpus-per-task as Slurm's own nodes go (1024 CPUs); --time from one
+# minute (a task starts Blender at least) to 365 days; --mem from 1 MB to 16 TB per task.
+MAX_SLURM_TASKS = 1000
+MAX_CPUS_PER_TASK = 1024
+SLURM_TIME_MIN_S, SLURM_TIME_MAX_S = 60, 365 * 86400
+SLURM_MEM_MIN_MB, SLURM_MEM_MAX_MB = 1, 16 * 1024 * 1024
 # The shortest pause (s) in which matched motion settles to rest (--pause-seconds): shorter
 # than 0.3 s is a breath inside a phrase, longer than 10 s no longer a pause to wait out.
 PAUSE_SECONDS_MIN, PAUSE_SECONDS_MAX = 0.3, 10.0

@@ -1106,6 +1106,19 @@ def parse_shard(text: str) -> tuple[int, int]:
     return i, n
 
 
+def video_complete(job: dict, out_dir, path=None) -> bool:
+    """Whether ``job``'s video (``out_dir / job['output']``, or ``path``) is a whole render:
+    :func:`video.is_complete` with the job's planned length (its whole frames at the plan's
+    rate, seconds), streams and rate. The one check of the renderer, of resume (a video
+    that passes is not rendered again) and of ``batch.py stimuli --status``."""
+    from . import video  # ffprobe; here, so that planning needs no ffmpeg
+
+    fps = job["render"]["fps"]
+    return video.is_complete(Path(path) if path is not None else Path(out_dir) / job["output"],
+                             duration_s=round(job["duration_s"] * fps) / fps,
+                             with_audio=job["with_audio"], fps=fps)
+
+
 def shard(jobs: list[dict], i: int, n: int) -> list[dict]:
     """Shard ``i`` of ``n`` (1-based): every n-th job starting at job i, so shards get similar
     mixes of segments; the union of shards 1..n is ``jobs``, each job in exactly one."""
