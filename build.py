@@ -16,6 +16,8 @@ Test tiers:
     bpy-4.2     tests/blender on .venv-bpy42 (bpy 4.2 LTS, the oldest supported Blender)
     bpy-4.5     tests/blender on .venv-bpy45 (bpy 4.5 LTS: action slots, the last with
                 sequence_editor.sequences, and unlike the 4.2 wheel it has audio support)
+    slurm       tests/slurm on .venv: a one-node SLURM cluster on localhost (slurmctld + slurmd,
+                Debian's slurm-wlm) renders a study as an array job, a task is cancelled and resumed
 
 ``test`` takes ``--tier NAME`` (repeatable) and passes anything after ``--`` to pytest.
 """
@@ -48,6 +50,9 @@ APT_PACKAGES = [
     "libxi6", "libxkbcommon0", "libsm6", "libxxf86vm1", "libxfixes3",
     "ffmpeg",
     "chromium",  # headless browser for the rating-page test (driven by Playwright)
+    # the slurm tier's one-node cluster (slurmctld, slurmd, sbatch; munge is its default
+    # authentication and slurm-wlm's dependency even where the tests use auth/none)
+    "slurm-wlm", "munge",
 ]
 
 TIERS = {
@@ -55,6 +60,7 @@ TIERS = {
     "bpy-5.0": (".venv", ["tests/blender"]),
     "bpy-4.2": (".venv-bpy42", ["tests/blender"]),
     "bpy-4.5": (".venv-bpy45", ["tests/blender"]),
+    "slurm": (".venv", ["tests/slurm"]),
 }
 
 

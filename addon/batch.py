@@ -987,6 +987,7 @@ def _stimuli(args) -> int:
     busy: list[tuple[dict, int]] = []
     retry_at = 0.0
     told: set[str] = set()
+    started: list[float] = []
 
     def claim_path(job) -> Path:
         return out / ".partial" / f"{job['id']}.lock"
@@ -1008,6 +1009,10 @@ def _stimuli(args) -> int:
             RUN.procs.add(proc)
         proc.stdin.write(json.dumps(job))
         proc.stdin.close()
+        if not started and os.environ.get("SLURM_JOB_ID"):  # in the task's log: the scheduler's overhead
+            started.append(now := time.time())
+            say(f"slurm: first renderer started {time.strftime('%Y-%m-%dT%H:%M:%S', time.gmtime(now))}"
+                f".{int(now % 1 * 1000):03d}Z")
         running.append(_Attempt(proc, job, number, time.monotonic(), tmpdir, partial, claim))
 
     def forget(attempt):

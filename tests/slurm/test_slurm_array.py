@@ -1,0 +1,184 @@
+"""A study rendered as a SLURM array on a real one-node cluster (``cluster``, conftest.py).
+
+- A 3-task array (``batch.py stimuli --slurm 3 --submit``) renders the study that ``--jobs
+  1`` renders on one machine: the same study files byte for byte, the same decoded frames
+  and audio samples in every video (ffmpeg's framemd5). The scheduler's overhead per task
+  (submission to the task's start, and to its first renderer) is measured and printed.
+- A task cancelled mid-way (``scancel``, SIGTERM from slurmd, as at a time limit) leaves no
+  half-written video; ``--status`` names what is missing and the shard that renders it.
+  The same shard then submitted twice at once (two tasks of one shard, as ``--requeue``
+  can run them) renders each missing video exactly once and touches no complete one.
+
+Every wait has a timeout; the cluster's daemons go at the end of the session.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from ddcccae_core import stimuli
+from tests.slurm.plan import PLAN
+from tests.support import ROOT
+
+BATCH = ROOT / "addon" / "batch.py"
+TASKS = 3
+STUDY_FILES = ("jobs.json", "key.json", "key.csv", "rating_page.json", "rating_page.html",
+               "hemvip/P01.json", "hemvip/P02.json")
+#: No wait in this tier lasts longer (the whole 8-video study takes about 20 s on 2 cores).
+JOB_TIMEOUT_S = 240
+
+
+def _batch(cluster, *args, timeout=JOB_TIMEOUT_S):
+    return subprocess.run([sys.executable, str(BATCH), *map(str, args)], capture_output=True, text=True,
+                          env=cluster.env, timeout=timeout)
+
+
+def _submit(cluster, plan, out) -> tuple[str, float]:
+    t0 = time.time()
+    done = _batch(cluster, "stimuli", plan, "--out", out, "--slurm", TASKS, "--submit", "--time", "00:10:00")
+    assert done.returncode == 0, done.stderr
+    job_id = done.stdout.strip().splitlines()[-1]
+    assert job_id.isdigit(), done.stdout
+    return job_id, t0
+
+
+def _stamp(text: str) -> float:
+    return dt.datetime.strptime(text, "%Y-%m-%dT%H:%M:%S.%fZ").replace(tzinfo=dt.timezone.utc).timestamp()
+
+
+def _log(out: Path, job_id: str, task: int) -> str:
+    return (out / "slurm" / f"render-{job_id}_{task}.log").read_text(encoding="utf-8")
+
+
+def _framemd5(path: Path) -> list[str]:
+    done = subprocess.run(["ffmpeg", "-v", "error", "-i", str(path), "-map", "0", "-f", "framemd5", "-"],
+                          capture_output=True, text=True, timeout=60, check=True)
+    return [ln for ln in done.stdout.splitlines() if not ln.startswith("#")]
+
+
+def _rendered(log: str) -> list[str]:
+    """Ids a task rendered itself (``[k/n] id done in`` lines)."""
+    return re.findall(r"^\[\d+/\d+\] (\w+) done in ", log, re.MULTILINE)
+
+
+@pytest.fixture(scope="module")
+def plan(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("plan") / "plan.toml"
+    path.write_text(PLAN)
+    return path
+
+
+@pytest.fixture(scope="module")
+def jobs(plan):
+    return stimuli.expand(stimuli.load_plan(plan)).jobs
+
+
+@pytest.fixture(scope="module")
+def one_machine(plan, tmp_path_factory, cluster):
+    """The study rendered with ``--jobs 1`` on this machine, outside the scheduler."""
+    out = tmp_path_factory.mktemp("one_machine") / "study"
+    t0 = time.monotonic()
+    done = _batch(cluster, "stimuli", plan, "--out", out, "--jobs", "1")
+    assert done.returncode == 0, done.stderr
+    return out, time.monotonic() - t0
+
+
+def test_a_three_task_array_renders_what_one_machine_renders(cluster, plan, jobs, one_machine, tmp_path, capsys):
+    reference, ref_s = one_machine
+    out = tmp_path / "study"
+    job_id, submitted = _submit(cluster, plan, out)
+    states = cluster.wait(job_id, JOB_TIMEOUT_S)
+    took = time.time() - submitted
+    assert set(states) == {"1", "2", "3"} and set(states.values()) == {"COMPLETED"}, states
+    script = (out / "slurm" / "render.sbatch").read_text()
+    assert "#SBATCH --array=1-3" in script and '--shard "${SLURM_ARRAY_TASK_ID}/3"' in script
+
+    for name in STUDY_FILES:
+        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+    for job in jobs:
+        assert stimuli.video_complete(job, out), job["id"]
+        assert _framemd5(out / job["output"]) == _framemd5(reference / job["output"]), job["id"]
+    assert sorted(p.name for p in (out / "videos").iterdir()) == sorted(f"{j['id']}.mp4" for j in jobs)
+    assert not (out / ".partial").exists()
+
+    status = _batch(cluster, "stimuli", plan, "--out", out, "--status")
+    assert status.returncode == 0 and f"{len(jobs)}/{len(jobs)} videos complete" in status.stdout, status.stdout
+
+    to_task, to_render = [], []
+    for task in range(1, TASKS + 1):
+        log = _log(out, job_id, task)
+        assert len(_rendered(log)) == len(stimuli.shard(jobs, task, TASKS)), log
+        to_task.append(_stamp(re.search(r", started (\S+)$", log, re.MULTILINE).group(1)) - submitted)
+        to_render.append(_stamp(re.search(r"^slurm: first renderer started (\S+)$", log, re.MULTILINE).group(1))
+                         - submitted)
+    with capsys.disabled():
+        print(f"\n[slurm] {len(jobs)} videos: 3-task array {took:.1f} s (submission to the last task's end), "
+              f"--jobs 1 on one machine {ref_s:.1f} s; identical study files and decoded frames. "
+              f"Submission to task start: {', '.join(f'{t:.2f}' for t in to_task)} s; "
+              f"to its first renderer: {', '.join(f'{t:.2f}' for t in to_render)} s")
+    # Task 3 waits for a free CPU (2 cores, 1 CPU a task); tasks 1 and 2 start at once.
+    assert min(to_task) < 10, to_task
+
+
+def test_a_cancelled_task_is_resumed_and_a_shard_run_twice_renders_each_video_once(cluster, plan, jobs, one_machine,
+                                                                                    tmp_path, capsys):
+    reference, _ = one_machine
+    out = tmp_path / "study"
+    job_id, _ = _submit(cluster, plan, out)
+    first = stimuli.shard(jobs, 1, TASKS)
+    deadline = time.monotonic() + JOB_TIMEOUT_S
+    log_path = out / "slurm" / f"render-{job_id}_1.log"
+    # Cancel task 1 once it has finished one video and started its next: mid-way.
+    while time.monotonic() < deadline:
+        if log_path.exists() and len(_rendered(log_path.read_text())) >= 1:
+            break
+        time.sleep(0.1)
+    else:
+        raise AssertionError(f"task 1 finished no video within {JOB_TIMEOUT_S} s")
+    cluster.run("scancel", f"{job_id}_1")
+    states = cluster.wait(job_id, JOB_TIMEOUT_S)
+    assert states["1"] == "CANCELLED" and states["2"] == states["3"] == "COMPLETED", states
+
+    # Nothing half-written: every file in videos/ passes the renderer's check; no partial left.
+    by_name = {Path(j["output"]).name: j for j in jobs}
+    for path in (out / "videos").iterdir():
+        assert stimuli.video_complete(by_name[path.name], out), path
+    assert not list((out / ".partial").glob("*.mp4")) if (out / ".partial").exists() else True
+    missing = [j for j in jobs if not stimuli.video_complete(j, out)]
+    assert missing and all(j in first for j in missing) and len(missing) < len(first), [j["id"] for j in missing]
+    status = _batch(cluster, "stimuli", plan, "--out", out, "--status")
+    assert status.returncode == 1, status.stdout + status.stderr
+    for j in missing:
+        assert f"missing: {j['id']} ({j['output']}, shard 1/{TASKS})" in status.stdout, status.stdout
+    assert f"sbatch --array=1 {out / 'slurm' / 'render.sbatch'}" in status.stdout
+
+    kept = {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in (out / "videos").iterdir()}
+    # The shard 1 task twice at once, as a requeued task and its first run can overlap.
+    script = out / "slurm" / "render.sbatch"
+    again = [cluster.run("sbatch", "--parsable", "--array=1", script).stdout.strip().split(";")[0] for _ in range(2)]
+    for job in again:
+        assert cluster.wait(job, JOB_TIMEOUT_S) == {"1": "COMPLETED"}
+    logs = [_log(out, job, 1) for job in again]
+    rendered = [i for log in logs for i in _rendered(log)]
+    assert sorted(rendered) == sorted(j["id"] for j in missing), logs  # each missing video once
+    waited = sum(log.count("another process is rendering it") for log in logs)
+    assert waited >= 1, logs  # the two tasks did overlap, and one waited for the other's claim
+    for j in jobs:
+        assert stimuli.video_complete(j, out), j["id"]
+        assert _framemd5(out / j["output"]) == _framemd5(reference / j["output"]), j["id"]
+    for name, (ino, mtime) in kept.items():
+        st = (out / "videos" / name).stat()
+        assert (st.st_ino, st.st_mtime_ns) == (ino, mtime), name  # complete videos untouched
+    assert not (out / ".partial").exists()
+    with capsys.disabled():
+        print(f"\n[slurm] cancelled task 1/3 after {len(first) - len(missing)} of its {len(first)} videos; "
+              f"{len(missing)} missing; the shard run twice at once rendered {len(rendered)} "
+              f"({', '.join(rendered)}), one task waited on the other's claim {waited} time(s)")
