@@ -20,6 +20,7 @@ from pathlib import Path
 import bpy
 import pytest
 
+from tests.slurm.plan import PLAN as SLURM_PLAN
 from tests.support import FIXTURES, GENEA2020_FBX, ROOT
 
 BATCH = ROOT / "addon" / "batch.py"
@@ -53,6 +54,7 @@ def folder(tmp_path):
     (tmp_path / "cut.glb").write_bytes((FIXTURES / "rigs" / "RobotExpressive.glb").read_bytes()[:9000])
     (tmp_path / "random.blend").write_bytes(random.Random(3).randbytes(4000))
     (tmp_path / "plan.toml").write_text("[study]\nname = 'x'\n")
+    (tmp_path / "study.toml").write_text(SLURM_PLAN)  # a good plan: 8 jobs
     (tmp_path / "systmp").mkdir()
     return tmp_path
 
@@ -63,8 +65,8 @@ def snapshot(folder: Path) -> dict:
             for p in sorted(folder.rglob("*"))}
 
 
-def run_batch(folder: Path, args, **kwargs):
-    env = dict(os.environ, TMPDIR=str(folder / "systmp"))
+def run_batch(folder: Path, args, env_extra=None, **kwargs):
+    env = dict(os.environ, TMPDIR=str(folder / "systmp"), **(env_extra or {}))
     env.pop("DDCCCAE_DEBUG", None)
     return subprocess.run([sys.executable, str(BATCH), *args], cwd=folder, capture_output=True, text=True,
                           timeout=300, env=env, **kwargs)
@@ -144,9 +146,56 @@ CASES = {
     "plan wrong suffix": (["stimuli", "a.txt", "--out", "study"], "plan|.toml"),
     "stimuli out is a file": (["stimuli", "plan.toml", "--out", "a.txt"], "--out|is a file"),
     "plan without segments": (["stimuli", "plan.toml", "--out", "study"], "plan.toml"),
+}
+
+
+def slurm(*extra, out="study"):
+    return ["stimuli", "study.toml", "--out", out, "--slurm", "3", *extra]
+
+
+# --slurm N: nothing written, nothing submitted (the folder's snapshot shows both: a submitted
+# array would have left study/ and study/slurm/render.sbatch first).
+CASES.update({
+    "slurm zero": (["stimuli", "study.toml", "--out", "study", "--slurm", "0"], "--slurm|1 to 1000|0"),
+    "slurm negative": (["stimuli", "study.toml", "--out", "study", "--slurm", "-2"], "--slurm|1 to 1000"),
+    "slurm text": (["stimuli", "study.toml", "--out", "study", "--slurm", "three"], "--slurm|integer"),
+    "slurm huge": (["stimuli", "study.toml", "--out", "study", "--slurm", "5000"], "--slurm|1 to 1000"),
+    "slurm more tasks than jobs": (["stimuli", "study.toml", "--out", "study", "--slurm", "9", "--submit"],
+                                   "--slurm 9|only 8 jobs"),
+    "slurm with a bad plan": (["stimuli", "plan.toml", "--out", "study", "--slurm", "2"], "plan.toml"),
+    "slurm with shard": (slurm("--shard", "1/2"), "--shard|--slurm"),
+    "partition without slurm": (["stimuli", "study.toml", "--out", "study", "--partition", "ci"],
+                                "--partition|needs --slurm"),
+    "submit without slurm": (["stimuli", "study.toml", "--out", "study", "--submit"], "--submit|needs --slurm"),
+    "status with submit": (slurm("--status", "--submit"), "--status|--submit"),
+    "status of no study": (["stimuli", "study.toml", "--out", "study", "--status"], "--out|no study"),
+    "partition with a semicolon": (slurm("--partition", "ci;rm", "--submit"), "--partition|'ci;rm'"),
+    "partition with a space": (slurm("--partition", "c i"), "--partition"),
+    "partition empty": (slurm("--partition", ""), "--partition"),
+    "partition with a trailing comma": (slurm("--partition", "ci,"), "--partition"),
+    "time zero": (slurm("--time", "0"), "--time|00:01:00 to 365-00:00:00"),
+    "time past a year": (slurm("--time", "366-00:00:00"), "--time|365-00:00:00"),
+    "time with 61 minutes": (slurm("--time", "1:61:00"), "--time|'1:61:00'"),
+    "time text": (slurm("--time", "soon"), "--time|HH:MM:SS"),
+    "time negative": (slurm("--time", "-5"), "--time"),
+    "mem zero": (slurm("--mem", "0"), "--mem|1M to 16T"),
+    "mem unknown unit": (slurm("--mem", "4X"), "--mem|'4X'"),
+    "mem huge": (slurm("--mem", "100T"), "--mem|16T"),
+    "mem negative": (slurm("--mem", "-1G"), "--mem"),
+    "cpus per task zero": (slurm("--cpus-per-task", "0"), "--cpus-per-task|1 to 1024"),
+    "cpus per task huge": (slurm("--cpus-per-task", "5000"), "--cpus-per-task|1 to 1024"),
+    "cpus per task text": (slurm("--cpus-per-task", "two"), "--cpus-per-task"),
+    "blender missing": (slurm("--blender", "no-such-blender"), "--blender|not found"),
+    "blender not executable": (slurm("--blender", "a.txt"), "--blender|not an executable"),
+    "slurm out the tasks cannot write": (slurm(out="/proc/1/study"), "--out|/proc/1/study"),
+    "slurm out under a file": (slurm(out="a.txt/study"), "--out"),
+    "slurm out with a space": (slurm(out="my study"), "--out|spaces"),
+    "slurm out with a percent sign": (slurm(out="study%A"), "--out|'%'"),
+})
+CASES.update({
     # These get as far as Blender (bpy imported, its temp folder made): ~2 s each.
     "rig object not in the file": (gen(rig="NoSuchArmature"), "--rig|NoSuchArmature"),
-}
+})
 # Rig and .blend files whose structure is broken: refused from their structure before bpy is
 # imported (rig_files.py), so fast and small whatever their length fields say.
 CASES.update({
@@ -166,6 +215,14 @@ def test_bad_input_is_refused_with_one_line(folder, name):
     before = snapshot(folder)
     done = run_batch(folder, args)
     assert_refused(done, folder, before, 2, words)
+
+
+def test_submit_without_sbatch_on_the_path_is_refused_with_one_line(folder):
+    """--submit where SLURM's commands are not installed: one line, nothing written."""
+    before = snapshot(folder)
+    # This Python's folder only: ffprobe, sbatch and the rest of /usr/bin are not on it.
+    done = run_batch(folder, slurm("--submit"), env_extra={"PATH": str(Path(sys.executable).parent)})
+    assert_refused(done, folder, before, 2, "--submit|sbatch|PATH")
 
 
 def test_a_hostile_fbx_is_refused_in_seconds_and_little_memory(folder):
