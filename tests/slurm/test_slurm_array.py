@@ -64,6 +64,16 @@ def _framemd5(path: Path) -> list[str]:
     return [ln for ln in done.stdout.splitlines() if not ln.startswith("#")]
 
 
+def _same_frames(a: Path, b: Path) -> str | None:
+    """None when ``a`` and ``b`` decode to the same frames and samples; else which differ."""
+    fa, fb = _framemd5(a), _framemd5(b)
+    if fa == fb:
+        return None
+    diff = [ln.split(",")[0] + ":" + ln.split(",")[2].strip() for ln, other in zip(fa, fb) if ln != other]
+    return f"{a.name}: {len(diff)} of {len(fa)} frames differ (stream:pts {', '.join(diff[:12])})" \
+        + (f"; {len(fa)} vs {len(fb)} frames" if len(fa) != len(fb) else "")
+
+
 def _rendered(log: str) -> list[str]:
     """Ids a task rendered itself (``[k/n] id done in`` lines)."""
     return re.findall(r"^\[\d+/\d+\] (\w+) done in ", log, re.MULTILINE)
@@ -105,7 +115,7 @@ def test_a_three_task_array_renders_what_one_machine_renders(cluster, plan, jobs
         assert (out / name).read_bytes() == (reference / name).read_bytes(), name
     for job in jobs:
         assert stimuli.video_complete(job, out), job["id"]
-        assert _framemd5(out / job["output"]) == _framemd5(reference / job["output"]), job["id"]
+        assert _same_frames(out / job["output"], reference / job["output"]) is None
     assert sorted(p.name for p in (out / "videos").iterdir()) == sorted(f"{j['id']}.mp4" for j in jobs)
     assert not (out / ".partial").exists()
 
@@ -173,7 +183,7 @@ def test_a_cancelled_task_is_resumed_and_a_shard_run_twice_renders_each_video_on
     assert waited >= 1, logs  # the two tasks did overlap, and one waited for the other's claim
     for j in jobs:
         assert stimuli.video_complete(j, out), j["id"]
-        assert _framemd5(out / j["output"]) == _framemd5(reference / j["output"]), j["id"]
+        assert _same_frames(out / j["output"], reference / j["output"]) is None
     for name, (ino, mtime) in kept.items():
         st = (out / "videos" / name).stat()
         assert (st.st_ino, st.st_mtime_ns) == (ino, mtime), name  # complete videos untouched
@@ -182,3 +192,15 @@ def test_a_cancelled_task_is_resumed_and_a_shard_run_twice_renders_each_video_on
         print(f"\n[slurm] cancelled task 1/3 after {len(first) - len(missing)} of its {len(first)} videos; "
               f"{len(missing)} missing; the shard run twice at once rendered {len(rendered)} "
               f"({', '.join(rendered)}), one task waited on the other's claim {waited} time(s)")
+
+
+def test_a_job_sbatch_refuses_is_one_error_line_and_nothing_runs(cluster, plan, tmp_path):
+    """--submit to a partition the cluster does not have: sbatch's reason on one line, exit 1."""
+    out = tmp_path / "study"
+    before = cluster.run("squeue", "-h", "-o", "%i").stdout
+    done = _batch(cluster, "stimuli", plan, "--out", out, "--slurm", TASKS, "--submit", "--partition", "nosuch")
+    errors = [ln for ln in done.stderr.splitlines() if ln.startswith("error:")]
+    assert done.returncode == 1 and len(errors) == 1, done.stderr
+    assert "sbatch refused" in errors[0] and "partition" in errors[0].lower(), errors[0]
+    assert "Traceback" not in done.stderr
+    assert cluster.run("squeue", "-h", "-o", "%i").stdout == before
