@@ -959,14 +959,6 @@ def _stimuli(args) -> int:
     pending = [j for j in jobs if not complete(j)]
     total = len(jobs)
     quality = jobs[0]["render"]["quality"] if jobs else "-"
-    say(f"stimuli: shard {i}/{n}: {total} jobs, {total - len(pending)} already complete, "
-        f"{len(pending)} to render with {args.jobs} process(es) at quality {quality}")
-    cmd = _worker_command(bpy, out)
-    log = out / ("blender.log" if n == 1 else f"blender-shard{i}of{n}.log")
-    with open(log, "a", encoding="utf-8") as f:  # appended: a resumed study keeps the earlier runs' messages
-        f.write(f"===== batch.py stimuli {plan} (shard {i}/{n}), {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
-    progress = _Progress(f"stimuli, shard {i}/{n}", "videos rendered")
-    already = total - len(pending)
     env = dict(os.environ)
     # Share the cores between the renderers instead of oversubscribing them: Mesa's software
     # OpenGL (llvmpipe, what Workbench uses without a GPU) starts a thread per core in every
@@ -975,6 +967,15 @@ def _stimuli(args) -> int:
     slurm_cpus = os.environ.get("SLURM_CPUS_PER_TASK", "")
     cores = int(slurm_cpus) if slurm_cpus.isdigit() and int(slurm_cpus) > 0 else (os.cpu_count() or 1)
     env.setdefault("LP_NUM_THREADS", str(max(1, cores // args.jobs)))
+    say(f"stimuli: shard {i}/{n}: {total} jobs, {total - len(pending)} already complete, "
+        f"{len(pending)} to render with {args.jobs} process(es) of {env['LP_NUM_THREADS']} thread(s) "
+        f"at quality {quality}")
+    cmd = _worker_command(bpy, out)
+    log = out / ("blender.log" if n == 1 else f"blender-shard{i}of{n}.log")
+    with open(log, "a", encoding="utf-8") as f:  # appended: a resumed study keeps the earlier runs' messages
+        f.write(f"===== batch.py stimuli {plan} (shard {i}/{n}), {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
+    progress = _Progress(f"stimuli, shard {i}/{n}", "videos rendered")
+    already = total - len(pending)
     env["PYTHONFAULTHANDLER"] = "1"  # a renderer that crashes names the Python line it was on
     running: list[_Attempt] = []
     failed: list[str] = []
@@ -1018,6 +1019,7 @@ def _stimuli(args) -> int:
     def forget(attempt):
         with RUN.lock:
             attempt.claim.release()  # after the renderer has ended: its partial files are its own
+            RUN.files.discard(attempt.claim.path)
             RUN.procs.discard(attempt.proc)
             shutil.rmtree(attempt.tmpdir, ignore_errors=True)
             RUN.dirs.discard(attempt.tmpdir)
@@ -1032,7 +1034,10 @@ def _stimuli(args) -> int:
             job, number = queue.pop(0)
             # Claimed before it starts, so that two runs of one shard never render one video
             # at once (both would write DIR/.partial/<id>.mp4).
-            claim = files.Claim.take(claim_path(job))
+            with RUN.lock:  # an interrupt removes the claim's file with the run's other files
+                claim = files.Claim.take(claim_path(job))
+                if claim is not None:
+                    RUN.add_file(claim.path)
             if claim is None:
                 if job["id"] not in told:
                     told.add(job["id"])
@@ -1041,7 +1046,9 @@ def _stimuli(args) -> int:
                 retry_at = time.monotonic() + 1.0
                 continue
             if complete(job):  # the other process finished it meanwhile
-                claim.release()
+                with RUN.lock:
+                    claim.release()
+                    RUN.files.discard(claim.path)
                 finished += 1
                 say(("\n" if progress.tty else "")
                     + f"[{finished}/{total}] {job['id']} done by another process")

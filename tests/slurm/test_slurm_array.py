@@ -126,6 +126,7 @@ def test_a_three_task_array_renders_what_one_machine_renders(cluster, plan, jobs
     for task in range(1, TASKS + 1):
         log = _log(out, job_id, task)
         assert len(_rendered(log)) == len(stimuli.shard(jobs, task, TASKS)), log
+        assert "1 process(es) of 1 thread(s)" in log, log  # SLURM_CPUS_PER_TASK=1, not the node's cores
         to_task.append(_stamp(re.search(r", started (\S+)$", log, re.MULTILINE).group(1)) - submitted)
         to_render.append(_stamp(re.search(r"^slurm: first renderer started (\S+)$", log, re.MULTILINE).group(1))
                          - submitted)
