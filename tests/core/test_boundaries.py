@@ -13,7 +13,7 @@ CORE = ROOT / "ddcccae_core"
 # (audio.py may import soundfile lazily inside the file reader, which Blender never calls.)
 NUMPY_RUNTIME = ["errors", "skeleton", "bvh", "audio", "features", "runtime", "retarget",
                  "bonemap", "bvh_export", "stimuli", "rating_page", "video", "library", "files",
-                 "limits", "matching", "vad", "scenes", "rig_files", "metrics"]
+                 "limits", "matching", "vad", "scenes", "rig_files", "metrics", "slurm"]
 BLENDER_SAFE_THIRD_PARTY = {"numpy"}
 
 
