@@ -205,3 +205,36 @@ def test_a_job_sbatch_refuses_is_one_error_line_and_nothing_runs(cluster, plan, 
     assert "sbatch refused" in errors[0] and "partition" in errors[0].lower(), errors[0]
     assert "Traceback" not in done.stderr
     assert cluster.run("squeue", "-h", "-o", "%i").stdout == before
+
+
+def test_a_task_killed_outright_leaves_no_half_video_and_is_rendered_again(cluster, plan, jobs, one_machine, tmp_path):
+    """SIGKILL (``scancel --signal=KILL``: what a node failure or the end of KillWait does):
+    no clean-up runs, so a partial file may stay in ``.partial``, but nothing half-written
+    in ``videos/``; the task submitted again renders what is missing and replaces the
+    leftovers."""
+    reference, _ = one_machine
+    out = tmp_path / "study"
+    assert _batch(cluster, "stimuli", plan, "--out", out, "--slurm", TASKS).returncode == 0
+    script = out / "slurm" / "render.sbatch"
+    job_id = cluster.run("sbatch", "--parsable", "--array=2", script).stdout.strip().split(";")[0]
+    log_path = out / "slurm" / f"render-{job_id}_2.log"
+    deadline = time.monotonic() + JOB_TIMEOUT_S
+    while not (log_path.exists() and len(_rendered(log_path.read_text())) >= 1):
+        assert time.monotonic() < deadline, "task 2 finished no video in time"
+        time.sleep(0.1)
+    time.sleep(1.0)  # inside the next render
+    cluster.run("scancel", "--full", "--signal=KILL", f"{job_id}_2")
+    states = cluster.wait(job_id, JOB_TIMEOUT_S)
+    assert states["2"] in ("CANCELLED", "FAILED"), states
+    shard = stimuli.shard(jobs, 2, TASKS)
+    by_name = {Path(j["output"]).name: j for j in jobs}
+    for path in (out / "videos").iterdir():
+        assert stimuli.video_complete(by_name[path.name], out), path
+    missing = [j for j in shard if not stimuli.video_complete(j, out)]
+    assert 0 < len(missing) < len(shard), [j["id"] for j in missing]
+    again = cluster.run("sbatch", "--parsable", "--array=2", script).stdout.strip().split(";")[0]
+    assert cluster.wait(again, JOB_TIMEOUT_S) == {"2": "COMPLETED"}
+    assert sorted(_rendered(_log(out, again, 2))) == sorted(j["id"] for j in missing)
+    for j in shard:
+        assert _same_frames(out / j["output"], reference / j["output"]) is None
+    assert not (out / ".partial").exists() or not list((out / ".partial").glob("*.mp4"))
