@@ -142,7 +142,9 @@ class _Run:
                 with contextlib.suppress(Exception):
                     proc.wait(timeout=5)
             self.procs.clear()
-            for path in list(self.files):
+            # Claim files (``.lock``) last: removing one frees the job for another run, which
+            # then writes the partial files this run is still removing.
+            for path in sorted(self.files, key=lambda p: p.suffix == ".lock"):
                 with contextlib.suppress(OSError):
                     path.unlink(missing_ok=True)
             for path in list(self.dirs):
@@ -1018,14 +1020,15 @@ def _stimuli(args) -> int:
 
     def forget(attempt):
         with RUN.lock:
-            attempt.claim.release()  # after the renderer has ended: its partial files are its own
-            RUN.files.discard(attempt.claim.path)
             RUN.procs.discard(attempt.proc)
             shutil.rmtree(attempt.tmpdir, ignore_errors=True)
             RUN.dirs.discard(attempt.tmpdir)
             for path in attempt.partial:
                 path.unlink(missing_ok=True)
                 RUN.files.discard(path)
+            # Last: once released, another run may take the job and write these partial paths.
+            attempt.claim.release()
+            RUN.files.discard(attempt.claim.path)
 
     while queue or running or busy:
         if not queue and busy and time.monotonic() >= retry_at:
