@@ -651,12 +651,14 @@ def cmd_check_import(args) -> int:
     return 0
 
 
-def _check_imports(files: list[tuple[str, Path]]) -> None:
+def _check_imports(files: list[tuple[str, Path]], *, quiet: bool = False) -> None:
     """Read every ``(label, path)`` file first in a child process (:func:`cmd_check_import`)
     with a bounded address space and time, before this process imports bpy: a file that
     passes rig_files' structure checks but is still broken or hostile (nested records that
     claim gigabytes, a cut file) fails there. The importer's messages go to the run's log;
-    a failure raises GestureError ``<label>: <reason>`` (a crash of the importer too)."""
+    a failure raises GestureError ``<label>: <reason>`` (a crash of the importer too).
+    quiet: for a run whose console is not captured yet (stimuli): the importer's messages
+    are dropped (shown with DDCCCAE_DEBUG set); the reason still comes through."""
     import subprocess
     import tempfile
 
@@ -670,7 +672,9 @@ def _check_imports(files: list[tuple[str, Path]]) -> None:
         result = tmpdir / "result.txt"
         proc = subprocess.Popen(_batch_command(["check-import", "--result", str(result),
                                                 *(str(path) for _, path in files)]),
-                                stdin=subprocess.DEVNULL, env=dict(os.environ, TMPDIR=str(tmpdir)))
+                                stdin=subprocess.DEVNULL, env=dict(os.environ, TMPDIR=str(tmpdir)),
+                                **({"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+                                   if quiet and not os.environ.get("DDCCCAE_DEBUG") else {}))
         RUN.procs.add(proc)
     try:
         status = proc.wait(timeout=seconds)
@@ -1112,6 +1116,11 @@ def _stimuli(args) -> int:
     if args.slurm is not None:
         return _stimuli_slurm(args, plan, out)
     stimuli, files = _core("stimuli"), _core("files")
+    # The character is read once in the bounded import check first, as generate's --rig: a
+    # file that passes its structure checks but is still hostile fails here in one line,
+    # before any file is written, instead of in every renderer.
+    character = Path(stimuli.load_plan(plan).render["character"])
+    _check_imports([(f"{plan}: [render] character {character}", character)], quiet=True)
     study = stimuli.write_study(plan, out)
     jobs = stimuli.shard(study.jobs, i, n)
     bpy = _import_bpy()

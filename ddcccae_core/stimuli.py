@@ -46,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import limits, rating_page
+from . import limits, rating_page, rig_files
 from .errors import GestureError, RangeError, StudyError
 from .files import check_output_dir, check_output_path, write_text
 from .matching import DEFAULT_STYLE, STYLES  # a model condition's style; the product's default
@@ -92,6 +92,8 @@ MOTION_KINDS = {
 
 _PLAN_KEYS = {"study", "render", "segments", "conditions", "participants", "attention"}
 _STUDY_KEYS = {"name", "seed", "with_audio", "question", "instructions"}
+#: What the renderers import as a character (``addon/stimuli_render.py``).
+CHARACTER_SUFFIXES = (".fbx", ".glb", ".gltf", ".blend")
 _RENDER_KEYS = {"character", "bonemap", "camera", "resolution", "fps", "engine", "lead_in_s", "quality"}
 _CAMERA_KEYS = {"framing", "margin", "location", "look_at", "lens_mm"}
 _SEGMENT_KEYS = {"audio", "bvh", "bvh_offset_s", "start_s", "end_s", "split_s", "first_s", "max_segments"}
@@ -355,6 +357,12 @@ def _parse_render(r: dict, base: Path, source: str) -> dict:
     character = _path(r, "character", base, source, where)
     if character is None:
         raise _fail(source, where, "character is required (the rig file every stimulus uses)")
+    if character.suffix.lower() not in CHARACTER_SUFFIXES:
+        raise _fail(source, where, f"character {character}: use an .fbx, .glb/.gltf or .blend file")
+    try:  # a broken or hostile file never reaches Blender's importer in the renderers
+        (rig_files.check_blend if character.suffix.lower() == ".blend" else rig_files.check_rig_file)(character)
+    except rig_files.RigFileError as err:
+        raise _fail(source, where, f"character {err}") from None
     bonemap = _path(r, "bonemap", base, source, where)
     res = r.get("resolution", [640, 360])
     if (not isinstance(res, list) or len(res) != 2

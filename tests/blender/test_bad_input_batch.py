@@ -452,45 +452,52 @@ def _renderer_jobs(pid: int) -> dict[int, str]:
     return found
 
 
-@pytest.mark.parametrize("failure", ["character is not an FBX", "character cut mid-way", "renderer keeps dying"])
-def test_a_failed_stimuli_run_leaves_no_partial_folder_and_keeps_complete_videos(folder, failure):
-    """A study run that fails: every job's character is one Blender's importer cannot read
-    (planning does not import it; one video is complete from an earlier run), or one job's
-    renderer is killed at every attempt while the other job renders (so the renderers made
-    ``.partial``). Exit 1 with one error line; complete videos and an earlier broken one
-    stay byte for byte; no ``.partial`` folder, no temp folder; only the renderers' log and
-    the video rendered are new."""
+@pytest.mark.parametrize("character, words", [
+    ("garbage.fbx", "character|garbage.fbx|not an FBX"),  # refused by its structure
+    ("cut_mended.fbx", "character|cut_mended.fbx|cannot read it"),  # by the bounded import check
+    ("nested_props.fbx", "character|nested_props.fbx|memory"),
+])
+def test_a_stimuli_plan_with_a_broken_character_is_refused_before_anything_is_written(folder, character, words):
+    """A plan whose character Blender's importer cannot read, or would take gigabytes
+    reading: one line naming the character before any study file or renderer (each renderer
+    would otherwise import it again), in seconds and little memory."""
+    plan = folder / "study.toml"
+    plan.write_text(STUDY_PLAN.format(character=folder / character, fixtures=FIXTURES))
+    before = snapshot(folder)
+    done, took, peak_kb = run_measured(folder, ["stimuli", "study.toml", "--out", "study"])
+    assert_refused(done, folder, before, 2, words)
+    assert took < 30 and peak_kb < 2 ** 20, (took, peak_kb)
+
+
+def test_a_failed_stimuli_run_leaves_no_partial_folder_and_keeps_complete_videos(folder):
+    """A study run that fails: one job's renderer is killed at every attempt while the other
+    job renders (so the renderers made ``.partial``). Exit 1 with one error line; an earlier
+    broken video stays byte for byte; no ``.partial`` folder, no temp folder; only the
+    renderers' log and the video rendered are new."""
     from ddcccae_core import stimuli
 
-    character = {"character is not an FBX": "garbage.fbx", "character cut mid-way": "cut_mended.fbx"}.get(failure)
     plan = folder / "study.toml"
-    plan.write_text(STUDY_PLAN.format(character=folder / character if character else GENEA2020_FBX,
-                                      fixtures=FIXTURES))
+    plan.write_text(STUDY_PLAN.format(character=GENEA2020_FBX, fixtures=FIXTURES))
     out = folder / "study"
     jobs = stimuli.write_study(plan, out, report=lambda *_: None).jobs
     assert len(jobs) == 2
     failing, other = jobs
     (out / failing["output"]).parent.mkdir(parents=True, exist_ok=True)
     (out / failing["output"]).write_bytes(b"an earlier, broken video")
-    if character:  # the other video is complete already
-        subprocess.run(["ffmpeg", "-v", "error", "-f", "lavfi", "-i", "color=c=gray:s=160x90:r=20",
-                        "-frames:v", str(round(other["duration_s"] * 20)), "-c:v", "libx264",
-                        "-pix_fmt", "yuv420p", str(out / other["output"])], check=True, timeout=120)
     before = snapshot(folder)
     env = dict(os.environ, TMPDIR=str(folder / "systmp"))
     env.pop("DDCCCAE_DEBUG", None)
     proc = subprocess.Popen([sys.executable, str(BATCH), "stimuli", str(plan), "--out", str(out)], cwd=folder,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
-        if not character:  # kill the failing job's renderer at each of its attempts
-            killed = set()
-            while proc.poll() is None:
-                for kid, tmpdir in _renderer_jobs(proc.pid).items():
-                    if f"ddcccae-render-{failing['id']}-" in tmpdir and kid not in killed:
-                        with contextlib.suppress(OSError):
-                            os.kill(kid, signal.SIGKILL)
-                        killed.add(kid)
-                time.sleep(0.01)
+        killed = set()  # the failing job's renderer, at each of its attempts
+        while proc.poll() is None:
+            for kid, tmpdir in _renderer_jobs(proc.pid).items():
+                if f"ddcccae-render-{failing['id']}-" in tmpdir and kid not in killed:
+                    with contextlib.suppress(OSError):
+                        os.kill(kid, signal.SIGKILL)
+                    killed.add(kid)
+            time.sleep(0.01)
         stdout, stderr = proc.communicate(timeout=600)
     finally:
         if proc.poll() is None:
@@ -500,11 +507,10 @@ def test_a_failed_stimuli_run_leaves_no_partial_folder_and_keeps_complete_videos
     assert error_lines == ["error: 1 of 2 stimuli failed"], stderr[-2000:]
     assert "Traceback" not in stderr and "Traceback" not in stdout
     after = snapshot(folder)
-    new = {"study/blender.log"} | ({"study/" + other["output"]} if not character else set())
+    new = {"study/blender.log", "study/" + other["output"]}
     assert set(after) == set(before) | new, set(after) ^ set(before)
     assert {k: v for k, v in after.items() if k not in new} == before
-    if not character:
-        assert "renderer died (SIGKILL)" in stdout and stimuli_video_complete(out / other["output"], other)
+    assert "renderer died (SIGKILL)" in stdout and stimuli_video_complete(out / other["output"], other)
     assert not (out / ".partial").exists()
     assert not list((folder / "systmp").iterdir())
 
