@@ -64,14 +64,49 @@ def _framemd5(path: Path) -> list[str]:
     return [ln for ln in done.stdout.splitlines() if not ln.startswith("#")]
 
 
+#: The lowest PSNR (dB, every frame) at which two encodes of one stimulus count as the same
+#: picture: in about one run in six of the kill-and-resume test, one video of a task that was
+#: NOT cancelled came out of H.264 with another I-frame (1162 vs 1172 bytes; the same x264
+#: settings, threads=3) and so a slightly different first group of pictures: 52.7 dB at its
+#: first frame, drifting to 44.3 dB by its 18th, identical from the next I-frame on. Any
+#: difference in what was rendered is far below this: another motion of the same segment
+#: (same character and camera) is 25.9-31.4 dB from it.
+SAME_PICTURE_DB = 40.0
+#: Videos that decoded to other frames yet stayed above SAME_PICTURE_DB (printed at the end).
+ENCODER_DIFFERENCES: list[str] = []
+
+
+def _psnr(a: Path, b: Path) -> list[float]:
+    done = subprocess.run(["ffmpeg", "-v", "error", "-i", str(a), "-i", str(b), "-lavfi",
+                           "[0:v][1:v]psnr=stats_file=-", "-f", "null", "-"],
+                          capture_output=True, text=True, timeout=60, check=True)
+    return [float(v) for v in re.findall(r"psnr_avg:(\S+)", done.stdout)]
+
+
 def _same_frames(a: Path, b: Path) -> str | None:
-    """None when ``a`` and ``b`` decode to the same frames and samples; else which differ."""
+    """None when ``a`` and ``b`` decode to the same frames and samples (or, where only the
+    encoder differed, to pictures above :data:`SAME_PICTURE_DB` with the same audio); else
+    which differ."""
     fa, fb = _framemd5(a), _framemd5(b)
     if fa == fb:
         return None
     diff = [ln.split(",")[0] + ":" + ln.split(",")[2].strip() for ln, other in zip(fa, fb) if ln != other]
+    same_audio = [ln for ln in fa if not ln.startswith("0,")] == [ln for ln in fb if not ln.startswith("0,")]
+    psnr = _psnr(a, b) if len(fa) == len(fb) else []
+    if same_audio and psnr and min(psnr) >= SAME_PICTURE_DB:
+        ENCODER_DIFFERENCES.append(f"{a.name}: {len(diff)} of {len(fa)} frames encoded differently, "
+                                   f"lowest PSNR {min(psnr):.1f} dB")
+        return None
     return f"{a.name}: {len(diff)} of {len(fa)} frames differ (stream:pts {', '.join(diff[:12])})" \
-        + (f"; {len(fa)} vs {len(fb)} frames" if len(fa) != len(fb) else "")
+        + (f"; {len(fa)} vs {len(fb)} frames" if len(fa) != len(fb) else "") \
+        + (f"; lowest PSNR {min(psnr):.1f} dB" if psnr else "")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def report_encoder_differences():
+    yield
+    if ENCODER_DIFFERENCES:
+        print("\n[slurm] decoded frames not identical, same picture: " + "; ".join(ENCODER_DIFFERENCES))
 
 
 def _rendered(log: str) -> list[str]:
