@@ -103,10 +103,11 @@ def _same_frames(a: Path, b: Path) -> str | None:
 
 
 @pytest.fixture(scope="module", autouse=True)
-def report_encoder_differences():
+def report_encoder_differences(request):
     yield
-    if ENCODER_DIFFERENCES:
-        print("\n[slurm] decoded frames not identical, same picture: " + "; ".join(ENCODER_DIFFERENCES))
+    if ENCODER_DIFFERENCES:  # shown in every run, as the other [slurm] lines are
+        with request.config.pluginmanager.getplugin("capturemanager").global_and_fixture_disabled():
+            print("\n[slurm] decoded frames not identical, same picture: " + "; ".join(ENCODER_DIFFERENCES))
 
 
 def _rendered(log: str) -> list[str]:
