@@ -433,6 +433,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="render nothing: list the study's videos that are not complete (exit 1 if any)")
     rj = sub.add_parser("render-job", help=argparse.SUPPRESS)
     rj.add_argument("--out", required=True)
+    rj.add_argument("--job", required=True, help="the job as a JSON file")
     ci = sub.add_parser("check-import", help=argparse.SUPPRESS)
     ci.add_argument("--result", required=True)
     ci.add_argument("files", nargs="+")
@@ -943,9 +944,9 @@ def _batch_command(args: list[str]) -> list[str]:
     return [sys.executable, script, *args]
 
 
-def _worker_command(bpy, out: Path) -> list[str]:
+def _worker_command(bpy, out: Path, job_file: Path) -> list[str]:
     """How to start one more renderer like this one: Blender itself, or this Python with bpy."""
-    return _batch_command(["render-job", "--out", str(out)])
+    return _batch_command(["render-job", "--out", str(out), "--job", str(job_file)])
 
 
 _SLURM_ONLY = ("partition", "time", "cpus_per_task", "mem", "blender", "submit")
@@ -1142,7 +1143,6 @@ def _stimuli(args) -> int:
     say(f"stimuli: shard {i}/{n}: {total} jobs, {total - len(pending)} already complete, "
         f"{len(pending)} to render with {args.jobs} process(es) of {env['LP_NUM_THREADS']} thread(s) "
         f"at quality {quality}")
-    cmd = _worker_command(bpy, out)
     log = out / ("blender.log" if n == 1 else f"blender-shard{i}of{n}.log")
     with open(log, "a", encoding="utf-8") as f:  # appended: a resumed study keeps the earlier runs' messages
         f.write(f"===== batch.py stimuli {plan} (shard {i}/{n}), {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
@@ -1171,17 +1171,20 @@ def _stimuli(args) -> int:
             # and go with it even when the renderer is killed.
             tmpdir = RUN.add_dir(tempfile.mkdtemp(prefix=f"ddcccae-render-{job['id']}-"))
             partial = tuple(RUN.add_file(out / ".partial" / f"{job['id']}{ext}") for ext in (".mp4", ".wav"))
+            # The job as a file, not on a pipe: a renderer that dies before reading it (killed,
+            # out of memory) is then a failed attempt, not a broken pipe in this process.
+            job_file = tmpdir / "job.json"
+            job_file.write_text(json.dumps(job), encoding="utf-8")
             # Its output into a file, not a pipe: Blender prints a line per frame, and a pipe
             # nobody reads until the exit fills up (64 KiB) and stalls a long render.
             with open(tmpdir / "output.log", "w+b") as output:
                 # The renderer holds the job's claim too: if this process is killed
                 # (SIGKILL, a node failure) the claim lasts until the renderer has gone.
-                proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=output, stderr=subprocess.STDOUT,
+                proc = subprocess.Popen(_worker_command(bpy, out, job_file), stdin=subprocess.DEVNULL,
+                                        stdout=output, stderr=subprocess.STDOUT,
                                         text=True, env=dict(env, TMPDIR=str(tmpdir)),
                                         pass_fds=() if claim.fd is None else (claim.fd,))
             RUN.procs.add(proc)
-        proc.stdin.write(json.dumps(job))
-        proc.stdin.close()
         if not started and os.environ.get("SLURM_JOB_ID"):  # in the task's log: the scheduler's overhead
             started.append(now := time.time())
             say(f"slurm: first renderer started {time.strftime('%Y-%m-%dT%H:%M:%S', time.gmtime(now))}"
@@ -1284,11 +1287,11 @@ def _stimuli(args) -> int:
 
 
 def cmd_render_job(args) -> int:
-    """Worker: render the one job given as JSON on stdin (started by ``stimuli``)."""
+    """Worker: render the one job of the JSON file ``--job`` (started by ``stimuli``)."""
     import json
 
     _import_bpy()
-    job = json.loads(sys.stdin.read())
+    job = json.loads(Path(args.job).read_text(encoding="utf-8"))
     out = Path(args.out)
     for ext in (".mp4", ".wav"):  # an interrupted render leaves neither behind
         RUN.add_file(out / ".partial" / f"{job['id']}{ext}")
