@@ -653,53 +653,87 @@ def cmd_check_import(args) -> int:
 
 
 def _check_imports(files: list[tuple[str, Path]], *, quiet: bool = False) -> None:
-    """Read every ``(label, path)`` file first in a child process (:func:`cmd_check_import`)
-    with a bounded address space and time, before this process imports bpy: a file that
-    passes rig_files' structure checks but is still broken or hostile (nested records that
-    claim gigabytes, a cut file) fails there. The importer's messages go to the run's log;
-    a failure raises GestureError ``<label>: <reason>`` (a crash of the importer too).
+    """:class:`_ImportCheck` of ``files``, waited for: GestureError if one fails."""
+    with _ImportCheck(files, quiet=quiet) as check:
+        check.finish()
+
+
+class _ImportCheck:
+    """Read every ``(label, path)`` file in a child process (:func:`cmd_check_import`) with a
+    bounded address space and time, before this process reads any of them: a file that passes
+    rig_files' structure checks but is still broken or hostile (nested records that claim
+    gigabytes, a cut file) fails there. The child starts when this is made, so this process
+    can import bpy and check its other options meanwhile (on a 2-core machine the check then
+    costs about nothing); :meth:`finish` waits for it and raises GestureError
+    ``<label>: <reason>`` for a failure (a crash of the importer too). Leaving the ``with``
+    block kills a child still running. The importer's messages go to the run's log.
     quiet: for a run whose console is not captured yet (stimuli): the importer's messages
     are dropped (shown with DDCCCAE_DEBUG set); the reason still comes through."""
-    import subprocess
-    import tempfile
 
-    errors = _core("errors")
-    if not files:
-        return
-    sizes = [_core("rig_files").import_size(path) for _, path in files]
-    seconds = IMPORT_SECONDS + sum(10.0 * size / 1e6 for size in sizes)
-    with RUN.lock:  # its own temp folder: Blender's session folder goes with it even when killed
-        tmpdir = RUN.add_dir(tempfile.mkdtemp(prefix="ddcccae-import-"))
-        result = tmpdir / "result.txt"
-        proc = subprocess.Popen(_batch_command(["check-import", "--result", str(result),
-                                                *(str(path) for _, path in files)]),
-                                stdin=subprocess.DEVNULL, env=dict(os.environ, TMPDIR=str(tmpdir)),
-                                **({"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
-                                   if quiet and not os.environ.get("DDCCCAE_DEBUG") else {}))
-        RUN.procs.add(proc)
-    try:
-        status = proc.wait(timeout=seconds)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-        status = None
-    with RUN.lock:
-        RUN.procs.discard(proc)
-        index, _, reason = (result.read_text(encoding="utf-8") if result.exists() else "").partition("\t")
-        shutil.rmtree(tmpdir, ignore_errors=True)
-        RUN.dirs.discard(tmpdir)
-    if status == 0:
-        return
-    at = int(index) if index.strip().isdigit() else None
-    label = files[at][0] if at is not None else " / ".join(label for label, _ in files)
-    if status is None:
-        reason = f"Blender's importer did not finish reading it in {seconds:.0f} s"
-    elif not reason.strip():  # a crash, e.g. an allocation in Blender's C code that the limit refused
-        how = _signal_name(status) if status < 0 else f"exit {status}"
-        budget = IMPORT_MEMORY + IMPORT_MEMORY_PER_BYTE * (sizes[at] if at is not None else max(sizes))
-        reason = (f"Blender's importer died reading it ({how}) with at most {budget / 2 ** 20:.0f} MB "
-                  "of memory: a broken or hostile file, or one that needs more")
-    raise errors.GestureError(f"{label}: Blender cannot read it: {reason.strip()}")
+    def __init__(self, files: list[tuple[str, Path]], *, quiet: bool = False):
+        import subprocess
+        import tempfile
+
+        self.files, self.proc = files, None
+        if not files:
+            return
+        self.sizes = [_core("rig_files").import_size(path) for _, path in files]
+        self.seconds = IMPORT_SECONDS + sum(10.0 * size / 1e6 for size in self.sizes)
+        self.deadline = time.monotonic() + self.seconds
+        with RUN.lock:  # its own temp folder: Blender's session folder goes with it even when killed
+            self.tmpdir = RUN.add_dir(tempfile.mkdtemp(prefix="ddcccae-import-"))
+            self.result = self.tmpdir / "result.txt"
+            self.proc = subprocess.Popen(
+                _batch_command(["check-import", "--result", str(self.result), *(str(path) for _, path in files)]),
+                stdin=subprocess.DEVNULL, env=dict(os.environ, TMPDIR=str(self.tmpdir)),
+                **({"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+                   if quiet and not os.environ.get("DDCCCAE_DEBUG") else {}))
+            RUN.procs.add(self.proc)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self._end()
+
+    def _end(self):
+        """Kill the child if it runs, remove its folder; its result as (index, reason)."""
+        if self.proc is None:
+            return "", ""
+        with RUN.lock:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait()
+            RUN.procs.discard(self.proc)
+            index, _, reason = (self.result.read_text(encoding="utf-8") if self.result.exists() else "").partition("\t")
+            shutil.rmtree(self.tmpdir, ignore_errors=True)
+            RUN.dirs.discard(self.tmpdir)
+        self.proc = None
+        return index, reason
+
+    def finish(self) -> None:
+        import subprocess
+
+        if self.proc is None:
+            return
+        try:
+            status = self.proc.wait(timeout=max(0.0, self.deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            status = None
+        index, reason = self._end()
+        if status == 0:
+            return
+        files, sizes = self.files, self.sizes
+        at = int(index) if index.strip().isdigit() else None
+        label = files[at][0] if at is not None else " / ".join(label for label, _ in files)
+        if status is None:
+            reason = f"Blender's importer did not finish reading it in {self.seconds:.0f} s"
+        elif not reason.strip():  # a crash, e.g. an allocation in Blender's C code that the limit refused
+            how = _signal_name(status) if status < 0 else f"exit {status}"
+            budget = IMPORT_MEMORY + IMPORT_MEMORY_PER_BYTE * (sizes[at] if at is not None else max(sizes))
+            reason = (f"Blender's importer died reading it ({how}) with at most {budget / 2 ** 20:.0f} MB "
+                      "of memory: a broken or hostile file, or one that needs more")
+        raise _core("errors").GestureError(f"{label}: Blender cannot read it: {reason.strip()}")
 
 
 def _import_rig(bpy, rig: str, rig_file: Path | None):
@@ -750,20 +784,21 @@ def cmd_generate(args) -> int:
     paths.out.parent.mkdir(parents=True, exist_ok=True)  # every check has passed
     log_tmp = paths.out.parent / f".{log.name}.{os.getpid()}.tmp"
     CONSOLE.capture(log_tmp)
-    _check_imports([(f"{option} {path}", path) for option, path in (("--blend", paths.blend),
-                                                                     ("--rig", paths.rig_file)) if path])
-    bpy = _import_bpy()
-    generate, compat, strip_audio = _addon("generate"), _addon("compat"), _addon("strip_audio")
-    errors = _core("errors")
-    t0 = time.monotonic()
-    options = generate.GenerateOptions(
-        amplitude=args.amplitude, smoothing=not args.no_smoothing, bones=args.bones,
-        bone_map=args.bone_map, model_dir=args.model, start_frame=args.start_frame,
-        style=args.style, library=args.library, variety=args.variety, seed=args.seed,
-        rest=not args.no_rest, pause_seconds=args.pause_seconds)
-    options.check()  # every option's type and range, before the scene is touched
-    if options.style == "matched":  # a missing or corrupt library, too (kept loaded for the run)
-        generate.library_files.load_library(options.library)
+    with _ImportCheck([(f"{option} {path}", path) for option, path in (("--blend", paths.blend),
+                                                                        ("--rig", paths.rig_file)) if path]) as check:
+        bpy = _import_bpy()  # while the check reads the files
+        generate, compat, strip_audio = _addon("generate"), _addon("compat"), _addon("strip_audio")
+        errors = _core("errors")
+        t0 = time.monotonic()
+        options = generate.GenerateOptions(
+            amplitude=args.amplitude, smoothing=not args.no_smoothing, bones=args.bones,
+            bone_map=args.bone_map, model_dir=args.model, start_frame=args.start_frame,
+            style=args.style, library=args.library, variety=args.variety, seed=args.seed,
+            rest=not args.no_rest, pause_seconds=args.pause_seconds)
+        options.check()  # every option's type and range, before the scene is touched
+        if options.style == "matched":  # a missing or corrupt library, too (kept loaded for the run)
+            generate.library_files.load_library(options.library)
+        check.finish()
     if paths.blend:
         try:
             _read_file(bpy, paths.blend)
@@ -944,7 +979,7 @@ def _batch_command(args: list[str]) -> list[str]:
     return [sys.executable, script, *args]
 
 
-def _worker_command(bpy, out: Path, job_file: Path) -> list[str]:
+def _worker_command(out: Path, job_file: Path) -> list[str]:
     """How to start one more renderer like this one: Blender itself, or this Python with bpy."""
     return _batch_command(["render-job", "--out", str(out), "--job", str(job_file)])
 
@@ -1121,10 +1156,10 @@ def _stimuli(args) -> int:
     # file that passes its structure checks but is still hostile fails here in one line,
     # before any file is written, instead of in every renderer.
     character = Path(stimuli.load_plan(plan).render["character"])
-    _check_imports([(f"{plan}: [render] character {character}", character)], quiet=True)
-    study = stimuli.write_study(plan, out)
+    with _ImportCheck([(f"{plan}: [render] character {character}", character)], quiet=True) as check:
+        study = stimuli.write_study(plan, out, before_writing=check.finish)  # planned while it reads
     jobs = stimuli.shard(study.jobs, i, n)
-    bpy = _import_bpy()
+    # No bpy here: only the renderers need Blender (its import would delay the first one).
 
     def complete(job, path=None) -> bool:
         return stimuli.video_complete(job, out, path)
@@ -1180,7 +1215,7 @@ def _stimuli(args) -> int:
             with open(tmpdir / "output.log", "w+b") as output:
                 # The renderer holds the job's claim too: if this process is killed
                 # (SIGKILL, a node failure) the claim lasts until the renderer has gone.
-                proc = subprocess.Popen(_worker_command(bpy, out, job_file), stdin=subprocess.DEVNULL,
+                proc = subprocess.Popen(_worker_command(out, job_file), stdin=subprocess.DEVNULL,
                                         stdout=output, stderr=subprocess.STDOUT,
                                         text=True, env=dict(env, TMPDIR=str(tmpdir)),
                                         pass_fds=() if claim.fd is None else (claim.fd,))

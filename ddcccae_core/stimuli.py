@@ -1195,13 +1195,16 @@ def _write_json(path: Path, data) -> None:
     write_text(path, json.dumps(data, indent=2, ensure_ascii=False) + "\n")
 
 
-def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", report=print, warn=None) -> Study:
+def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", report=print, warn=None,
+                before_writing=None) -> Study:
     """``python -m ddcccae_core plan``: write a study's files into ``out_dir``.
 
     ``jobs.json`` (render list), ``key.json`` + ``key.csv`` (keep these from participants),
     ``hemvip/<participant>.json`` and ``rating_page.html`` (offline page; the renderer puts the
     videos in ``videos/`` beside it). Participants get only ``rating_page.html`` + ``videos/``.
     warn(line): each leakage warning (default: printed to stderr), before anything is written.
+    before_writing(): called once the study is planned and its paths checked, before the first
+    file is written; what it raises stops the run with nothing written (batch.py's import check).
     """
     check_video_url(video_url)
     plan = load_plan(plan_path)
@@ -1213,6 +1216,8 @@ def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", repor
     for name in ("jobs.json", "key.json", "key.csv", "rating_page.json", "rating_page.html"):
         check_output_path(out / name, what="--out", inputs=[plan_path], create_parent=True)
     check_same_quality(out, plan.render["quality"])
+    if before_writing is not None:
+        before_writing()
     _write_json(out / "jobs.json", {"format": JOBS_FORMAT, "version": FORMAT_VERSION, "study": plan.name,
                                     "jobs": study.jobs})
     _write_json(out / "key.json", study.key)
