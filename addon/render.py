@@ -148,6 +148,13 @@ def _hand_mask(obj, armature, hands: set[str]) -> np.ndarray | None:
     return mask
 
 
+def _vertex_array(mesh) -> np.ndarray:
+    """``mesh``'s vertex positions, ``(N, 3)`` float64, in its object's space."""
+    co = np.empty(len(mesh.vertices) * 3, np.float64)
+    mesh.vertices.foreach_get("co", co)
+    return co.reshape(-1, 3)
+
+
 def _evaluated_points(obj, depsgraph, rigid: dict) -> np.ndarray:
     """World-space vertex positions of ``obj`` as evaluated (after its modifiers): ``(N, 3)``.
     ``rigid`` caches the local positions of meshes that nothing deforms (no modifiers, no
@@ -157,11 +164,9 @@ def _evaluated_points(obj, depsgraph, rigid: dict) -> np.ndarray:
     if co is None:
         mesh = ev.to_mesh()
         try:
-            co = np.empty(len(mesh.vertices) * 3, np.float64)
-            mesh.vertices.foreach_get("co", co)
+            co = _vertex_array(mesh)
         finally:
             ev.to_mesh_clear()
-        co = co.reshape(-1, 3)
         if not obj.modifiers and obj.data.shape_keys is None:
             rigid[obj.name] = co
     mw = np.array(ev.matrix_world, np.float64)
@@ -190,12 +195,28 @@ def character_box(context, armature, frames: list[int], *, scene=None, hand_bone
         masks = {obj.name: _hand_mask(obj, armature, hands) for obj in meshes}
         hips = _hips_bone(armature, hips_bone)
         points, keep, hips_z, rigid = [], [], [], {}
+        # Meshes that only move with their object and are small enough to keep whole (the
+        # stride below would keep every vertex): transformed together, one array per frame.
+        whole = [o for o in meshes if not o.modifiers and o.data.shape_keys is None
+                 and len(o.data.vertices) // _MAX_POINTS <= 1]
+        if whole:
+            local = [_vertex_array(o.data) for o in whole]
+            owner = np.repeat(np.arange(len(whole)), [len(co) for co in local])
+            local = np.concatenate(local)
+            whole_keep = np.concatenate([masks[o.name] if masks[o.name] is not None
+                                         and len(masks[o.name]) == len(o.data.vertices)
+                                         else np.zeros(len(o.data.vertices), bool) for o in whole])
+        others = [o for o in meshes if o not in set(whole)]
         for frame in frames:
             scene.frame_set(frame)
             depsgraph = context.evaluated_depsgraph_get()
             if hips is not None:
                 hips_z.append((armature.matrix_world @ hips.head).z)
-            for obj in meshes:
+            if whole and len(local):
+                mw = np.array([o.evaluated_get(depsgraph).matrix_world for o in whole], np.float64)
+                points.append(np.einsum("vij,vj->vi", mw[owner, :3, :3], local) + mw[owner, :3, 3])
+                keep.append(whole_keep)
+            for obj in others:
                 pts = _evaluated_points(obj, depsgraph, rigid)
                 if len(pts) == 0:
                     continue
