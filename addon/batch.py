@@ -1265,7 +1265,7 @@ def _stimuli(args) -> int:
                     + f"[{finished}/{total}] {job['id']} done by another process")
                 continue
             start(job, number, claim)
-        time.sleep(0.2)
+        time.sleep(0.05)  # a renderer's end is seen within 50 ms (a few polls cost nothing)
         for attempt in list(running):
             proc, job = attempt.proc, attempt.job
             if proc.poll() is None:
