@@ -206,7 +206,8 @@ def character_box(context, armature, frames: list[int], *, scene=None, hand_bone
             whole_keep = np.concatenate([masks[o.name] if masks[o.name] is not None
                                          and len(masks[o.name]) == len(o.data.vertices)
                                          else np.zeros(len(o.data.vertices), bool) for o in whole])
-        others = [o for o in meshes if o not in set(whole)]
+        kept = set(whole)
+        others = [o for o in meshes if o not in kept]
         for frame in frames:
             scene.frame_set(frame)
             depsgraph = context.evaluated_depsgraph_get()
