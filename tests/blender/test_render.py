@@ -253,3 +253,27 @@ def test_hands_stay_in_the_preview_over_their_whole_path(render, rig, tmp_path):
         for obj in hands + [head]:
             uv = _in_view(scene, cam, _mesh_points(obj, stride=3))
             assert uv.min() >= 0.0 and uv.max() <= 1.0, (frame, obj.name, uv.min(axis=0), uv.max(axis=0))
+
+
+def test_meshes_moved_together_are_framed_as_each_on_its_own(render, rig):
+    """character_box transforms the meshes that only follow their object (the GENEA
+    character's 53 parts) as one array per frame; a mesh with a modifier goes through its
+    evaluated copy, one object at a time. A no-op modifier on every part sends them all the
+    second way: the box must be the same, to float64 rounding (coordinates of a few metres,
+    a few operations: ~1e-15 m; 1e-9 m allowed)."""
+    scene = bpy.context.scene
+    scene.frame_start, scene.frame_end = 1, 12
+    _swing_arms(rig, ["LeftArm", "RightArm"])
+    frames = list(range(1, 13))
+    together = render.character_box(bpy.context, rig, frames)
+    meshes = render.character_meshes(rig, scene, bpy.context.view_layer)
+    assert len(meshes) > 40
+    for obj in meshes:
+        obj.modifiers.new("no-op", "SMOOTH").factor = 0.0
+    one_by_one = render.character_box(bpy.context, rig, frames)
+    for a, b in zip(together, one_by_one):
+        assert max(abs(x - y) for x, y in zip(a, b)) < 1e-9, (together, one_by_one)
+    # The hands moved: the box is not the rest pose's.
+    scene.frame_set(1)
+    rest = render.character_box(bpy.context, rig, [1])
+    assert max(abs(x - y) for x, y in zip(together[1], rest[1])) > 0.01
