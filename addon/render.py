@@ -198,14 +198,13 @@ def character_box(context, armature, frames: list[int], *, scene=None, hand_bone
         # Meshes that only move with their object and are small enough to keep whole (the
         # stride below would keep every vertex): transformed together, one array per frame.
         whole = [o for o in meshes if not o.modifiers and o.data.shape_keys is None
-                 and len(o.data.vertices) // _MAX_POINTS <= 1]
+                 and 0 < len(o.data.vertices) and len(o.data.vertices) // _MAX_POINTS <= 1]
         if whole:
             local = [_vertex_array(o.data) for o in whole]
             owner = np.repeat(np.arange(len(whole)), [len(co) for co in local])
             local = np.concatenate(local)
-            whole_keep = np.concatenate([masks[o.name] if masks[o.name] is not None
-                                         and len(masks[o.name]) == len(o.data.vertices)
-                                         else np.zeros(len(o.data.vertices), bool) for o in whole])
+            whole_keep = np.concatenate([np.zeros(len(o.data.vertices), bool) if masks[o.name] is None
+                                         else masks[o.name] for o in whole])
         kept = set(whole)
         others = [o for o in meshes if o not in kept]
         for frame in frames:
@@ -213,7 +212,7 @@ def character_box(context, armature, frames: list[int], *, scene=None, hand_bone
             depsgraph = context.evaluated_depsgraph_get()
             if hips is not None:
                 hips_z.append((armature.matrix_world @ hips.head).z)
-            if whole and len(local):
+            if whole:
                 mw = np.array([o.evaluated_get(depsgraph).matrix_world for o in whole], np.float64)
                 points.append(np.einsum("vij,vj->vi", mw[owner, :3, :3], local) + mw[owner, :3, 3])
                 keep.append(whole_keep)
