@@ -393,6 +393,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep gesturing through pauses (default: rest in pauses, --style matched)")
     g.add_argument("--pause-seconds", type=float, default=0.7,
                    help="the shortest pause in which the hands settle, 0.3 to 10 s (default 0.7)")
+    g.add_argument("--keep-poses", action=argparse.BooleanOptionalAction, default=None,
+                   help="keep the poses keyed in the rig's action (default: when there are any)")
     g.add_argument("--resolution", type=_resolution, default=(640, 360),
                    help="preview size, e.g. 640x360 (even, %d to %d each)" % RESOLUTION_RANGE)
     g.add_argument("--engine", choices=["WORKBENCH", "EEVEE", "CYCLES"], default="WORKBENCH")
@@ -794,7 +796,7 @@ def cmd_generate(args) -> int:
             amplitude=args.amplitude, smoothing=not args.no_smoothing, bones=args.bones,
             bone_map=args.bone_map, model_dir=args.model, start_frame=args.start_frame,
             style=args.style, library=args.library, variety=args.variety, seed=args.seed,
-            rest=not args.no_rest, pause_seconds=args.pause_seconds)
+            rest=not args.no_rest, pause_seconds=args.pause_seconds, keep_poses=args.keep_poses)
         options.check()  # every option's type and range, before the scene is touched
         if options.style == "matched":  # a missing or corrupt library, too (kept loaded for the run)
             generate.library_files.load_library(options.library)

@@ -29,6 +29,7 @@ from ..ddcccae_core.errors import AudioError, BoneMapError, GestureError
 from ..ddcccae_core.retarget import model_to_armature, quat_mul, solve
 from . import armature as rig_io
 from . import keyframes, library_files, strip_audio
+from . import poses as pose_keys
 
 #: Frames the retarget solver handles at once (bounded memory for long audio).
 SOLVE_CHUNK = 4096
@@ -66,6 +67,8 @@ class GenerateOptions:
     deterministic (and seeds stochastic models; the bundled model is deterministic).
     rest: 'matched': rest in pauses of at least ``pause_seconds`` (0.3..10 s; the voice
     activity of the audio, ``ddcccae_core.vad``); 'model' is the paper's output untouched.
+    keep_poses: keep the poses keyed in the armature's action (``addon/poses.py``): None (the
+    default) when there are any, True (a no-op, reported, when there are none) or False.
     """
 
     amplitude: float = 1.0
@@ -82,6 +85,7 @@ class GenerateOptions:
     variety: float = 0.5
     rest: bool = True
     pause_seconds: float = 0.7
+    keep_poses: bool | None = None
 
     def check(self) -> None:
         """GestureError naming the first option of the wrong type or out of range (called
@@ -107,6 +111,8 @@ class GenerateOptions:
             raise GestureError(f"rest must be true or false, got {self.rest!r}")
         if self.start_frame is not None:
             number("start_frame", -1048574, 1048574)  # Blender's frame range (MINAFRAME/MAXFRAME)
+        if self.keep_poses is not None and not isinstance(self.keep_poses, bool):
+            raise GestureError(f"keep_poses must be true, false or None (when poses exist), got {self.keep_poses!r}")
         if not isinstance(self.smoothing, bool):
             raise GestureError(f"smoothing must be true or false, got {self.smoothing!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:
@@ -286,6 +292,7 @@ class GestureJob:
         self.report = report
         self.target = RigTarget.prepare(armature, bone_map=options.bone_map, bones=options.bones)
         self.armature = armature
+        self.poses = self._read_poses(self.target, armature, options, report)
         # The library file is read (and checked) before the audio and the model: a missing
         # or corrupt library is refused before anything else is done.
         self.library = (library_files.load_library(options.library)
@@ -319,13 +326,37 @@ class GestureJob:
         # who speaks when: the pauses the matched style rests in, and a scene's look at the speaker
         self.voice = vad.fit_frames(vad.voice_activity(samples, sr).speech, len(self.speech))
         voice = self.voice if options.style == "matched" else None
+        targets = None
+        if self.poses is not None and self.library is not None:  # the search prefers the keyed poses
+            targets = self.poses.targets(context, start_frame=self.start_frame, fps=self.fps,
+                                         n_frames=len(self.speech), library=self.library,
+                                         bone_map=options.bone_map,
+                                         joint_of_bone={b: j for j, b in self.target.bone_map.items()})
         self.generation = matching.make_generation(
             model, self.speech, style=options.style, library=self.library,
             options=matching.MatchOptions(variety=float(options.variety), seed=int(options.seed),
                                           rest=options.rest, pause_seconds=float(options.pause_seconds)),
-            chunk_frames=chunk_frames, voice=voice)
+            chunk_frames=chunk_frames, voice=voice, poses=targets)
         self.duration = len(samples) / sr
         self._keys = None  # (bones, frames, quaternions) once solved
+
+    @staticmethod
+    def _read_poses(target, armature, options, report):
+        """The poses to keep (``addon/poses.py``), or None; reports what is not kept."""
+        if options.keep_poses is False:
+            return None
+        found = pose_keys.read_poses(armature, set(target.bone_map.values()))
+        if found is None:
+            if options.keep_poses:
+                report(f"keep poses: '{armature.name}' has no keyed poses (no keys, or only "
+                       "generated ones): nothing to keep")
+            return None
+        if found.undriven:
+            listed = ", ".join(f"{b} ({', '.join(f'{f:g}' for f in fr[:3])}{' …' if len(fr) > 3 else ''})"
+                               for b, fr in list(found.undriven.items())[:4])
+            report(f"poses on bones Generate does not key (not in the bone map or the Bones option) are "
+                   f"not driven; their keys are kept as they are: {listed}")
+        return found if found.spans else None
 
     @property
     def progress(self) -> float:
@@ -351,14 +382,26 @@ class GestureJob:
         if self._keys is None:
             keys = self.target.solve_keys(self.positions(), start_frame=self.start_frame, fps=self.fps,
                                           head_yaw20=head_yaw20)
+            if self.poses is not None:
+                keys = self.poses.apply(keys, target=self.target, library=self._speed_library(),
+                                        fps=self.fps, report=self.report)
             keyframes.check_rotation_keys(self.armature, *keys, keep_previous=self.options.keep_previous)
             self._keys = keys
         return self._keys
+
+    def _speed_library(self):
+        """The library whose joint speeds bound the blends into poses (the bundled one for 'model')."""
+        return self.library if self.library is not None else library_files.load_library("")
 
     def finish(self, head_yaw20: np.ndarray | None = None) -> bpy.types.Action:
         """Retarget onto the armature and write the keys into a new Action."""
         action = self.target.write_keys(self.solve(head_yaw20), action_name=self.options.action_name or self.name,
                                         keep_previous=self.options.keep_previous)
+        kept = self.poses.write(action, self.armature) if self.poses is not None else 0
+        pose_keys.mark_generated(action, self.armature, self.poses)
+        if self.poses is not None:
+            self.report(f"kept {self.poses.count - len(self.poses.ignored)} keyed pose(s) "
+                        f"({kept} keys) on {len(self.poses.spans)} bone(s)")
         bones = self.target.bone_map
         frames = action.frame_range
         resolution = self.target.resolution

@@ -134,7 +134,8 @@ class ActionSampler:
     back when stopping early; it is restored after each action in any case.
     """
 
-    def __init__(self, context, armature, actions, *, bone_map: str = "", frames_per_step: int = 16):
+    def __init__(self, context, armature, actions, *, bone_map: str = "", frames_per_step: int = 16,
+                 at_frames=None):
         rig_io.check_armature(armature)
         if armature.animation_data is not None and armature.animation_data.use_tweak_mode:
             raise LibraryError(f"'{armature.name}' is in NLA tweak mode: leave it (Tab in the NLA "
@@ -163,8 +164,9 @@ class ActionSampler:
                 others = f" (it keys {', '.join(sorted(keyed)[:4])}{' …' if len(keyed) > 4 else ''})" if keyed else ""
                 raise LibraryError(f"action '{action.name}' has no keys on the mapped bones of "
                                    f"'{armature.name}'{others}: nothing to sample")
-            frames = action_frames(action, self.fps)
-            if len(frames) < 2:
+            # at_frames: picked scene frames (Keep Keyed Poses, sample_frames), not a clip
+            frames = action_frames(action, self.fps) if at_frames is None else np.asarray(at_frames, np.float64)
+            if at_frames is None and len(frames) < 2:
                 raise LibraryError(f"action '{action.name}' spans {len(frames)} frame: a library clip "
                                    "needs at least two")
             self.frames.append(frames)
@@ -264,6 +266,19 @@ class ActionSampler:
             self._state.restore()
             self._state = None
         self._buf = None
+
+
+def sample_frames(context, armature, action, frames, *, bone_map: str = "") -> np.ndarray:
+    """Model-space positions ``(len(frames), 45, 3)`` of ``armature`` played by ``action`` at
+    the scene frames ``frames``, read as :class:`ActionSampler` reads a library clip (the
+    evaluated pose, the same axes and units), not resampled: Keep Keyed Poses sends the keyed
+    pose through this path (``addon/poses.py``). The scene is put back as it was."""
+    sampler = ActionSampler(context, armature, [action], bone_map=bone_map, at_frames=frames,
+                            frames_per_step=max(1, len(frames)))
+    sampler.fps = library.FPS  # the frames are picked, not a clip to resample
+    while not sampler.step():
+        pass
+    return sampler.clips[0].astype(np.float64)
 
 
 def _clip_names(armature, actions) -> list[str]:

@@ -203,6 +203,11 @@ class DDCCCAE_PG_settings(bpy.types.PropertyGroup):
         name="Variety", subtype='FACTOR', default=0.5, min=0.0, max=1.0,
         description="0: long continuous stretches of captured motion, 1: frequent cuts",
     )
+    keep_poses: bpy.props.BoolProperty(
+        name="Keep Keyed Poses", default=True,
+        description="The motion passes through the poses keyed in the armature's action (any key "
+                    "that is not of the type Generated on a mapped bone); off: they are replaced",
+    )
     rest_in_pauses: bpy.props.BoolProperty(
         name="Rest in Pauses", default=True,
         description="Come to rest (the library's idle motion) while nobody speaks; "
@@ -275,6 +280,7 @@ def draw_settings(layout: bpy.types.UILayout, scene: bpy.types.Scene) -> None:
     sub = row.row()
     sub.active = props.use_start_frame
     sub.prop(props, "start_frame", text="")
+    layout.prop(props, "keep_poses")
     layout.prop(props, "keep_previous")
     layout.prop(props, "render_quality")
 

@@ -525,9 +525,10 @@ class _Search:
     """Beam search over pruned candidates, one block of decisions at a time (see module doc)."""
 
     def __init__(self, lib: _Library, query_win: np.ndarray, lib_win: np.ndarray, lib_frames: np.ndarray,
-                 n_frames: int, opts: MatchOptions, activity: _Activity | None = None):
+                 n_frames: int, opts: MatchOptions, activity: _Activity | None = None, poses=None):
         self.lib, self.opts = lib, opts
         self.activity = activity
+        self.poses = poses
         self.q, self.L = query_win, lib_win
         self.F = np.ascontiguousarray(lib_frames / np.sqrt(lib_frames.shape[1]), dtype=np.float32)
         self.F_sq = np.einsum("nd,nd->n", self.F, self.F)
@@ -578,6 +579,9 @@ class _Search:
         d += self.L_cols_sq[None, :]                             # |q|^2 is added to the chosen few only
         if self.activity is not None:
             d += self.activity.cost(s0, s1, np.broadcast_to(self.cols, (s1 - s0, len(self.cols))))
+        if self.poses is not None:
+            d += self.poses.cost(self.lib.positions, self.hop, s0, s1,
+                                 np.broadcast_to(self.cols, (s1 - s0, len(self.cols))))
         if self.k2 < d.shape[1]:
             idx = np.argpartition(d, self.k2 - 1, axis=1)[:, :self.k2]
         else:
@@ -621,6 +625,8 @@ class _Search:
             cd = np.maximum(self.L_sq[cont] - 2.0 * (self.L[cont] @ qs) + qs @ qs, 0.0)
             if self.activity is not None:
                 cd = cd + self.activity.cost(s, s + 1, cont, continuing=True)
+            if self.poses is not None:
+                cd = cd + self.poses.cost(self.lib.positions, self.hop, s, s + 1, cont)
             idx = np.concatenate([idx[keep], cont])
             mc = np.concatenate([mc[keep], cd])
             first_cont = len(idx) - len(cont)
@@ -684,8 +690,9 @@ class MatchedGeneration:
 
     def __init__(self, model: runtime.GestureModel, speech: np.ndarray, library, options: MatchOptions,
                  *, chunk_frames: int = 2048, voice: np.ndarray | None = None,
-                 mfcc: np.ndarray | None = None, avoid=None):
+                 mfcc: np.ndarray | None = None, avoid=None, poses=None):
         self.options = options.checked()
+        self.poses = poses  # poses.PoseTargets: keyed moments the search is pulled towards
         if isinstance(chunk_frames, bool) or not isinstance(chunk_frames, (int, np.integer)) or chunk_frames < 1:
             raise GestureError(f"chunk_frames must be a whole number >= 1, got {chunk_frames!r}")
         self._lib = _check_library(library)
@@ -806,7 +813,7 @@ class MatchedGeneration:
         # library has idle clips, even with rest off or no activity cost
         activity = _Activity(lib, self.query_positions, self.rest, o, self.avoid) \
             if (o.activity_weight > 0 or self.rest.any() or lib.idle.any() or self.avoid is not None) else None
-        self._search = _Search(lib, q, L, frames_l, T, o, activity)
+        self._search = _Search(lib, q, L, frames_l, T, o, activity, self.poses)
 
     def _finish(self) -> None:
         o = self.options
@@ -841,7 +848,8 @@ def _check_voice(voice, n_frames: int) -> np.ndarray:
 
 def make_generation(model: runtime.GestureModel, speech: np.ndarray, *, style: str = DEFAULT_STYLE,
                     library=None, options: MatchOptions = MatchOptions(), chunk_frames: int = 2048,
-                    voice: np.ndarray | None = None, mfcc: np.ndarray | None = None, avoid=None):
+                    voice: np.ndarray | None = None, mfcc: np.ndarray | None = None, avoid=None,
+                    poses=None):
     """A step-wise generation for speech features ``(T, Dx)`` (``model.speech_features``), T >= 1.
 
     style: "matched" (motion matching on the model's prediction; default) or "model" (the
@@ -852,7 +860,8 @@ def make_generation(model: runtime.GestureModel, speech: np.ndarray, *, style: s
     audio, needed when ``options.speech_weight`` > 0. avoid: the ``path`` of other characters'
     matched generations of the same length and library (a scene): library frames they play at
     a decision cost ``AVOID_COST`` there, so two characters never play the same capture in
-    sync. The returned object has the
+    sync. poses: ``poses.PoseTargets``, keyed moments the search prefers library frames near
+    (Keep Keyed Poses; "matched" only). The returned object has the
     :class:`runtime.Generation` interface (``step() -> bool``, ``progress``, ``done``,
     ``total_steps``, ``steps_done``, ``result`` ``(T, 45, 3)`` float32) and ``mean_pose``
     ``(45, 3)``: the pose :func:`apply_amplitude` scales around. Bad options, speech or
@@ -866,7 +875,7 @@ def make_generation(model: runtime.GestureModel, speech: np.ndarray, *, style: s
     if style == "model":
         return _ModelGeneration(model, speech, chunk_frames=chunk_frames)
     return MatchedGeneration(model, speech, _load_library(library), options, chunk_frames=chunk_frames,
-                             voice=voice, mfcc=mfcc, avoid=avoid)
+                             voice=voice, mfcc=mfcc, avoid=avoid, poses=poses)
 
 
 def run(job, *, progress: Callable[[float], None] | None = None,

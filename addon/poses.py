@@ -1,0 +1,318 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Keep Keyed Poses: the animator's keys in the armature's action, read before Generate.
+
+A key of any type but ``GENERATED`` on the rotation channel of a mapped bone is a pose to
+keep (``ddcccae_core.poses`` has the maths). :func:`read_poses` reads them and checks them
+(nothing is changed); the :class:`KeyedPoses` it returns then
+
+* gives the matching search the keyed moments (:meth:`KeyedPoses.targets`: the keyed pose
+  through the rig -> 45 positions path libraries from actions use, ``library_build``),
+* bends the solved rotations through the poses (:meth:`KeyedPoses.apply`),
+* and, once the new action is written, puts the animator's keys back exactly as they were
+  (value, type, handles, interpolation) and copies every F-curve Generate does not write
+  (unmapped bones, location and scale keys) unchanged (:meth:`KeyedPoses.write`).
+
+Keys on bones the map leaves out (or the Bones option excludes) are not driven: they are
+copied as they are and reported.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+import bpy
+import numpy as np
+
+from ..ddcccae_core import library as core_library
+from ..ddcccae_core import poses as core
+from ..ddcccae_core import retarget
+from ..ddcccae_core.errors import GestureError
+from . import compat
+
+_BONE_PATH = re.compile(r'^pose\.bones\["((?:[^"\\]|\\.)*)"\]\.(\w+)$')
+#: The rotation property each rotation mode keys.
+_PROPERTY = {"QUATERNION": "rotation_quaternion", "AXIS_ANGLE": "rotation_axis_angle"}
+#: Keyframe attributes copied when a key is put back or an F-curve copied.
+_PAIRS = ("co", "handle_left", "handle_right")
+_ENUMS = ("interpolation", "type", "easing", "handle_left_type", "handle_right_type")
+_FLOATS = ("back", "amplitude", "period")
+
+
+def rotation_property(pose_bone) -> str:
+    return _PROPERTY.get(pose_bone.rotation_mode, "rotation_euler")
+
+
+def generated_type() -> int:
+    """The enum value of the keyframe type ``GENERATED`` (Blender 4.2+)."""
+    return bpy.types.Keyframe.bl_rna.properties["type"].enum_items["GENERATED"].value
+
+
+def _bone_of(data_path: str):
+    m = _BONE_PATH.match(data_path)
+    if not m:
+        return None, None
+    return m.group(1).replace('\\"', '"').replace("\\\\", "\\"), m.group(2)
+
+
+def _read_points(fc) -> dict:
+    """Every copied attribute of an F-curve's keys, as arrays (``foreach_get``)."""
+    pts = fc.keyframe_points
+    n = len(pts)
+    out = {}
+    for name in _PAIRS:
+        buf = np.empty(2 * n, np.float32)
+        pts.foreach_get(name, buf)
+        out[name] = buf.reshape(n, 2)
+    for name in _ENUMS:
+        buf = np.empty(n, np.int32)
+        pts.foreach_get(name, buf)
+        out[name] = buf
+    for name in _FLOATS:
+        buf = np.empty(n, np.float32)
+        pts.foreach_get(name, buf)
+        out[name] = buf
+    return out
+
+
+def _set_points(fc, data: dict) -> None:
+    pts = fc.keyframe_points
+    for name in _PAIRS:
+        pts.foreach_set(name, np.ascontiguousarray(data[name], np.float32).ravel())
+    for name in _ENUMS + _FLOATS:
+        pts.foreach_set(name, data[name])
+
+
+def _to_quat(mode: str, values: np.ndarray) -> np.ndarray:
+    """``(K, C)`` channel values of a bone in rotation ``mode`` -> ``(K, 4)`` unit quaternions."""
+    v = np.asarray(values, np.float64)
+    if mode == "QUATERNION":
+        n = np.linalg.norm(v, axis=1, keepdims=True)
+        if (n < 1e-8).any():
+            raise GestureError("a keyed quaternion is zero")
+        return v / n
+    if mode == "AXIS_ANGLE":
+        axis = v[:, 1:]
+        n = np.linalg.norm(axis, axis=1)
+        axis = np.where(n[:, None] > 1e-12, axis / np.maximum(n, 1e-12)[:, None], [0.0, 1.0, 0.0])
+        return retarget.quat_from_axis_angle(axis, v[:, 0])
+    return retarget.matrix_to_quat(retarget.euler_to_matrix(v, mode))
+
+
+@dataclass
+class KeyedPoses:
+    """The poses of one armature's action (see the module doc).
+
+    spans: mapped bone name -> its :class:`core.Span` list (scene frames); keys: (data path,
+    index) -> the pose keys of that F-curve as attribute arrays (put back exactly);
+    undriven: bone name -> frames of its pose keys (bones Generate does not key); action:
+    the action they were read from; fcurves: every F-curve of it (copied unless rewritten).
+    """
+
+    armature: object
+    action: object
+    spans: dict
+    keys: dict
+    undriven: dict
+    fcurves: list = field(default_factory=list)
+    ignored: list = field(default_factory=list)
+    windows: object = None  # core.WindowChoice, once applied
+    columns: dict = field(default_factory=dict)  # bone name -> its column in the keys
+
+    @property
+    def count(self) -> int:
+        return sum(len(s) for s in self.spans.values())
+
+    def frames(self) -> np.ndarray:
+        return np.unique([f for spans in self.spans.values() for s in spans for f in (s.first, s.last)])
+
+    # ---------------------------------------------------------------- the search
+    def targets(self, context, *, start_frame: float, fps: float, n_frames: int, library, bone_map: dict,
+                joint_of_bone: dict) -> core.PoseTargets | None:
+        """The keyed moments for the matching search (20 fps output frames, library units),
+        or None when none falls inside the ``n_frames`` (20 fps) generated from start_frame."""
+        from . import library_build
+
+        frames = self.frames()
+        t20 = np.round((frames - start_frame) / fps * 20.0).astype(np.int64)
+        inside = (t20 >= 0) & (t20 < n_frames)
+        if not inside.any() or library is None:
+            return None
+        frames, t20 = frames[inside], t20[inside]
+        pos = library_build.sample_frames(context, self.armature, self.action, frames, bone_map=bone_map)
+        lib_lengths = library.bone_lengths if library.bone_lengths is not None else \
+            core_library.bone_lengths(library.positions)
+        pos = core_library.reproportion(pos, lib_lengths)
+        mask = np.zeros((len(frames), pos.shape[1]), bool)
+        lib_mask = np.asarray(library.joint_mask, bool)
+        for k, f in enumerate(frames):
+            joints = [joint_of_bone[b] for b, spans in self.spans.items()
+                      if any(s.first <= f <= s.last for s in spans) and b in joint_of_bone]
+            mask[k] = core.below(joints) & lib_mask
+        keep = mask.any(axis=1)
+        if not keep.any():
+            return None
+        return core.PoseTargets(t20[keep], pos[keep].astype(np.float32), mask[keep],
+                                core.arm_length(library.positions))
+
+    # ---------------------------------------------------------------- the rotations
+    def apply(self, keys: tuple, *, target, library, fps: float, report=print) -> tuple:
+        """Solved keys ``(bones, frames, quats)`` -> the same with the poses kept (the
+        windows chosen by :func:`core.choose_windows`); poses outside the frames are
+        ignored and reported."""
+        bones, frames, quats = keys
+        col = {b: i for i, b in enumerate(bones)}
+        lo, hi = float(frames[0]), float(frames[-1])
+        poses = {}
+        for bone, spans in self.spans.items():
+            kept = [s for s in spans if s.first >= lo - 1e-6 and s.last <= hi + 1e-6]
+            for s in spans:
+                if s not in kept:
+                    self.ignored.append((bone, s.first))
+            if kept and bone in col:
+                poses[col[bone]] = kept
+                self.columns[bone] = col[bone]
+        if self.ignored:
+            listed = ", ".join(f"{b} at {f:g}" for b, f in self.ignored[:6])
+            report(f"{len(self.ignored)} keyed pose(s) lie outside the generated frames {lo:g}-{hi:g} "
+                   f"and are ignored: {listed}{' …' if len(self.ignored) > 6 else ''}")
+        if not poses:
+            return keys
+        rig, bone_map = target.rig, target.resolution.mapping
+        positions = lambda q: core.joint_positions(rig, bone_map, bones, q)  # noqa: E731
+        arm = core.arm_length(positions(quats[:1]))
+        lib = library
+        bound = core.speed_bound(lib.positions, lib.clip_starts, lib.joint_mask, _idle(lib))
+        mapped = np.array([j in bone_map for j in core.JOINTS])
+        bound = np.where(mapped, bound, np.inf)
+        choice = core.choose_windows(frames, quats, poses, fps=fps, bound=bound, positions_of=positions, arm=arm)
+        self.windows = choice
+        for b, a, c, ratio in choice.too_close:
+            report(f"the poses of '{bones[b]}' at frames {a:g} and {c:g} are closer than the rig can "
+                   f"move at capture speed ({ratio:.1f}x the library's {core.SPEED_PERCENTILE:g}th "
+                   "percentile joint speed): both are kept, the move between them is faster")
+        return bones, frames, choice.quats
+
+    # ---------------------------------------------------------------- the new action
+    def write(self, action, armature) -> int:
+        """Put the pose keys back into the new ``action`` exactly and copy the F-curves it
+        does not have; returns how many keys were put back."""
+        slot = compat.slot_for(armature, action)
+        have = {(fc.data_path, fc.array_index): fc for fc in compat.action_fcurves(action, slot)}
+        put = 0
+        for (path, index), data in self.keys.items():
+            fc = have.get((path, index))
+            if fc is None:
+                continue
+            pts = _read_points(fc)
+            frames = pts["co"][:, 0]
+            for k in range(len(data["co"])):
+                f = data["co"][k, 0]
+                hit = np.nonzero(frames == f)[0]
+                if len(hit) == 0:
+                    fc.keyframe_points.insert(float(f), float(data["co"][k, 1]), options={'FAST'})
+                    pts = _read_points(fc)
+                    frames = pts["co"][:, 0]
+                    hit = np.nonzero(frames == f)[0]
+                i = int(hit[0])
+                for name in pts:
+                    pts[name][i] = data[name][k]
+                put += 1
+            _set_points(fc, pts)
+            fc.update()
+        for fc in self.fcurves:
+            if (fc.data_path, fc.array_index) in have:
+                continue
+            bone, _prop = _bone_of(fc.data_path)
+            new = compat.new_fcurve(action, slot, fc.data_path, fc.array_index, bone or "Object")
+            new.keyframe_points.add(len(fc.keyframe_points))
+            _set_points(new, _read_points(fc))
+            new.extrapolation = fc.extrapolation
+            new.update()
+        return put
+
+
+def _idle(lib) -> np.ndarray | None:
+    sources = (lib.manifest or {}).get("sources")
+    starts = np.asarray(lib.clip_starts)
+    if not isinstance(sources, list) or len(sources) != len(starts) - 1:
+        return None
+    idle = np.array([isinstance(s, dict) and s.get("idle") is True for s in sources], bool)
+    return np.repeat(idle, np.diff(starts))
+
+
+def read_poses(armature, driven: set[str]) -> KeyedPoses | None:
+    """The poses keyed in ``armature``'s current action on the bones in ``driven`` (the
+    bones Generate keys), or None when the action has no key but generated ones (or there
+    is no action). Reads only."""
+    anim = armature.animation_data
+    action = anim.action if anim is not None else None
+    if action is None:
+        return None
+    slot = compat.slot_for(armature, action)
+    fcurves = compat.action_fcurves(action, slot)
+    gen = generated_type()
+    frames_of: dict[str, set] = {}
+    undriven: dict[str, list] = {}
+    curves: dict[tuple, object] = {}
+    for fc in fcurves:
+        bone, prop = _bone_of(fc.data_path)
+        if bone is None or bone not in armature.pose.bones or not len(fc.keyframe_points):
+            continue
+        pts = _read_points(fc)
+        mine = pts["type"] != gen
+        if not mine.any():
+            continue
+        if bone not in driven:
+            undriven.setdefault(bone, []).extend(pts["co"][mine, 0].tolist())
+            continue
+        if prop != rotation_property(armature.pose.bones[bone]):
+            continue  # location / scale keys, or a rotation mode the bone does not use: copied
+        frames_of.setdefault(bone, set()).update(pts["co"][mine, 0].tolist())
+        curves[(fc.data_path, fc.array_index)] = (fc, pts, mine)
+    spans, keys = {}, {}
+    for bone, frames in frames_of.items():
+        pb = armature.pose.bones[bone]
+        prop = rotation_property(pb)
+        frames = np.array(sorted(frames), np.float64)
+        default = np.array(getattr(pb, prop), np.float64)
+        values = np.empty((len(frames), len(default)))
+        path = f'pose.bones["{bpy.utils.escape_identifier(bone)}"].{prop}'
+        for c in range(len(default)):
+            fc, pts, mine = curves.get((path, c), (None, None, None))
+            if fc is None:
+                values[:, c] = default[c]
+                continue
+            values[:, c] = [fc.evaluate(float(f)) for f in frames]
+            keys[(path, c)] = {k: v[mine] for k, v in pts.items()}
+        spans[bone] = core.spans_of(frames, _to_quat(pb.rotation_mode, values))
+    if not spans and not undriven:
+        return None
+    for bone in undriven:
+        undriven[bone] = sorted(set(undriven[bone]))
+    return KeyedPoses(armature, action, spans, keys, undriven, fcurves)
+
+
+def mark_generated(action, armature, poses: KeyedPoses | None) -> None:
+    """Give every key of the new ``action`` the type GENERATED, except the pose keys put back
+    and the F-curves copied from the previous action (they keep their own types)."""
+    slot = compat.slot_for(armature, action)
+    skip = set(poses.keys) if poses is not None else set()
+    copied = {(fc.data_path, fc.array_index) for fc in poses.fcurves} if poses is not None else set()
+    gen = generated_type()
+    for fc in compat.action_fcurves(action, slot):
+        key = (fc.data_path, fc.array_index)
+        if key in copied and key not in skip:
+            continue
+        pts = fc.keyframe_points
+        types = np.empty(len(pts), np.int32)
+        pts.foreach_get("type", types)
+        if key in skip:
+            mine = set(np.asarray(poses.keys[key]["co"][:, 0]).tolist())
+            co = np.empty(2 * len(pts), np.float32)
+            pts.foreach_get("co", co)
+            keep = np.array([f in mine for f in co[0::2]])
+            types = np.where(keep, types, gen).astype(np.int32)
+        else:
+            types[:] = gen
+        pts.foreach_set("type", types)

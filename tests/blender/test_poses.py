@@ -1,0 +1,156 @@
+"""Keep Keyed Poses on the real GENEA 2020 character: an animator keys poses on top of a
+generated action, generates again, and the motion passes through them (exactly at the keys,
+through a hold), leads in and out within the capture's speeds, leaves unmapped bones' keys
+as they are, and says what it did not keep."""
+
+import numpy as np
+import pytest
+
+import bpy
+from mathutils import Euler, Quaternion
+
+from tests.support import ROOT
+
+SPEECH = ROOT / "tests" / "fixtures" / "speech" / "arctic_a0007.wav"
+
+
+@pytest.fixture
+def gen(extension):
+    return extension.module("addon.generate")
+
+
+@pytest.fixture
+def rig(genea2020_rig):
+    bpy.context.scene.render.fps = 30
+    return genea2020_rig
+
+
+def _generate(gen, rig, reports=None, **options):
+    out = [] if reports is None else reports
+    return gen.generate_gestures(bpy.context, armature=rig, audio_path=str(SPEECH),
+                                 options=gen.GenerateOptions(**options), report=out.append)
+
+
+def _fcurves(compat, rig, bone, prop):
+    path = f'pose.bones["{bone}"].{prop}'
+    return sorted((fc for fc in compat.action_fcurves(rig.animation_data.action, compat.active_slot(rig))
+                   if fc.data_path == path), key=lambda fc: fc.array_index)
+
+
+def key_pose(compat, rig, bone, frame, rotation, keytype="KEYFRAME"):
+    """What an animator does: pose the bone at a frame, key it (I), and, as Blender keeps the
+    type of a key it replaces, give the key its type (Dope Sheet > Keyframe Type)."""
+    pb = rig.pose.bones[bone]
+    bpy.context.scene.frame_set(frame)
+    prop = "rotation_quaternion" if pb.rotation_mode == 'QUATERNION' else "rotation_euler"
+    setattr(pb, prop, rotation)
+    pb.keyframe_insert(prop, frame=frame)
+    for fc in _fcurves(compat, rig, bone, prop):
+        for k in fc.keyframe_points:
+            if k.co[0] == frame:
+                k.type = keytype
+    return tuple(getattr(pb, prop))
+
+
+def angle_deg(a, b):
+    return float(np.degrees(Quaternion(a).rotation_difference(Quaternion(b)).angle))
+
+
+def rotation_at(rig, bone, frame):
+    bpy.context.scene.frame_set(frame)
+    pb = rig.pose.bones[bone]
+    return pb.rotation_quaternion.copy() if pb.rotation_mode == 'QUATERNION' else pb.rotation_euler.to_quaternion()
+
+
+def test_poses_and_a_hold_are_kept_exactly_with_smooth_lead_ins(gen, compat, rig):
+    _generate(gen, rig, seed=1)
+    first = rig.animation_data.action
+    types = {k.type for fc in compat.action_fcurves(first, compat.active_slot(rig)) for k in fc.keyframe_points}
+    assert types == {"GENERATED"}  # what the generator writes looks generated
+    point = key_pose(compat, rig, "RightForeArm", 40, Quaternion((1, 0, 0), 1.0) @ rotation_at(rig, "RightForeArm", 40))
+    hold = key_pose(compat, rig, "LeftArm", 60, Quaternion((0, 0, 1), -0.7), keytype="EXTREME")
+    assert key_pose(compat, rig, "LeftArm", 75, hold, keytype="EXTREME") == hold
+    keyed = {fc.array_index: [(k.co[0], k.co[1], k.type) for k in fc.keyframe_points if k.type != 'GENERATED']
+             for fc in _fcurves(compat, rig, "LeftArm", "rotation_quaternion")}
+
+    reports = []
+    job = _generate(gen, rig, reports, seed=2)
+    action = rig.animation_data.action
+    assert action is not first
+    assert any("kept 2 keyed pose(s)" in r for r in reports), reports
+    # the keys themselves: the same values and types, bit for bit; everything else generated
+    again = {fc.array_index: [(k.co[0], k.co[1], k.type) for k in fc.keyframe_points if k.type != 'GENERATED']
+             for fc in _fcurves(compat, rig, "LeftArm", "rotation_quaternion")}
+    assert again == keyed
+    assert angle_deg(rotation_at(rig, "RightForeArm", 40), point) < 1e-3
+    for f in range(60, 76):  # through the hold
+        assert angle_deg(rotation_at(rig, "LeftArm", f), hold) < 0.5, f
+    # the lead-in and lead-out: continuous, and no joint faster than the capture's p99
+    # (or than the generated motion itself already was there)
+    choice = job.poses.windows
+    w_in, w_out = choice.windows[job.poses.columns["LeftArm"]]
+    assert 12 <= w_in[0] <= 36 and 12 <= w_out[0] <= 36  # 0.4 .. 1.2 s at 30 fps
+    lead = [f for f in range(int(60 - w_in[0]), int(75 + w_out[0]) + 1)]
+    steps = [angle_deg(rotation_at(rig, "LeftArm", f), rotation_at(rig, "LeftArm", f + 1)) for f in lead[:-1]]
+    assert max(steps) < 15.0  # degrees per frame: no jump into or out of the hold
+    # away from the poses the bone moves with the speech
+    far = [rotation_at(rig, "LeftArm", f) for f in range(100, 118)]
+    assert max(angle_deg(far[0], q) for q in far) > 0.5
+
+
+def test_euler_bone_gets_its_keyed_angles_exactly(gen, compat, rig):
+    rig.pose.bones["RightHand"].rotation_mode = 'YXZ'
+    _generate(gen, rig, seed=1)
+    angles = key_pose(compat, rig, "RightHand", 50, Euler((0.3, -0.4, 1.1), 'YXZ'))
+    _generate(gen, rig, seed=2)
+    values = [next(k.co[1] for k in fc.keyframe_points if k.co[0] == 50)
+              for fc in _fcurves(compat, rig, "RightHand", "rotation_euler")]
+    assert values == [np.float32(a) for a in angles]
+    assert angle_deg(rotation_at(rig, "RightHand", 50), Euler(angles, 'YXZ').to_quaternion()) < 1e-3
+
+
+def test_poses_before_the_first_generation_and_unmapped_bones(gen, compat, rig):
+    """Keys on a fresh rig are poses; keys on a leg (not in the map) are kept as they are,
+    in the new action too, and reported as not driven."""
+    rig.animation_data_create()
+    compat.assign_action(rig, bpy.data.actions.new("blocking"))
+    pose = key_pose(compat, rig, "RightArm", 30, Quaternion((0, 1, 0), 0.9))
+    leg = key_pose(compat, rig, "LeftUpLeg", 30, Quaternion((1, 0, 0), 0.4))
+    before = [(k.co[0], k.co[1], k.type) for fc in _fcurves(compat, rig, "LeftUpLeg", "rotation_quaternion")
+              for k in fc.keyframe_points]
+    reports = []
+    _generate(gen, rig, reports, keep_previous="FAKE_USER")
+    assert rig.animation_data.action.name != "blocking"
+    assert any("not driven" in r and "LeftUpLeg" in r for r in reports), reports
+    after = [(k.co[0], k.co[1], k.type) for fc in _fcurves(compat, rig, "LeftUpLeg", "rotation_quaternion")
+             for k in fc.keyframe_points]
+    assert after == before
+    assert angle_deg(rotation_at(rig, "LeftUpLeg", 30), leg) < 1e-4
+    assert angle_deg(rotation_at(rig, "RightArm", 30), pose) < 1e-3
+
+
+def test_keep_poses_off_replaces_them_and_bad_input_is_reported(gen, compat, rig):
+    errors_mod = gen.GestureError
+    with pytest.raises(errors_mod, match="keep_poses"):
+        gen.GenerateOptions(keep_poses="yes").check()
+    _generate(gen, rig, seed=1)
+    pose = key_pose(compat, rig, "RightForeArm", 40, Quaternion((1, 0, 0), 1.2) @ rotation_at(rig, "RightForeArm", 40))
+    _generate(gen, rig, seed=2, keep_poses=False)
+    assert angle_deg(rotation_at(rig, "RightForeArm", 40), pose) > 5.0
+
+    # on an action with only generated keys: a no-op, said so
+    reports = []
+    _generate(gen, rig, reports, seed=2, keep_poses=True)
+    assert any("nothing to keep" in r for r in reports), reports
+
+    # a pose outside the generated frames is ignored and reported; two poses closer than
+    # the rig can move at capture speed are both kept, and the report names their frames
+    key_pose(compat, rig, "RightHand", 500, Quaternion((1, 0, 0), 0.5))
+    key_pose(compat, rig, "LeftForeArm", 50, Quaternion((1, 0, 0), 1.5))
+    key_pose(compat, rig, "LeftForeArm", 51, Quaternion((1, 0, 0), -1.5))
+    reports = []
+    _generate(gen, rig, reports, seed=3)
+    assert any("outside the generated frames" in r and "RightHand at 500" in r for r in reports), reports
+    assert any("'LeftForeArm' at frames 50 and 51" in r for r in reports), reports
+    assert angle_deg(rotation_at(rig, "LeftForeArm", 50), Quaternion((1, 0, 0), 1.5)) < 1e-3
+    assert angle_deg(rotation_at(rig, "LeftForeArm", 51), Quaternion((1, 0, 0), -1.5)) < 1e-3
