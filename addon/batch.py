@@ -393,6 +393,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep gesturing through pauses (default: rest in pauses, --style matched)")
     g.add_argument("--pause-seconds", type=float, default=0.7,
                    help="the shortest pause in which the hands settle, 0.3 to 10 s (default 0.7)")
+    g.add_argument("--frames", help="regenerate only scene frames A-B of the rig's generated action "
+                                    "(Regenerate Range; with --blend), e.g. 100-190")
     g.add_argument("--keep-poses", action=argparse.BooleanOptionalAction, default=None,
                    help="keep the poses keyed in the rig's action (default: when there are any)")
     g.add_argument("--resolution", type=_resolution, default=(640, 360),
@@ -516,6 +518,11 @@ def check_generate(args) -> GeneratePaths:
     if not (lo <= width <= hi and lo <= height <= hi) or width % 2 or height % 2:
         raise errors.GestureError(f"--resolution must be even and from {lo} to {hi} pixels each, "
                                   f"got {width}x{height}")
+    if args.frames is not None:
+        _LIMITS.frame_range(args.frames)
+        if args.bvh:
+            raise errors.GestureError("--bvh writes the whole motion; with --frames only a range is "
+                                      "generated: export the BVH from a whole generation")
     audio = _input_file(args.audio, "--audio")
     if audio.stat().st_size == 0:
         raise errors.GestureError(f"--audio {audio}: the file is empty")
@@ -821,7 +828,13 @@ def cmd_generate(args) -> int:
     def progress(fraction):
         generating.update(fraction, 1.0)
 
-    if strip_audio.has_audio_support():
+    if args.frames is not None:  # Regenerate Range: the audio's timing as the first generation had it
+        job = _addon("regenerate").regenerate_range(bpy.context, armature=armature,
+                                                    frames=_LIMITS.frame_range(args.frames),
+                                                    audio_path=str(paths.audio), options=options,
+                                                    progress=progress, report=generating.note)
+        job.action = job.new_action
+    elif strip_audio.has_audio_support():
         strip = _sound_strip(bpy, compat, scene, paths.audio, start)
         job = generate.generate_gestures(bpy.context, armature=armature, strip=strip,
                                          options=options, progress=progress, report=generating.note)
@@ -833,7 +846,8 @@ def cmd_generate(args) -> int:
     if last > FRAME_RANGE[1]:
         raise errors.GestureError(f"the motion ends at frame {last:.0f}, past Blender's last frame "
                                   f"{FRAME_RANGE[1]}: choose an earlier --start-frame or a lower --fps")
-    scene.frame_start, scene.frame_end = int(first), int(round(last))
+    if args.frames is None:
+        scene.frame_start, scene.frame_end = int(first), int(round(last))
     with _outputs() as output:
         blend_tmp = output(paths.out)
         try:  # a copy: the open file keeps its name, and relative paths stay right (same folder)

@@ -283,7 +283,8 @@ class GestureJob:
     """
 
     def __init__(self, context, *, armature, strip=None, audio_path=None, options=GenerateOptions(),
-                 report=print, chunk_frames: int = 2048, span: tuple[float, float] | None = None):
+                 report=print, chunk_frames: int = 2048, span: tuple[float, float] | None = None,
+                 clip: tuple[float, float] | None = None):
         if not isinstance(options, GenerateOptions):
             raise GestureError(f"options must be GenerateOptions, got {type(options).__name__}")
         options.check()
@@ -317,6 +318,14 @@ class GestureJob:
             samples = np.concatenate([np.zeros(lead, np.float32), np.asarray(samples, np.float32),
                                       np.zeros(trail, np.float32)])
             self.start_frame -= lead / sr * self.fps
+        if clip is not None:  # Regenerate Range: only scene frames clip[0]..clip[1] of the audio
+            skip = max(0, int(np.floor(clip[0] - self.start_frame)))  # whole frames, so keys stay on them
+            a = int(round(skip / self.fps * sr))
+            b = min(len(samples), int(np.ceil((clip[1] - self.start_frame) / self.fps * sr)) + 1)
+            if b - a < sr // 20:
+                raise AudioError(f"frames {clip[0]:g}-{clip[1]:g} hold no audio of '{self.name}'")
+            samples = samples[a:b]
+            self.start_frame += skip
 
         model = runtime.load_model(options.model_dir or None)
         if not options.smoothing:

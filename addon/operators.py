@@ -18,7 +18,7 @@ import numpy as np
 from ..ddcccae_core import bvh_export, files
 from ..ddcccae_core.errors import GestureError
 from ..ddcccae_core.runtime import GenerationCancelled
-from . import compat, generate, preferences, properties, render
+from . import compat, generate, preferences, properties, regenerate, render
 
 #: Generated motion per armature (name -> (T, 45, 3) at 20 fps), for Export BVH. Kept in
 #: memory only: the keys in the Action are what is saved with the .blend.
@@ -181,6 +181,41 @@ class DDCCCAE_OT_generate_gestures(ModalJobOperator, bpy.types.Operator):
         LAST_MOTION[job.armature.name] = job.positions()
 
 
+class DDCCCAE_OT_regenerate_range(bpy.types.Operator):
+    """Generate frames A..B of the armature's generated action again with the panel's seed, variety and style (default: the scene's preview range); every key outside stays as it is"""
+
+    bl_idname = "ddcccae.regenerate_range"
+    bl_label = "Regenerate Range"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    frame_start: bpy.props.IntProperty(name="First Frame", options={'SKIP_SAVE'},
+                                       description="First scene frame to regenerate (default: the preview range's)")
+    frame_end: bpy.props.IntProperty(name="Last Frame", options={'SKIP_SAVE'},
+                                     description="Last scene frame to regenerate (default: the preview range's)")
+
+    @classmethod
+    def poll(cls, context):
+        return DDCCCAE_OT_generate_gestures.poll(context)
+
+    def execute(self, context):
+        arm = chosen_armature(context)
+        try:
+            action = regenerate.generated_action(arm)
+            a, b = regenerate.default_range(context.scene, action)
+            if self.properties.is_property_set("frame_start"):
+                a = self.frame_start
+            if self.properties.is_property_set("frame_end"):
+                b = self.frame_end
+            job = regenerate.regenerate_range(context, armature=arm, frames=(a, b), strip=chosen_strip(context),
+                                              options=options_from_scene(context),
+                                              report=lambda m: self.report({'INFO'}, m))
+        except GestureError as err:
+            self.report({'ERROR'}, str(err))
+            return {'CANCELLED'}
+        self.frame_start, self.frame_end = job.frames
+        return {'FINISHED'}
+
+
 class DDCCCAE_OT_export_bvh(bpy.types.Operator):
     """Export the last generated motion of the armature as a BVH on the Trinity skeleton at 20 fps (GENEA-compatible)"""
 
@@ -254,5 +289,6 @@ class DDCCCAE_OT_render_preview(bpy.types.Operator):
         return {'FINISHED'}
 
 
-CLASSES = (DDCCCAE_OT_generate_gestures, DDCCCAE_OT_export_bvh, DDCCCAE_OT_render_preview)
+CLASSES = (DDCCCAE_OT_generate_gestures, DDCCCAE_OT_regenerate_range, DDCCCAE_OT_export_bvh,
+           DDCCCAE_OT_render_preview)
 register, unregister = bpy.utils.register_classes_factory(CLASSES)

@@ -76,7 +76,9 @@ class _GesturesPanel:
                   if model_file else "Model: bundled D-DCCCAE (BEAT, CC BY-NC 4.0)", icon='NETWORK_DRIVE')
         col = layout.column(align=True)
         col.scale_y = 1.3
-        col.operator("ddcccae.generate_gestures", icon='ARMATURE_DATA')
+        row = col.row(align=True)
+        row.operator("ddcccae.generate_gestures", icon='ARMATURE_DATA')
+        row.operator("ddcccae.regenerate_range", icon='FILE_REFRESH')
         row = layout.row(align=True)
         row.operator("ddcccae.export_bvh", icon='EXPORT')
         row.operator("ddcccae.render_preview", icon='RENDER_ANIMATION')

@@ -55,7 +55,7 @@ def _bone_of(data_path: str):
     return m.group(1).replace('\\"', '"').replace("\\\\", "\\"), m.group(2)
 
 
-def _read_points(fc) -> dict:
+def read_points(fc) -> dict:
     """Every copied attribute of an F-curve's keys, as arrays (``foreach_get``)."""
     pts = fc.keyframe_points
     n = len(pts)
@@ -75,7 +75,7 @@ def _read_points(fc) -> dict:
     return out
 
 
-def _set_points(fc, data: dict) -> None:
+def set_points(fc, data: dict) -> None:
     pts = fc.keyframe_points
     for name in _PAIRS:
         pts.foreach_set(name, np.ascontiguousarray(data[name], np.float32).ravel())
@@ -83,7 +83,7 @@ def _set_points(fc, data: dict) -> None:
         pts.foreach_set(name, data[name])
 
 
-def _to_quat(mode: str, values: np.ndarray) -> np.ndarray:
+def to_quat(mode: str, values: np.ndarray) -> np.ndarray:
     """``(K, C)`` channel values of a bone in rotation ``mode`` -> ``(K, 4)`` unit quaternions."""
     v = np.asarray(values, np.float64)
     if mode == "QUATERNION":
@@ -182,7 +182,7 @@ class KeyedPoses:
         positions = lambda q: core.joint_positions(rig, bone_map, bones, q)  # noqa: E731
         arm = core.arm_length(positions(quats[:1]))
         lib = library
-        bound = core.speed_bound(lib.positions, lib.clip_starts, lib.joint_mask, _idle(lib))
+        bound = core.speed_bound(lib.positions, lib.clip_starts, lib.joint_mask, idle_frames(lib))
         mapped = np.array([j in bone_map for j in core.JOINTS])
         bound = np.where(mapped, bound, np.inf)
         choice = core.choose_windows(frames, quats, poses, fps=fps, bound=bound, positions_of=positions, arm=arm)
@@ -204,21 +204,21 @@ class KeyedPoses:
             fc = have.get((path, index))
             if fc is None:
                 continue
-            pts = _read_points(fc)
+            pts = read_points(fc)
             frames = pts["co"][:, 0]
             for k in range(len(data["co"])):
                 f = data["co"][k, 0]
                 hit = np.nonzero(frames == f)[0]
                 if len(hit) == 0:
                     fc.keyframe_points.insert(float(f), float(data["co"][k, 1]), options={'FAST'})
-                    pts = _read_points(fc)
+                    pts = read_points(fc)
                     frames = pts["co"][:, 0]
                     hit = np.nonzero(frames == f)[0]
                 i = int(hit[0])
                 for name in pts:
                     pts[name][i] = data[name][k]
                 put += 1
-            _set_points(fc, pts)
+            set_points(fc, pts)
             fc.update()
         for fc in self.fcurves:
             if (fc.data_path, fc.array_index) in have:
@@ -226,13 +226,13 @@ class KeyedPoses:
             bone, _prop = _bone_of(fc.data_path)
             new = compat.new_fcurve(action, slot, fc.data_path, fc.array_index, bone or "Object")
             new.keyframe_points.add(len(fc.keyframe_points))
-            _set_points(new, _read_points(fc))
+            set_points(new, read_points(fc))
             new.extrapolation = fc.extrapolation
             new.update()
         return put
 
 
-def _idle(lib) -> np.ndarray | None:
+def idle_frames(lib) -> np.ndarray | None:
     sources = (lib.manifest or {}).get("sources")
     starts = np.asarray(lib.clip_starts)
     if not isinstance(sources, list) or len(sources) != len(starts) - 1:
@@ -259,7 +259,11 @@ def read_poses(armature, driven: set[str]) -> KeyedPoses | None:
         bone, prop = _bone_of(fc.data_path)
         if bone is None or bone not in armature.pose.bones or not len(fc.keyframe_points):
             continue
-        pts = _read_points(fc)
+        types = np.empty(len(fc.keyframe_points), np.int32)
+        fc.keyframe_points.foreach_get("type", types)
+        if (types == gen).all():
+            continue  # generated keys only (read first: a dense generated curve is long)
+        pts = read_points(fc)
         mine = pts["type"] != gen
         if not mine.any():
             continue
@@ -285,7 +289,7 @@ def read_poses(armature, driven: set[str]) -> KeyedPoses | None:
                 continue
             values[:, c] = [fc.evaluate(float(f)) for f in frames]
             keys[(path, c)] = {k: v[mine] for k, v in pts.items()}
-        spans[bone] = core.spans_of(frames, _to_quat(pb.rotation_mode, values))
+        spans[bone] = core.spans_of(frames, to_quat(pb.rotation_mode, values))
     if not spans and not undriven:
         return None
     for bone in undriven:

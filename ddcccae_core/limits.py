@@ -161,3 +161,33 @@ def check_fields(config, ranges: dict[str, tuple[float, float]], where: str) -> 
                     not isinstance(v, bool) and isinstance(v, int) and 1 <= v <= MAX_LAYER_WIDTH for v in value):
                 raise RangeError(f"{what} must be a list of layer widths, integers from 1 to "
                                  f"{MAX_LAYER_WIDTH}, got {list(value) if isinstance(value, tuple) else value!r}")
+
+
+# Regenerate Range (--frames A-B): whole scene frames, at least this many.
+MIN_RANGE_FRAMES = 3
+_FRAME_RANGE = re.compile(r"^\s*(-?\d+)\s*-\s*(-?\d+)\s*$")
+
+
+def frame_range(text, what: str = "--frames") -> tuple[int, int]:
+    """``"A-B"`` -> ``(A, B)``: whole scene frames, A before B, at least
+    :data:`MIN_RANGE_FRAMES` of them, inside Blender's frame range."""
+    if not isinstance(text, str) or not text.strip():
+        raise RangeError(f"{what} is empty: give the scene frames to redo as A-B, e.g. 100-190")
+    m = _FRAME_RANGE.match(text)
+    if not m:
+        raise RangeError(f"{what} must be two whole frames A-B (e.g. 100-190), got {text!r}")
+    a, b = int(m.group(1)), int(m.group(2))
+    check_frame_order(a, b, what)
+    return a, b
+
+
+def check_frame_order(a: int, b: int, what: str = "frames") -> None:
+    """RangeError for a reversed range, one shorter than MIN_RANGE_FRAMES or outside
+    Blender's frames (-1048574..1048574)."""
+    if b < a:
+        raise RangeError(f"{what} {a}-{b} is reversed: the first frame must come before the last")
+    if b - a + 1 < MIN_RANGE_FRAMES:
+        raise RangeError(f"{what} {a}-{b} holds {b - a + 1} frame(s): a range to regenerate needs at "
+                         f"least {MIN_RANGE_FRAMES}")
+    for f in (a, b):
+        check_number(f, what, -1048574, 1048574, integer=True)

@@ -199,9 +199,10 @@ def joint_positions(rig: RigRest, bone_map: dict[str, str], names, quats) -> np.
     col = {n: i for i, n in enumerate(names)}
     mats, parents = rig.matrices, rig.parents
     world = np.empty((len(rig.names), T, 4, 4))
+    inv = np.linalg.inv(mats)
     for b in rig.order:
         p = parents[b]
-        rel = mats[b] if p < 0 else np.linalg.inv(mats[p]) @ mats[b]
+        rel = mats[b] if p < 0 else inv[p] @ mats[b]
         basis = np.broadcast_to(rig.pose_basis[b], (T, 4, 4)).copy()
         if rig.names[b] in col:
             basis[:, :3, :3] = quat_to_matrix(quats[:, col[rig.names[b]]])
@@ -353,3 +354,48 @@ def below(joint_names) -> np.ndarray:
         p = int(PARENTS[j])
         out[j] = p >= 0 and (p in keyed or out[p])
     return out
+
+
+# --------------------------------------------------------------------------- Regenerate Range
+
+def crossfade(frames, old, new, a: float, b: float, join: float) -> np.ndarray:
+    """Regenerate Range's blend: ``old`` and ``new`` rotations ``(T, B, 4)`` at scene frames
+    ``frames`` ``(T,)`` -> the new motion inside ``a..b``, faded in from the old one over
+    ``join`` frames after ``a`` and back out to it over ``join`` frames before ``b`` by a
+    slerp with a quintic smoothstep weight: at ``a`` and ``b`` it is the old motion, with its
+    speed (the weight's slope is zero there), so the joins are continuous in position and
+    speed. Frames outside ``a..b`` keep ``old``."""
+    frames = np.asarray(frames, np.float64)
+    join = max(float(join), 1e-9)
+    w = smoothstep((frames - a) / join) * smoothstep((b - frames) / join)
+    w[(frames <= a) | (frames >= b)] = 0.0
+    old = np.asarray(old, np.float64)
+    new = np.asarray(new, np.float64)
+    out = old.copy()
+    inside = w > 0
+    for k in range(old.shape[1]):
+        out[inside, k] = slerp(old[inside, k], new[inside, k], w[inside])
+        out[:, k] = make_continuous(out[:, k])
+    return out
+
+
+def choose_join(frames, old, new, a: float, b: float, *, fps: float, bound: np.ndarray, positions_of,
+                arm: float) -> tuple[float, np.ndarray, np.ndarray]:
+    """The shortest join of :data:`WINDOWS_S` (at most half of ``a..b``) with which no joint
+    in the two join windows moves faster than ``bound`` or than the old or the new motion
+    already does there; returns ``(join in frames, blended (T, B, 4), speeds (T, 45))``."""
+    frames = np.asarray(frames, np.float64)
+    half = max(1.0, (b - a) / 2.0)
+    v_old = joint_speeds(positions_of(old), fps, arm)
+    v_new = joint_speeds(positions_of(new), fps, arm)
+    out = speed = None
+    join = 1.0
+    for s in WINDOWS_S:
+        join = min(s * fps, half)
+        out = crossfade(frames, old, new, a, b, join)
+        speed = joint_speeds(positions_of(out), fps, arm)
+        rows = ((frames >= a) & (frames <= a + join + 1)) | ((frames >= b - join - 1) & (frames <= b + 1))
+        limit = np.maximum(bound, np.maximum(v_old[rows].max(axis=0), v_new[rows].max(axis=0)))
+        if (speed[rows] <= limit * (1 + 1e-9)).all() or join >= half:
+            break
+    return join, out, speed

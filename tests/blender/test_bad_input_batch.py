@@ -188,6 +188,13 @@ CASES = {
     "rig empty name": (gen(rig=" "), "--rig"),
     "model folder missing": (gen("--model", "nomodel"), "--model|does not exist"),
     "bone map file missing": (gen("--bone-map", "missing.json"), "--bone-map|not found"),
+    "frames empty": (gen("--frames", ""), "--frames|empty"),
+    "frames reversed": (gen("--frames", "90-30"), "--frames|90-30|reversed"),
+    "frames one frame": (gen("--frames", "30-30"), "--frames|at least 3"),
+    "frames not a range": (gen("--frames", "30:90"), "--frames|A-B|'30:90'"),
+    "frames past Blender's last frame": (gen("--frames", "1-99999999"), "--frames|-1048574 to 1048574"),
+    "frames with a whole-motion BVH": (gen("--frames", "30-90", "--bvh", "o.bvh"), "--bvh|--frames"),
+    "keep poses with a value": (gen("--keep-poses=yes"), "--keep-poses|ignored explicit argument"),
     "jobs zero": (["stimuli", "plan.toml", "--out", "study", "--jobs", "0"], "--jobs|1 to 64"),
     "jobs negative": (["stimuli", "plan.toml", "--out", "study", "--jobs", "-1"], "--jobs|1 to 64"),
     "jobs huge": (["stimuli", "plan.toml", "--out", "study", "--jobs", "100000"], "--jobs|1 to 64"),
@@ -249,6 +256,7 @@ CASES.update({
 CASES.update({
     # These get as far as Blender (bpy imported, its temp folder made): ~2 s each.
     "rig object not in the file": (gen(rig="NoSuchArmature"), "--rig|NoSuchArmature"),
+    "frames on a rig without a generated action": (gen("--frames", "10-40"), "Regenerate Range|no action|Generate Gestures first"),
 })
 # Rig and .blend files whose structure is broken: refused from their structure before bpy is
 # imported (rig_files.py), so fast and small whatever their length fields say.

@@ -1,0 +1,182 @@
+"""Regenerate Range on the real GENEA 2020 character: frames A..B of a generated action are
+redone with another seed, every key outside stays bit for bit, the joins continue the old
+motion, the previous action is kept, one undo step takes it back, and bad ranges are
+refused with nothing changed."""
+
+import numpy as np
+import pytest
+
+import bpy
+from mathutils import Quaternion
+
+from tests.blender.build_options import AUDASPACE
+from tests.support import ROOT
+
+SPEECH = ROOT / "tests" / "fixtures" / "speech" / "arctic_a0007.wav"
+A, B = 40, 80
+
+
+@pytest.fixture
+def gen(extension):
+    return extension.module("addon.generate")
+
+
+@pytest.fixture
+def redo(extension):
+    return extension.module("addon.regenerate")
+
+
+@pytest.fixture
+def rig(genea2020_rig, gen):
+    scene = bpy.context.scene
+    scene.render.fps = 30
+    gen.generate_gestures(bpy.context, armature=genea2020_rig, audio_path=str(SPEECH),
+                          options=gen.GenerateOptions(seed=1), report=lambda *_: None)
+    scene.frame_start, scene.frame_end = (int(v) for v in genea2020_rig.animation_data.action.frame_range)
+    return genea2020_rig
+
+
+def keys(compat, obj, action):
+    """Every key of every F-curve: (data path, index) -> (co, handles, type, interpolation)."""
+    out = {}
+    for fc in compat.action_fcurves(action, compat.slot_for(obj, action)):
+        pts = fc.keyframe_points
+        n = len(pts)
+        arrays = []
+        for name, width, dtype in (("co", 2, np.float32), ("handle_left", 2, np.float32),
+                                   ("handle_right", 2, np.float32), ("type", 1, np.int32),
+                                   ("interpolation", 1, np.int32)):
+            buf = np.empty(n * width, dtype)
+            pts.foreach_get(name, buf)
+            arrays.append(buf.reshape(n, width) if width > 1 else buf)
+        out[(fc.data_path, fc.array_index)] = arrays
+    return out
+
+
+def outside(arrays, a=A, b=B):
+    f = arrays[0][:, 0]
+    sel = (f < a) | (f > b)
+    return [x[sel] for x in arrays]
+
+
+def rotation(obj, bone, frame):
+    bpy.context.scene.frame_set(frame)
+    return obj.pose.bones[bone].rotation_quaternion.copy()
+
+
+def angle(a, b):
+    return float(np.degrees(a.rotation_difference(b).angle))
+
+
+def test_range_is_redone_and_everything_outside_stays_bit_identical(gen, redo, compat, rig):
+    old = rig.animation_data.action
+    before = keys(compat, rig, old)
+    bones = ["RightForeArm", "LeftArm", "Spine1", "Head"]
+    old_rot = {b: [rotation(rig, b, f) for f in range(A - 2, B + 3)] for b in bones}
+    reports = []
+    job = redo.regenerate_range(bpy.context, armature=rig, frames=(A, B), audio_path=str(SPEECH),
+                                options=gen.GenerateOptions(seed=5), report=reports.append)
+    new = rig.animation_data.action
+    assert new is job.new_action and new is not old and new.name.startswith(old.name)
+    assert any(s.action == old for t in rig.animation_data.nla_tracks for s in t.strips)  # kept, as Generate does
+    assert any("regenerated frames 40–80" in r for r in reports), reports
+    after = keys(compat, rig, new)
+    assert after.keys() == before.keys()
+    changed = 0
+    for path, arrays in before.items():
+        for x, y in zip(outside(arrays), outside(after[path])):
+            np.testing.assert_array_equal(x, y, err_msg=str(path))  # bit for bit
+        f = arrays[0][:, 0]
+        inside = (f >= A) & (f <= B)
+        changed += int((arrays[0][inside, 1] != after[path][0][inside, 1]).any())
+    assert changed > 100  # most of the 180 channels move differently inside A..B
+    # the joins: at A and B the old motion itself, one frame in almost (the fade's slope is 0)
+    for b in bones:
+        new_rot = [rotation(rig, b, f) for f in range(A - 2, B + 3)]
+        diffs = [angle(o, n) for o, n in zip(old_rot[b], new_rot)]
+        assert max(diffs[:3] + diffs[-3:]) < 1e-3, (b, diffs[:4], diffs[-4:])  # A-2..A, B..B+2
+        assert diffs[3] < 1.0 and diffs[-4] < 1.0, b  # A+1, B-1
+    assert job.join >= 12  # 0.4 s at 30 fps at least, when the range leaves room
+
+
+def test_keyed_poses_inside_the_range_are_kept(gen, redo, compat, rig):
+    pb = rig.pose.bones["RightArm"]
+    bpy.context.scene.frame_set(60)
+    pb.rotation_quaternion = Quaternion((0, 0, 1), 0.6)
+    pb.keyframe_insert("rotation_quaternion", frame=60)
+    path = 'pose.bones["RightArm"].rotation_quaternion'
+    for fc in compat.action_fcurves(rig.animation_data.action, compat.active_slot(rig)):
+        if fc.data_path == path:
+            next(k for k in fc.keyframe_points if k.co[0] == 60).type = 'BREAKDOWN'
+    keyed = pb.rotation_quaternion.copy()
+    redo.regenerate_range(bpy.context, armature=rig, frames=(A, B), audio_path=str(SPEECH),
+                          options=gen.GenerateOptions(seed=6), report=lambda *_: None)
+    assert angle(rotation(rig, "RightArm", 60), keyed) < 1e-3
+    types = [next(k.type for k in fc.keyframe_points if k.co[0] == 60)
+             for fc in compat.action_fcurves(rig.animation_data.action, compat.active_slot(rig))
+             if fc.data_path == path]
+    assert types == ["BREAKDOWN"] * 4
+
+
+def test_default_range_is_the_preview_range(redo, rig):
+    scene = bpy.context.scene
+    action = rig.animation_data.action
+    scene.frame_current = 60
+    assert redo.default_range(scene, action) == (15, 105)  # 3 s around the current frame
+    scene.use_preview_range = True
+    scene.frame_preview_start, scene.frame_preview_end = 20, 50
+    assert redo.default_range(scene, action) == (20, 50)
+
+
+@pytest.mark.skipif(not AUDASPACE, reason="the operator reads the sound strip: this wheel has no audio")
+def test_operator_is_one_undo_step_over_the_preview_range(extension, compat, rig):
+    scene = bpy.context.scene
+    strip = compat.new_sound_strip(scene, "speech", str(SPEECH), frame_start=1)
+    scene.sequence_editor.active_strip = strip
+    scene.use_preview_range = True
+    scene.frame_preview_start, scene.frame_preview_end = 30, 70
+    name, old = rig.name, rig.animation_data.action.name
+    scene.ddcccae.seed = 9
+    bpy.ops.ed.undo_push(message="before")
+    bpy.ops.ed.undo_push(message="settings")
+    assert bpy.ops.ddcccae.regenerate_range() == {"FINISHED"}
+    arm = bpy.data.objects[name]
+    assert arm.animation_data.action.name != old
+    bpy.ops.ed.undo()
+    arm = bpy.data.objects[name]
+    assert arm.animation_data.action.name == old
+    assert not arm.animation_data.nla_tracks
+    assert sorted(a.name for a in bpy.data.actions) == [old]
+
+
+def test_bad_ranges_are_refused_and_nothing_changes(gen, redo, compat, rig):
+    scene = bpy.context.scene
+    err = gen.GestureError
+    state = lambda: (rig.animation_data.action.name, len(bpy.data.actions),  # noqa: E731
+                     len(rig.animation_data.nla_tracks))
+    before = state()
+    cases = {
+        (80, 40): "reversed",
+        (40, 41): "at least 3",
+        (100, 200): "outside the action",
+    }
+    for frames, words in cases.items():
+        with pytest.raises(err, match=words):
+            redo.regenerate_range(bpy.context, armature=rig, frames=frames, audio_path=str(SPEECH),
+                                  options=gen.GenerateOptions(seed=2), report=lambda *_: None)
+        assert state() == before
+    scene.frame_end = 60
+    with pytest.raises(err, match="outside the scene"):
+        redo.regenerate_range(bpy.context, armature=rig, frames=(40, 80), audio_path=str(SPEECH),
+                              options=gen.GenerateOptions(seed=2), report=lambda *_: None)
+    assert state() == before
+    for text, words in (("", "empty"), ("a-b", "A-B"), ("9-3", "reversed")):
+        with pytest.raises(err, match=words):
+            redo.parse_frames(text)
+    # an armature whose action is hand-made (no generated keys)
+    hand = bpy.data.actions.new("hand-made")
+    compat.assign_action(rig, hand)
+    with pytest.raises(err, match="Generate Gestures first"):
+        redo.regenerate_range(bpy.context, armature=rig, frames=(40, 80), audio_path=str(SPEECH),
+                              options=gen.GenerateOptions(seed=2), report=lambda *_: None)
+    assert rig.animation_data.action == hand
