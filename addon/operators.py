@@ -18,7 +18,7 @@ import numpy as np
 from ..ddcccae_core import bvh_export, files
 from ..ddcccae_core.errors import GestureError
 from ..ddcccae_core.runtime import GenerationCancelled
-from . import compat, generate, preferences, properties, regenerate, render
+from . import compat, generate, poses, preferences, properties, regenerate, render
 
 #: Generated motion per armature (name -> (T, 45, 3) at 20 fps), for Export BVH. Kept in
 #: memory only: the keys in the Action are what is saved with the .blend.
@@ -216,6 +216,38 @@ class DDCCCAE_OT_regenerate_range(bpy.types.Operator):
         return {'FINISHED'}
 
 
+class DDCCCAE_OT_key_pose(bpy.types.Operator):
+    """Key the rotation of the selected bones at the current frame as a pose for Generate to keep (the keyframe type of the timeline, Keyframe if that is Generated; also over generated keys)"""
+
+    bl_idname = "ddcccae.key_pose"
+    bl_label = "Key Pose"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    @classmethod
+    def poll(cls, context):
+        if chosen_armature(context) is None:
+            cls.poll_message_set("No armature: select the character's armature")
+            return False
+        if not (getattr(context, "selected_pose_bones", None) or getattr(context, "active_pose_bone", None)):
+            cls.poll_message_set("Select the bones of the pose in Pose Mode")
+            return False
+        return True
+
+    def execute(self, context):
+        arm = chosen_armature(context)
+        bones = [pb.name for pb in (context.selected_pose_bones or [context.active_pose_bone])
+                 if pb.id_data == arm]
+        keytype = context.scene.tool_settings.keyframe_type
+        try:
+            n = poses.key_pose(arm, bones, context.scene.frame_current,
+                               keytype if keytype != 'GENERATED' else 'KEYFRAME')
+        except GestureError as err:
+            self.report({'ERROR'}, str(err))
+            return {'CANCELLED'}
+        self.report({'INFO'}, f"keyed a pose on {len(bones)} bone(s) at frame {context.scene.frame_current} ({n} keys)")
+        return {'FINISHED'}
+
+
 class DDCCCAE_OT_export_bvh(bpy.types.Operator):
     """Export the last generated motion of the armature as a BVH on the Trinity skeleton at 20 fps (GENEA-compatible)"""
 
@@ -289,6 +321,6 @@ class DDCCCAE_OT_render_preview(bpy.types.Operator):
         return {'FINISHED'}
 
 
-CLASSES = (DDCCCAE_OT_generate_gestures, DDCCCAE_OT_regenerate_range, DDCCCAE_OT_export_bvh,
+CLASSES = (DDCCCAE_OT_generate_gestures, DDCCCAE_OT_regenerate_range, DDCCCAE_OT_key_pose, DDCCCAE_OT_export_bvh,
            DDCCCAE_OT_render_preview)
 register, unregister = bpy.utils.register_classes_factory(CLASSES)

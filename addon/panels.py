@@ -79,6 +79,7 @@ class _GesturesPanel:
         row = col.row(align=True)
         row.operator("ddcccae.generate_gestures", icon='ARMATURE_DATA')
         row.operator("ddcccae.regenerate_range", icon='FILE_REFRESH')
+        layout.operator("ddcccae.key_pose", icon='DECORATE_KEYFRAME')
         row = layout.row(align=True)
         row.operator("ddcccae.export_bvh", icon='EXPORT')
         row.operator("ddcccae.render_preview", icon='RENDER_ANIMATION')

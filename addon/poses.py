@@ -320,3 +320,33 @@ def mark_generated(action, armature, poses: KeyedPoses | None) -> None:
         else:
             types[:] = gen
         pts.foreach_set("type", types)
+
+
+def key_pose(armature, bone_names, frame: float, keytype: str = "KEYFRAME") -> int:
+    """Key the current rotation of ``bone_names`` at ``frame`` as a pose to keep: a key of
+    the type ``keytype`` (KEYFRAME, EXTREME, BREAKDOWN, MOVING_HOLD or JITTER), also where a
+    generated key is (Blender keeps the type of a key it replaces, so keying over a
+    generated action with I leaves a GENERATED key, which Generate does not keep). Returns
+    how many keys were written."""
+    if keytype == "GENERATED" or keytype not in bpy.types.Keyframe.bl_rna.properties["type"].enum_items:
+        raise GestureError(f"a pose key cannot be of the type {keytype!r}")
+    names = list(bone_names)
+    if not names:
+        raise GestureError("no bone to key: select the bones of the pose (Pose Mode)")
+    missing = [n for n in names if n not in armature.pose.bones]
+    if missing:
+        raise GestureError(f"armature '{armature.name}' has no bone(s) {missing}")
+    done = 0
+    for name in names:
+        pb = armature.pose.bones[name]
+        prop = rotation_property(pb)
+        pb.keyframe_insert(prop, frame=frame)
+        path = f'pose.bones["{bpy.utils.escape_identifier(name)}"].{prop}'
+        action = armature.animation_data.action
+        for fc in compat.action_fcurves(action, compat.slot_for(armature, action)):
+            if fc.data_path == path:
+                for k in fc.keyframe_points:
+                    if abs(k.co[0] - frame) < 1e-4:
+                        k.type = keytype
+                        done += 1
+    return done

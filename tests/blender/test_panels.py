@@ -57,9 +57,10 @@ def _draw(panel_cls):
 def test_panel_shows_settings_bone_map_model_and_buttons(panels, which, genea2020_rig):
     log = _draw(getattr(panels, which))
     ops = [x for k, x in log if k == "operator"]
-    assert ops == ["ddcccae.generate_gestures", "ddcccae.export_bvh", "ddcccae.render_preview"]
+    assert ops == ["ddcccae.generate_gestures", "ddcccae.regenerate_range", "ddcccae.key_pose",
+                   "ddcccae.export_bvh", "ddcccae.render_preview"]
     props = {x for k, x in log if k == "prop"}
-    assert {"sound_strip", "armature", "bones", "amplitude", "smoothing", "keep_previous",
+    assert {"sound_strip", "armature", "bones", "amplitude", "smoothing", "keep_previous", "keep_poses",
             "style", "library_choice", "library_file", "variety", "rest_in_pauses", "pause_seconds",
             "render_quality"} <= props
     labels = [x for k, x in log if k == "label"]

@@ -154,3 +154,26 @@ def test_keep_poses_off_replaces_them_and_bad_input_is_reported(gen, compat, rig
     assert any("'LeftForeArm' at frames 50 and 51" in r for r in reports), reports
     assert angle_deg(rotation_at(rig, "LeftForeArm", 50), Quaternion((1, 0, 0), 1.5)) < 1e-3
     assert angle_deg(rotation_at(rig, "LeftForeArm", 51), Quaternion((1, 0, 0), -1.5)) < 1e-3
+
+
+def test_key_pose_keys_over_generated_keys(gen, compat, rig):
+    """Blender keeps the type of a key it replaces: I over a generated action leaves a
+    GENERATED key; Key Pose makes it a pose (the timeline's keyframe type)."""
+    _generate(gen, rig, seed=1)
+    bpy.context.scene.frame_set(40)
+    pb = rig.pose.bones["RightHand"]
+    pb.rotation_quaternion = Quaternion((0, 1, 0), 0.8)
+    keyed = pb.rotation_quaternion.copy()
+
+    def types():
+        return [next(k.type for k in fc.keyframe_points if k.co[0] == 40)
+                for fc in _fcurves(compat, rig, "RightHand", "rotation_quaternion")]
+
+    pb.keyframe_insert("rotation_quaternion", frame=40)
+    assert types() == ["GENERATED"] * 4
+    bpy.context.scene.tool_settings.keyframe_type = 'EXTREME'
+    with bpy.context.temp_override(active_object=rig, selected_pose_bones=[pb], active_pose_bone=pb):
+        assert bpy.ops.ddcccae.key_pose() == {"FINISHED"}
+    assert types() == ["EXTREME"] * 4
+    _generate(gen, rig, seed=2)
+    assert angle_deg(rotation_at(rig, "RightHand", 40), keyed) < 1e-3
