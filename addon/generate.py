@@ -128,6 +128,27 @@ class GenerateOptions:
             raise GestureError(f"a library is used by style 'matched' only, not by {self.style!r}")
 
 
+#: The last model loaded, kept while its files are unchanged (Regenerate Range right after
+#: Generate reads it once): {(folder, (mtime, size) of model.json and weights.npz): model}.
+_MODEL_CACHE: dict = {}
+
+
+def load_model(model_dir: str = "") -> runtime.GestureModel:
+    """``runtime.load_model`` of a model folder ('' = bundled), the last one kept in memory
+    while its files are unchanged (the model is read-only)."""
+    folder = Path(model_dir) if model_dir else runtime.DEFAULT_MODEL_DIR
+    try:
+        key = (str(folder.resolve()), tuple((f.stat().st_mtime_ns, f.stat().st_size)
+                                            for f in (folder / runtime.MODEL_JSON, folder / runtime.WEIGHTS_NPZ)))
+    except OSError:  # missing files: load_model names them
+        return runtime.load_model(model_dir or None)
+    if key not in _MODEL_CACHE:
+        model = runtime.load_model(model_dir or None)
+        _MODEL_CACHE.clear()
+        _MODEL_CACHE[key] = model
+    return _MODEL_CACHE[key]
+
+
 def read_audio_file(path: str, rate: int = strip_audio.READ_RATE) -> tuple[np.ndarray, int]:
     """Mono float32 samples of an audio file, for scripts without a sound strip.
 
@@ -327,7 +348,7 @@ class GestureJob:
             samples = samples[a:b]
             self.start_frame += skip
 
-        model = runtime.load_model(options.model_dir or None)
+        model = load_model(options.model_dir)
         if not options.smoothing:
             model = dataclasses.replace(model, postfilter_window=0)
         self.model = model

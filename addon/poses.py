@@ -182,7 +182,7 @@ class KeyedPoses:
         positions = lambda q: core.joint_positions(rig, bone_map, bones, q)  # noqa: E731
         arm = core.arm_length(positions(quats[:1]))
         lib = library
-        bound = core.speed_bound(lib.positions, lib.clip_starts, lib.joint_mask, idle_frames(lib))
+        bound = speed_bound(lib)
         mapped = np.array([j in bone_map for j in core.JOINTS])
         bound = np.where(mapped, bound, np.inf)
         choice = core.choose_windows(frames, quats, poses, fps=fps, bound=bound, positions_of=positions, arm=arm)
@@ -230,6 +230,20 @@ class KeyedPoses:
             new.extrapolation = fc.extrapolation
             new.update()
         return put
+
+
+_BOUND: dict = {}
+
+
+def speed_bound(lib) -> np.ndarray:
+    """``core.speed_bound`` of a motion library (its gesturing frames), kept for the last
+    library object (``library_files`` keeps the library itself)."""
+    key = id(lib.positions)
+    if key not in _BOUND:
+        _BOUND.clear()
+        _BOUND[key] = (lib.positions, core.speed_bound(lib.positions, lib.clip_starts, lib.joint_mask,
+                                                       idle_frames(lib)))
+    return _BOUND[key][1]
 
 
 def idle_frames(lib) -> np.ndarray | None:

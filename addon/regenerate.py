@@ -142,7 +142,7 @@ class RangeJob:
         positions = lambda q: core.joint_positions(rig, bone_map, bones, q)  # noqa: E731
         arm = core.arm_length(positions(old[:1]))
         lib = self.job.library if self.job.library is not None else library_files.load_library("")
-        bound = core.speed_bound(lib.positions, lib.clip_starts, lib.joint_mask, pose_keys.idle_frames(lib))
+        bound = pose_keys.speed_bound(lib)
         join, blended, _speed = core.choose_join(around, old, new_around, a, b, fps=self.job.fps, bound=bound,
                                                  positions_of=positions, arm=arm)
         self.join = join
@@ -177,28 +177,32 @@ class RangeJob:
         (keys of other types than GENERATED, the animator's, stay); every key outside keeps
         all its attributes bit for bit."""
         points = fc.keyframe_points
-        n = len(points)
-        co = np.empty(2 * n, np.float32)
-        points.foreach_get("co", co)
-        co = co.reshape(n, 2)
-        types = np.empty(n, np.int32)
-        points.foreach_get("type", types)
-        f = co[:, 0].astype(np.float64)
         a, b = frames[0], frames[-1]
-        before = f < a
-        inside = (f >= a) & (f <= b)
-        if euler and before.any():  # the same turn as the key before A (no 360° jump)
-            prev = co[np.nonzero(before)[0][-1], 1]
+        n = len(points)
+        first = points[0].co[0] if n else 0.0
+        i0 = int(round(a - first))
+        # dense keys (one a frame, as Generate writes them): the range's keys are found by
+        # index and rewritten one by one (a few dozen of thousands: faster than a whole-curve
+        # foreach round trip)
+        dense = n > 0 and 0 <= i0 and i0 + len(frames) <= n and points[i0].co[0] == a \
+            and points[i0 + len(frames) - 1].co[0] == b and (i0 == 0 or points[i0 - 1].co[0] < a) \
+            and (i0 + len(frames) == n or points[i0 + len(frames)].co[0] > b)
+        if euler and i0 > 0 and dense:  # the same turn as the key before A (no 360° jump)
+            prev = points[i0 - 1].co[1]
             values = values + 2 * np.pi * np.round((prev - values[0]) / (2 * np.pi))
-        if np.array_equal(f[inside], frames):
-            # dense keys (one a frame, as Generate writes them): new values in place
-            rows = np.nonzero(inside)[0][types[inside] == gen]
-            new = co.copy()
-            new[rows, 1] = values[rows - np.nonzero(inside)[0][0]]
-            # (a LINEAR key's handles play no part; Blender recomputes them on the next edit)
-            points.foreach_set("co", new.ravel())
+        if not dense:
+            if euler:
+                before = [k.co[1] for k in points if k.co[0] < a]
+                if before:
+                    values = values + 2 * np.pi * np.round((before[-1] - values[0]) / (2 * np.pi))
+            RangeJob._rebuild(fc, frames, values, gen, linear)
             return
-        RangeJob._rebuild(fc, frames, values, gen, linear)
+        kind = bpy.types.Keyframe.bl_rna.properties["type"].enum_items
+        generated = next(e.identifier for e in kind if e.value == gen)
+        for k in range(len(frames)):
+            key = points[i0 + k]
+            if key.type == generated:  # (a LINEAR key's handles play no part)
+                key.co[1] = values[k]
 
     @staticmethod
     def _rebuild(fc, frames, values, gen, linear) -> None:

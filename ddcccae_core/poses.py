@@ -383,19 +383,23 @@ def choose_join(frames, old, new, a: float, b: float, *, fps: float, bound: np.n
                 arm: float) -> tuple[float, np.ndarray, np.ndarray]:
     """The shortest join of :data:`WINDOWS_S` (at most half of ``a..b``) with which no joint
     in the two join windows moves faster than ``bound`` or than the old or the new motion
-    already does there; returns ``(join in frames, blended (T, B, 4), speeds (T, 45))``."""
+    already does there; returns ``(join in frames, blended (T, B, 4), speeds (R, 45) of the
+    join frames measured)``."""
     frames = np.asarray(frames, np.float64)
     half = max(1.0, (b - a) / 2.0)
-    v_old = joint_speeds(positions_of(old), fps, arm)
-    v_new = joint_speeds(positions_of(new), fps, arm)
     out = speed = None
     join = 1.0
     for s in WINDOWS_S:
         join = min(s * fps, half)
         out = crossfade(frames, old, new, a, b, join)
-        speed = joint_speeds(positions_of(out), fps, arm)
-        rows = ((frames >= a) & (frames <= a + join + 1)) | ((frames >= b - join - 1) & (frames <= b + 1))
-        limit = np.maximum(bound, np.maximum(v_old[rows].max(axis=0), v_new[rows].max(axis=0)))
-        if (speed[rows] <= limit * (1 + 1e-9)).all() or join >= half:
+        # only the frames of the two joins (and one either side) are posed and measured
+        rows = np.nonzero(((frames >= a - 1) & (frames <= a + join + 1))
+                          | ((frames >= b - join - 1) & (frames <= b + 1)))[0]
+        v_old, v_new, speed = (joint_speeds(positions_of(q[rows]), fps, arm) for q in (old, new, out))
+        gaps = np.nonzero(np.diff(rows) > 1)[0] + 1  # a speed across the gap between the joins is no speed
+        for v in (v_old, v_new, speed):
+            v[gaps] = 0.0
+        limit = np.maximum(bound, np.maximum(v_old.max(axis=0), v_new.max(axis=0)))
+        if (speed <= limit * (1 + 1e-9)).all() or join >= half:
             break
     return join, out, speed
