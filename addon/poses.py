@@ -118,6 +118,7 @@ class KeyedPoses:
     ignored: list = field(default_factory=list)
     windows: object = None  # core.WindowChoice, once applied
     columns: dict = field(default_factory=dict)  # bone name -> its column in the keys
+    copied: set = field(default_factory=set)  # (data path, index) of the F-curves write() copied
 
     @property
     def count(self) -> int:
@@ -187,10 +188,12 @@ class KeyedPoses:
         bound = np.where(mapped, bound, np.inf)
         choice = core.choose_windows(frames, quats, poses, fps=fps, bound=bound, positions_of=positions, arm=arm)
         self.windows = choice
-        for b, a, c, ratio in choice.too_close:
-            report(f"the poses of '{bones[b]}' at frames {a:g} and {c:g} are closer than the rig can "
-                   f"move at capture speed ({ratio:.1f}x the library's {core.SPEED_PERCENTILE:g}th "
-                   "percentile joint speed): both are kept, the move between them is faster")
+        if choice.too_close:
+            pairs = [f"'{bones[b]}' at frames {a:g} and {c:g} ({ratio:.1f}x)" for b, a, c, ratio in choice.too_close]
+            report(f"keyed poses closer than the rig can move at capture speed (the library's "
+                   f"{core.SPEED_PERCENTILE:g}th percentile joint speed): {'; '.join(pairs[:6])}"
+                   f"{f' and {len(pairs) - 6} more' if len(pairs) > 6 else ''}: both are kept, the move "
+                   "between them is faster")
         return bones, frames, choice.quats
 
     # ---------------------------------------------------------------- the new action
@@ -225,6 +228,7 @@ class KeyedPoses:
                 continue
             bone, _prop = _bone_of(fc.data_path)
             new = compat.new_fcurve(action, slot, fc.data_path, fc.array_index, bone or "Object")
+            self.copied.add((fc.data_path, fc.array_index))
             new.keyframe_points.add(len(fc.keyframe_points))
             set_points(new, read_points(fc))
             new.extrapolation = fc.extrapolation
@@ -316,7 +320,7 @@ def mark_generated(action, armature, poses: KeyedPoses | None) -> None:
     and the F-curves copied from the previous action (they keep their own types)."""
     slot = compat.slot_for(armature, action)
     skip = set(poses.keys) if poses is not None else set()
-    copied = {(fc.data_path, fc.array_index) for fc in poses.fcurves} if poses is not None else set()
+    copied = poses.copied if poses is not None else set()
     gen = generated_type()
     for fc in compat.action_fcurves(action, slot):
         key = (fc.data_path, fc.array_index)

@@ -82,6 +82,9 @@ def test_poses_and_a_hold_are_kept_exactly_with_smooth_lead_ins(gen, compat, rig
     again = {fc.array_index: [(k.co[0], k.co[1], k.type) for k in fc.keyframe_points if k.type != 'GENERATED']
              for fc in _fcurves(compat, rig, "LeftArm", "rotation_quaternion")}
     assert again == keyed
+    for bone in ("RightHand", "Head", "LeftForeArm"):  # bones without poses: generated keys only
+        assert {k.type for fc in _fcurves(compat, rig, bone, "rotation_quaternion") for k in fc.keyframe_points} \
+            == {"GENERATED"}, bone
     assert angle_deg(rotation_at(rig, "RightForeArm", 40), point) < 1e-3
     for f in range(60, 76):  # through the hold
         assert angle_deg(rotation_at(rig, "LeftArm", f), hold) < 0.5, f
@@ -151,7 +154,8 @@ def test_keep_poses_off_replaces_them_and_bad_input_is_reported(gen, compat, rig
     reports = []
     _generate(gen, rig, reports, seed=3)
     assert any("outside the generated frames" in r and "RightHand at 500" in r for r in reports), reports
-    assert any("'LeftForeArm' at frames 50 and 51" in r for r in reports), reports
+    assert any("closer than the rig can move" in r and "'LeftForeArm' at frames 50 and 51" in r
+               for r in reports), reports
     assert angle_deg(rotation_at(rig, "LeftForeArm", 50), Quaternion((1, 0, 0), 1.5)) < 1e-3
     assert angle_deg(rotation_at(rig, "LeftForeArm", 51), Quaternion((1, 0, 0), -1.5)) < 1e-3
 

@@ -96,6 +96,8 @@ def test_range_is_redone_and_everything_outside_stays_bit_identical(gen, redo, c
         diffs = [angle(o, n) for o, n in zip(old_rot[b], new_rot)]
         assert max(diffs[:3] + diffs[-3:]) < 1e-3, (b, diffs[:4], diffs[-4:])  # A-2..A, B..B+2
         assert diffs[3] < 1.0 and diffs[-4] < 1.0, b  # A+1, B-1
+        if b in ("RightForeArm", "LeftArm"):
+            assert max(diffs) > 5.0, b  # and in between, another motion
     assert job.join >= 12  # 0.4 s at 30 fps at least, when the range leaves room
 
 
@@ -116,6 +118,9 @@ def test_keyed_poses_inside_the_range_are_kept(gen, redo, compat, rig):
              for fc in compat.action_fcurves(rig.animation_data.action, compat.active_slot(rig))
              if fc.data_path == path]
     assert types == ["BREAKDOWN"] * 4
+    others = {k.type for fc in compat.action_fcurves(rig.animation_data.action, compat.active_slot(rig))
+              if fc.data_path != path for k in fc.keyframe_points}
+    assert others == {"GENERATED"}  # a redo makes no key of its own look like a pose
 
 
 def test_default_range_is_the_preview_range(redo, rig):
