@@ -393,6 +393,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep gesturing through pauses (default: rest in pauses, --style matched)")
     g.add_argument("--pause-seconds", type=float, default=0.7,
                    help="the shortest pause in which the hands settle, 0.3 to 10 s (default 0.7)")
+    g.add_argument("--simplify", type=_LIMITS.option("--simplify", _LIMITS.SIMPLIFY_MIN_DEG, _LIMITS.SIMPLIFY_MAX_DEG),
+                   default=0.0, metavar="DEG",
+                   help="fewer Bezier keys, within DEG degrees of the dense motion at every frame, "
+                        "%g to %g (default 0: a key every frame)" % (_LIMITS.SIMPLIFY_MIN_DEG, _LIMITS.SIMPLIFY_MAX_DEG))
     g.add_argument("--resolution", type=_resolution, default=(640, 360),
                    help="preview size, e.g. 640x360 (even, %d to %d each)" % RESOLUTION_RANGE)
     g.add_argument("--engine", choices=["WORKBENCH", "EEVEE", "CYCLES"], default="WORKBENCH")
@@ -794,7 +798,7 @@ def cmd_generate(args) -> int:
             amplitude=args.amplitude, smoothing=not args.no_smoothing, bones=args.bones,
             bone_map=args.bone_map, model_dir=args.model, start_frame=args.start_frame,
             style=args.style, library=args.library, variety=args.variety, seed=args.seed,
-            rest=not args.no_rest, pause_seconds=args.pause_seconds)
+            rest=not args.no_rest, pause_seconds=args.pause_seconds, simplify=args.simplify)
         options.check()  # every option's type and range, before the scene is touched
         if options.style == "matched":  # a missing or corrupt library, too (kept loaded for the run)
             generate.library_files.load_library(options.library)
@@ -886,6 +890,7 @@ def _scene_options(generate, c):
     return generate.GenerateOptions(amplitude=c.amplitude, style=c.style, library=c.library,
                                     variety=c.variety, seed=c.seed, rest=c.rest,
                                     pause_seconds=c.pause_seconds, bone_map=c.bone_map,
+                                    simplify=c.simplify,
                                     action_name=c.name)  # named after the character, strip or not
 
 

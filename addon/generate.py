@@ -66,6 +66,9 @@ class GenerateOptions:
     deterministic (and seeds stochastic models; the bundled model is deterministic).
     rest: 'matched': rest in pauses of at least ``pause_seconds`` (0.3..10 s; the voice
     activity of the audio, ``ddcccae_core.vad``); 'model' is the paper's output untouched.
+    simplify: degrees, 0..45 (``limits.SIMPLIFY_*``): 0 keys every frame (LINEAR, as always);
+    above, fewer Bézier keys per bone that play back within that many degrees of the dense
+    motion at every frame (``keyframes.write_rotation_keys``, ``ddcccae_core.keyreduce``).
     """
 
     amplitude: float = 1.0
@@ -82,6 +85,7 @@ class GenerateOptions:
     variety: float = 0.5
     rest: bool = True
     pause_seconds: float = 0.7
+    simplify: float = 0.0
 
     def check(self) -> None:
         """GestureError naming the first option of the wrong type or out of range (called
@@ -103,6 +107,7 @@ class GenerateOptions:
         number("amplitude", 0.0)
         number("variety", 0.0, 1.0)
         number("pause_seconds", limits.PAUSE_SECONDS_MIN, limits.PAUSE_SECONDS_MAX)
+        number("simplify", limits.SIMPLIFY_MIN_DEG, limits.SIMPLIFY_MAX_DEG)
         if not isinstance(self.rest, bool):
             raise GestureError(f"rest must be true or false, got {self.rest!r}")
         if self.start_frame is not None:
@@ -253,13 +258,16 @@ class RigTarget:
         frames = float(start_frame) + np.arange(len(pos), dtype=np.float64)
         return bones, frames, quats
 
-    def write_keys(self, keys: tuple, *, action_name: str, keep_previous: str = "NLA") -> bpy.types.Action:
-        """Write :meth:`solve_keys`' answer into a new Action called ``action_name``."""
+    def write_keys(self, keys: tuple, *, action_name: str, keep_previous: str = "NLA",
+                   simplify: float = 0.0, keep_frames=None) -> bpy.types.Action:
+        """Write :meth:`solve_keys`' answer into a new Action called ``action_name``
+        (``simplify``, ``keep_frames``: as :func:`keyframes.write_rotation_keys`)."""
         bones, frames, quats = keys
         if rig_io.prepare_rig(self.armature, self.resolution):  # e.g. Rigify's limbs to FK
             bpy.context.view_layer.update()
         return keyframes.write_rotation_keys(self.armature, action_name, bones, frames, quats,
-                                             keep_previous=keep_previous)
+                                             keep_previous=keep_previous, simplify=simplify,
+                                             keep_frames=keep_frames)
 
     def key(self, positions20: np.ndarray, *, start_frame: float, fps: float, action_name: str,
             keep_previous: str = "NLA") -> bpy.types.Action:
@@ -351,14 +359,16 @@ class GestureJob:
         if self._keys is None:
             keys = self.target.solve_keys(self.positions(), start_frame=self.start_frame, fps=self.fps,
                                           head_yaw20=head_yaw20)
-            keyframes.check_rotation_keys(self.armature, *keys, keep_previous=self.options.keep_previous)
+            keyframes.check_rotation_keys(self.armature, *keys, keep_previous=self.options.keep_previous,
+                                          simplify=self.options.simplify)
             self._keys = keys
         return self._keys
 
     def finish(self, head_yaw20: np.ndarray | None = None) -> bpy.types.Action:
         """Retarget onto the armature and write the keys into a new Action."""
         action = self.target.write_keys(self.solve(head_yaw20), action_name=self.options.action_name or self.name,
-                                        keep_previous=self.options.keep_previous)
+                                        keep_previous=self.options.keep_previous,
+                                        simplify=self.options.simplify)
         bones = self.target.bone_map
         frames = action.frame_range
         resolution = self.target.resolution
@@ -367,6 +377,12 @@ class GestureJob:
         self.report(f"keyed {len(bones)} bones, frames {frames[0]:g}–{frames[1]:g} of "
                     f"'{self.armature.name}' into action '{action.name}' ({style}; bone map "
                     f"{resolution.preset}, {len(resolution.unmapped)} joints unmapped)")
+        if self.options.simplify:
+            curves = keyframes.compat.action_fcurves(action, keyframes.compat.active_slot(self.armature))
+            written = sum(len(fc.keyframe_points) for fc in curves)
+            dense = len(self._keys[1]) * len(curves)
+            self.report(f"simplified to {written} keys, {100 * written / max(dense, 1):.0f}% of a key every "
+                        f"frame, within {self.options.simplify:g}° of the dense motion")
         self.action = action
         return action
 

@@ -5,6 +5,11 @@ bench/bench_keyframes.py and docs/blender.md).
 
 Rotations are pose-bone local rotations (``PoseBone.rotation_*``: relative to the bone's rest
 pose, in the bone's own axes), one row per key frame.
+
+Every key written here has the keyframe type ``GENERATED`` (Blender's "a key generated
+automatically by a tool"; the 4.2, 4.5 and 5.0 wheels all have it): any other type on these
+bones is the animator's. ``simplify`` > 0 writes fewer Bézier keys, within that many degrees
+of the dense motion at every frame (``ddcccae_core.keyreduce``).
 """
 
 from __future__ import annotations
@@ -13,16 +18,18 @@ import numpy as np
 
 import bpy
 
-from ..ddcccae_core import retarget
+from ..ddcccae_core import keyreduce, retarget
 from ..ddcccae_core.errors import BoneMapError, GestureError
 from . import armature, compat
 
 INTERPOLATIONS = ("CONSTANT", "LINEAR", "BEZIER")
+#: The keyframe type of every key the generator writes.
+KEY_TYPE = 'GENERATED'
 
 
 def write_rotation_keys(obj: bpy.types.Object, action_name: str, bone_names, frames, rotations, *,
-                        keep_previous: str = "NLA", interpolation: str = "LINEAR",
-                        progress=None) -> bpy.types.Action:
+                        keep_previous: str = "NLA", interpolation: str | None = None,
+                        simplify: float = 0.0, keep_frames=None, progress=None) -> bpy.types.Action:
     """Key ``rotations`` of ``bone_names`` at ``frames`` into a NEW Action assigned to ``obj``.
 
     obj: an armature object (pose mode or object mode; not edit mode).
@@ -38,7 +45,15 @@ def write_rotation_keys(obj: bpy.types.Object, action_name: str, bone_names, fra
     keep_previous: what happens to the object's current action: ``"NLA"`` pushes it into a
         new NLA track (still playing under the new one for bones the new action does not
         key), ``"FAKE_USER"`` unassigns it and gives it a fake user so it is saved.
-    interpolation: of every key: ``"LINEAR"`` (dense per-frame keys), ``"BEZIER"``, ``"CONSTANT"``.
+    interpolation: of every key: ``"LINEAR"`` (the default for dense per-frame keys),
+        ``"BEZIER"``, ``"CONSTANT"``; simplified keys are ``"BEZIER"`` (the default), nothing else.
+    simplify: tolerance in degrees, 0 .. ``limits.SIMPLIFY_MAX_DEG``: 0 keys every frame;
+        above, each bone gets keys only at the frames ``keyreduce.reduce_bones`` chooses
+        (on all its channels at once), Bézier with AUTO_CLAMPED handles on F-curves with
+        ``auto_smoothing = 'NONE'``, so that Blender plays every frame back within
+        ``simplify`` degrees of ``rotations``.
+    keep_frames: frames (of ``frames``) that are keys on every bone whatever ``simplify``
+        (the animator's poses land exactly), or ``{bone name: frames}`` for some bones.
     progress: optional callback, called with the fraction done (0..1] after each bone.
 
     Returns the new Action, assigned through an action slot on Blender 4.4+.
@@ -47,31 +62,60 @@ def write_rotation_keys(obj: bpy.types.Object, action_name: str, bone_names, fra
     changed when it raises.
     """
     bones, frames, channels = check_rotation_keys(obj, bone_names, frames, rotations,
-                                                  keep_previous=keep_previous, interpolation=interpolation)
+                                                  keep_previous=keep_previous, interpolation=interpolation,
+                                                  simplify=simplify, keep_frames=keep_frames)
+    keyed = key_frames(bones, frames, channels, simplify=simplify, keep_frames=keep_frames)
+    interpolation = interpolation or ("BEZIER" if simplify else "LINEAR")
     _keep_previous_action(obj, keep_previous)
     action = bpy.data.actions.new(action_name)
     slot = compat.assign_action(obj, action)
-    interp_value = bpy.types.Keyframe.bl_rna.properties["interpolation"].enum_items[interpolation].value
-    co = np.empty((len(frames), 2), dtype=np.float32)  # (frame, value) pairs, reused per F-curve
-    co[:, 0] = frames
-    interp = np.full(len(frames), interp_value, dtype=np.int32)
-    for done, (bone, (prop, values)) in enumerate(zip(bones, channels), start=1):
+    enum = bpy.types.Keyframe.bl_rna.properties
+    interp_value = enum["interpolation"].enum_items[interpolation].value
+    type_value = enum["type"].enum_items[KEY_TYPE].value
+    handle_value = enum["handle_left_type"].enum_items['AUTO_CLAMPED'].value
+    for done, (bone, (prop, values), index) in enumerate(zip(bones, channels, keyed), start=1):
+        n = len(index)
+        co = np.empty((n, 2), dtype=np.float32)  # (frame, value) pairs
+        co[:, 0] = frames[index]
+        per_key = {"interpolation": np.full(n, interp_value, dtype=np.int32),
+                   "type": np.full(n, type_value, dtype=np.int32)}
+        if simplify:  # the handles keyreduce models: AUTO_CLAMPED, no F-curve-wide smoothing
+            per_key["handle_left_type"] = per_key["handle_right_type"] = np.full(n, handle_value, dtype=np.int32)
         data_path = f'pose.bones["{bpy.utils.escape_identifier(bone.name)}"].{prop}'
-        for index in range(values.shape[1]):
-            fcurve = compat.new_fcurve(action, slot, data_path, index, bone.name)
+        for channel in range(values.shape[1]):
+            fcurve = compat.new_fcurve(action, slot, data_path, channel, bone.name)
+            if simplify:
+                fcurve.auto_smoothing = 'NONE'
             points = fcurve.keyframe_points
-            points.add(len(frames))
-            co[:, 1] = values[:, index]
+            points.add(n)
+            co[:, 1] = values[index, channel]
             points.foreach_set("co", co.ravel())
-            points.foreach_set("interpolation", interp)
+            for name, array in per_key.items():
+                points.foreach_set(name, array)
             fcurve.update()  # sorts and computes the auto-clamped handles
         if progress is not None:
             progress(done / len(bones))
     return action
 
 
+def key_frames(bones, frames: np.ndarray, channels, *, simplify: float = 0.0, keep_frames=None) -> list:
+    """Per bone, the indices into ``frames`` that get keys: every frame when ``simplify`` is 0,
+    else ``keyreduce.reduce_bones``' choice within ``simplify`` degrees (arguments as
+    :func:`check_rotation_keys` returns them; ``keep_frames`` as :func:`write_rotation_keys`)."""
+    if not simplify:
+        return [np.arange(len(frames))] * len(bones)
+    modes = [{"rotation_quaternion": "QUATERNION", "rotation_axis_angle": "AXIS_ANGLE"}.get(prop, bone.rotation_mode)
+             for bone, (prop, _values) in zip(bones, channels)]
+    if isinstance(keep_frames, dict):
+        where = {bone.name: i for i, bone in enumerate(bones)}
+        keep_frames = {where[name]: f for name, f in keep_frames.items()}
+    return keyreduce.reduce_bones(frames, [values for _prop, values in channels], modes, simplify,
+                                  keep_frames=keep_frames)
+
+
 def check_rotation_keys(obj: bpy.types.Object, bone_names, frames, rotations, *,
-                        keep_previous: str = "NLA", interpolation: str = "LINEAR") -> tuple:
+                        keep_previous: str = "NLA", interpolation: str | None = None,
+                        simplify: float = 0.0, keep_frames=None) -> tuple:
     """Every check :func:`write_rotation_keys` makes (same arguments, same errors), changing
     nothing, so several armatures can be checked before any is keyed. Returns ``(pose bones,
     frames (T,) float64, [(property name, (T, C) values)] per bone)``."""
@@ -87,8 +131,20 @@ def check_rotation_keys(obj: bpy.types.Object, bone_names, frames, rotations, *,
         raise GestureError(f"rotation of bone {bones[b].name!r} at frame {frames[t]:g} is not finite")
     if keep_previous not in ("NLA", "FAKE_USER"):
         raise GestureError(f"keep_previous must be 'NLA' or 'FAKE_USER', not {keep_previous!r}")
-    if interpolation not in INTERPOLATIONS:
+    if interpolation is not None and interpolation not in INTERPOLATIONS:
         raise GestureError(f"interpolation must be one of {INTERPOLATIONS}, not {interpolation!r}")
+    simplify = keyreduce.check_tolerance(simplify)
+    if simplify and interpolation not in (None, "BEZIER"):
+        raise GestureError(f"simplified keys are BEZIER (the curves the tolerance is measured on), "
+                           f"not {interpolation}")
+    if isinstance(keep_frames, dict):
+        unknown = sorted(set(keep_frames) - {b.name for b in bones})
+        if unknown:
+            raise GestureError(f"keep_frames names bones that get no keys: {unknown}")
+        for name, kept in keep_frames.items():
+            keyreduce.check_keep_frames(frames, kept)
+    elif keep_frames is not None:
+        keyreduce.check_keep_frames(frames, keep_frames)
     anim = obj.animation_data
     if anim is not None and anim.action is not None and anim.use_tweak_mode:
         raise GestureError(f"armature {obj.name!r} is in NLA tweak mode; leave it to write keys")

@@ -70,7 +70,8 @@ def options_from_scene(context) -> generate.GenerateOptions:
         keep_previous=props.keep_previous, seed=props.seed, style=props.style.lower(),
         # The library choice stays in the panel (greyed) while Model Only is chosen.
         library=properties.library_option(props) if props.style == 'MATCHED' else "",
-        variety=props.variety, rest=props.rest_in_pauses, pause_seconds=props.pause_seconds)
+        variety=props.variety, rest=props.rest_in_pauses, pause_seconds=props.pause_seconds,
+        simplify=props.simplify_tolerance if props.simplify else 0.0)
 
 
 class ModalJobOperator:

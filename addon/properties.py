@@ -212,6 +212,16 @@ class DDCCCAE_PG_settings(bpy.types.PropertyGroup):
         name="Pause", default=0.7, min=0.3, max=10.0, unit='TIME_ABSOLUTE', precision=2,
         description="The shortest pause (seconds) in which the hands settle to rest",
     )
+    simplify: bpy.props.BoolProperty(
+        name="Simplify", default=False,
+        description="Write few Bezier keys at the extremes of the motion, easy to edit, instead of a key "
+                    "on every frame; every frame stays within the tolerance of the dense motion",
+    )
+    simplify_tolerance: bpy.props.FloatProperty(
+        name="Tolerance", default=1.0, min=0.0, max=45.0, soft_min=0.1, soft_max=5.0, precision=2,
+        description="Simplify: the largest rotation (degrees) a keyed bone may differ from the dense "
+                    "motion at any frame (0: a key every frame)",
+    )
     scene_pairs: bpy.props.CollectionProperty(
         type=DDCCCAE_PG_scene_pair, name="Scene Pairs",
         description="The characters of the scene: sound strip -> armature (Gestures > Scene)",
@@ -275,6 +285,11 @@ def draw_settings(layout: bpy.types.UILayout, scene: bpy.types.Scene) -> None:
     sub = row.row()
     sub.active = props.use_start_frame
     sub.prop(props, "start_frame", text="")
+    row = col.row(heading="Simplify")
+    row.prop(props, "simplify", text="")
+    sub = row.row()
+    sub.active = props.simplify
+    sub.prop(props, "simplify_tolerance", text="Tolerance °")
     layout.prop(props, "keep_previous")
     layout.prop(props, "render_quality")
 

@@ -75,6 +75,18 @@ def main() -> int:
         rig.animation_data_clear()
         bpy.data.actions.remove(action)
     fast = min(runs)
+    # What the keyframe type GENERATED costs in there: its foreach_set over every F-curve of
+    # one more such action, timed on its own.
+    action = keyframes.write_rotation_keys(rig, "bench", bones, frames, quats)
+    curves = keyframes.compat.action_fcurves(action, keyframes.compat.active_slot(rig))
+    generated = np.full(FRAMES, bpy.types.Keyframe.bl_rna.properties["type"].enum_items['GENERATED'].value,
+                        dtype=np.int32)
+    t0 = time.perf_counter()
+    for fc in curves:
+        fc.keyframe_points.foreach_set("type", generated)
+    type_cost = time.perf_counter() - t0
+    rig.animation_data_clear()
+    bpy.data.actions.remove(action)
 
     # Baseline: the same kind of keys, one keyframe_insert per bone and frame (4 channels each).
     rig = load_rig()
@@ -93,6 +105,7 @@ def main() -> int:
           f"(Blender {bpy.app.version_string})")
     print(f"  foreach_set:      {fast:8.2f} s  ({n_keys / fast / 1e6:.1f} M keys/s; best of "
           f"{', '.join(f'{r:.2f}' for r in runs)} s)")
+    print(f"  of which the keyframe type GENERATED (foreach_set 'type'): {type_cost:.2f} s")
     print(f"  keyframe_insert:  {measured:8.3f} s for {BASELINE_FRAMES} frames x 1 bone "
           f"-> {slow:8.1f} s extrapolated linearly (a lower bound)")
     print(f"  keyframe_insert per key: {early / EARLY_FRAMES * 1e6:.0f} us over the first {EARLY_FRAMES} "

@@ -49,6 +49,10 @@ ALPHA_MIN, ALPHA_MAX = 1e-6, 0.5
 AMPLITUDE_MIN, AMPLITUDE_MAX = 0.0, 10.0  # motion scale around the mean pose (the panel's soft max is 2)
 START_FRAME_MIN, START_FRAME_MAX = -1_048_574, 1_048_574  # Blender's MINAFRAME..MAXFRAME
 MAX_JOBS = 64  # renderer processes in parallel
+# Simplify (--simplify, the panel's tolerance): degrees of rotation a bone may deviate from the
+# dense motion at any frame (0 = a key every frame); past 45 degrees the curves no longer show
+# the motion they were made from (docs/blender.md, "Simplify").
+SIMPLIFY_MIN_DEG, SIMPLIFY_MAX_DEG = 0.0, 45.0
 # SLURM array jobs (batch.py stimuli --slurm N): Slurm's default MaxArraySize (1001) allows
 # task ids up to 1000; --cpus-per-task as Slurm's own nodes go (1024 CPUs); --time from one
 # minute (a task starts Blender at least) to 365 days; --mem from 1 MB to 16 TB per task.

@@ -17,7 +17,8 @@ format; ``examples/dialogue.toml`` is one.
     location = [-0.6, 0.0, 0.0]  # metres, Blender axes (Z up)
     rotation = [0.0, 0.0, -90.0] # degrees, XYZ Euler
     style = "matched"            # optional, as batch.py generate: style, library, variety,
-    seed = 0                     # seed, amplitude, rest, pause_seconds, bone_map
+    seed = 0                     # seed, amplitude, rest, pause_seconds, bone_map,
+    simplify = 1.0               # simplify (degrees, 0..45; 0 = a key every frame)
 
 Relative paths resolve against the scene file's folder.
 """
@@ -38,7 +39,7 @@ MAX_CHARACTERS = 16
 MAX_DISTANCE_M = 1000.0
 _SCENE_KEYS = {"fps", "look_at_speaker"}
 _CHARACTER_KEYS = {"name", "rig", "audio", "location", "rotation", "style", "library", "variety",
-                   "seed", "amplitude", "rest", "pause_seconds", "bone_map"}
+                   "seed", "amplitude", "rest", "pause_seconds", "bone_map", "simplify"}
 _STYLES = ("matched", "model")
 
 
@@ -64,6 +65,7 @@ class Character:
     rest: bool = True
     pause_seconds: float = 0.7
     bone_map: str = ""
+    simplify: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -199,5 +201,6 @@ def load_scene(path) -> Scene:
             rest=c.get("rest", True),
             pause_seconds=float(_number(path, where, c, "pause_seconds", 0.7,
                                         limits.PAUSE_SECONDS_MIN, limits.PAUSE_SECONDS_MAX)),
-            bone_map=c.get("bone_map", "")))
+            bone_map=c.get("bone_map", ""),
+            simplify=float(_number(path, where, c, "simplify", 0.0, limits.SIMPLIFY_MIN_DEG, limits.SIMPLIFY_MAX_DEG))))
     return Scene(path=path, fps=fps, characters=tuple(out), look_at_speaker=look)

@@ -261,6 +261,15 @@ CASES.update({
     "blend of random bytes": (gen("--blend", "random.blend"), "--blend|random.blend|not a .blend"),
 })
 
+# --simplify DEG: degrees from 0 to 45 (refused before bpy is imported).
+CASES.update({
+    "simplify negative": (gen("--simplify", "-1"), "--simplify|0 to 45|-1"),
+    "simplify nan": (gen("--simplify", "nan"), "--simplify|0 to 45|nan"),
+    "simplify above 45": (gen("--simplify", "45.5"), "--simplify|0 to 45|45.5"),
+    "simplify infinite": (gen("--simplify", "inf"), "--simplify|0 to 45"),
+    "simplify text": (gen("--simplify", "few"), "--simplify|0 to 45|'few'"),
+})
+
 
 @pytest.mark.parametrize("name", list(CASES))
 def test_bad_input_is_refused_with_one_line(folder, name):

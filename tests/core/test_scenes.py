@@ -17,7 +17,14 @@ def test_the_example_loads_with_both_characters():
     assert host.rig == guest.rig == GENEA2020_FBX.resolve()  # the same rig file twice
     assert host.audio.name == "dialogue_host.ogg" and guest.location == (0.65, 0.0, 0.0)
     assert (host.style, host.seed, host.rest, host.pause_seconds) == ("matched", 0, True, 0.7)
+    assert host.simplify == 0.0  # a key every frame unless the scene asks for fewer
     assert set(scene.inputs()) >= {EXAMPLE.resolve(), host.rig, host.audio, guest.audio}
+
+
+def test_simplify_is_read_per_character(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text(CHAR + "simplify = 1.5\n", encoding="utf-8")
+    assert scenes.load_scene(path).characters[0].simplify == 1.5
 
 
 def _scene(tmp_path, body: str):
@@ -41,6 +48,10 @@ CHAR = f'[[characters]]\nrig = "{GENEA2020_FBX}"\naudio = "{AUDIO}"\n'
     (CHAR + "seed = -1\n", r"seed must be an integer from 0 to 4294967295"),
     (CHAR + "pause_seconds = 0.01\n", r"pause_seconds must be a number from 0.3 to 10"),
     (CHAR + 'style = "fancy"\n', r"style must be matched or model"),
+    (CHAR + "simplify = -1\n", r"simplify must be a number from 0 to 45"),
+    (CHAR + "simplify = nan\n", r"simplify must be a number from 0 to 45"),
+    (CHAR + "simplify = 46\n", r"simplify must be a number from 0 to 45"),
+    (CHAR + 'simplify = "1"\n', r"simplify must be a number from 0 to 45"),
     (CHAR + 'style = "model"\nlibrary = "x"\n', r"library applies to style"),
     (CHAR + CHAR, r"\[\[characters\]\] 2: name 'dialogue_host' is used twice"),
     ("[scene]\nfps = 0\n" + CHAR, r"\[scene\]: fps must be a number from 1 to 1000"),
