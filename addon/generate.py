@@ -69,6 +69,9 @@ class GenerateOptions:
     activity of the audio, ``ddcccae_core.vad``); 'model' is the paper's output untouched.
     keep_poses: keep the poses keyed in the armature's action (``addon/poses.py``): None (the
     default) when there are any, True (a no-op, reported, when there are none) or False.
+    simplify: degrees, 0..45 (``limits.SIMPLIFY_*``): 0 keys every frame (LINEAR, as always);
+    above, fewer Bézier keys per bone that play back within that many degrees of the dense
+    motion at every frame (``keyframes.write_rotation_keys``, ``ddcccae_core.keyreduce``).
     """
 
     amplitude: float = 1.0
@@ -86,6 +89,7 @@ class GenerateOptions:
     rest: bool = True
     pause_seconds: float = 0.7
     keep_poses: bool | None = None
+    simplify: float = 0.0
 
     def check(self) -> None:
         """GestureError naming the first option of the wrong type or out of range (called
@@ -107,6 +111,7 @@ class GenerateOptions:
         number("amplitude", 0.0)
         number("variety", 0.0, 1.0)
         number("pause_seconds", limits.PAUSE_SECONDS_MIN, limits.PAUSE_SECONDS_MAX)
+        number("simplify", limits.SIMPLIFY_MIN_DEG, limits.SIMPLIFY_MAX_DEG)
         if not isinstance(self.rest, bool):
             raise GestureError(f"rest must be true or false, got {self.rest!r}")
         if self.start_frame is not None:
@@ -280,13 +285,16 @@ class RigTarget:
         frames = float(start_frame) + np.arange(len(pos), dtype=np.float64)
         return bones, frames, quats
 
-    def write_keys(self, keys: tuple, *, action_name: str, keep_previous: str = "NLA") -> bpy.types.Action:
-        """Write :meth:`solve_keys`' answer into a new Action called ``action_name``."""
+    def write_keys(self, keys: tuple, *, action_name: str, keep_previous: str = "NLA",
+                   simplify: float = 0.0, keep_frames=None) -> bpy.types.Action:
+        """Write :meth:`solve_keys`' answer into a new Action called ``action_name``
+        (``simplify``, ``keep_frames``: as :func:`keyframes.write_rotation_keys`)."""
         bones, frames, quats = keys
         if rig_io.prepare_rig(self.armature, self.resolution):  # e.g. Rigify's limbs to FK
             bpy.context.view_layer.update()
         return keyframes.write_rotation_keys(self.armature, action_name, bones, frames, quats,
-                                             keep_previous=keep_previous)
+                                             keep_previous=keep_previous, simplify=simplify,
+                                             keep_frames=keep_frames)
 
     def key(self, positions20: np.ndarray, *, start_frame: float, fps: float, action_name: str,
             keep_previous: str = "NLA") -> bpy.types.Action:
@@ -415,7 +423,8 @@ class GestureJob:
             if self.poses is not None:
                 keys = self.poses.apply(keys, target=self.target, library=self._speed_library(),
                                         fps=self.fps, report=self.report)
-            keyframes.check_rotation_keys(self.armature, *keys, keep_previous=self.options.keep_previous)
+            keyframes.check_rotation_keys(self.armature, *keys, keep_previous=self.options.keep_previous,
+                                          simplify=self.options.simplify)
             self._keys = keys
         return self._keys
 
@@ -426,9 +435,10 @@ class GestureJob:
     def finish(self, head_yaw20: np.ndarray | None = None) -> bpy.types.Action:
         """Retarget onto the armature and write the keys into a new Action."""
         action = self.target.write_keys(self.solve(head_yaw20), action_name=self.options.action_name or self.name,
-                                        keep_previous=self.options.keep_previous)
+                                        keep_previous=self.options.keep_previous,
+                                        simplify=self.options.simplify,
+                                        keep_frames=self.poses.keep_frames(self._keys[1]) if self.poses is not None else None)
         kept = self.poses.write(action, self.armature) if self.poses is not None else 0
-        pose_keys.mark_generated(action, self.armature, self.poses)
         if self.poses is not None:
             self.report(f"kept {self.poses.count - len(self.poses.ignored)} keyed pose(s) "
                         f"({kept} keys) on {len(self.poses.spans)} bone(s)")
@@ -440,6 +450,12 @@ class GestureJob:
         self.report(f"keyed {len(bones)} bones, frames {frames[0]:g}–{frames[1]:g} of "
                     f"'{self.armature.name}' into action '{action.name}' ({style}; bone map "
                     f"{resolution.preset}, {len(resolution.unmapped)} joints unmapped)")
+        if self.options.simplify:
+            curves = keyframes.compat.action_fcurves(action, keyframes.compat.active_slot(self.armature))
+            written = sum(len(fc.keyframe_points) for fc in curves)
+            dense = len(self._keys[1]) * len(curves)
+            self.report(f"simplified to {written} keys, {100 * written / max(dense, 1):.0f}% of a key every "
+                        f"frame, within {self.options.simplify:g}° of the dense motion")
         self.action = action
         return action
 

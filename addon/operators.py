@@ -71,7 +71,8 @@ def options_from_scene(context) -> generate.GenerateOptions:
         # The library choice stays in the panel (greyed) while Model Only is chosen.
         library=properties.library_option(props) if props.style == 'MATCHED' else "",
         variety=props.variety, rest=props.rest_in_pauses, pause_seconds=props.pause_seconds,
-        keep_poses=None if props.keep_poses else False)
+        keep_poses=None if props.keep_poses else False,
+        simplify=props.simplify_tolerance if props.simplify else 0.0)
 
 
 class ModalJobOperator:

@@ -28,7 +28,7 @@ from ..ddcccae_core import library as core_library
 from ..ddcccae_core import poses as core
 from ..ddcccae_core import retarget
 from ..ddcccae_core.errors import GestureError
-from . import compat
+from . import compat, keyframes
 
 _BONE_PATH = re.compile(r'^pose\.bones\["((?:[^"\\]|\\.)*)"\]\.(\w+)$')
 #: The rotation property each rotation mode keys.
@@ -44,8 +44,8 @@ def rotation_property(pose_bone) -> str:
 
 
 def generated_type() -> int:
-    """The enum value of the keyframe type ``GENERATED`` (Blender 4.2+)."""
-    return bpy.types.Keyframe.bl_rna.properties["type"].enum_items["GENERATED"].value
+    """The enum value of the keyframe type the generator writes (``keyframes.KEY_TYPE``)."""
+    return bpy.types.Keyframe.bl_rna.properties["type"].enum_items[keyframes.KEY_TYPE].value
 
 
 def _bone_of(data_path: str):
@@ -196,6 +196,18 @@ class KeyedPoses:
                    "between them is faster")
         return bones, frames, choice.quats
 
+    def keep_frames(self, frames) -> dict | None:
+        """``{bone: frames}``: the first and last frame of every applied pose, those among
+        ``frames`` (scene frames of the keys), for ``keyframes.write_rotation_keys(keep_frames=)``:
+        with Simplify, a key lands on each pose and at both ends of each hold."""
+        out = {}
+        for bone in self.columns:
+            fr = np.array(sorted({f for s in self.spans[bone] for f in (s.first, s.last)}), np.float64)
+            fr = fr[np.isin(fr, np.asarray(frames, np.float64))]
+            if len(fr):
+                out[bone] = fr
+        return out or None
+
     # ---------------------------------------------------------------- the new action
     def write(self, action, armature) -> int:
         """Put the pose keys back into the new ``action`` exactly and copy the F-curves it
@@ -313,31 +325,6 @@ def read_poses(armature, driven: set[str]) -> KeyedPoses | None:
     for bone in undriven:
         undriven[bone] = sorted(set(undriven[bone]))
     return KeyedPoses(armature, action, spans, keys, undriven, fcurves)
-
-
-def mark_generated(action, armature, poses: KeyedPoses | None) -> None:
-    """Give every key of the new ``action`` the type GENERATED, except the pose keys put back
-    and the F-curves copied from the previous action (they keep their own types)."""
-    slot = compat.slot_for(armature, action)
-    skip = set(poses.keys) if poses is not None else set()
-    copied = poses.copied if poses is not None else set()
-    gen = generated_type()
-    for fc in compat.action_fcurves(action, slot):
-        key = (fc.data_path, fc.array_index)
-        if key in copied and key not in skip:
-            continue
-        pts = fc.keyframe_points
-        types = np.empty(len(pts), np.int32)
-        pts.foreach_get("type", types)
-        if key in skip:
-            mine = set(np.asarray(poses.keys[key]["co"][:, 0]).tolist())
-            co = np.empty(2 * len(pts), np.float32)
-            pts.foreach_get("co", co)
-            keep = np.array([f in mine for f in co[0::2]])
-            types = np.where(keep, types, gen).astype(np.int32)
-        else:
-            types[:] = gen
-        pts.foreach_set("type", types)
 
 
 def key_pose(armature, bone_names, frame: float, keytype: str = "KEYFRAME") -> int:

@@ -181,3 +181,22 @@ def test_key_pose_keys_over_generated_keys(gen, compat, rig):
     assert types() == ["EXTREME"] * 4
     _generate(gen, rig, seed=2)
     assert angle_deg(rotation_at(rig, "RightHand", 40), keyed) < 1e-3
+
+
+def test_poses_land_exactly_in_a_simplified_action(gen, compat, rig):
+    """With Simplify the generator writes few keys: a key still lands on every pose and at
+    both ends of a hold, with the animator's values, and the hold holds between them."""
+    job = _generate(gen, rig, seed=1)
+    dense = len(job.positions()) * 30 // 20
+    point = key_pose(compat, rig, "RightForeArm", 40, Quaternion((1, 0, 0), 1.0) @ rotation_at(rig, "RightForeArm", 40))
+    hold = key_pose(compat, rig, "LeftArm", 60, Quaternion((0, 0, 1), -0.7), keytype="EXTREME")
+    key_pose(compat, rig, "LeftArm", 75, hold, keytype="EXTREME")
+    _generate(gen, rig, seed=2, simplify=1.0)
+    keys = [len(fc.keyframe_points) for fc in _fcurves(compat, rig, "RightHand", "rotation_quaternion")]
+    assert max(keys) < dense // 2  # simplified
+    assert angle_deg(rotation_at(rig, "RightForeArm", 40), point) < 1e-3
+    for f in range(60, 76):
+        assert angle_deg(rotation_at(rig, "LeftArm", f), hold) < 0.5, f
+    types = {(k.co[0], k.type) for fc in _fcurves(compat, rig, "LeftArm", "rotation_quaternion")
+             for k in fc.keyframe_points if k.type != 'GENERATED'}
+    assert types == {(60.0, "EXTREME"), (75.0, "EXTREME")}
