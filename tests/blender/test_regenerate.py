@@ -185,3 +185,47 @@ def test_bad_ranges_are_refused_and_nothing_changes(gen, redo, compat, rig):
         redo.regenerate_range(bpy.context, armature=rig, frames=(40, 80), audio_path=str(SPEECH),
                               options=gen.GenerateOptions(seed=2), report=lambda *_: None)
     assert rig.animation_data.action == hand
+
+
+BATCH = ROOT / "addon" / "batch.py"
+
+
+def _batch(*args):
+    import subprocess
+    import sys
+    return subprocess.run([sys.executable, str(BATCH), *args], capture_output=True, text=True, timeout=600)
+
+
+def _dump(compat, path):
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    rig = bpy.data.objects["Armature"]
+    return rig.animation_data.action.name, keys(compat, rig, rig.animation_data.action)
+
+
+def test_batch_frames_redoes_a_range_of_a_saved_take(compat, tmp_path):
+    """The guide's script: a take, then --frames on it: the keys outside bit for bit, and
+    a bad range on the saved take is one line and writes nothing."""
+    from tests.support import GENEA2020_FBX
+    take, redo = tmp_path / "take.blend", tmp_path / "redo.blend"
+    done = _batch("generate", "--audio", str(SPEECH), "--rig", str(GENEA2020_FBX), "--fps", "30",
+                  "--out", str(take), "--seed", "1")
+    assert done.returncode == 0, done.stderr
+    done = _batch("generate", "--blend", str(take), "--rig", "Armature", "--audio", str(SPEECH),
+                  "--frames", f"{A}-{B}", "--seed", "7", "--out", str(redo))
+    assert done.returncode == 0, done.stderr
+    name_before, before = _dump(compat, take)
+    name_after, after = _dump(compat, redo)
+    assert name_after != name_before
+    moved = 0
+    for path, arrays in before.items():
+        for x, y in zip(outside(arrays), outside(after[path])):
+            np.testing.assert_array_equal(x, y)
+        moved += int((arrays[0][:, 1] != after[path][0][:, 1]).any())
+    assert moved > 100
+    for frames, words in (("90-200", "outside the action"), ("50-40", "reversed")):
+        bad = tmp_path / "bad.blend"
+        done = _batch("generate", "--blend", str(take), "--rig", "Armature", "--audio", str(SPEECH),
+                      "--frames", frames, "--out", str(bad))
+        assert done.returncode == 2 and not bad.exists(), done.stderr
+        lines = done.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error:") and words in lines[0], lines
