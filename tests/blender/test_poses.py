@@ -200,3 +200,34 @@ def test_poses_land_exactly_in_a_simplified_action(gen, compat, rig):
     types = {(k.co[0], k.type) for fc in _fcurves(compat, rig, "LeftArm", "rotation_quaternion")
              for k in fc.keyframe_points if k.type != 'GENERATED'}
     assert types == {(60.0, "EXTREME"), (75.0, "EXTREME")}
+
+
+def test_generate_all_keeps_each_characters_poses(extension, compat):
+    """A scene (Generate All's SceneJob): each character keeps the poses keyed on it,
+    also the listener looking at the speaker (the head's own pose wins at its frame)."""
+    from tests.support import GENEA2020_FBX
+    scn, gen = extension.module("addon.scene"), extension.module("addon.generate")
+    bpy.context.scene.render.fps = 30
+    arms = []
+    for i, name in enumerate(("Anna", "Bob")):
+        before = set(bpy.data.objects)
+        bpy.ops.import_scene.fbx(filepath=str(GENEA2020_FBX))
+        arm = next(o for o in set(bpy.data.objects) - before if o.type == 'ARMATURE')
+        arm.name, arm.location.x = name, 1.5 * i
+        arm.animation_data_create()
+        compat.assign_action(arm, bpy.data.actions.new(f"{name} blocking"))
+        arms.append(arm)
+    anna, bob = arms
+    hold = key_pose(compat, anna, "RightArm", 20, Quaternion((0, 1, 0), 0.9))
+    key_pose(compat, anna, "RightArm", 35, hold)
+    head = key_pose(compat, bob, "Head", 50, Quaternion((0, 1, 0), 0.5))
+    other = ROOT / "tests" / "fixtures" / "speech" / "arctic_a0009.wav"
+    pairs = [scn.Pair(armature=anna, options=gen.GenerateOptions(seed=1), audio_path=str(SPEECH)),
+             scn.Pair(armature=bob, options=gen.GenerateOptions(seed=2), audio_path=str(other))]
+    reports = []
+    scn.generate_scene(bpy.context, pairs, report=reports.append, look_at_speaker=True)
+    assert all(a.animation_data.action.name != f"{a.name} blocking" for a in arms)
+    for f in range(20, 36):
+        assert angle_deg(rotation_at(anna, "RightArm", f), hold) < 0.5, f
+    assert angle_deg(rotation_at(bob, "Head", 50), head) < 1e-3
+    assert sum("kept 1 keyed pose(s)" in r for r in reports) == 2, reports

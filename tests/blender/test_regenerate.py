@@ -133,18 +133,26 @@ def test_default_range_is_the_preview_range(redo, rig):
     assert redo.default_range(scene, action) == (20, 50)
 
 
-@pytest.mark.skipif(not AUDASPACE, reason="the operator reads the sound strip: this wheel has no audio")
-def test_operator_is_one_undo_step_over_the_preview_range(extension, compat, rig):
+def test_one_undo_step_over_the_preview_range(extension, redo, gen, compat, rig):
+    """The operator's own undo step (bl_options UNDO) is what Ctrl+Z undoes; the 4.2 wheel
+    has no audio, so there the plain function runs and the step is pushed by hand."""
     scene = bpy.context.scene
-    strip = compat.new_sound_strip(scene, "speech", str(SPEECH), frame_start=1)
-    scene.sequence_editor.active_strip = strip
     scene.use_preview_range = True
     scene.frame_preview_start, scene.frame_preview_end = 30, 70
     name, old = rig.name, rig.animation_data.action.name
     scene.ddcccae.seed = 9
     bpy.ops.ed.undo_push(message="before")
-    bpy.ops.ed.undo_push(message="settings")
-    assert bpy.ops.ddcccae.regenerate_range() == {"FINISHED"}
+    if AUDASPACE:
+        strip = compat.new_sound_strip(scene, "speech", str(SPEECH), frame_start=1)
+        scene.sequence_editor.active_strip = strip
+        bpy.ops.ed.undo_push(message="strip")
+        assert bpy.ops.ddcccae.regenerate_range() == {"FINISHED"}
+    else:
+        bpy.ops.ed.undo_push(message="settings")
+        job = redo.regenerate_range(bpy.context, armature=rig, frames=redo.default_range(scene, rig.animation_data.action),
+                                    audio_path=str(SPEECH), options=gen.GenerateOptions(seed=9), report=lambda *_: None)
+        assert job.frames == (30, 70)
+        bpy.ops.ed.undo_push(message="Regenerate Range")
     arm = bpy.data.objects[name]
     assert arm.animation_data.action.name != old
     bpy.ops.ed.undo()
