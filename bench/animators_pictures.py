@@ -17,7 +17,6 @@ small) and cut into frames with ``ddcccae_core.video.contact_sheet``:
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import sys
 import tempfile
 from pathlib import Path
@@ -35,15 +34,12 @@ RANGE = (1 + 8 * FPS, 1 + 11 * FPS)
 
 
 def load_extension():
-    spec = importlib.util.spec_from_file_location(
-        "ddcccae_gestures", ROOT / "__init__.py", submodule_search_locations=[str(ROOT)])
-    package = importlib.util.module_from_spec(spec)
-    sys.modules["ddcccae_gestures"] = package
-    spec.loader.exec_module(package)
-    from ddcccae_gestures.addon import armature, generate, poses, regenerate, render  # noqa: F401
-    import ddcccae_gestures.addon as addon
-    import ddcccae_gestures.ddcccae_core as core
-    from ddcccae_gestures.ddcccae_core import library, retarget, skeleton, video  # noqa: F401
+    """The repository as the extension package (bench_poses.load_extension) with the render
+    and video modules the pictures need."""
+    from bench_poses import load_extension as load
+    addon, core = load()
+    from ddcccae_gestures.addon import render  # noqa: F401
+    from ddcccae_gestures.ddcccae_core import video  # noqa: F401
     return addon, core
 
 

@@ -182,13 +182,13 @@ def bench_range(addon, core, audio) -> bool:
     take = rig.animation_data.action
     t_full, t_range = [], []
     for rep in range(REPEATS):
-        compat_assign(addon, rig, take)
+        addon.compat.assign_action(rig, take)
         t0 = time.perf_counter()
         gen.generate_gestures(bpy.context, armature=rig, audio_path=str(audio),
                               options=gen.GenerateOptions(seed=10 + rep, keep_previous="FAKE_USER"),
                               report=lambda *_: None)
         t_full.append(time.perf_counter() - t0)
-        compat_assign(addon, rig, take)
+        addon.compat.assign_action(rig, take)
         t0 = time.perf_counter()
         job = redo.regenerate_range(bpy.context, armature=rig, frames=RANGE, audio_path=str(audio),
                                     options=gen.GenerateOptions(seed=20 + rep, keep_previous="FAKE_USER"),
@@ -206,7 +206,7 @@ def bench_range(addon, core, audio) -> bool:
     lo, hi = RANGE[0] - 45, RANGE[1] + 45
     frames = np.arange(lo, hi + 1, dtype=np.float64)
     pos_new = evaluated(addon, rig, frames)
-    compat_assign(addon, rig, take)
+    addon.compat.assign_action(rig, take)
     whole, _ = whole_take(addon, rig)
     steps = np.linalg.norm(np.diff(whole, axis=0), axis=-1)           # (T-1, 45)
     p99 = np.percentile(steps, 99, axis=0)
@@ -221,10 +221,6 @@ def bench_range(addon, core, audio) -> bool:
     print(f"    keys outside the range bit-identical: {same}; joins of {job.join:g} frames")
     print(f"    largest position step at the joins: {ratio:.2f}x the take's own p99 step (target <= 1)")
     return same and ratio <= 1.0 and best_range / best_full <= 0.3
-
-
-def compat_assign(addon, rig, action):
-    addon.compat.assign_action(rig, action)
 
 
 def main() -> int:
