@@ -110,8 +110,8 @@ def bench_poses(addon, core, name, path, audio) -> bool:
     rig = import_rig(path)
     res = addon.armature.resolve_bone_map(rig)
     bone = res.mapping
-    gen.generate_gestures(bpy.context, armature=rig, audio_path=str(audio),
-                          options=gen.GenerateOptions(seed=1), report=lambda *_: None)
+    job0 = gen.generate_gestures(bpy.context, armature=rig, audio_path=str(audio),
+                                 options=gen.GenerateOptions(seed=1), report=lambda *_: None)
     scene = bpy.context.scene
     base, first = whole_take(addon, rig)
     # the animator's poses: each keyed bone takes the rotation it has 3 s later in the take
@@ -137,6 +137,16 @@ def bench_poses(addon, core, name, path, audio) -> bool:
     job = gen.generate_gestures(bpy.context, armature=rig, audio_path=str(audio),
                                 options=gen.GenerateOptions(seed=1), report=lambda *_: None)
     posed, _ = whole_take(addon, rig)
+    # what the search's pull does: the matched motion (before any blend) at the keyed
+    # moments, against the keyed pose, with and without the pull (arm lengths, keyed joints)
+    tg = job.generation.poses
+    scale = tg.scale
+
+    def gap(result):
+        return float(np.mean([np.linalg.norm(result[f][m] - p[m], axis=-1).mean()
+                              for f, p, m in zip(tg.frames, tg.positions, tg.joints)]) / scale)
+
+    pulled, free = gap(job.generation.result), gap(job0.generation.result)
     worst = 0.0
     for (b, f), q in wanted.items():
         scene.frame_set(f)
@@ -162,6 +172,8 @@ def bench_poses(addon, core, name, path, audio) -> bool:
     print(f"  {name}: {len(wanted)} keyed (bone, frame) pairs on {len(job.poses.spans)} bones; windows "
           f"{', '.join(f'{x:g}' for x in lengths)} s")
     print(f"    keyed bones at pose frames and through the hold: worst {worst:.4f} deg (target <= 0.5)")
+    print(f"    matched motion at the {len(tg.frames)} keyed moments, before the blend: {pulled:.2f} arm lengths "
+          f"from the keyed pose (the search without the poses: {free:.2f})")
     print(f"    lead-in/out windows ({int(rows.sum())} frames): fastest joint {r_pose:.2f}x the library's p99 "
           f"({over} joint-frames above it); the take without poses there: {r_base:.2f}x")
     ok = worst <= 0.5
