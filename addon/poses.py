@@ -221,6 +221,8 @@ class KeyedPoses:
                 continue
             pts = read_points(fc)
             frames = pts["co"][:, 0]
+            if path.endswith(".rotation_euler"):
+                _same_turn(pts, data)
             for k in range(len(data["co"])):
                 f = data["co"][k, 0]
                 hit = np.nonzero(frames == f)[0]
@@ -246,6 +248,21 @@ class KeyedPoses:
             new.extrapolation = fc.extrapolation
             new.update()
         return put
+
+
+def _same_turn(pts: dict, data: dict) -> None:
+    """Euler angles equal modulo 360° are one rotation, but Blender interpolates the numbers:
+    the generated keys of a channel (``pts``, in place) are turned by the whole turns that put
+    them on the animator's first pose key there (``data``), so the curve does not spin into it."""
+    generated = pts["type"] == generated_type()
+    for k in range(len(data["co"])):
+        hit = np.nonzero((pts["co"][:, 0] == data["co"][k, 0]) & generated)[0]
+        if len(hit):
+            turn = np.float32(2 * np.pi * np.round((data["co"][k, 1] - pts["co"][hit[0], 1]) / (2 * np.pi)))
+            if turn:
+                for name in ("co", "handle_left", "handle_right"):
+                    pts[name][generated, 1] += turn
+            return
 
 
 _BOUND: dict = {}

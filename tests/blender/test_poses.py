@@ -231,3 +231,25 @@ def test_generate_all_keeps_each_characters_poses(extension, compat):
         assert angle_deg(rotation_at(anna, "RightArm", f), hold) < 0.5, f
     assert angle_deg(rotation_at(bob, "Head", 50), head) < 1e-3
     assert sum("kept 1 keyed pose(s)" in r for r in reports) == 2, reports
+
+
+def test_euler_pose_a_turn_away_does_not_spin_the_curve(gen, compat, rig):
+    """Euler angles 360° apart are one rotation, but Blender interpolates the numbers: the
+    generated keys around a pose keyed a whole turn away are turned with it."""
+    rig.pose.bones["RightHand"].rotation_mode = 'XYZ'
+    _generate(gen, rig, seed=1)
+    bpy.context.scene.frame_set(50)
+    e = rig.pose.bones["RightHand"].rotation_euler.copy()
+    angles = key_pose(compat, rig, "RightHand", 50, Euler((e.x + 2 * np.pi, e.y, e.z), 'XYZ'))
+    _generate(gen, rig, seed=2)
+    values = [next(k.co[1] for k in fc.keyframe_points if k.co[0] == 50)
+              for fc in _fcurves(compat, rig, "RightHand", "rotation_euler")]
+    assert values == [np.float32(a) for a in angles]  # the animator's key, as keyed
+    scene = bpy.context.scene
+
+    def at(frame, sub=0.0):
+        scene.frame_set(frame, subframe=sub)
+        return rig.pose.bones["RightHand"].rotation_euler.to_quaternion()
+
+    for f in (48, 49, 50, 51):  # between keys too: no turn through 360°
+        assert angle_deg(at(f), at(f, 0.5)) < 10.0, f
