@@ -370,6 +370,9 @@ class GestureJob:
                                          n_frames=len(self.speech), library=self.library,
                                          bone_map=options.bone_map,
                                          joint_of_bone={b: j for j, b in self.target.bone_map.items()})
+            if self.poses.unsampled:
+                report(f"the keyed poses do not guide the library search ({self.poses.unsampled}); "
+                       "they are still kept")
         self.generation = matching.make_generation(
             model, self.speech, style=options.style, library=self.library,
             options=matching.MatchOptions(variety=float(options.variety), seed=int(options.seed),

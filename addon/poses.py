@@ -27,7 +27,7 @@ import numpy as np
 from ..ddcccae_core import library as core_library
 from ..ddcccae_core import poses as core
 from ..ddcccae_core import retarget
-from ..ddcccae_core.errors import GestureError
+from ..ddcccae_core.errors import GestureError, LibraryError
 from . import compat, keyframes
 
 _BONE_PATH = re.compile(r'^pose\.bones\["((?:[^"\\]|\\.)*)"\]\.(\w+)$')
@@ -119,6 +119,7 @@ class KeyedPoses:
     windows: object = None  # core.WindowChoice, once applied
     columns: dict = field(default_factory=dict)  # bone name -> its column in the keys
     copied: set = field(default_factory=set)  # (data path, index) of the F-curves write() copied
+    unsampled: str = ""  # why the keyed poses could not guide the search, if they could not
 
     @property
     def count(self) -> int:
@@ -140,7 +141,11 @@ class KeyedPoses:
         if not inside.any() or library is None:
             return None
         frames, t20 = frames[inside], t20[inside]
-        pos = library_build.sample_frames(context, self.armature, self.action, frames, bone_map=bone_map)
+        try:
+            pos = library_build.sample_frames(context, self.armature, self.action, frames, bone_map=bone_map)
+        except LibraryError as err:  # a rig the library path cannot sample (one arm mapped...)
+            self.unsampled = str(err)  # the poses are still kept by the blend, the search is not pulled
+            return None
         lib_lengths = library.bone_lengths if library.bone_lengths is not None else \
             core_library.bone_lengths(library.positions)
         pos = core_library.reproportion(pos, lib_lengths)

@@ -237,3 +237,30 @@ def test_batch_frames_redoes_a_range_of_a_saved_take(compat, tmp_path):
         assert done.returncode == 2 and not bad.exists(), done.stderr
         lines = done.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error:") and words in lines[0], lines
+
+
+def test_a_range_of_a_simplified_action_keeps_every_key_outside(gen, redo, compat, genea2020_rig):
+    """Simplified curves have few Bézier keys: the range gets a key per frame, and the keys
+    outside keep their values and their handles exactly (Blender recomputes auto handles
+    next to new keys; they are put back)."""
+    rig = genea2020_rig
+    scene = bpy.context.scene
+    scene.render.fps = 30
+    gen.generate_gestures(bpy.context, armature=rig, audio_path=str(SPEECH),
+                          options=gen.GenerateOptions(seed=1, simplify=1.0), report=lambda *_: None)
+    scene.frame_start, scene.frame_end = (int(v) for v in rig.animation_data.action.frame_range)
+    old = rig.animation_data.action
+    before = keys(compat, rig, old)
+    old_rot = [rotation(rig, "RightForeArm", f) for f in (A - 1, A, B, B + 1)]
+    job = redo.regenerate_range(bpy.context, armature=rig, frames=(A, B), audio_path=str(SPEECH),
+                                options=gen.GenerateOptions(seed=5), report=lambda *_: None)
+    after = keys(compat, rig, job.new_action)
+    for path, arrays in before.items():
+        for x, y in zip(outside(arrays), outside(after[path])):
+            np.testing.assert_array_equal(x, y, err_msg=str(path))
+        f = after[path][0][:, 0]
+        assert np.array_equal(f[(f >= A) & (f <= B)], np.arange(A, B + 1))  # a key per frame inside
+    new_rot = [rotation(rig, "RightForeArm", f) for f in (A - 1, A, B, B + 1)]
+    # the frames between the last key before A and A play a Bézier segment that now ends at a
+    # new key, so they move a little (0.06° measured), well inside Simplify's 1°
+    assert max(angle(a, b) for a, b in zip(old_rot, new_rot)) < 0.5
