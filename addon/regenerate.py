@@ -165,14 +165,25 @@ class RangeJob:
                 fc = curves.get((path, c))
                 if fc is None:
                     continue
-                self._replace(fc, frames, channel[:, c], gen, linear, euler=prop == "rotation_euler")
+                self._replace(fc, frames, channel[:, c], gen, linear, euler=prop == "rotation_euler",
+                              own=self._own_frames(path, c))
         self.new_action = new_action
         self.report(f"regenerated frames {a}–{b} of '{armature.name}' into action '{new_action.name}' "
                     f"(seed {self.options.seed}; joins of {join:g} frames); the previous action is kept")
         return new_action
 
+    def _own_frames(self, path: str, index: int) -> set:
+        """Frames of the animator's keys on one F-curve (``read_poses`` found them; none when
+        the action has only generated keys)."""
+        if not hasattr(self, "_animator"):  # also with Keep Keyed Poses off: a redo never overwrites them
+            self._animator = self.job.poses if self.options.keep_poses is not False else \
+                pose_keys.read_poses(self.armature, set(self.job.target.bone_map.values()))
+        poses = self._animator
+        data = poses.keys.get((path, index)) if poses is not None else None
+        return set() if data is None else set(data["co"][:, 0].astype(np.float64).tolist())
+
     @staticmethod
-    def _replace(fc, frames, values, gen, linear, *, euler: bool) -> None:
+    def _replace(fc, frames, values, gen, linear, *, euler: bool, own: set) -> None:
         """Keys of ``fc`` inside frames[0]..frames[-1] -> one per frame with ``values``
         (keys of other types than GENERATED, the animator's, stay); every key outside keeps
         all its attributes bit for bit."""
@@ -197,12 +208,9 @@ class RangeJob:
                     values = values + 2 * np.pi * np.round((before[-1] - values[0]) / (2 * np.pi))
             RangeJob._rebuild(fc, frames, values, gen, linear)
             return
-        kind = bpy.types.Keyframe.bl_rna.properties["type"].enum_items
-        generated = next(e.identifier for e in kind if e.value == gen)
         for k in range(len(frames)):
-            key = points[i0 + k]
-            if key.type == generated:  # (a LINEAR key's handles play no part)
-                key.co[1] = values[k]
+            if frames[k] not in own:  # the animator's keys stay (a LINEAR key's handles play no part)
+                points[i0 + k].co[1] = values[k]
 
     @staticmethod
     def _rebuild(fc, frames, values, gen, linear) -> None:

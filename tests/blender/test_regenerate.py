@@ -264,3 +264,22 @@ def test_a_range_of_a_simplified_action_keeps_every_key_outside(gen, redo, compa
     # the frames between the last key before A and A play a Bézier segment that now ends at a
     # new key, so they move a little (0.06° measured), well inside Simplify's 1°
     assert max(angle(a, b) for a, b in zip(old_rot, new_rot)) < 0.5
+
+
+def test_a_redo_never_overwrites_the_animators_keys(gen, redo, compat, rig):
+    """With Keep Keyed Poses off too, the animator's keys inside the range stay as they are."""
+    pb = rig.pose.bones["LeftHand"]
+    bpy.context.scene.frame_set(55)
+    pb.rotation_quaternion = Quaternion((1, 0, 0), 0.7)
+    pb.keyframe_insert("rotation_quaternion", frame=55)
+    path = 'pose.bones["LeftHand"].rotation_quaternion'
+    curves = [fc for fc in compat.action_fcurves(rig.animation_data.action, compat.active_slot(rig))
+              if fc.data_path == path]
+    for fc in curves:
+        next(k for k in fc.keyframe_points if k.co[0] == 55).type = 'KEYFRAME'
+    mine = [tuple(next(k.co for k in fc.keyframe_points if k.co[0] == 55)) for fc in curves]
+    redo.regenerate_range(bpy.context, armature=rig, frames=(A, B), audio_path=str(SPEECH),
+                          options=gen.GenerateOptions(seed=6, keep_poses=False), report=lambda *_: None)
+    after = [(tuple(k.co), k.type) for fc in compat.action_fcurves(rig.animation_data.action, compat.active_slot(rig))
+             if fc.data_path == path for k in fc.keyframe_points if k.co[0] == 55]
+    assert after == [(m, "KEYFRAME") for m in mine]
