@@ -65,10 +65,11 @@ MARGIN_DEG = 1e-3
 #: gap, or less where one gap is over 5x the other), so the linear guess converges to float64
 #: precision in 3 to 5 steps.
 NEWTON_STEPS = 12
-#: A bone "stops" where its angular speed falls to below 1/STOP_RATIO of the peaks on both
-#: sides: every such frame is a key from the start (the extremes of a gesture, where an
-#: animator puts keys); measured on generated motion (docs/blender.md, "Simplify"), seeding
-#: these costs ~6% more keys than placing every key by error alone and halves the time.
+#: A bone turns where its angular speed falls to below 1/STOP_RATIO of the peaks on both
+#: sides (and it turns by more than the tolerance): every such frame is a key from the start
+#: (the extremes of a gesture, where an animator puts keys). Measured on a minute of
+#: generated motion (docs/blender.md, "Simplify"): 14.8 % of the dense keys at 1 degree
+#: against 14.7 % placing every key by error alone, in 0.26 s instead of 0.47 s.
 STOP_RATIO = 4.0
 #: Rows (frames x bones) reduced in one pass: the pass holds about 30 float64 per row
 #: (controls of each row's stretch, Newton state, closeness), so 2**21 rows take ~500 MB at
@@ -325,11 +326,12 @@ def _closeness(evaluated: np.ndarray, dense_unit: np.ndarray, mode: str) -> np.n
     return np.abs(np.einsum("ij,ij->i", to_quaternions(evaluated, mode), dense_unit))
 
 
-def _stops(dense_unit: np.ndarray) -> np.ndarray:
-    """Frames ``(K,)`` where a bone nearly stops, from its rotations as unit quaternions
-    ``(T, 4)``: its angular speed (central difference, frame t-1 to t+1) dips to below
-    1/:data:`STOP_RATIO` of the peak speed on both sides (up to the neighbouring dips): the
-    turning points of a gesture."""
+def _stops(dense_unit: np.ndarray, tolerance_deg: float) -> np.ndarray:
+    """Frames ``(K,)`` where a bone turns, from its rotations as unit quaternions ``(T, 4)``:
+    its angular speed (central difference, frame t-1 to t+1) dips to below 1/:data:`STOP_RATIO`
+    of the peak speed on both sides (up to the neighbouring dips), and the bone turns there by
+    more than the tolerance (the rotation from this dip's pose to the previous and to the next
+    dip's pose both exceed it: a hold's jitter is no turning point)."""
     if len(dense_unit) < 3:
         return np.zeros(0, dtype=np.int64)
     # 1 - |cos(half the angle)| ~ angle^2 / 8: a monotonic stand-in for the speed at a frame
@@ -342,7 +344,12 @@ def _stops(dense_unit: np.ndarray) -> np.ndarray:
     splits = np.concatenate([[0], dips])
     peaks = np.maximum.reduceat(finite, splits)  # peaks[i]: from splits[i] up to splits[i + 1]
     left, right = peaks[:-1], peaks[1:]  # before and after each dip
-    return dips[np.minimum(left, right) > STOP_RATIO ** 2 * speed[dips]]
+    dips = dips[np.minimum(left, right) > STOP_RATIO ** 2 * speed[dips]]
+    # the turn at each dip, to its neighbouring dips (the ends of the take for the outer ones)
+    poses = dense_unit[np.concatenate([[0], dips, [len(dense_unit) - 1]])]
+    cos_half = np.abs(np.einsum("ij,ij->i", poses[1:], poses[:-1]))  # between consecutive poses
+    turn = np.maximum(cos_half[:-1], cos_half[1:]) < math.cos(math.radians(tolerance_deg) / 2.0)
+    return dips[turn]
 
 
 def _reduce_group(frames, arrays, mode, tolerance_deg, keep) -> list:
@@ -357,8 +364,8 @@ def _reduce_group(frames, arrays, mode, tolerance_deg, keep) -> list:
     target = max(tolerance_deg - MARGIN_DEG, 0.5 * tolerance_deg)
     threshold = math.cos(math.radians(target) / 2.0)
     base = np.arange(g_count) * n
-    stops = [_stops(dense_unit[b:b + n]) + b for b in base]
-    keys = np.unique(np.concatenate([base, base + n - 1] + stops + [k + base[g] for g, k in enumerate(keep)]))
+    turns = [_stops(dense_unit[b:b + n], tolerance_deg) + b for b in base]
+    keys = np.unique(np.concatenate([base, base + n - 1] + turns + [k + base[g] for g, k in enumerate(keep)]))
     ends = np.zeros(len(keys), dtype=np.int8)
     ends[keys % n == 0], ends[keys % n == n - 1] = 1, 2
     hd = handles(x[keys], stored[keys], ends)
@@ -396,4 +403,3 @@ def _reduce_group(frames, arrays, mode, tolerance_deg, keep) -> list:
         hd = tuple(grown)
         dirty = np.unique(np.clip((at[:, None] + np.arange(-2, 2)).ravel(), 0, len(keys) - 2))
     return [keys[(keys >= b) & (keys < b + n)] - b for b in base]
-

@@ -160,6 +160,10 @@ def test_panel_simplify_becomes_the_option(extension, genea2020_rig):
     assert operators.options_from_scene(bpy.context).simplify == 0.0
     props.simplify, props.simplify_tolerance = True, 2.5
     assert operators.options_from_scene(bpy.context).simplify == 2.5
+    # Generate All: every row of the scene takes the panel's Simplify
+    ui = extension.module("addon.scene_ui")
+    row = props.scene_pairs.add()
+    assert ui.row_options(operators.options_from_scene(bpy.context), props, row).simplify == 2.5
 
 
 @pytest.mark.parametrize("value", [-1.0, float("nan"), 45.5, "1"])
@@ -172,11 +176,31 @@ def test_bad_simplify_is_refused_before_anything_changes(extension, gen, value, 
     assert len(bpy.data.actions) == before and genea2020_rig.animation_data is None
 
 
-def test_batch_generate_with_simplify_writes_fewer_generated_keys(tmp_path, compat):
+def test_bad_simplify_arguments_to_the_writer_change_nothing(extension, keyframes, genea2020_rig):
+    errors = extension.module("ddcccae_core.errors")
+    frames = np.arange(1.0, 11.0)
+    quats = np.tile([1.0, 0.0, 0.0, 0.0], (10, 1, 1))
+    for kwargs, words in (({"interpolation": "LINEAR"}, "BEZIER"), ({"keep_frames": {"NoBone": [2.0]}}, "no keys"),
+                          ({"keep_frames": [2.5]}, "frame 2.5"), ({"keep_frames": {"RightArm": [11.0]}}, "frame 11"),
+                          ({"simplify": 46.0}, "simplify")):
+        with pytest.raises(errors.GestureError, match=words):
+            keyframes.write_rotation_keys(genea2020_rig, "take", ["RightArm"], frames, quats,
+                                          **{"simplify": 1.0, **kwargs})
+    assert genea2020_rig.animation_data is None and "take" not in bpy.data.actions
+
+
+@pytest.mark.parametrize("command", ["generate", "scene"])
+def test_batch_with_simplify_writes_fewer_generated_keys(tmp_path, compat, command):
+    """batch.py generate --simplify 1.5, and a scene file whose character asks for simplify = 1.5."""
     out = tmp_path / "o.blend"
-    done = subprocess.run([sys.executable, str(BATCH), "generate", "--audio", str(SHORT), "--rig", str(GENEA2020_FBX),
-                           "--out", str(out), "--fps", "24", "--simplify", "1.5"],
-                          capture_output=True, text=True, timeout=300)
+    if command == "generate":
+        args = ["generate", "--audio", str(SHORT), "--rig", str(GENEA2020_FBX), "--out", str(out),
+                "--fps", "24", "--simplify", "1.5"]
+    else:
+        (tmp_path / "s.toml").write_text(f"[scene]\nfps = 24\n\n[[characters]]\nrig = '{GENEA2020_FBX}'\n"
+                                         f"audio = '{SHORT}'\nsimplify = 1.5\n", encoding="utf-8")
+        args = ["scene", str(tmp_path / "s.toml"), "--out", str(out)]
+    done = subprocess.run([sys.executable, str(BATCH), *args], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     bpy.ops.wm.open_mainfile(filepath=str(out))
     rig = next(o for o in bpy.data.objects if o.type == 'ARMATURE')
