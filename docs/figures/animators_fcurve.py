@@ -2,7 +2,7 @@
 
 Generate Gestures runs twice on the same speech and character (the first minute of the BEAT
 take, the GENEA 2020 character at 24 fps): once with a key on every frame, once with
-Simplify at the panel's default tolerance. For one bone (the right forearm) over WINDOW
+Simplify at the panel's default tolerance. For one bone (the right upper arm) over WINDOW
 seconds, the top panels show its four quaternion F-curves: the dense keys (dots) and the
 simplified curve evaluated by Blender (``FCurve.evaluate`` every quarter frame) through its
 keys (diamonds). The bottom panel shows the angle between the two rotations at every frame,
@@ -14,10 +14,8 @@ against the tolerance.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import sys
 import tempfile
-import wave
 from pathlib import Path
 
 import numpy as np
@@ -25,41 +23,11 @@ import numpy as np
 import bpy
 
 ROOT = Path(__file__).resolve().parents[2]
-RIG = ROOT / "examples" / "genea2020_gesturer.fbx"
-SPEECH = ROOT / "tests" / "fixtures" / "beat_scott" / "2_scott_0_1_1.wav"
-SECONDS = 60.0
-FPS = 24
+sys.path.insert(0, str(ROOT / "bench"))
+from bench_simplify import FPS, RIG, SECONDS, curves_by_bone, first_minute, load_extension  # noqa: E402  (the bench's run)
+
 BONE = "RightArm"
 WINDOW = (20.0, 28.0)  # seconds of the take shown
-
-
-def load_extension():
-    spec = importlib.util.spec_from_file_location(
-        "ddcccae_gestures", ROOT / "__init__.py", submodule_search_locations=[str(ROOT)])
-    package = importlib.util.module_from_spec(spec)
-    sys.modules["ddcccae_gestures"] = package
-    spec.loader.exec_module(package)
-    from ddcccae_gestures.addon import compat, generate, properties
-    from ddcccae_gestures.ddcccae_core import keyreduce
-    return generate, compat, properties, keyreduce
-
-
-def first_minute(generate, folder: Path) -> Path:
-    samples, sr = generate.read_audio_file(SPEECH)
-    out = folder / "speech.wav"
-    with wave.open(str(out), "wb") as w:
-        w.setnchannels(1)
-        w.setsampwidth(2)
-        w.setframerate(sr)
-        w.writeframes(np.clip(np.round(samples[:int(SECONDS * sr)] * 32767), -32768, 32767).astype("<i2").tobytes())
-    return out
-
-
-def bone_curves(compat, rig, bone: str) -> list:
-    path = f'pose.bones["{bone}"].rotation_quaternion'
-    fcs = [fc for fc in compat.action_fcurves(rig.animation_data.action, compat.active_slot(rig))
-           if fc.data_path == path]
-    return sorted(fcs, key=lambda fc: fc.array_index)
 
 
 def main() -> int:
@@ -71,7 +39,7 @@ def main() -> int:
     matplotlib.use("Agg")  # files only, never a window
     import matplotlib.pyplot as plt
 
-    generate, compat, properties, keyreduce = load_extension()
+    generate, _keyframes, compat, keyreduce, _retarget, properties = load_extension()
     tolerance = properties.DDCCCAE_PG_settings.__annotations__["simplify_tolerance"].keywords["default"]
     bpy.ops.wm.read_homefile(use_empty=True)
     bpy.ops.import_scene.fbx(filepath=str(RIG))
@@ -83,7 +51,7 @@ def main() -> int:
         for simplify in (0.0, tolerance):
             generate.generate_gestures(bpy.context, armature=rig, audio_path=str(audio), report=lambda *_: None,
                                        options=generate.GenerateOptions(keep_previous="FAKE_USER", simplify=simplify))
-            curves[simplify] = bone_curves(compat, rig, BONE)
+            curves[simplify] = curves_by_bone(compat, rig, rig.animation_data.action)[BONE]
     dense, simple = curves[0.0], curves[tolerance]
     first = dense[0].keyframe_points[0].co[0]
     lo, hi = first + WINDOW[0] * FPS, first + WINDOW[1] * FPS
