@@ -413,7 +413,10 @@ class GestureJob:
         pos = self.generation.result
         if pos is None:
             raise GestureError("the generation has not finished")
-        return matching.apply_amplitude(pos, self.generation.mean_pose, self.options.amplitude)
+        pos = matching.apply_amplitude(pos, self.generation.mean_pose, self.options.amplitude)
+        if self.poses is not None and self.options.style == "matched":  # capture speed near poses
+            pos = self.poses.limit(pos, start_frame=self.start_frame, fps=self.fps, library=self.library)
+        return pos
 
     def solve(self, head_yaw20: np.ndarray | None = None) -> tuple:
         """Retarget the finished motion onto the armature and check the keys (every check of

@@ -161,6 +161,15 @@ class KeyedPoses:
         return core.PoseTargets(t20[keep], pos[keep].astype(np.float32), mask[keep],
                                 core.arm_length(library.positions))
 
+    def limit(self, positions20: np.ndarray, *, start_frame: float, fps: float, library) -> np.ndarray:
+        """The generated 20 fps motion with every joint at most the library's p99 speed around
+        the poses (1.2 s, the longest window, plus 0.5 s either side; ``core.limit_near``)."""
+        spans = [((s.first - start_frame) * 20.0 / fps, (s.last - start_frame) * 20.0 / fps)
+                 for spans in self.spans.values() for s in spans]
+        vmax = speed_bound(library) * core.arm_length(library.positions) / 20.0  # units per 20 fps frame
+        margin = int(np.ceil((core.WINDOWS_S[-1] + 0.5) * 20.0))
+        return core.limit_near(positions20, [(np.floor(a), np.ceil(b)) for a, b in spans], vmax, margin)
+
     # ---------------------------------------------------------------- the rotations
     def apply(self, keys: tuple, *, target, library, fps: float, report=print) -> tuple:
         """Solved keys ``(bones, frames, quats)`` -> the same with the poses kept (the
@@ -185,9 +194,8 @@ class KeyedPoses:
         if not poses:
             return keys
         rig, bone_map = target.rig, target.resolution.mapping
-        positions = lambda q: core.joint_positions(rig, bone_map, bones, q)  # noqa: E731
-        arm = core.arm_length(positions(quats[:1]))
         lib = library
+        positions, arm = library_positions(rig, bone_map, bones, lib)
         bound = speed_bound(lib)
         mapped = np.array([j in bone_map for j in core.JOINTS])
         bound = np.where(mapped, bound, np.inf)
@@ -268,6 +276,19 @@ def _same_turn(pts: dict, data: dict) -> None:
                 for name in ("co", "handle_left", "handle_right"):
                     pts[name][generated, 1] += turn
             return
+
+
+def library_positions(rig, bone_map: dict, bones, lib):
+    """``(positions_of, arm)``: rotations ``(T, B, 4)`` of ``bones`` -> the rig's joint
+    positions by forward kinematics, re-proportioned to the library's bone lengths (so a
+    joint's speed compares with the same joint's in the capture whatever the rig's
+    proportions), and the library's arm length, the unit of speeds."""
+    lengths = lib.bone_lengths if lib.bone_lengths is not None else core_library.bone_lengths(lib.positions)
+
+    def positions_of(quats):
+        return core_library.reproportion(core.joint_positions(rig, bone_map, bones, quats), lengths)
+
+    return positions_of, core.arm_length(lib.positions)
 
 
 _BOUND: dict = {}

@@ -139,9 +139,8 @@ class RangeJob:
         new_around[inner] = new
         target = self.job.target
         rig, bone_map = target.rig, target.resolution.mapping
-        positions = lambda q: core.joint_positions(rig, bone_map, bones, q)  # noqa: E731
-        arm = core.arm_length(positions(old[:1]))
         lib = self.job.library if self.job.library is not None else library_files.load_library("")
+        positions, arm = pose_keys.library_positions(rig, bone_map, bones, lib)
         bound = pose_keys.speed_bound(lib)
         join, blended, _speed = core.choose_join(around, old, new_around, a, b, fps=self.job.fps, bound=bound,
                                                  positions_of=positions, arm=arm)

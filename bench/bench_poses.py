@@ -9,7 +9,9 @@ the same seed. Measured from Blender's evaluated pose (the keys as Blender plays
 
 * every keyed bone at every pose frame and through the hold: angle to the keyed rotation;
 * in every lead-in and lead-out window: each joint's speed against the library's 99th
-  percentile (arm lengths per second), and the same windows of the take without poses;
+  percentile (arm lengths per second, the evaluated motion re-proportioned to the library's
+  bone lengths so each joint compares with the same joint of the capture), and the same
+  windows of the take without poses;
 * amplitude, H(speed) (Hellinger distance of the speed histogram to the library's) and jerk
   of the whole take, against the take without poses (target within +-15 %).
 
@@ -56,7 +58,7 @@ def load_extension():
     import ddcccae_gestures.addon as addon
     import ddcccae_gestures.ddcccae_core as core
     from ddcccae_gestures.addon import generate, library_build, poses, regenerate  # noqa: F401
-    from ddcccae_gestures.ddcccae_core import metrics, poses as core_poses  # noqa: F401
+    from ddcccae_gestures.ddcccae_core import bvh, library, metrics, poses as core_poses  # noqa: F401
     return addon, core
 
 
@@ -154,8 +156,11 @@ def bench_poses(addon, core, name, path, audio) -> bool:
     lib = addon.library_files.load_library("")
     bound = P.speed_bound(lib.positions, lib.clip_starts, lib.joint_mask, keys.idle_frames(lib))
     mapped = np.array([j in bone for j in core.skeleton.JOINTS])
-    v_pose = P.joint_speeds(posed, FPS, P.arm_length(posed))
-    v_base = P.joint_speeds(base, FPS, P.arm_length(base))
+    # speeds in the library's proportions (a joint against the same joint of the capture)
+    lengths = lib.bone_lengths if lib.bone_lengths is not None else core.library.bone_lengths(lib.positions)
+    arm = P.arm_length(lib.positions)
+    v_pose = P.joint_speeds(core.library.reproportion(posed, lengths), FPS, arm)
+    v_base = P.joint_speeds(core.library.reproportion(base, lengths), FPS, arm)
     rows = np.zeros(len(posed), bool)
     choice = job.poses.windows
     frames = first + np.arange(len(posed))
@@ -164,6 +169,12 @@ def bench_poses(addon, core, name, path, audio) -> bool:
         for sp, a, c in zip(spans, w_in, w_out):
             rows |= ((frames >= sp.first - a) & (frames < sp.first)) | ((frames > sp.last) & (frames <= sp.last + c))
     joints = mapped & np.isfinite(bound)
+    # the same frames of the 20 fps positions the rig was posed from (after the limiter), in
+    # the library's proportions: how much speed the retargeting itself adds or takes
+    src = core.bvh.resample_positions(job.positions(), 20.0, FPS)[:len(posed)]
+    v_src = P.joint_speeds(src, FPS, arm)
+    fast = (v_src[rows][:, joints] > 0.5 * bound[joints])
+    gain = float((v_pose[rows][:, joints][fast] / v_src[rows][:, joints][fast]).max()) if fast.any() else 1.0
     r_pose = float((v_pose[rows][:, joints] / bound[joints]).max())
     r_base = float((v_base[rows][:, joints] / bound[joints]).max())
     over = int((v_pose[rows][:, joints] > bound[joints]).sum())
@@ -175,7 +186,8 @@ def bench_poses(addon, core, name, path, audio) -> bool:
     print(f"    matched motion at the {len(tg.frames)} keyed moments, before the blend: {pulled:.2f} arm lengths "
           f"from the keyed pose (the search without the poses: {free:.2f})")
     print(f"    lead-in/out windows ({int(rows.sum())} frames): fastest joint {r_pose:.2f}x the library's p99 "
-          f"({over} joint-frames above it); the take without poses there: {r_base:.2f}x")
+          f"({over} joint-frames above it); the take without poses there: {r_base:.2f}x; the rig's speed over "
+          f"its positions' (joints above half the bound): at most {gain:.3f}x")
     ok = worst <= 0.5
     for k in m0:
         ratio = m1[k] / m0[k]

@@ -580,7 +580,7 @@ class _Search:
         if self.activity is not None:
             d += self.activity.cost(s0, s1, np.broadcast_to(self.cols, (s1 - s0, len(self.cols))))
         if self.poses is not None:
-            d += self.poses.cost(self.lib.positions, self.hop, s0, s1,
+            d += self.poses.cost(self.lib.positions, self.lib.end, self.hop, s0, s1,
                                  np.broadcast_to(self.cols, (s1 - s0, len(self.cols))))
         if self.k2 < d.shape[1]:
             idx = np.argpartition(d, self.k2 - 1, axis=1)[:, :self.k2]
@@ -626,7 +626,7 @@ class _Search:
             if self.activity is not None:
                 cd = cd + self.activity.cost(s, s + 1, cont, continuing=True)
             if self.poses is not None:
-                cd = cd + self.poses.cost(self.lib.positions, self.hop, s, s + 1, cont)
+                cd = cd + self.poses.cost(self.lib.positions, self.lib.end, self.hop, s, s + 1, cont)
             idx = np.concatenate([idx[keep], cont])
             mc = np.concatenate([mc[keep], cd])
             first_cont = len(idx) - len(cont)

@@ -43,8 +43,11 @@ WINDOWS_S = (0.4, 0.5, 0.6, 0.8, 1.0, 1.2)
 SPEED_PERCENTILE = 99.0
 #: Two keys on one bone count as a hold when every channel agrees to this (float32 keys).
 HOLD_ATOL = 1e-6
-#: Weight of the search's pose cost (per keyed moment, in squared arm lengths).
+#: Weight of the search's pose cost (per keyed moment and decision, in squared arm lengths).
 POSE_WEIGHT = 4.0
+#: Decisions before a keyed moment whose choice is pulled towards it (4 x 0.25 s: a clip
+#: entered 1 s before has faded its blend to 2 %).
+LOOKAHEAD = 4
 
 
 @dataclass(frozen=True)
@@ -152,6 +155,44 @@ def blend(frames, quats, poses: dict[int, list[Span]], windows: dict[int, tuple[
 
 
 # --------------------------------------------------------------------------- speeds
+
+def limit_near(positions, spans20, vmax, margin: int) -> np.ndarray:
+    """The matched motion near keyed poses at capture speed: in ``first - margin .. last +
+    margin`` of every span (20 fps frames, ``spans20`` [(first, last)]) no joint steps more
+    than ``vmax`` ``(45,)`` (units per frame); where the motion is faster the joint follows it
+    at that step until it has caught up (``matching._limit_speed``; a motion that never slows
+    down is faded back into over ``margin`` frames, two margins past the stretch), so there is
+    no jump and no lasting drift; elsewhere the motion is unchanged. positions ``(T, 45, 3)``; returns
+    float32. The blends into the poses then start from motion no faster than the capture."""
+    from .matching import _limit_speed
+    out = np.asarray(positions, np.float64).copy()
+    T = len(out)
+    ranges = sorted((max(0, int(a) - margin), min(T, int(b) + margin + 1)) for a, b in spans20)
+    merged: list[list[int]] = []
+    for lo, hi in ranges:
+        if merged and lo <= merged[-1][1]:
+            merged[-1][1] = max(merged[-1][1], hi)
+        elif hi > lo:
+            merged.append([lo, hi])
+    for lo, end in merged:
+        target = out.copy()
+        hi = end
+        while True:  # grow the stretch (up to two margins) until the limited motion has caught up
+            seg = target[lo:hi].copy()
+            _limit_speed(seg, vmax)
+            caught = np.abs(seg[-1] - target[hi - 1]).max() <= 1e-9
+            if caught or hi >= T or hi >= end + 2 * margin:
+                break
+            hi = min(T, hi + margin)
+        if not caught:  # a motion faster than the capture throughout: fade back into it
+            n = min(margin, hi - end)
+            if n > 0:
+                w = smoothstep(np.arange(1, n + 1) / n)[:, None, None]
+                seg[-n:] = (1 - w) * seg[-n:] + w * target[hi - n:hi]
+        out[lo:hi] = seg
+    return out.astype(np.float32)
+
+
 
 def speed_bound(positions, clip_starts, joint_mask=None, idle=None, fps: float = 20.0) -> np.ndarray:
     """``(45,)`` the :data:`SPEED_PERCENTILE` of each joint's speed in a library, in arm
@@ -327,21 +368,26 @@ class PoseTargets:
     scale: float
     weight: float = POSE_WEIGHT
 
-    def cost(self, lib_positions: np.ndarray, hop: int, s0: int, s1: int, idx: np.ndarray) -> np.ndarray:
-        """Extra cost ``(s1 - s0, C)`` of playing library frames ``idx`` ((C,) or (s1-s0, C))
-        at decisions [s0, s1): for a keyed moment inside a decision, the squared distance
-        (in arm lengths, over the compared joints) between the library frame played at that
-        moment and the keyed pose."""
+    def cost(self, lib_positions: np.ndarray, lib_end: np.ndarray, hop: int, s0: int, s1: int,
+             idx: np.ndarray) -> np.ndarray:
+        """Extra cost ``(s1 - s0, C)`` of library frames ``idx`` ((C,) or (s1-s0, C)) at
+        decisions [s0, s1): for a keyed moment within :data:`LOOKAHEAD` decisions after a
+        decision (or inside it), the squared distance (in arm lengths, over the compared
+        joints) between the keyed pose and the library frame that plays at that moment if
+        the clip entered there continues (held at its clip's last frame). Looking ahead
+        matters: a cut shows its clip only once its blend has faded (half-life 0.25 s), so
+        the clip must be entered before the moment; a path that continues through it pays
+        the cost at each of those decisions, one that cuts late pays the earlier, larger
+        ones. lib_end: ``(N,)`` each library frame's clip end (exclusive)."""
         idx2 = idx if idx.ndim == 2 else idx[None, :]
         out = np.zeros(idx2.shape)
-        n = len(lib_positions)
         for f, pose, mask in zip(self.frames, self.positions, self.joints):
-            s = int(f) // hop
-            if not s0 <= s < s1:
-                continue
-            frame = np.minimum(idx2[s - s0] + (int(f) - s * hop), n - 1)
-            d = lib_positions[frame][:, mask] - pose[mask][None]
-            out[s - s0] += self.weight * np.einsum("cjk,cjk->c", d, d) / (self.scale ** 2 * max(1, mask.sum()))
+            last = int(f) // hop
+            for s in range(max(s0, last - LOOKAHEAD), min(s1, last + 1)):
+                row = idx2[s - s0]
+                frame = np.minimum(row + (int(f) - s * hop), lib_end[row] - 1)
+                d = lib_positions[frame][:, mask] - pose[mask][None]
+                out[s - s0] += self.weight * np.einsum("cjk,cjk->c", d, d) / (self.scale ** 2 * max(1, mask.sum()))
         return out if idx.ndim == 2 else out[0]
 
 

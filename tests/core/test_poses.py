@@ -189,3 +189,54 @@ def test_frame_range_bad_input(text, words):
 def test_frame_range_reads_negative_and_spaced_frames():
     assert limits.frame_range(" -10 - 20 ") == (-10, 20)
     assert issubclass(RangeError, GestureError)
+
+
+def test_the_search_is_pulled_towards_keyed_poses_and_unchanged_without_them():
+    """Real speech, the bundled model and library: with keyed moments (library poses, so they
+    are reachable) the matched motion passes nearer them; with none it is the same motion."""
+    from ddcccae_core import audio, matching, runtime
+    from tests.support import ROOT
+    model, lib = runtime.load_model(), library.load()
+    samples, sr = audio.load_audio(ROOT / "examples" / "speech_librivox_kittens.ogg")
+    speech = model.speech_features(samples, sr)
+    opts = matching.MatchOptions(seed=3)
+    free = matching.run(matching.make_generation(model, speech, library=lib, options=opts))
+    same = matching.run(matching.make_generation(model, speech, library=lib, options=opts, poses=None))
+    np.testing.assert_array_equal(free, same)
+    rng = np.random.default_rng(0)
+    frames = np.array([40, 120, 200])
+    picks = rng.integers(0, lib.n_frames, len(frames))
+    joints = np.tile(poses.below(["RightArm"]) & lib.joint_mask, (len(frames), 1))
+    targets = poses.PoseTargets(frames, lib.positions[picks], joints, poses.arm_length(lib.positions))
+    pulled = matching.run(matching.make_generation(model, speech, library=lib, options=opts, poses=targets))
+
+    def gap(motion):
+        return np.mean([np.linalg.norm(motion[f][m] - p[m], axis=-1).mean()
+                        for f, p, m in zip(frames, targets.positions, joints)]) / targets.scale
+
+    assert gap(pulled) < 0.8 * gap(free)
+    # the take as a whole still moves as much as the speech makes it
+    from ddcccae_core import metrics
+    assert metrics.wrist_amplitude(pulled) == pytest.approx(metrics.wrist_amplitude(free), rel=0.25)
+
+
+def test_limit_near_keeps_capture_speed_around_poses_only():
+    lib = library.load()
+    base = np.asarray(lib.positions[:600], np.float64)
+    wobble = np.zeros_like(base)
+    wobble[300:420] = 8.0 * np.sin(np.arange(120) / 2.0)[:, None, None]  # fast, frames 300-419
+    motion = base + wobble
+    vmax = np.full(45, 1.5)
+    out = poses.limit_near(motion, [(330, 340)], vmax, margin=20).astype(np.float64)
+    step = np.linalg.norm(np.diff(out, axis=0), axis=-1)
+    own = np.linalg.norm(np.diff(motion, axis=0), axis=-1)
+    assert step[310:360].max() <= 1.5 * (1 + 1e-5)                       # inside: capture speed
+    np.testing.assert_allclose(out[:310], motion[:310], atol=1e-4)       # before: untouched
+    np.testing.assert_allclose(out[480:], motion[480:], atol=1e-4)       # well after: the motion again
+    assert step[360:480].max() <= 1.5 * own[300:480].max()  # no jump on the way back to it
+    # a motion fast to the end: limited around the pose, faded back in, the rest its own
+    wobble[300:] = 8.0 * np.sin(np.arange(300) / 2.0)[:, None, None]
+    motion = base + wobble
+    out = poses.limit_near(motion, [(330, 340)], vmax, margin=20).astype(np.float64)
+    assert np.linalg.norm(np.diff(out, axis=0), axis=-1)[310:360].max() <= 1.5 * (1 + 1e-5)
+    np.testing.assert_allclose(out[400:], motion[400:], atol=1e-4)
