@@ -58,7 +58,7 @@ def load_extension():
     import ddcccae_gestures.addon as addon
     import ddcccae_gestures.ddcccae_core as core
     from ddcccae_gestures.addon import generate, library_build, poses, regenerate  # noqa: F401
-    from ddcccae_gestures.ddcccae_core import bvh, library, metrics, poses as core_poses  # noqa: F401
+    from ddcccae_gestures.ddcccae_core import library, metrics, poses as core_poses  # noqa: F401
     return addon, core
 
 
@@ -169,12 +169,6 @@ def bench_poses(addon, core, name, path, audio) -> bool:
         for sp, a, c in zip(spans, w_in, w_out):
             rows |= ((frames >= sp.first - a) & (frames < sp.first)) | ((frames > sp.last) & (frames <= sp.last + c))
     joints = mapped & np.isfinite(bound)
-    # the same frames of the 20 fps positions the rig was posed from (after the limiter), in
-    # the library's proportions: how much speed the retargeting itself adds or takes
-    src = core.bvh.resample_positions(job.positions(), 20.0, FPS)[:len(posed)]
-    v_src = P.joint_speeds(src, FPS, arm)
-    fast = (v_src[rows][:, joints] > 0.5 * bound[joints])
-    gain = float((v_pose[rows][:, joints][fast] / v_src[rows][:, joints][fast]).max()) if fast.any() else 1.0
     r_pose = float((v_pose[rows][:, joints] / bound[joints]).max())
     r_base = float((v_base[rows][:, joints] / bound[joints]).max())
     over = int((v_pose[rows][:, joints] > bound[joints]).sum())
@@ -186,8 +180,7 @@ def bench_poses(addon, core, name, path, audio) -> bool:
     print(f"    matched motion at the {len(tg.frames)} keyed moments, before the blend: {pulled:.2f} arm lengths "
           f"from the keyed pose (the search without the poses: {free:.2f})")
     print(f"    lead-in/out windows ({int(rows.sum())} frames): fastest joint {r_pose:.2f}x the library's p99 "
-          f"({over} joint-frames above it); the take without poses there: {r_base:.2f}x; the rig's speed over "
-          f"its positions' (joints above half the bound): at most {gain:.3f}x")
+          f"({over} joint-frames above it); the take without poses there: {r_base:.2f}x")
     ok = worst <= 0.5
     for k in m0:
         ratio = m1[k] / m0[k]
