@@ -283,3 +283,26 @@ def test_a_redo_never_overwrites_the_animators_keys(gen, redo, compat, rig):
     after = [(tuple(k.co), k.type) for fc in compat.action_fcurves(rig.animation_data.action, compat.active_slot(rig))
              if fc.data_path == path for k in fc.keyframe_points if k.co[0] == 55]
     assert after == [(m, "KEYFRAME") for m in mine]
+
+
+def test_batch_keeps_the_poses_of_a_saved_take_unless_told_not_to(extension, compat, tmp_path):
+    from tests.support import GENEA2020_FBX
+    poses = extension.module("addon.poses")
+    take, posed = tmp_path / "take.blend", tmp_path / "posed.blend"
+    done = _batch("generate", "--audio", str(SPEECH), "--rig", str(GENEA2020_FBX), "--fps", "30",
+                  "--out", str(take), "--seed", "1")
+    assert done.returncode == 0, done.stderr
+    bpy.ops.wm.open_mainfile(filepath=str(take))
+    rig = bpy.data.objects["Armature"]
+    bpy.context.scene.frame_set(60)
+    rig.pose.bones["RightForeArm"].rotation_quaternion = Quaternion((1, 0, 0), 1.3)
+    poses.key_pose(rig, ["RightForeArm"], 60, "KEYFRAME")
+    keyed = rig.pose.bones["RightForeArm"].rotation_quaternion.copy()
+    bpy.ops.wm.save_as_mainfile(filepath=str(posed), copy=True)
+    for flag, kept in ((None, True), ("--no-keep-poses", False)):
+        out = tmp_path / f"{kept}.blend"
+        done = _batch("generate", "--blend", str(posed), "--rig", "Armature", "--audio", str(SPEECH),
+                      "--seed", "2", "--out", str(out), *([flag] if flag else []))
+        assert done.returncode == 0, done.stderr
+        bpy.ops.wm.open_mainfile(filepath=str(out))
+        assert (angle(rotation(bpy.data.objects["Armature"], "RightForeArm", 60), keyed) < 1e-3) is kept, flag
