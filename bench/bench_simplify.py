@@ -15,7 +15,7 @@ Then the choice of the default: the same generation written at other tolerances 
 max and mean deviation, the reduction's time). And Blender's own Graph Editor > Key >
 Decimate (``graph.decimate``, run headless with a context override) on the dense keys made
 Bézier: by ratio at the key share Simplify reached, and by its error margin, for the key
-counts and rotation errors it gives.
+counts and rotation errors it gives. Last, a 10-minute take, dense and simplified (time only).
 
     .venv/bin/python bench/bench_simplify.py        (or: python3 build.py bench simplify)
 """
@@ -42,6 +42,7 @@ REPEATS = 3
 SWEEP = (0.25, 0.5, 1.0, 2.0, 4.0)
 DECIMATE_MARGINS = (0.0005, 0.001, 0.002, 0.004)  # graph.decimate error margins (F-curve value units)
 TARGET_SHARE, TARGET_MAX, TARGET_MEAN, TARGET_TIME = 0.25, 1.0, 0.3, 1.5
+LONG_SECONDS, LONG_REPEATS = 600.0, 2  # a long take too (reported, not a target)
 
 
 def load_extension():
@@ -56,15 +57,34 @@ def load_extension():
     return generate, keyframes, compat, keyreduce, retarget, properties
 
 
-def first_minute(generate, folder: Path) -> Path:
+def speech_wav(generate, folder: Path, seconds: float = SECONDS) -> Path:
+    """``seconds`` of the BEAT take's speech as 16-bit PCM WAV (the take repeated past its end)."""
     samples, sr = generate.read_audio_file(SPEECH)
-    out = folder / "speech_60s.wav"
+    n = int(seconds * sr)
+    out = folder / f"speech_{seconds:g}s.wav"
     with wave.open(str(out), "wb") as w:
         w.setnchannels(1)
         w.setsampwidth(2)
         w.setframerate(sr)
-        w.writeframes(np.clip(np.round(samples[:int(SECONDS * sr)] * 32767), -32768, 32767).astype("<i2").tobytes())
+        tiled = np.tile(samples, n // len(samples) + 1)[:n]
+        w.writeframes(np.clip(np.round(tiled * 32767), -32768, 32767).astype("<i2").tobytes())
     return out
+
+
+def long_take(generate, rig, folder: Path, default: float) -> dict:
+    """Best of LONG_REPEATS of Generate, dense and simplified, on LONG_SECONDS of speech (s)."""
+    audio = speech_wav(generate, folder, LONG_SECONDS)
+    times: dict[float, list[float]] = {0.0: [], default: []}
+    for _ in range(LONG_REPEATS):
+        for simplify in (0.0, default):
+            t0 = time.perf_counter()
+            generate.generate_gestures(bpy.context, armature=rig, audio_path=str(audio), report=lambda *_: None,
+                                       options=generate.GenerateOptions(keep_previous="FAKE_USER", simplify=simplify))
+            times[simplify].append(time.perf_counter() - t0)
+            action = rig.animation_data.action
+            rig.animation_data_clear()
+            bpy.data.actions.remove(action)
+    return {k: min(v) for k, v in times.items()}
 
 
 def curves_by_bone(compat, rig, action) -> dict:
@@ -117,7 +137,7 @@ def main() -> int:
     bpy.context.view_layer.objects.active = rig
 
     with tempfile.TemporaryDirectory() as tmp:
-        audio = first_minute(generate, Path(tmp))
+        audio = speech_wav(generate, Path(tmp))
         times: dict[float, list[float]] = {0.0: [], default: []}
         jobs = {}
         for _ in range(REPEATS):
@@ -173,6 +193,10 @@ def main() -> int:
             err, n = deviation(keyreduce, retarget, curves_by_bone(compat, rig, action), bones, frames, quats)
             print(f"    {label:26s}  {100 * n / dense_keys:6.1f}  {err.max():8.3f}  {err.mean():8.3f}  "
                   f"{np.percentile(err, 99):7.3f}  {took:7.2f}")
+        best = long_take(generate, rig, Path(tmp), default)
+        print(f"  a {LONG_SECONDS / 60:g} min take (the speech repeated), best of {LONG_REPEATS}: dense "
+              f"{best[0.0]:.2f} s, simplify {default:g} deg {best[default]:.2f} s -> "
+              f"{best[default] / best[0.0]:.2f}x")
     print(f"  {'PASS' if ok else 'FAIL'}")
     return 0 if ok else 1
 

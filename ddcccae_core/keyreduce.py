@@ -62,8 +62,8 @@ MAX_GAP_RATIO = 5.0
 MARGIN_DEG = 1e-3
 #: Newton steps solving the frame coordinate of a Bézier segment for its parameter; the frame
 #: coordinate is a monotonic cubic close to linear (handles at 0.39 instead of 1/3 of the
-#: gap, or less where one gap is over 5x the other), so the linear guess converges to float64
-#: precision in 3 to 5 steps.
+#: gap, or less where one gap is over 5x the other), so from a first-order inverse it converges
+#: to float64 precision in 2 to 4 steps.
 NEWTON_STEPS = 12
 #: A bone turns where its angular speed falls to below 1/STOP_RATIO of the peaks on both
 #: sides (and it turns by more than the tolerance): every such frame is a key from the start
@@ -164,8 +164,14 @@ def _evaluate_stretches(xk, yk, hd, j, x) -> np.ndarray:
     h1x, h1y, h2x, h2y = hd
     x0, x3 = xk[j], xk[j + 1]
     x1, x2 = h2x[j], h1x[j + 1]
-    # the four control values of each stretch, gathered at once: (N, 4, C)
-    control = np.stack([yk[:-1], h2y[:-1], h1y[1:], yk[1:]], axis=1)[j]
+    # the four control values of each stretch used, gathered at once: (N, 4, C)
+    step = np.diff(j)
+    if (step >= 0).all():  # in order (the search's rows always are): no sort needed
+        which = np.concatenate([[0], np.cumsum(step != 0)])
+        used = j[np.concatenate([[True], step != 0])]
+    else:
+        used, which = np.unique(j, return_inverse=True)
+    control = np.stack([yk[used], h2y[used], h1y[used + 1], yk[used + 1]], axis=1)[which]
     a, b, gap = x1 - x0, x3 - x2, x3 - x0
     over = a + b > gap
     if over.any():  # BKE_fcurve_correct_bezpart: handles longer together than the gap are
@@ -176,7 +182,10 @@ def _evaluate_stretches(xk, yk, hd, j, x) -> np.ndarray:
         control[:, 2] = control[:, 3] - fac[:, None] * (control[:, 3] - control[:, 2])
     # in units of the gap from x0, so the frame coordinate runs 0..1
     u, c1, c2 = (x - x0) / gap, (x1 - x0) / gap, (x2 - x0) / gap
-    t = u.copy()
+    # first-order inverse of x(t) = t + 3 s^2 t (c1 - 1/3) + 3 s t^2 (c2 - 2/3): off by about
+    # (c1 - 1/3)^2 ~ 3e-3 of the gap, so two Newton steps reach 1e-10
+    su = 1.0 - u
+    t = np.clip(u - 3.0 * su * u * (su * (c1 - 1.0 / 3.0) + u * (c2 - 2.0 / 3.0)), 0.0, 1.0)
     for _ in range(NEWTON_STEPS):
         s = 1.0 - t
         residual = 3 * s * t * (s * c1 + t * c2) + t * t * t - u
@@ -369,24 +378,24 @@ def _reduce_group(frames, arrays, mode, tolerance_deg, keep) -> list:
     ends = np.zeros(len(keys), dtype=np.int8)
     ends[keys % n == 0], ends[keys % n == n - 1] = 1, 2
     hd = handles(x[keys], stored[keys], ends)
-    at_keys = _closeness(stored, dense_unit, mode)  # a frame that is a key plays its stored value
-    close = np.empty(len(dense))
     dirty = np.arange(len(keys) - 1)  # stretch s runs from keys[s] to keys[s + 1]
     for _ in range(len(dense)):  # each round adds a key: at most every frame
         dirty = dirty[ends[dirty] != 2]  # no stretch from a bone's last key to the next bone
         starts, stops = keys[dirty] + 1, keys[dirty + 1]
         lengths = stops - starts
         rows = np.arange(lengths.sum()) + np.repeat(starts - np.cumsum(lengths) + lengths, lengths)
-        close[rows] = _closeness(_evaluate_stretches(x[keys], stored[keys], hd, np.repeat(dirty, lengths),
-                                                     x[rows]), dense_unit[rows], mode)
-        close[keys] = at_keys[keys]
+        stretch = np.repeat(dirty, lengths)
+        close = _closeness(_evaluate_stretches(x[keys], stored[keys], hd, stretch, x[rows]), dense_unit[rows], mode)
+        # only a re-evaluated stretch can be out of tolerance: any other had none last round
+        # (or it would have got a key and been re-evaluated)
         bad = np.flatnonzero(close < threshold)
         if len(bad) == 0:
             break
-        stretch = np.searchsorted(keys, bad, side="right") - 1
-        order = np.lexsort((close[bad], stretch))  # by stretch, worst frame first
-        new = bad[order][np.unique(stretch[order], return_index=True)[1]]
-        old, keys = keys, np.union1d(keys, new)
+        order = np.lexsort((close[bad], stretch[bad]))  # by stretch, worst frame first
+        worst = bad[order][np.unique(stretch[bad][order], return_index=True)[1]]
+        new = rows[worst]  # increasing: stretches are in order
+        old = keys
+        keys = np.insert(old, np.searchsorted(old, new), new)
         at = np.searchsorted(keys, new)
         moved = np.searchsorted(keys, old)
         ends_old, ends = ends, np.zeros(len(keys), dtype=np.int8)

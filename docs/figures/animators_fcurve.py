@@ -24,7 +24,7 @@ import bpy
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "bench"))
-from bench_simplify import FPS, RIG, SECONDS, curves_by_bone, first_minute, load_extension  # noqa: E402  (the bench's run)
+from bench_simplify import FPS, RIG, SECONDS, curves_by_bone, speech_wav, load_extension  # noqa: E402  (the bench's run)
 
 BONE = "RightArm"
 WINDOW = (20.0, 28.0)  # seconds of the take shown
@@ -46,7 +46,7 @@ def main() -> int:
     rig = next(o for o in bpy.data.objects if o.type == 'ARMATURE')
     bpy.context.scene.render.fps, bpy.context.scene.render.fps_base = FPS, 1.0
     with tempfile.TemporaryDirectory() as tmp:
-        audio = first_minute(generate, Path(tmp))
+        audio = speech_wav(generate, Path(tmp))
         curves = {}
         for simplify in (0.0, tolerance):
             generate.generate_gestures(bpy.context, armature=rig, audio_path=str(audio), report=lambda *_: None,
