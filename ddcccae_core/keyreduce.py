@@ -160,28 +160,27 @@ def evaluate(xk: np.ndarray, yk: np.ndarray, x: np.ndarray) -> np.ndarray:
 def _evaluate_stretches(xk, yk, hd, j, x) -> np.ndarray:
     """Values ``(N, C)`` at frames ``x`` ``(N,)``, each between key ``j`` and ``j + 1``
     (``xk[j] <= x <= xk[j + 1]``), of keys ``xk`` ``(n,)``, ``yk`` ``(n, C)`` with handles
-    ``hd`` (:func:`handles`)."""
+    ``hd`` (:func:`handles`). What depends on the stretch only is computed once per stretch."""
     h1x, h1y, h2x, h2y = hd
-    x0, x3 = xk[j], xk[j + 1]
-    x1, x2 = h2x[j], h1x[j + 1]
-    # the four control values of each stretch used, gathered at once: (N, 4, C)
     step = np.diff(j)
     if (step >= 0).all():  # in order (the search's rows always are): no sort needed
         which = np.concatenate([[0], np.cumsum(step != 0)])
         used = j[np.concatenate([[True], step != 0])]
     else:
         used, which = np.unique(j, return_inverse=True)
-    control = np.stack([yk[used], h2y[used], h1y[used + 1], yk[used + 1]], axis=1)[which]
-    a, b, gap = x1 - x0, x3 - x2, x3 - x0
+    x0, x3 = xk[used], xk[used + 1]
+    a, b, gap = h2x[used] - x0, x3 - h1x[used + 1], x3 - x0
+    control = np.stack([yk[used], h2y[used], h1y[used + 1], yk[used + 1]], axis=1)  # (U, 4, C)
     over = a + b > gap
     if over.any():  # BKE_fcurve_correct_bezpart: handles longer together than the gap are
         # scaled to fit (never for the keys written here: 0.39 + 0.39 < 1)
         fac = np.where(over, gap / np.maximum(a + b, 1e-300), 1.0)
-        x1, x2 = x0 + fac * a, x3 - fac * b
+        a, b = fac * a, fac * b
         control[:, 1] = control[:, 0] + fac[:, None] * (control[:, 1] - control[:, 0])
         control[:, 2] = control[:, 3] - fac[:, None] * (control[:, 3] - control[:, 2])
-    # in units of the gap from x0, so the frame coordinate runs 0..1
-    u, c1, c2 = (x - x0) / gap, (x1 - x0) / gap, (x2 - x0) / gap
+    # in units of the gap from x0, so the frame coordinate runs 0..1; per row from here
+    u = (x - x0[which]) / gap[which]
+    c1, c2 = (a / gap)[which], (1.0 - b / gap)[which]
     # first-order inverse of x(t) = t + 3 s^2 t (c1 - 1/3) + 3 s t^2 (c2 - 2/3): off by about
     # (c1 - 1/3)^2 ~ 3e-3 of the gap, so two Newton steps reach 1e-10
     su = 1.0 - u
@@ -195,9 +194,10 @@ def _evaluate_stretches(xk, yk, hd, j, x) -> np.ndarray:
         t = np.clip(t - residual / slope, 0.0, 1.0)
     s = 1.0 - t
     weights = np.stack([s * s * s, 3 * s * s * t, 3 * s * t * t, t * t * t], axis=1)
-    y = np.einsum("nk,nkc->nc", weights, control)
-    at_key = x == x0  # exactly at a key Blender returns the key's value
-    y[at_key] = control[at_key, 0]
+    rows = control[which]
+    y = np.einsum("nk,nkc->nc", weights, rows)
+    at_key = u == 0.0  # exactly at a key Blender returns the key's value
+    y[at_key] = rows[at_key, 0]
     return y
 
 
@@ -361,6 +361,17 @@ def _stops(dense_unit: np.ndarray, tolerance_deg: float) -> np.ndarray:
     return dips[turn]
 
 
+def _first_minimum(values: np.ndarray, groups: np.ndarray) -> np.ndarray:
+    """Per run of equal ``groups`` (non-decreasing), the index of its smallest ``values``
+    (the first, if tied), in O(N) instead of a sort."""
+    starts = np.flatnonzero(np.concatenate([[True], groups[1:] != groups[:-1]]))
+    lowest = np.minimum.reduceat(values, starts)
+    lengths = np.diff(np.append(starts, len(values)))
+    hits = np.flatnonzero(values == np.repeat(lowest, lengths))
+    run = np.searchsorted(starts, hits, side="right") - 1
+    return hits[np.concatenate([[True], run[1:] != run[:-1]])]
+
+
 def _reduce_group(frames, arrays, mode, tolerance_deg, keep) -> list:
     """The key search for G bones of one rotation mode, laid end to end: bone g's frame f is
     row ``g * T + f``. Each round re-evaluates only the stretches next to new keys (a key
@@ -385,15 +396,14 @@ def _reduce_group(frames, arrays, mode, tolerance_deg, keep) -> list:
         lengths = stops - starts
         rows = np.arange(lengths.sum()) + np.repeat(starts - np.cumsum(lengths) + lengths, lengths)
         stretch = np.repeat(dirty, lengths)
-        close = _closeness(_evaluate_stretches(x[keys], stored[keys], hd, stretch, x[rows]), dense_unit[rows], mode)
+        xk, yk = x[keys], stored[keys]
+        close = _closeness(_evaluate_stretches(xk, yk, hd, stretch, x[rows]), dense_unit[rows], mode)
         # only a re-evaluated stretch can be out of tolerance: any other had none last round
         # (or it would have got a key and been re-evaluated)
         bad = np.flatnonzero(close < threshold)
         if len(bad) == 0:
             break
-        order = np.lexsort((close[bad], stretch[bad]))  # by stretch, worst frame first
-        worst = bad[order][np.unique(stretch[bad][order], return_index=True)[1]]
-        new = rows[worst]  # increasing: stretches are in order
+        new = rows[bad[_first_minimum(close[bad], stretch[bad])]]  # the worst frame of each stretch
         old = keys
         keys = np.insert(old, np.searchsorted(old, new), new)
         at = np.searchsorted(keys, new)
@@ -402,7 +412,7 @@ def _reduce_group(frames, arrays, mode, tolerance_deg, keep) -> list:
         ends[moved] = ends_old
         # new keys and their neighbours get new handles; every other key keeps its own
         changed = np.unique(np.clip((at[:, None] + np.arange(-1, 2)).ravel(), 0, len(keys) - 1))
-        fresh = handles(x[keys], stored[keys], ends, changed)
+        fresh = handles(x[keys], stored[keys], ends, changed)  # (keys has grown since xk, yk)
         grown = []
         for old_part, new_part in zip(hd, fresh):
             part = np.empty((len(keys),) + old_part.shape[1:])
