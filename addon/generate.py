@@ -322,7 +322,8 @@ class GestureJob:
         self.report = report
         self.target = RigTarget.prepare(armature, bone_map=options.bone_map, bones=options.bones)
         self.armature = armature
-        self.poses = self._read_poses(self.target, armature, options, report)
+        self.poses = pose_keys.poses_to_keep(armature, set(self.target.bone_map.values()),
+                                             keep=options.keep_poses, report=report)
         # The library file is read (and checked) before the audio and the model: a missing
         # or corrupt library is refused before anything else is done.
         self.library = (library_files.load_library(options.library)
@@ -381,24 +382,6 @@ class GestureJob:
         self.duration = len(samples) / sr
         self._keys = None  # (bones, frames, quaternions) once solved
 
-    @staticmethod
-    def _read_poses(target, armature, options, report):
-        """The poses to keep (``addon/poses.py``), or None; reports what is not kept."""
-        if options.keep_poses is False:
-            return None
-        found = pose_keys.read_poses(armature, set(target.bone_map.values()))
-        if found is None:
-            if options.keep_poses:
-                report(f"keep poses: '{armature.name}' has no keyed poses (no keys, or only "
-                       "generated ones): nothing to keep")
-            return None
-        if found.undriven:
-            listed = ", ".join(f"{b} ({', '.join(f'{f:g}' for f in fr[:3])}{' …' if len(fr) > 3 else ''})"
-                               for b, fr in list(found.undriven.items())[:4])
-            report(f"poses on bones Generate does not key (not in the bone map or the Bones option) are "
-                   f"not driven; their keys are kept as they are: {listed}")
-        return found if found.spans else None
-
     @property
     def progress(self) -> float:
         return self.generation.progress
@@ -445,7 +428,7 @@ class GestureJob:
                                         simplify=self.options.simplify,
                                         keep_frames=self.poses.keep_frames(self._keys[1]) if self.poses is not None else None)
         kept = self.poses.write(action, self.armature) if self.poses is not None else 0
-        if self.poses is not None:
+        if self.poses is not None and self.poses.spans:
             self.report(f"kept {self.poses.count - len(self.poses.ignored)} keyed pose(s) "
                         f"({kept} keys) on {len(self.poses.spans)} bone(s)")
         bones = self.target.bone_map

@@ -398,3 +398,23 @@ def key_pose(armature, bone_names, frame: float, keytype: str = "KEYFRAME") -> i
                         k.type = keytype
                         done += 1
     return done
+
+
+def poses_to_keep(armature, driven: set[str], *, keep: bool | None, report=print) -> KeyedPoses | None:
+    """What Generate keeps of ``armature``'s action (``GenerateOptions.keep_poses``: None =
+    when there are poses, True, False = nothing): the :class:`KeyedPoses`, or None. Reports
+    a requested keep with nothing to keep, and keys on bones Generate does not drive (kept
+    as they are, copied into the new action)."""
+    if keep is False:
+        return None
+    found = read_poses(armature, driven)
+    if found is None or not found.spans:
+        if keep:
+            report(f"keep poses: '{armature.name}' has no keyed poses (no keys, or only "
+                   "generated ones): nothing to keep")
+    if found is not None and found.undriven:
+        listed = ", ".join(f"{b} ({', '.join(f'{f:g}' for f in fr[:3])}{' …' if len(fr) > 3 else ''})"
+                           for b, fr in list(found.undriven.items())[:4])
+        report(f"poses on bones Generate does not key (not in the bone map or the Bones option) are "
+               f"not driven; their keys are kept as they are: {listed}")
+    return found

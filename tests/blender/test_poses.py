@@ -253,3 +253,15 @@ def test_euler_pose_a_turn_away_does_not_spin_the_curve(gen, compat, rig):
 
     for f in (48, 49, 50, 51):  # between keys too: no turn through 360°
         assert angle_deg(at(f), at(f, 0.5)) < 10.0, f
+
+
+def test_keys_only_on_unmapped_bones_are_carried_into_the_new_action(gen, compat, rig):
+    rig.animation_data_create()
+    compat.assign_action(rig, bpy.data.actions.new("legs"))
+    leg = key_pose(compat, rig, "RightUpLeg", 12, Quaternion((1, 0, 0), -0.3))
+    reports = []
+    _generate(gen, rig, reports, keep_previous="FAKE_USER")
+    assert rig.animation_data.action.name != "legs"
+    assert any("not driven" in r and "RightUpLeg" in r for r in reports), reports
+    assert not any("kept" in r and "keyed pose" in r for r in reports), reports
+    assert angle_deg(rotation_at(rig, "RightUpLeg", 12), leg) < 1e-4
