@@ -50,7 +50,7 @@ POSE_WEIGHT = 4.0
 LOOKAHEAD = 4
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # an array inside: spans are compared by identity
 class Span:
     """One pose of one bone: scene frames ``first..last`` (equal for a single key, a hold
     otherwise) at the rotation ``quat`` ``(4,)`` (w, x, y, z), unit, local to the bone."""
