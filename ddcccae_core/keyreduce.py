@@ -71,10 +71,12 @@ NEWTON_STEPS = 12
 #: generated motion (docs/blender.md, "Simplify"): 14.8 % of the dense keys at 1 degree
 #: against 14.7 % placing every key by error alone, in 0.26 s instead of 0.47 s.
 STOP_RATIO = 4.0
-#: Rows (frames x bones) reduced in one pass: the pass holds about 30 float64 per row
-#: (controls of each row's stretch, Newton state, closeness), so 2**21 rows take ~500 MB at
-#: most; 45 bones x 1440 frames (a minute at 24 fps) are 65,000.
-MAX_ROWS = 2 ** 21
+#: Rows (frames x bones) reduced in one pass. A round costs the pass's key count on top of the
+#: rows it re-evaluates, and a longer pass needs more rounds, so very long passes are slow:
+#: measured on a 10-minute take (45 bones x 15,350 frames), passes of 2**17 rows took 0.9 s
+#: against 1.5-1.7 s in one pass (2**16 and 2**18 about as fast). About 30 float64 per row:
+#: ~30 MB. A minute at 24 fps (45 x 1440 = 65,000 rows) is one pass.
+MAX_ROWS = 2 ** 17
 
 
 def channel_count(mode: str) -> int:
