@@ -237,8 +237,8 @@ def cmd_demo(args=None) -> int:
     DIR/demo.blend, a preview DIR/demo.mp4, the motion as DIR/demo.bvh and a contact sheet
     of the preview (one frame a second) as DIR/contact_sheet.png; DIR is ``--out``
     (default demo/). The character's FBX file is only read."""
-    from ddcccae_core.errors import GestureError  # standard library only, like this file
-    from ddcccae_core.limits import DEFAULT_QUALITY, check_quality
+    from ddcccae_core.common.errors import GestureError  # standard library only, like this file
+    from ddcccae_core.common.limits import DEFAULT_QUALITY, check_quality
 
     try:  # checked before the folder is made; batch.py checks it again
         quality = check_quality(getattr(args, "quality", None) or DEFAULT_QUALITY)
@@ -277,7 +277,7 @@ def cmd_demo(args=None) -> int:
     sheet = out / ("dialogue_contact_sheet.png" if dialogue else "contact_sheet.png")
     status = subprocess.run(
         [str(venv_python(".venv")), "-c",
-         "import sys; from ddcccae_core.video import contact_sheet; contact_sheet(sys.argv[1], sys.argv[2])",
+         "import sys; from ddcccae_core.study.video import contact_sheet; contact_sheet(sys.argv[1], sys.argv[2])",
          str(out / f"{stem}.mp4"), str(sheet)], cwd=ROOT).returncode
     if status == 0 and dialogue:
         log(f"demo: open {out / 'dialogue.blend'} in Blender; watch {out / 'dialogue.mp4'}; "

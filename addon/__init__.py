@@ -6,7 +6,7 @@ in this order and unregistered in reverse. To add a module, import it and add it
 tuple (properties first: panels and operators read ``Scene.ddcccae``).
 """
 
-from . import bonemap_ui, library_ui, operators, panels, preferences, properties, scene_ui
+from .ui import bonemap_ui, library_ui, operators, panels, preferences, properties, scene_ui
 
 SUBMODULES = (
     properties,

@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """An armature object as plain arrays for the retargeting solver, and the solver's answer back.
 
-The math lives in ``ddcccae_core.retarget`` (numpy only); this module only talks to Blender:
+The math lives in ``ddcccae_core.motion.retarget`` (numpy only); this module only talks to Blender:
 
 * :func:`check_armature` refuses what cannot be animated, with one clear message: not an
   armature, linked from a library without an override, in Edit Mode (edit bones are not
@@ -24,9 +24,9 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from ..ddcccae_core import bonemap, retarget
-from ..ddcccae_core.errors import BoneMapError
-from . import preferences
+from ..ddcccae_core.motion import bonemap, retarget
+from ..ddcccae_core.common.errors import BoneMapError
+from .ui import preferences
 
 #: Sub-folder of the extension's user folder that holds the user's bone-map presets.
 USER_BONEMAP_DIR = "bonemaps"

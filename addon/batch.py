@@ -89,9 +89,9 @@ def _addon(name: str):
 
 # ----------------------------------------------------------------------------- limits
 # The allowed range of every number the batch command takes (docs/blender.md, "Batch").
-# The frame rate and picture size bounds are the project's (ddcccae_core/limits.py); the
+# The frame rate and picture size bounds are the project's (ddcccae_core/common/limits.py); the
 # frame bound is Blender's own (a scene frame lies in 0..MAXFRAME = 1048574).
-_LIMITS = _core("limits")
+_LIMITS = _core("common.limits")
 FPS_RANGE = (_LIMITS.FPS_MIN, _LIMITS.FPS_MAX)  # frames per second
 AMPLITUDE_RANGE = (0.0, 10.0)  # motion scale around the mean pose
 FRAME_RANGE = (0, 1_048_574)  # a scene frame; the last keyed one must fit too
@@ -319,9 +319,9 @@ def _watch_signals() -> None:
 @contextlib.contextmanager
 def _outputs():
     """Collect atomic outputs: ``add(path)`` gives the temporary path to write ``path``
-    through (:func:`ddcccae_core.files.atomic_path`); all of them are moved into place
+    through (:func:`ddcccae_core.common.files.atomic_path`); all of them are moved into place
     together when the block ends normally, none when it raises."""
-    files = _core("files")
+    files = _core("common.files")
     with contextlib.ExitStack() as stack:
         def add(path) -> Path:
             tmp = stack.enter_context(files.atomic_path(path))
@@ -414,7 +414,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--jobs", type=int, default=1,
                     help="renderer processes in parallel, %d to %d (default 1)" % JOBS_RANGE)
     st.add_argument("--shard", help="render only shard I of N, e.g. 2/4 (SLURM: $SLURM_ARRAY_TASK_ID/N)")
-    _SLURM = _core("slurm")
+    _SLURM = _core("study.slurm")
     st.add_argument("--slurm", type=_LIMITS.option("--slurm", 1, _LIMITS.MAX_SLURM_TASKS, integer=True),
                     metavar="N", help="render nothing here: write DIR/slurm/render.sbatch, a SLURM array of N "
                                       "tasks (1 to %d, at most the study's jobs), task I rendering shard I/N"
@@ -451,11 +451,11 @@ def _in_range(value, what: str, lo, hi, unit: str = "") -> None:
     if value is None:
         return
     if not (math.isfinite(value) and lo <= value <= hi):
-        raise _core("errors").GestureError(f"{what} must be from {_fmt(lo)} to {_fmt(hi)}{unit}, got {_fmt(value)}")
+        raise _core("common.errors").GestureError(f"{what} must be from {_fmt(lo)} to {_fmt(hi)}{unit}, got {_fmt(value)}")
 
 
 def _input_file(path, what: str, suffixes=None) -> Path:
-    errors = _core("errors")
+    errors = _core("common.errors")
     path = Path(path).absolute()
     if path.is_dir():
         raise errors.GestureError(f"{what} {path} is a directory, not a file")
@@ -473,7 +473,7 @@ def _input_file(path, what: str, suffixes=None) -> Path:
 def _output_file(path, what: str, suffix: str, inputs: list) -> tuple[Path, str, bool]:
     """Check an output path; (absolute path, what, whether its folder has to be made). A missing
     folder is made only after every check has passed (so a refused run creates nothing)."""
-    files, errors = _core("files"), _core("errors")
+    files, errors = _core("common.files"), _core("common.errors")
     path = Path(path).absolute()
     if path.suffix.lower() != suffix:
         raise errors.OutputError(f"{what} {path}: the file name must end in {suffix}")
@@ -505,7 +505,7 @@ class GeneratePaths:
 def check_generate(args) -> GeneratePaths:
     """Every option and path of ``generate``, before anything is read or written. Raises
     GestureError (OutputError for outputs) with one line naming the option."""
-    errors = _core("errors")
+    errors = _core("common.errors")
     _in_range(args.fps, "--fps", *FPS_RANGE, " frames per second")
     _in_range(args.start_frame, "--start-frame", *START_FRAME_RANGE)
     _in_range(args.amplitude, "--amplitude", *AMPLITUDE_RANGE)
@@ -518,7 +518,7 @@ def check_generate(args) -> GeneratePaths:
     if audio.stat().st_size == 0:
         raise errors.GestureError(f"--audio {audio}: the file is empty")
     blend = _input_file(args.blend, "--blend", (".blend",)) if args.blend else None
-    rig_files = _core("rig_files")
+    rig_files = _core("motion.rig_files")
     if blend:
         try:
             rig_files.check_blend(blend)
@@ -549,7 +549,7 @@ def check_generate(args) -> GeneratePaths:
     bvh = _output_file(args.bvh, "--bvh", ".bvh", inputs) if args.bvh else None
     for checked in (out, preview, bvh):  # everything passed: only now make missing folders
         if checked and checked[2]:
-            _core("files").check_output_path(checked[0], what=checked[1], inputs=inputs, create_parent=True)
+            _core("common.files").check_output_path(checked[0], what=checked[1], inputs=inputs, create_parent=True)
     return GeneratePaths(audio=audio, rig_file=rig_file, blend=blend, out=out[0],
                          preview=preview[0] if preview else None, bvh=bvh[0] if bvh else None)
 
@@ -626,7 +626,7 @@ def cmd_check_import(args) -> int:
         result.write_text(f"{index}\t\n", encoding="utf-8")
         bpy.ops.wm.read_homefile(use_empty=True)
         size = _vm_size()
-        budget = (IMPORT_MEMORY + IMPORT_MEMORY_PER_BYTE * _core("rig_files").import_size(path)
+        budget = (IMPORT_MEMORY + IMPORT_MEMORY_PER_BYTE * _core("motion.rig_files").import_size(path)
                   if size is not None else None)
         print(f"===== batch.py check-import: {path}"
               + (f", at most {budget / 2 ** 20:.0f} MB more memory" if budget else ""), flush=True)
@@ -677,7 +677,7 @@ class _ImportCheck:
         self.files, self.proc = files, None
         if not files:
             return
-        self.sizes = [_core("rig_files").import_size(path) for _, path in files]
+        self.sizes = [_core("motion.rig_files").import_size(path) for _, path in files]
         self.seconds = IMPORT_SECONDS + sum(10.0 * size / 1e6 for size in self.sizes)
         self.deadline = time.monotonic() + self.seconds
         with RUN.lock:  # its own temp folder: Blender's session folder goes with it even when killed
@@ -733,11 +733,11 @@ class _ImportCheck:
             budget = IMPORT_MEMORY + IMPORT_MEMORY_PER_BYTE * (sizes[at] if at is not None else max(sizes))
             reason = (f"Blender's importer died reading it ({how}) with at most {budget / 2 ** 20:.0f} MB "
                       "of memory: a broken or hostile file, or one that needs more")
-        raise _core("errors").GestureError(f"{label}: Blender cannot read it: {reason.strip()}")
+        raise _core("common.errors").GestureError(f"{label}: Blender cannot read it: {reason.strip()}")
 
 
 def _import_rig(bpy, rig: str, rig_file: Path | None):
-    errors = _core("errors")
+    errors = _core("common.errors")
     if rig_file is not None:
         before = set(bpy.data.objects)
         try:
@@ -788,7 +788,7 @@ def cmd_generate(args) -> int:
                                                                         ("--rig", paths.rig_file)) if path]) as check:
         bpy = _import_bpy()  # while the check reads the files
         generate, compat, strip_audio = _addon("generate"), _addon("compat"), _addon("strip_audio")
-        errors = _core("errors")
+        errors = _core("common.errors")
         t0 = time.monotonic()
         options = generate.GenerateOptions(
             amplitude=args.amplitude, smoothing=not args.no_smoothing, bones=args.bones,
@@ -839,7 +839,7 @@ def cmd_generate(args) -> int:
         except RuntimeError as err:
             raise errors.OutputError(f"cannot write {paths.out}: {str(err).strip().splitlines()[0]}") from None
         if paths.bvh:
-            _core("bvh_export").write_positions_bvh(output(paths.bvh), job.positions(), fps=20.0)
+            _core("motion.bvh_export").write_positions_bvh(output(paths.bvh), job.positions(), fps=20.0)
         if paths.preview:
             rendering = _Progress(f"rendering {args.resolution[0]}x{args.resolution[1]} {args.quality}",
                                   "frames")
@@ -857,7 +857,7 @@ def cmd_generate(args) -> int:
 def check_scene(args):
     """scene's file, characters and outputs before anything is read or written:
     (scenes.Scene, out, preview or None). GestureError with one line naming the entry."""
-    errors = _core("errors")
+    errors = _core("common.errors")
     width, height = args.resolution
     lo, hi = RESOLUTION_RANGE
     if not (lo <= width <= hi and lo <= height <= hi) or width % 2 or height % 2:
@@ -878,7 +878,7 @@ def check_scene(args):
     preview = _output_file(args.preview, "--preview", ".mp4", inputs) if args.preview else None
     for checked in (out, preview):
         if checked and checked[2]:
-            _core("files").check_output_path(checked[0], what=checked[1], inputs=inputs, create_parent=True)
+            _core("common.files").check_output_path(checked[0], what=checked[1], inputs=inputs, create_parent=True)
     return plan, out[0], preview[0] if preview else None
 
 
@@ -919,7 +919,7 @@ def cmd_scene(args) -> int:
         before = set(bpy.data.objects)
         try:
             armature = _import_rig(bpy, "", c.rig)
-        except _core("errors").GestureError as err:
+        except _core("common.errors").GestureError as err:
             raise type(err)(f"{plan.path}: character {c.name!r}: {err}") from None
         new = [o for o in bpy.data.objects if o not in before]
         _place(bpy, new, c.location, c.rotation)
@@ -956,7 +956,7 @@ def cmd_scene(args) -> int:
         try:
             compat.save_copy(str(blend_tmp))
         except RuntimeError as err:
-            raise _core("errors").OutputError(f"cannot write {out}: {str(err).strip().splitlines()[0]}") from None
+            raise _core("common.errors").OutputError(f"cannot write {out}: {str(err).strip().splitlines()[0]}") from None
         if preview:
             rendering = _Progress(f"rendering {args.resolution[0]}x{args.resolution[1]} {args.quality}", "frames")
             _addon("render").render_preview(bpy.context, output(preview), armatures=armatures,
@@ -989,7 +989,7 @@ _SLURM_ONLY = ("partition", "time", "cpus_per_task", "mem", "blender", "submit")
 
 def check_stimuli(args) -> tuple[Path, Path, int, int]:
     """stimuli's options and paths before anything is written: (plan, out, shard i, n)."""
-    errors, stimuli = _core("errors"), _core("stimuli")
+    errors, study = _core("common.errors"), _core("study")
     if not JOBS_RANGE[0] <= args.jobs <= JOBS_RANGE[1]:
         raise errors.GestureError(f"--jobs must be from {JOBS_RANGE[0]} to {JOBS_RANGE[1]} renderer "
                                   f"processes, got {args.jobs}")
@@ -1001,7 +1001,7 @@ def check_stimuli(args) -> tuple[Path, Path, int, int]:
         raise errors.GestureError("--shard and --slurm: each task of the array renders its own shard")
     if args.status and args.submit:
         raise errors.GestureError("--status and --submit: --status only reports, run it on its own")
-    i, n = stimuli.parse_shard(args.shard) if args.shard is not None else (1, 1)
+    i, n = study.parse_shard(args.shard) if args.shard is not None else (1, 1)
     plan = _input_file(args.plan, "plan", (".toml",))
     out = Path(args.out).absolute()
     if out.exists() and not out.is_dir():
@@ -1032,7 +1032,7 @@ def _stimuli_slurm(args, plan: Path, out: Path) -> int:
     the job id, else print the command that submits it. Renders nothing."""
     import subprocess
 
-    errors, files, slurm, stimuli = _core("errors"), _core("files"), _core("slurm"), _core("stimuli")
+    errors, files, slurm, study = _core("common.errors"), _core("common.files"), _core("study.slurm"), _core("study")
     if args.blender is not None:
         blender = Path(args.blender)
         if not blender.is_file() or not os.access(blender, os.X_OK):
@@ -1043,8 +1043,8 @@ def _stimuli_slurm(args, plan: Path, out: Path) -> int:
         raise errors.GestureError("--submit: sbatch is not on the PATH (run this where SLURM's commands are, "
                                   "or leave out --submit and submit DIR/slurm/render.sbatch there)")
     slurm.check_script_path(out, "--out")
-    study_plan = stimuli.load_plan(plan)
-    n_jobs = len(stimuli.expand(study_plan).jobs)
+    study_plan = study.load_plan(plan)
+    n_jobs = len(study.expand(study_plan).jobs)
     tasks = slurm.check_tasks(args.slurm, n_jobs)
     files.check_output_dir(out)
     path = out / "slurm" / slurm.SCRIPT
@@ -1052,7 +1052,7 @@ def _stimuli_slurm(args, plan: Path, out: Path) -> int:
     text = slurm.script(_task_command(args, plan, out), out=out, tasks=tasks,
                         name=f"stimuli-{study_plan.name}", cpus=args.cpus_per_task or 1,
                         partition=args.partition, time=args.time, mem=args.mem)
-    stimuli.write_study(plan, out)
+    study.write_study(plan, out)
     files.write_text(path, text)
     path.chmod(0o755)
     say(f"stimuli: wrote {path}: {tasks} tasks of about {n_jobs / tasks:.1f} videos each, "
@@ -1076,12 +1076,12 @@ def _stimuli_status(plan: Path, out: Path, tasks: int | None) -> int:
     (:func:`stimuli.video_complete`); the missing ones listed with the shard of ``tasks``
     (``--slurm N``, else the N of ``out/slurm/render.sbatch``) that renders them. Writes
     nothing; 0 when all are complete, 1 otherwise."""
-    errors, slurm, stimuli = _core("errors"), _core("slurm"), _core("stimuli")
+    errors, slurm, study = _core("common.errors"), _core("study.slurm"), _core("study")
     if not (out / "jobs.json").is_file():
         raise errors.GestureError(f"--out {out}: no study there yet (no jobs.json)")
-    jobs = stimuli.expand(stimuli.load_plan(plan)).jobs
+    jobs = study.expand(study.load_plan(plan)).jobs
     tasks = tasks or slurm.tasks_of_script(out)
-    missing = [(k, job) for k, job in enumerate(jobs) if not stimuli.video_complete(job, out)]
+    missing = [(k, job) for k, job in enumerate(jobs) if not study.video_complete(job, out)]
     say(f"stimuli: {out}: {len(jobs) - len(missing)}/{len(jobs)} videos complete and verified"
         + (f", {len(missing)} missing" if missing else ""))
     for k, job in missing:
@@ -1151,18 +1151,18 @@ def _stimuli(args) -> int:
         return _stimuli_status(plan, out, args.slurm)
     if args.slurm is not None:
         return _stimuli_slurm(args, plan, out)
-    stimuli, files = _core("stimuli"), _core("files")
+    study, files = _core("study"), _core("common.files")
     # The character is read once in the bounded import check first, as generate's --rig: a
     # file that passes its structure checks but is still hostile fails here in one line,
     # before any file is written, instead of in every renderer.
-    character = Path(stimuli.load_plan(plan).render["character"])
+    character = Path(study.load_plan(plan).render["character"])
     with _ImportCheck([(f"{plan}: [render] character {character}", character)], quiet=True) as check:
-        study = stimuli.write_study(plan, out, before_writing=check.finish)  # planned while it reads
-    jobs = stimuli.shard(study.jobs, i, n)
+        planned = study.write_study(plan, out, before_writing=check.finish)  # planned while it reads
+    jobs = study.shard(planned.jobs, i, n)
     # No bpy here: only the renderers need Blender (its import would delay the first one).
 
     def complete(job, path=None) -> bool:
-        return stimuli.video_complete(job, out, path)
+        return study.video_complete(job, out, path)
 
     pending = [j for j in jobs if not complete(j)]
     total = len(jobs)
@@ -1358,7 +1358,7 @@ def main(argv: list[str] | None = None) -> int:
         if os.environ.get("DDCCCAE_DEBUG"):
             raise
         say(f"error: {_one_line(err)}", err=True)
-        return 2 if isinstance(err, (UsageError, _core("errors").GestureError)) else 1
+        return 2 if isinstance(err, (UsageError, _core("common.errors").GestureError)) else 1
     finally:
         RUN.cleanup()
 

@@ -24,9 +24,13 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from ..ddcccae_core import bonemap, bvh, limits, matching, runtime, skeleton, vad
-from ..ddcccae_core.errors import AudioError, BoneMapError, GestureError
-from ..ddcccae_core.retarget import model_to_armature, quat_mul, solve
+from ..ddcccae_core.motion import bonemap, bvh, skeleton
+from ..ddcccae_core.common import limits
+from ..ddcccae_core import matching
+from ..ddcccae_core.model import runtime
+from ..ddcccae_core.speech import vad
+from ..ddcccae_core.common.errors import AudioError, BoneMapError, GestureError
+from ..ddcccae_core.motion.retarget import model_to_armature, quat_mul, solve
 from . import armature as rig_io
 from . import keyframes, library_files, strip_audio
 
@@ -65,7 +69,7 @@ class GenerateOptions:
     keep_previous: 'NLA' or 'FAKE_USER'. seed: 0..2**32-1, makes the library search
     deterministic (and seeds stochastic models; the bundled model is deterministic).
     rest: 'matched': rest in pauses of at least ``pause_seconds`` (0.3..10 s; the voice
-    activity of the audio, ``ddcccae_core.vad``); 'model' is the paper's output untouched.
+    activity of the audio, ``ddcccae_core.speech.vad``); 'model' is the paper's output untouched.
     """
 
     amplitude: float = 1.0

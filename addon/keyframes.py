@@ -13,8 +13,8 @@ import numpy as np
 
 import bpy
 
-from ..ddcccae_core import retarget
-from ..ddcccae_core.errors import BoneMapError, GestureError
+from ..ddcccae_core.motion import retarget
+from ..ddcccae_core.common.errors import BoneMapError, GestureError
 from . import armature, compat
 
 INTERPOLATIONS = ("CONSTANT", "LINEAR", "BEZIER")

@@ -30,10 +30,11 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from ..ddcccae_core import bvh, library, skeleton
-from ..ddcccae_core.errors import GestureError, LibraryError
-from ..ddcccae_core.files import check_output_path
-from ..ddcccae_core.retarget import model_to_armature
+from ..ddcccae_core.motion import bvh, skeleton
+from ..ddcccae_core.matching import library
+from ..ddcccae_core.common.errors import GestureError, LibraryError
+from ..ddcccae_core.common.files import check_output_path
+from ..ddcccae_core.motion.retarget import model_to_armature
 from . import armature as rig_io
 from . import compat, library_files, strip_audio
 

@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Where the user's motion libraries live, and how a library option becomes a library.
 
-User libraries are ``.npz`` files (``ddcccae_core.library``'s format) in the extension's user
+User libraries are ``.npz`` files (``ddcccae_core.matching.library``'s format) in the extension's user
 folder, ``extension_path_user(<extension>, path="libraries")``, beside the user's bone-map
 presets: they survive updating or removing the extension. The file's stem is the library's
 name in the panel and on the command line.
@@ -9,7 +9,7 @@ name in the panel and on the command line.
 A *library option* (``GenerateOptions.library``, ``batch.py --library``, the panel) is
 ``''`` (the bundled BEAT library), a path to an ``.npz`` (``//`` = next to the .blend), or
 the name of a user library. :func:`resolve` turns it into a file and :func:`load_library`
-into a :class:`ddcccae_core.library.MotionLibrary`; both raise ``LibraryError`` naming what
+into a :class:`ddcccae_core.matching.library.MotionLibrary`; both raise ``LibraryError`` naming what
 was asked for and what exists.
 """
 
@@ -22,9 +22,9 @@ from pathlib import Path
 
 import bpy
 
-from ..ddcccae_core import library
-from ..ddcccae_core.errors import LibraryError
-from . import preferences
+from ..ddcccae_core.matching import library
+from ..ddcccae_core.common.errors import LibraryError
+from .ui import preferences
 
 #: Sub-folder of the extension's user folder that holds the user's libraries.
 USER_LIBRARY_DIR = "libraries"

@@ -28,8 +28,8 @@ import bpy
 import numpy as np
 from mathutils import Matrix, Vector
 
-from ..ddcccae_core import limits
-from ..ddcccae_core.errors import GestureError
+from ..ddcccae_core.common import limits
+from ..ddcccae_core.common.errors import GestureError
 from . import compat
 
 ENGINES = {"WORKBENCH": "BLENDER_WORKBENCH", "EEVEE": None, "CYCLES": "CYCLES"}

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..ddcccae_core.errors import GestureError
+from ..ddcccae_core.common.errors import GestureError
 from . import generate, strip_audio
 
 _SUFFIX = re.compile(r"\.\d{3}$")

@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""Render one stimulus job of a study plan (``ddcccae_core.stimuli``) to its MP4.
+"""Render one stimulus job of a study plan (``ddcccae_core.study``) to its MP4.
 
 Every job gets the same treatment, so stimuli differ only in their motion: a fresh empty
 scene at the plan's frame rate, the plan's character, a camera (the plan's fixed one, or
@@ -7,7 +7,7 @@ framed on the upper body over the segment's motion: :func:`framing_box`), Workbe
 studio light, the speech segment as a sound strip when the study carries audio, and, for
 attention checks, a text overlay in front of the camera for the planned time span.
 
-Framing: the job's ``framing`` list (``ddcccae_core.stimuli``) names the captured motions of
+Framing: the job's ``framing`` list (``ddcccae_core.study``) names the captured motions of
 its segment (natural, the mismatched donor's, the mean pose), the same for every condition
 of that segment. Each is keyed on the character in turn and the camera frames the upper half
 of the character's evaluated meshes with the whole path of both hands over all of them
@@ -16,7 +16,7 @@ every condition of a segment gets the identical camera, and the head and hands o
 natural motion never leave the picture; generated motion is covered by the margin.
 
 The video is written under a temporary name and renamed only once ffprobe confirms its
-streams and length (:func:`ddcccae_core.video.is_complete`), so an interrupted study never
+streams and length (:func:`ddcccae_core.study.video.is_complete`), so an interrupted study never
 leaves a half-written file that looks done.
 """
 
@@ -32,8 +32,8 @@ import bpy
 import numpy as np
 from mathutils import Vector
 
-from ..ddcccae_core import video
-from ..ddcccae_core.stimuli import LEGACY_QUALITY, StudyError, job_positions
+from ..ddcccae_core.study import video
+from ..ddcccae_core.study import LEGACY_QUALITY, StudyError, job_positions
 from . import compat, generate, render, strip_audio
 
 FPS_MODEL = 20.0

@@ -23,7 +23,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from ..ddcccae_core.errors import AudioError
+from ..ddcccae_core.common.errors import AudioError
 
 #: Sample rate the add-on reads strips at: enough for both feature streams
 #: (MFCC's mel bank stops at 8 kHz; the waveform stream uses 4 kHz).

@@ -43,7 +43,7 @@ def load_keyframes_module():
     sys.modules["ddcccae_gestures"] = package
     spec.loader.exec_module(package)
     from ddcccae_gestures.addon import keyframes
-    from ddcccae_gestures.ddcccae_core.skeleton import JOINTS
+    from ddcccae_gestures.ddcccae_core.motion.skeleton import JOINTS
     return keyframes, JOINTS
 
 

@@ -29,7 +29,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ddcccae_core import bvh, metrics, stimuli  # noqa: E402
+from ddcccae_core.motion import bvh
+from ddcccae_core.research import metrics
+from ddcccae_core import study as stimuli  # noqa: E402
 
 EXAMPLE = ROOT / "presets" / "stimuli" / "example.toml"
 

@@ -52,7 +52,8 @@ def job(name: str, work: Path) -> dict:
     """One measurement, run in its own process: wall time and peak RSS of the job alone."""
     import numpy as np
 
-    from ddcccae_core import bvh, library
+    from ddcccae_core.motion import bvh
+    from ddcccae_core.matching import library
 
     folder, tiled, out = work / "copies", work / "tiled" / "tiled.bvh", work / f"{name}.npz"
     rss0 = _peak_mb()

@@ -40,7 +40,10 @@ def measure(kind: str) -> dict:
     import numpy as np
 
     from bench_runtime import SR, speech_10_min
-    from ddcccae_core import bvh, library, matching, runtime
+    from ddcccae_core.motion import bvh
+    from ddcccae_core.matching import library
+    from ddcccae_core import matching
+    from ddcccae_core.model import runtime
 
     samples = speech_10_min()
     model = runtime.load_model()

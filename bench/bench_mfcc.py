@@ -27,7 +27,7 @@ import opensmile  # noqa: E402
 import soundfile as sf  # noqa: E402
 from scipy.signal import resample_poly  # noqa: E402
 
-from ddcccae_core import audio, features  # noqa: E402
+from ddcccae_core.speech import audio, features  # noqa: E402
 
 SPEECH = ROOT / "tests" / "fixtures" / "beat_scott" / "2_scott_0_1_1.wav"
 CONFIG = ROOT / "tests" / "fixtures" / "opensmile" / "mfcc" / "MFCC12_E_D_A_pyapi.conf"

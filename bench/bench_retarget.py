@@ -1,4 +1,4 @@
-"""Retargeting solver speed: ddcccae_core.retarget.solve, vectorised over frames, on one core.
+"""Retargeting solver speed: ddcccae_core.motion.retarget.solve, vectorised over frames, on one core.
 
 The job: 10 minutes at 30 fps (18000 frames) of 45 joint positions onto a 45-bone rig (the
 Trinity upper body, Blender axes, random rolls). Target (issue 4): <= 2 s on one core.
@@ -27,8 +27,8 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ddcccae_core import bvh, retarget  # noqa: E402
-from ddcccae_core.skeleton import JOINTS  # noqa: E402
+from ddcccae_core.motion import bvh, retarget  # noqa: E402
+from ddcccae_core.motion.skeleton import JOINTS  # noqa: E402
 
 FPS = 30
 FRAMES = 10 * 60 * FPS  # 18000

@@ -22,7 +22,8 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ddcccae_core import audio, runtime  # noqa: E402
+from ddcccae_core.speech import audio
+from ddcccae_core.model import runtime  # noqa: E402
 
 SECONDS = 600.0
 SR = 16000
@@ -66,7 +67,7 @@ def main() -> int:
 
     import torch  # the baseline, loaded only after the numpy measurements (memory)
 
-    from ddcccae_core import export, model as torch_model
+    from ddcccae_core.research import export, model as torch_model
 
     torch.set_num_threads(1)
     net = export.torch_model_from_folder(model.path)

@@ -27,8 +27,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
-from ddcccae_core import dataset, train  # noqa: E402
-from ddcccae_core.model import cca_correlation  # noqa: E402
+from ddcccae_core.research import dataset, train  # noqa: E402
+from ddcccae_core.research.model import cca_correlation  # noqa: E402
 
 PAPER_FRAMES = 290_000
 PAPER_EPOCHS = 500
@@ -50,7 +50,7 @@ def reconstruction_steps(tiled, model_cfg, batch_size: int, rounds: int = 5) -> 
     each (loss, allocator) variant: loss "direct" (F.mse_loss of the formed reconstruction)
     or "MLP.mse"; allocator "glibc default" (allocations over 32 MB mmap()ed afresh) or
     "kept" (train.keep_freed_memory). Variants are interleaved round by round."""
-    from ddcccae_core.model import GestureModel
+    from ddcccae_core.research.model import GestureModel
 
     torch.manual_seed(0)
     model = GestureModel(model_cfg)
@@ -146,7 +146,7 @@ def main() -> int:
 
 
 def _norms(takes):
-    from ddcccae_core import features
+    from ddcccae_core.speech import features
 
     s = features.Standardiser.fit(np.concatenate([t.speech for t in takes]))
     m = features.Standardiser.fit(np.concatenate([t.motion.reshape(t.n_frames, -1) for t in takes]))

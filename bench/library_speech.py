@@ -21,7 +21,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ddcccae_core import dataset, library, matching, metrics, runtime  # noqa: E402
+from ddcccae_core.research import dataset, metrics
+from ddcccae_core.matching import library
+from ddcccae_core import matching
+from ddcccae_core.model import runtime  # noqa: E402
 
 BEAT = ROOT / "tests" / "fixtures" / "beat_scott"
 WEIGHTS = (0.0, 0.25, 0.5, 0.75, 1.0)

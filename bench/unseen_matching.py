@@ -30,7 +30,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ddcccae_core import audio, bvh, library, matching, metrics, runtime, vad  # noqa: E402
+from ddcccae_core.speech import audio, vad
+from ddcccae_core.motion import bvh
+from ddcccae_core.matching import library
+from ddcccae_core import matching
+from ddcccae_core.research import metrics
+from ddcccae_core.model import runtime  # noqa: E402
 
 SPEECH = ROOT / "tests" / "fixtures" / "speech"
 FILES = sorted(p for p in SPEECH.glob("*.wav") if p.name != "espeak_pauses.wav") + \

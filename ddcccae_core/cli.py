@@ -35,9 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import limits
-from .errors import GestureError
-from .files import check_output_dir, check_output_path, write_npy
+from .common import limits
+from .common.errors import GestureError
+from .common.files import check_output_dir, check_output_path, write_npy
 
 
 class Parser(argparse.ArgumentParser):
@@ -65,7 +65,7 @@ def _save_npy(path: str, array: np.ndarray) -> None:
 
 
 def cmd_features(args) -> int:
-    from . import audio, features
+    from .speech import audio, features
 
     _output(args.output, args.audio)
     samples, sr = audio.load_audio(args.audio)
@@ -78,7 +78,7 @@ def cmd_features(args) -> int:
 
 
 def cmd_positions(args) -> int:
-    from . import bvh
+    from .motion import bvh
 
     _output(args.output, args.motion)
     motion = bvh.read_bvh(args.motion)
@@ -87,11 +87,12 @@ def cmd_positions(args) -> int:
 
 
 def cmd_analyse(args) -> int:
-    from . import analysis
+    from .research import analysis
 
     extra = []
     if args.model:
-        from . import evaluate, runtime
+        from .research import evaluate
+        from .model import runtime
 
         for folder in args.model:
             extra += evaluate.analysis_streams(runtime.load_model(folder))
@@ -101,7 +102,7 @@ def cmd_analyse(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from . import train
+    from .research import train
 
     ckpt = train.train(args.config, args.data, args.out, system=args.system, resume=not args.restart,
                        progress=not args.quiet)
@@ -110,7 +111,7 @@ def cmd_train(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from . import export
+    from .research import export
 
     check_output_dir(args.out)  # before the metrics, the card and the checkpoint are read
     metrics = None
@@ -126,7 +127,7 @@ def cmd_export(args) -> int:
                                f"evaluation.json), got {type(metrics).__name__}")
     card = None
     if args.card:
-        from .train import load_card
+        from .research.train import load_card
 
         card = load_card(args.card)
     out = export.export_model(args.checkpoint, args.out, metrics=metrics, card=card)
@@ -135,7 +136,10 @@ def cmd_export(args) -> int:
 
 
 def cmd_generate(args) -> int:
-    from . import audio, files, matching, runtime
+    from .speech import audio
+    from .common import files
+    from . import matching
+    from .model import runtime
 
     # every option and the output path are checked before anything is loaded or computed
     if args.style not in matching.STYLES:
@@ -144,7 +148,7 @@ def cmd_generate(args) -> int:
     model = runtime.load_model(args.model)
     lib = None
     if args.style == "matched":
-        from . import library
+        from .matching import library
 
         lib = library.load(args.library)  # None: the bundled library; LibraryError names the file
     samples, sr = audio.load_audio(args.audio)
@@ -152,7 +156,7 @@ def cmd_generate(args) -> int:
                                     pause_seconds=args.pause_seconds, speech_weight=args.speech_weight)
     positions = matching.generate(model, samples, sr, style=args.style, library=lib, options=options)
     if out.suffix.lower() == ".bvh":
-        from .bvh_export import write_positions_bvh
+        from .motion.bvh_export import write_positions_bvh
 
         write_positions_bvh(out, positions, fps=runtime.FPS)  # atomic (bvh.write_bvh)
         print(f"wrote {out} ({len(positions)} frames at 20 fps, Trinity skeleton, style {args.style})")
@@ -163,7 +167,7 @@ def cmd_generate(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from . import evaluate
+    from .research import evaluate
 
     evaluate.run_evaluate([Path(m) for m in args.model], Path(args.data),
                           out=Path(args.out) if args.out else None, progress=not args.quiet)
@@ -171,14 +175,14 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_plan(args) -> int:
-    from . import stimuli
+    from . import study
 
-    stimuli.write_study(args.plan, args.out, video_url=args.video_url)
+    study.write_study(args.plan, args.out, video_url=args.video_url)
     return 0
 
 
 def cmd_ratings(args) -> int:
-    from . import ratings
+    from .research import ratings
 
     key = Path(args.key) if args.key else Path(args.results[0]).parent / "key.json"
     ratings.run_ratings(args.results, key_path=key, out=Path(args.out), alpha=args.alpha,
@@ -187,12 +191,12 @@ def cmd_ratings(args) -> int:
 
 
 def cmd_library(args) -> int:
-    from . import library
+    from .matching import library
 
     if args.action == "info":
         print(library.describe(library.load(args.library)))
         return 0
-    from .files import check_output_path
+    from .common.files import check_output_path
 
     files = library.find_sources(args.sources)
     out = check_output_path(args.out, what="--out", suffixes=(".npz",), inputs=files)

@@ -29,8 +29,9 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from . import limits, rig_files
-from .errors import GestureError
+from .common import limits
+from .motion import rig_files
+from .common.errors import GestureError
 
 RIG_SUFFIXES = (".fbx", ".glb", ".gltf")
 MAX_CHARACTERS = 16

@@ -176,11 +176,11 @@ def armature(extension):
 def core(extension):
     """The installed extension's copy of the core modules the retarget tests use."""
     class Core:
-        retarget = extension.module("ddcccae_core.retarget")
-        bonemap = extension.module("ddcccae_core.bonemap")
-        bvh = extension.module("ddcccae_core.bvh")
-        skeleton = extension.module("ddcccae_core.skeleton")
-        errors = extension.module("ddcccae_core.errors")
+        retarget = extension.module("ddcccae_core.motion.retarget")
+        bonemap = extension.module("ddcccae_core.motion.bonemap")
+        bvh = extension.module("ddcccae_core.motion.bvh")
+        skeleton = extension.module("ddcccae_core.motion.skeleton")
+        errors = extension.module("ddcccae_core.common.errors")
     return Core
 
 

@@ -5,7 +5,7 @@ import subprocess
 
 import numpy as np
 
-from ddcccae_core import video
+from ddcccae_core.study import video
 
 
 def content_rows(video_path, at_s, tmp_path):

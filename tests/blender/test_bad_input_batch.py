@@ -474,7 +474,7 @@ def test_a_failed_stimuli_run_leaves_no_partial_folder_and_keeps_complete_videos
     job renders (so the renderers made ``.partial``). Exit 1 with one error line; an earlier
     broken video stays byte for byte; no ``.partial`` folder, no temp folder; only the
     renderers' log and the video rendered are new."""
-    from ddcccae_core import stimuli
+    from ddcccae_core import study as stimuli
 
     plan = folder / "study.toml"
     plan.write_text(STUDY_PLAN.format(character=GENEA2020_FBX, fixtures=FIXTURES))
@@ -516,6 +516,6 @@ def test_a_failed_stimuli_run_leaves_no_partial_folder_and_keeps_complete_videos
 
 
 def stimuli_video_complete(path: Path, job: dict) -> bool:
-    from ddcccae_core import video
+    from ddcccae_core.study import video
 
     return video.is_complete(path, duration_s=round(job["duration_s"] * 20) / 20, with_audio=False, fps=20)

@@ -7,7 +7,9 @@ import sys
 
 import pytest
 
-from ddcccae_core import library, stimuli, video
+from ddcccae_core.matching import library
+from ddcccae_core import study as stimuli
+from ddcccae_core.study import video
 from tests.blender.build_options import AUDASPACE
 from tests.support import FIXTURES, GENEA2020_FBX, ROOT
 

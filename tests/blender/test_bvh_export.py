@@ -7,7 +7,8 @@ import bpy
 import numpy as np
 import pytest
 
-from ddcccae_core import bvh, bvh_export, runtime
+from ddcccae_core.motion import bvh, bvh_export
+from ddcccae_core.model import runtime
 from tests.support import FIXTURES
 
 
@@ -46,8 +47,8 @@ def test_export_bvh_default_name_stays_in_the_output_folder(extension, generated
     a climbing path must still write into the output folder, and nowhere else."""
     import tempfile
 
-    operators = extension.module("addon.operators")
-    prefs = extension.module("addon.preferences").preferences()
+    operators = extension.module("addon.ui.operators")
+    prefs = extension.module("addon.ui.preferences").preferences()
     out_dir = tmp_path / "gestures"
     outside = Path(tempfile.mkdtemp(prefix="ddx"))  # short: object names hold 63 bytes
     names = {"../escaped": "___escaped.bvh", f"{outside}/evil": f"{bpy.path.clean_name(str(outside))}_evil.bvh"}

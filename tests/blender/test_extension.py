@@ -16,16 +16,16 @@ from tests.support import ROOT
 # Files of the repository that must never ship: development and torch-only code.
 FORBIDDEN_PREFIXES = ("tests/", "bench/", "docs/", "requirements/", "dist/", ".venv", ".ci/",
                       ".git", "demo/", "examples/", "out/")
-FORBIDDEN_FILES = {"build.py", "pyproject.toml", "ddcccae_core/train.py", "ddcccae_core/model.py",
-                   "ddcccae_core/export.py"}
+FORBIDDEN_FILES = {"build.py", "pyproject.toml", "ddcccae_core/research/train.py", "ddcccae_core/research/model.py",
+                   "ddcccae_core/research/export.py"}
 
 
 def test_zip_carries_the_runtime_and_nothing_else(extension):
     names = set(zipfile.ZipFile(extension.zip_path).namelist())
     for required in ("blender_manifest.toml", "__init__.py", "LICENSE", "addon/__init__.py",
-                     "addon/compat.py", "addon/keyframes.py", "addon/properties.py",
-                     "addon/preferences.py", "addon/panels.py", "ddcccae_core/__init__.py",
-                     "ddcccae_core/errors.py", "ddcccae_core/skeleton.py",
+                     "addon/compat.py", "addon/keyframes.py", "addon/ui/properties.py",
+                     "addon/ui/preferences.py", "addon/ui/panels.py", "ddcccae_core/__init__.py",
+                     "ddcccae_core/common/errors.py", "ddcccae_core/motion/skeleton.py",
                      "ddcccae_core/data/trinity_skeleton.bvh"):
         assert required in names, f"{required} missing from {extension.zip_path.name}"
     # Every data file of the runtime and every preset ships (models, bone maps, ...).
@@ -110,7 +110,7 @@ def test_settings_survive_save_and_reload(extension, tmp_path):
 
 
 def test_output_directory_follows_the_preference(extension, tmp_path):
-    preferences = extension.module("addon.preferences")
+    preferences = extension.module("addon.ui.preferences")
     prefs = preferences.preferences()
     assert preferences.output_directory().endswith("ddcccae_gestures")  # unsaved file: temp folder
     blend = tmp_path / "shot.blend"

@@ -141,8 +141,8 @@ def test_matched_style_keys_the_rig_and_changes_nothing_else(gen, rig, compat):
 
 
 def test_panel_settings_become_the_options(extension, rig):
-    props = extension.module("addon.properties").settings(bpy.context.scene)
-    operators = extension.module("addon.operators")
+    props = extension.module("addon.ui.properties").settings(bpy.context.scene)
+    operators = extension.module("addon.ui.operators")
     options = operators.options_from_scene(bpy.context)
     assert (options.style, options.library, options.variety) == ("matched", "", 0.5)
     props.style, props.variety, props.seed, props.library_file = 'MODEL', 0.25, 7, "/some/lib.npz"
@@ -178,7 +178,7 @@ def test_bad_input_reports_and_changes_nothing(extension, compat, rig, tmp_path)
     strip.mute = False
     assert _scene_state(rig) == before
 
-    prefs = extension.module("addon.preferences").preferences()
+    prefs = extension.module("addon.ui.preferences").preferences()
     bad_model = tmp_path / "model.json"
     bad_model.write_text("{ not json")
     prefs.model_file = str(bad_model)
@@ -205,7 +205,7 @@ def _modal_driver(extension, job):
     """The operator's modal code on a stand-in for its instance: Blender's event loop does
     not run in background mode, so the test sends the TIMER / ESC events itself. The jobs
     run in 8-frame chunks (``chunk_frames=8``), so 3 s of speech takes several steps."""
-    op = extension.module("addon.operators").DDCCCAE_OT_generate_gestures
+    op = extension.module("addon.ui.operators").DDCCCAE_OT_generate_gestures
 
     class Driver:
         _timer = None
@@ -229,7 +229,7 @@ def test_modal_run_steps_on_timer_events_and_esc_changes_nothing(extension, comp
     rig.animation_data_create()
     compat.assign_action(rig, old)
     before = _scene_state(rig)
-    last_motion = extension.module("addon.operators").LAST_MOTION
+    last_motion = extension.module("addon.ui.operators").LAST_MOTION
     previous_motion = last_motion.get(rig.name)
     options = gen.GenerateOptions(keep_previous="NLA")
 

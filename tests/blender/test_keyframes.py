@@ -22,7 +22,7 @@ def keyframes(extension):
 
 @pytest.fixture
 def errors(extension):
-    return extension.module("ddcccae_core.errors")
+    return extension.module("ddcccae_core.common.errors")
 
 
 @pytest.fixture

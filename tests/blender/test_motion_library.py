@@ -22,12 +22,12 @@ def lib(extension):
         build = extension.module("addon.library_build")
         files = extension.module("addon.library_files")
         generate = extension.module("addon.generate")
-        core = extension.module("ddcccae_core.library")
-        errors = extension.module("ddcccae_core.errors")
+        core = extension.module("ddcccae_core.matching.library")
+        errors = extension.module("ddcccae_core.common.errors")
         keyframes = extension.module("addon.keyframes")
-        properties = extension.module("addon.properties")
-        operators = extension.module("addon.operators")
-        retarget = extension.module("ddcccae_core.retarget")
+        properties = extension.module("addon.ui.properties")
+        operators = extension.module("addon.ui.operators")
+        retarget = extension.module("ddcccae_core.motion.retarget")
     folder = Lib.files.user_library_dir()
     shutil.rmtree(folder, ignore_errors=True)
     yield Lib
@@ -316,7 +316,7 @@ class _Event:
 def _modal_driver(extension, op_name, work, **attrs):
     """The build operator's modal code on a stand-in for its instance (no event loop in
     background mode, so the test sends TIMER and ESC itself)."""
-    op = getattr(extension.module("addon.library_ui"), op_name)
+    op = getattr(extension.module("addon.ui.library_ui"), op_name)
 
     class Driver:
         _timer = None

@@ -43,7 +43,7 @@ class Layout:
 
 @pytest.fixture
 def panels(extension):
-    return extension.module("addon.panels")
+    return extension.module("addon.ui.panels")
 
 
 def _draw(panel_cls):
@@ -82,9 +82,9 @@ def test_panel_reports_a_rig_no_preset_maps(panels):
 
 @pytest.mark.parametrize("which", ["DDCCCAE_PT_library_view3d", "DDCCCAE_PT_library_sequencer"])
 def test_motion_library_panel_lists_libraries_and_builds(extension, which):
-    ui = extension.module("addon.library_ui")
+    ui = extension.module("addon.ui.library_ui")
     files = extension.module("addon.library_files")
-    core = extension.module("ddcccae_core.library")
+    core = extension.module("ddcccae_core.matching.library")
     folder = files.user_library_dir(create=True)
     path = folder / "studio take.npz"
     path.write_bytes(core.BUNDLED_LIBRARY.read_bytes())
@@ -103,7 +103,7 @@ def test_motion_library_panel_lists_libraries_and_builds(extension, which):
 
 @pytest.mark.parametrize("which", ["DDCCCAE_PT_scene_view3d", "DDCCCAE_PT_scene_sequencer"])
 def test_scene_panel_lists_pairs_with_their_bone_maps_and_generates_all(extension, which, genea2020_rig):
-    ui = extension.module("addon.scene_ui")
+    ui = extension.module("addon.ui.scene_ui")
     props = bpy.context.scene.ddcccae
     odd = bpy.data.objects.new("odd", bpy.data.armatures.new("odd"))  # no bones: no bone map
     bpy.context.scene.collection.objects.link(odd)

@@ -4,7 +4,7 @@ rendered headless with Workbench, leaving the user's scene exactly as it was."""
 import bpy
 import pytest
 
-from ddcccae_core import video
+from ddcccae_core.study import video
 from tests.blender.build_options import AUDASPACE
 from tests.blender.frames import content_rows
 from tests.support import FIXTURES

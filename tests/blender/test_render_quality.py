@@ -9,7 +9,7 @@ import sys
 import bpy
 import pytest
 
-from ddcccae_core import stimuli
+from ddcccae_core import study as stimuli
 from tests.support import FIXTURES, GENEA2020_FBX, ROOT
 
 BATCH = ROOT / "addon" / "batch.py"

@@ -13,7 +13,7 @@ from tests.blender.test_retarget_rigs import import_rig
 
 @pytest.fixture
 def ui(extension):
-    return extension.module("addon.bonemap_ui")
+    return extension.module("addon.ui.bonemap_ui")
 
 
 @pytest.fixture

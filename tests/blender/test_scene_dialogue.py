@@ -9,7 +9,9 @@ import bpy
 import numpy as np
 import pytest
 
-from ddcccae_core import audio, metrics, skeleton, vad
+from ddcccae_core.speech import audio, vad
+from ddcccae_core.research import metrics
+from ddcccae_core.motion import skeleton
 from tests.support import FIXTURES, GENEA2020_FBX, ROOT
 
 BATCH = ROOT / "addon" / "batch.py"
@@ -85,7 +87,7 @@ def test_same_voice_same_library_two_characters_never_play_the_same_capture(exte
 def test_one_bad_pair_changes_no_armature_and_is_named(extension, tmp_path):
     bpy.ops.wm.read_homefile(use_empty=True)
     scene_mod, generate, errors = (extension.module("addon.scene"), extension.module("addon.generate"),
-                                   extension.module("ddcccae_core.errors"))
+                                   extension.module("ddcccae_core.common.errors"))
     host, guest = _character("Host"), _character("Guest")
     ok = scene_mod.Pair(host, generate.GenerateOptions(), audio_path=str(HOST))
     missing = scene_mod.Pair(guest, generate.GenerateOptions(), audio_path=str(tmp_path / "gone.wav"))

@@ -21,7 +21,7 @@ SECOND_START = 111  # the first voice is heard on frames 1-100: a pause, then th
 
 @pytest.fixture
 def ui(extension):
-    return extension.module("addon.scene_ui")
+    return extension.module("addon.ui.scene_ui")
 
 
 @pytest.fixture
@@ -195,7 +195,7 @@ def test_generate_all_keys_each_character_from_its_strip_over_the_whole_scene(ex
         assert listening > 0  # at rest, not frozen: the library's idle motion
         assert listening <= 0.3 * speaking, (arm.name, listening, speaking)  # measured 0.04-0.06
     # Export BVH has each character's motion.
-    motion = extension.module("addon.operators").LAST_MOTION
+    motion = extension.module("addon.ui.operators").LAST_MOTION
     assert motion["Anna"].shape[1:] == (45, 3) and len(motion["Anna"]) == len(motion["Bob"])
 
 
@@ -357,7 +357,7 @@ def test_rows_take_the_scenes_settings_unless_they_set_their_own(extension, ui):
     row.use_variety, row.use_amplitude, row.use_seed = True, True, True
     assert (row.variety, row.amplitude, row.seed) == (pytest.approx(0.2), pytest.approx(0.9), 5)
     row.variety, row.amplitude, row.seed = 0.7, 1.4, 11
-    base = extension.module("addon.operators").options_from_scene(bpy.context)
+    base = extension.module("addon.ui.operators").options_from_scene(bpy.context)
     a, b = (ui.row_options(base, props, r) for r in props.scene_pairs)
     assert (a.style, a.library, a.variety, a.amplitude, a.seed, a.start_frame) == \
         ("model", "", pytest.approx(0.2), pytest.approx(0.9), 5, None)

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from ddcccae_core import stimuli, video
+from ddcccae_core import study as stimuli
+from ddcccae_core.study import video
 from tests.blender.build_options import AUDASPACE
 from tests.support import FIXTURES, GENEA2020_FBX, ROOT
 

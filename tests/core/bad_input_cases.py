@@ -478,7 +478,8 @@ case("plan/allow-overlap-a-string", "plan {d}/p.toml --out {d}/study",
 
 def _segment_only_library(d: Path) -> None:
     """A library holding nothing but segment 1's capture: empty once it is excluded."""
-    from ddcccae_core import bvh, library
+    from ddcccae_core.motion import bvh
+    from ddcccae_core.matching import library
 
     natural = bvh.upper_body_positions(bvh.read_bvh(SCOTT_BVH), fps=20)
     library.save(library.from_clips([natural[150:320]], names=["piece"]), d / "only.npz")

@@ -9,8 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from ddcccae_core import analysis
-from ddcccae_core.errors import DatasetError
+from ddcccae_core.research import analysis
+from ddcccae_core.common.errors import DatasetError
 from tests.support import FIXTURES, ROOT
 
 BEAT = FIXTURES / "beat_scott"
@@ -93,7 +93,7 @@ def test_even_width_is_refused():
 def test_takes_too_short_for_validation_give_n_a(tmp_path):
     # 40 s of capture (< 2 x 25 s): the take stays whole in training, validation is empty
     from dataclasses import replace
-    from ddcccae_core import bvh
+    from ddcccae_core.motion import bvh
     full = bvh.read_bvh(BEAT / "2_scott_0_1_1.bvh")
     bvh.write_bvh(tmp_path / "short.bvh", replace(full, motion=full.motion[:600]))
     os.symlink(BEAT / "2_scott_0_1_1.wav", tmp_path / "short.wav")

@@ -7,8 +7,8 @@ import pytest
 import soundfile as sf
 from scipy.signal import resample_poly
 
-from ddcccae_core import audio
-from ddcccae_core.errors import AudioError, GestureError
+from ddcccae_core.speech import audio
+from ddcccae_core.common.errors import AudioError, GestureError
 from tests.support import FIXTURES
 
 SPEECH = FIXTURES / "speech" / "arctic_a0007.wav"          # 16 kHz PCM_16, 4 s

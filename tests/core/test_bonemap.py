@@ -5,9 +5,9 @@ import struct
 
 import pytest
 
-from ddcccae_core import bonemap
-from ddcccae_core.errors import BoneMapError
-from ddcccae_core.skeleton import JOINTS
+from ddcccae_core.motion import bonemap
+from ddcccae_core.common.errors import BoneMapError
+from ddcccae_core.motion.skeleton import JOINTS
 from tests.support import FIXTURES
 
 RIGS = FIXTURES / "rigs"

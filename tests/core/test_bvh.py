@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from ddcccae_core import bvh, cli, skeleton
-from ddcccae_core.errors import BVHError, FeatureError, GestureError, SkeletonError
+from ddcccae_core.motion import bvh, skeleton
+from ddcccae_core import cli
+from ddcccae_core.common.errors import BVHError, FeatureError, GestureError, SkeletonError
 from tests.support import FIXTURES
 
 TRINITY = FIXTURES / "trinity" / "gesticulator_output_trinity_skeleton.bvh"

@@ -1,10 +1,10 @@
-"""Generated positions -> Trinity-skeleton BVH (ddcccae_core.bvh_export), checked on real capture."""
+"""Generated positions -> Trinity-skeleton BVH (ddcccae_core.motion.bvh_export), checked on real capture."""
 
 import numpy as np
 import pytest
 
-from ddcccae_core import bvh, bvh_export, skeleton
-from ddcccae_core.errors import SkeletonError
+from ddcccae_core.motion import bvh, bvh_export, skeleton
+from ddcccae_core.common.errors import SkeletonError
 from tests.support import FIXTURES
 
 BEAT = FIXTURES / "beat_scott" / "2_scott_0_1_1.bvh"

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from ddcccae_core.model import cca_correlation
+from ddcccae_core.research.model import cca_correlation
 
 
 def _reference(h1: np.ndarray, h2: np.ndarray, ridge: float) -> float:

@@ -7,8 +7,9 @@ import warnings
 import numpy as np
 import pytest
 
-from ddcccae_core import dataset, skeleton
-from ddcccae_core.errors import DatasetError, GestureError
+from ddcccae_core.research import dataset
+from ddcccae_core.motion import skeleton
+from ddcccae_core.common.errors import DatasetError, GestureError
 from tests.support import FIXTURES
 
 BEAT = FIXTURES / "beat_scott"
@@ -148,7 +149,7 @@ def test_load_take_names_the_bad_file(tmp_path):
 def test_audio_and_motion_of_different_lengths_are_trimmed_and_reported(tmp_path):
     # the capture cut to its first 30 s (450 frames at 15 fps) against the whole 64 s of audio
     from dataclasses import replace
-    from ddcccae_core import bvh
+    from ddcccae_core.motion import bvh
     full = bvh.read_bvh(BVH)
     short = tmp_path / "short.bvh"
     bvh.write_bvh(short, replace(full, motion=full.motion[:450]))

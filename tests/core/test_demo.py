@@ -8,7 +8,7 @@ import subprocess
 
 import pytest
 
-from ddcccae_core import bvh
+from ddcccae_core.motion import bvh
 from tests.support import ROOT
 
 
@@ -50,7 +50,7 @@ def test_demo_writes_the_blend_the_video_the_bvh_and_a_contact_sheet(demo):
 
 
 def test_contact_sheet_shows_one_frame_a_second(demo):
-    from ddcccae_core import video
+    from ddcccae_core.study import video
 
     folder, _ = demo
     sheet = video.probe(folder / "contact_sheet.png")["video"]

@@ -6,8 +6,8 @@ import json
 import numpy as np
 import pytest
 
-from ddcccae_core import audio, features
-from ddcccae_core.errors import AudioError, FeatureError, GestureError
+from ddcccae_core.speech import audio, features
+from ddcccae_core.common.errors import AudioError, FeatureError, GestureError
 from tests.support import FIXTURES
 
 SPEECH = FIXTURES / "speech" / "arctic_a0007.wav"            # 16 kHz, exactly 4.000 s

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from ddcccae_core.errors import OutputError
-from ddcccae_core.files import write_text, atomic_path, check_output_dir, check_output_path, write_npy, writing
+from ddcccae_core.common.errors import OutputError
+from ddcccae_core.common.files import write_text, atomic_path, check_output_dir, check_output_path, write_npy, writing
 
 
 def test_write_npy_writes_exactly_the_given_path(tmp_path):

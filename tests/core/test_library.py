@@ -8,9 +8,11 @@ import zipfile
 import numpy as np
 import pytest
 
-from ddcccae_core import bvh, cli, library, skeleton
-from ddcccae_core.errors import GestureError, LibraryError, OutputError
-from ddcccae_core.skeleton import JOINT_INDEX, JOINTS
+from ddcccae_core.motion import bvh, skeleton
+from ddcccae_core import cli
+from ddcccae_core.matching import library
+from ddcccae_core.common.errors import GestureError, LibraryError, OutputError
+from ddcccae_core.motion.skeleton import JOINT_INDEX, JOINTS
 from tests.rounding import U32
 from tests.support import FIXTURES
 
@@ -591,7 +593,7 @@ def test_speech_beside_a_source_is_stored_and_version_1_still_loads(tmp_path, ca
     has = lib.speech_frames()
     assert lib.speech.shape == (lib.n_frames, 39) and has.sum() == 2 * 1275
     # the clip's own speech, row for row: the take's MFCC, and its mirror keeps it
-    from ddcccae_core import audio, features
+    from ddcccae_core.speech import audio, features
     x, sr = audio.load_audio(BEAT.with_suffix(".wav"))
     m = features.mfcc(x, sr)
     np.testing.assert_array_equal(lib.speech[:len(m)][:1275], m[:1275])

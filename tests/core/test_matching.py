@@ -5,9 +5,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from ddcccae_core import audio, cli, dataset, evaluate, library, matching, metrics, runtime, vad
-from ddcccae_core.errors import GestureError, LibraryError
-from ddcccae_core.skeleton import JOINT_INDEX, N_JOINTS
+from ddcccae_core.speech import audio, vad
+from ddcccae_core import cli, matching
+from ddcccae_core.research import dataset, evaluate, metrics
+from ddcccae_core.matching import library
+from ddcccae_core.model import runtime
+from ddcccae_core.common.errors import GestureError, LibraryError
+from ddcccae_core.motion.skeleton import JOINT_INDEX, N_JOINTS
 from tests.support import FIXTURES, ROOT
 
 BEAT = FIXTURES / "beat_scott"
@@ -444,7 +448,7 @@ def soundfile_write(path, x, sr):
 
 
 def test_speech_weight_needs_a_library_with_speech_and_the_inputs_mfcc(model, kittens, split):
-    from ddcccae_core import features
+    from ddcccae_core.speech import features
 
     train, valid = split
     speechless = matching.MatchOptions(speech_weight=0.5)

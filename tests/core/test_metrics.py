@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from sklearn.cross_decomposition import CCA
 
-from ddcccae_core import metrics
-from ddcccae_core.errors import FeatureError, GestureError
+from ddcccae_core.research import metrics
+from ddcccae_core.common.errors import FeatureError, GestureError
 from tests.support import FIXTURES
 
 FPS = 20.0
@@ -192,7 +192,7 @@ def test_acceleration_values_of_a_parabola():
 
 def test_reduction_of_a_real_stacked_waveform_matches_the_exact_svd():
     # Raw waveform frames have a nearly flat spectrum, the hard case for a fast subspace method.
-    from ddcccae_core import audio, features
+    from ddcccae_core.speech import audio, features
     from tests.support import FIXTURES
     samples, sr = audio.load_audio(FIXTURES / "beat_scott" / "2_scott_0_1_1.wav")
     wave = features.waveform_frames(samples[: 30 * sr], sr)               # 30 s, (599, 500)
@@ -220,7 +220,7 @@ def _genea(pred, target, std):
 
 
 def test_measures_on_real_capture():
-    from ddcccae_core import bvh
+    from ddcccae_core.motion import bvh
     from tests.support import FIXTURES
     motion = bvh.upper_body_positions(bvh.read_bvh(FIXTURES / "beat_scott" / "2_scott_0_1_1.bvh"))
     std = np.maximum(motion.std(axis=0), 1e-3)
@@ -240,7 +240,7 @@ def test_measures_on_real_capture():
 
 
 def test_wrist_amplitude_is_size_free_and_scales_with_the_motion():
-    from ddcccae_core import bvh as bvh_io
+    from ddcccae_core.motion import bvh as bvh_io
 
     take = bvh_io.upper_body_positions(bvh_io.read_bvh(FIXTURES / "beat_scott" / "2_scott_0_1_1.bvh")).astype(np.float64)
     a = metrics.wrist_amplitude(take)

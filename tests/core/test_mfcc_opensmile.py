@@ -13,7 +13,7 @@ import pytest
 import soundfile as sf
 from scipy.signal import resample_poly
 
-from ddcccae_core import audio, features
+from ddcccae_core.speech import audio, features
 from tests.support import FIXTURES
 
 CONFIG = FIXTURES / "opensmile" / "mfcc" / "MFCC12_E_D_A_pyapi.conf"

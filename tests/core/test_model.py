@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from ddcccae_core.errors import ModelFileError
-from ddcccae_core.model import (MLP, AutoencoderConfig, GestureModel, ModelConfig, PostFilterConfig, mlp_arrays,
-                                predict_sequence)
+from ddcccae_core.common.errors import ModelFileError
+from ddcccae_core.research.model import MLP, AutoencoderConfig, GestureModel, ModelConfig, PostFilterConfig, mlp_arrays, predict_sequence
 from tests.rounding import U32, gamma
 
 SMALL = dict(speech_ae=AutoencoderConfig(hidden=(48, 24), embed=8), motion_ae=AutoencoderConfig(hidden=(40,), embed=6),

@@ -11,8 +11,10 @@ from urllib.parse import urlparse
 import pytest
 from playwright.sync_api import expect, sync_playwright
 
-from ddcccae_core import rating_page, ratings, stimuli, video
-from ddcccae_core.errors import GestureError
+from ddcccae_core.study import rating_page, video
+from ddcccae_core.research import ratings
+from ddcccae_core import study as stimuli
+from ddcccae_core.common.errors import GestureError
 from tests.support import FIXTURES, GENEA2020_FBX, ROOT
 
 WAV = FIXTURES / "beat_scott" / "2_scott_0_1_1.wav"

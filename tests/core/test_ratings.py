@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from ddcccae_core import ratings
-from ddcccae_core.errors import GestureError
-from ddcccae_core.stimuli import KEY_FORMAT
+from ddcccae_core.research import ratings
+from ddcccae_core.common.errors import GestureError
+from ddcccae_core.study import KEY_FORMAT
 from tests.support import ROOT
 
 CONDITIONS = ["N", "M", "SB", "MP"]
@@ -265,7 +265,7 @@ def test_bad_files_on_the_command_line(tmp_path):
 
 
 def test_the_analysis_reports_the_keys_leakage(tmp_path):
-    from ddcccae_core import stimuli
+    from ddcccae_core import study as stimuli
 
     plan_key = stimuli.expand(stimuli.load_plan(ROOT / "presets" / "stimuli" / "example.toml")).key
     notes = ratings.leakage_notes(plan_key)

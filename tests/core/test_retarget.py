@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from ddcccae_core import bvh as bvh_mod
-from ddcccae_core import retarget
-from ddcccae_core.errors import BoneMapError, SkeletonError
-from ddcccae_core.skeleton import JOINT_INDEX, JOINTS
+from ddcccae_core.motion import bvh as bvh_mod
+from ddcccae_core.motion import retarget
+from ddcccae_core.common.errors import BoneMapError, SkeletonError
+from ddcccae_core.motion.skeleton import JOINT_INDEX, JOINTS
 from tests.support import FIXTURES
 
 # Model space (X left, Y up, Z forward) -> Blender's usual armature space (Z up, facing -Y).

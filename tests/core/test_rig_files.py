@@ -1,4 +1,4 @@
-"""Rig and scene file checks (ddcccae_core/rig_files.py): real files pass, broken ones are one
+"""Rig and scene file checks (ddcccae_core/motion/rig_files.py): real files pass, broken ones are one
 error naming the file, and a hostile FBX is refused from its structure in milliseconds."""
 
 import os
@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from ddcccae_core import rig_files
+from ddcccae_core.motion import rig_files
 from tests.support import FIXTURES, GENEA2020_FBX
 
 GLTF = FIXTURES / "rigs" / "genea2023_model" / "GENEA_Model.gltf"

@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from ddcccae_core import audio, export, features, runtime
-from ddcccae_core.errors import AudioError, FeatureError, GestureError, ModelFileError
-from ddcccae_core.model import AutoencoderConfig, GestureModel, ModelConfig, PostFilterConfig, predict_sequence
+from ddcccae_core.speech import audio, features
+from ddcccae_core.research import export
+from ddcccae_core.model import runtime
+from ddcccae_core.common.errors import AudioError, FeatureError, GestureError, ModelFileError
+from ddcccae_core.research.model import AutoencoderConfig, GestureModel, ModelConfig, PostFilterConfig, predict_sequence
 from tests.rounding import U32, gamma
 from tests.support import FIXTURES
 

@@ -59,7 +59,7 @@ def test_a_hostile_rig_is_refused_before_any_import(tmp_path):
     import os
     import struct
 
-    from ddcccae_core import rig_files
+    from ddcccae_core.motion import rig_files
 
     evil = tmp_path / "evil.fbx"
     evil.write_bytes(rig_files.FBX_MAGIC + struct.pack("<I", 7400) + os.urandom(3000))

@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from ddcccae_core import bvh, skeleton
-from ddcccae_core.errors import SkeletonError
+from ddcccae_core.motion import bvh, skeleton
+from ddcccae_core.common.errors import SkeletonError
 from tests.support import FIXTURES
 
 TRINITY = FIXTURES / "trinity" / "gesticulator_output_trinity_skeleton.bvh"

@@ -1,4 +1,4 @@
-"""ddcccae_core.slurm (the array job script and its option checks) and files.Claim (the
+"""ddcccae_core.study.slurm (the array job script and its option checks) and files.Claim (the
 per-job claims two runs of one shard share); the real cluster is the slurm tier's."""
 
 import subprocess
@@ -7,8 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from ddcccae_core import files, slurm, stimuli
-from ddcccae_core.errors import RangeError
+from ddcccae_core.common import files
+from ddcccae_core.study import slurm
+from ddcccae_core import study as stimuli
+from ddcccae_core.common.errors import RangeError
 
 
 @pytest.mark.parametrize("text, expected", [

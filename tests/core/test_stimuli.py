@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import soundfile
 
-from ddcccae_core import stimuli
-from ddcccae_core.errors import GestureError
-from ddcccae_core.stimuli import StudyError
+from ddcccae_core import study as stimuli
+from ddcccae_core.common.errors import GestureError
+from ddcccae_core.study import StudyError
 from tests.support import FIXTURES, GENEA2020_FBX, ROOT
 
 WAV = FIXTURES / "beat_scott" / "2_scott_0_1_1.wav"  # 64.1 s
@@ -27,8 +27,9 @@ def model_dir(tmp_path_factory):
     """A real (tiny, randomly initialised) exported model folder for model conditions."""
     import torch
 
-    from ddcccae_core import export, features
-    from ddcccae_core.model import AutoencoderConfig, GestureModel, ModelConfig, PostFilterConfig
+    from ddcccae_core.research import export
+    from ddcccae_core.speech import features
+    from ddcccae_core.research.model import AutoencoderConfig, GestureModel, ModelConfig, PostFilterConfig
 
     torch.manual_seed(0)
     small = dict(speech_ae=AutoencoderConfig(hidden=(16,), embed=8), motion_ae=AutoencoderConfig(hidden=(16,), embed=8),
@@ -175,7 +176,8 @@ model = "{model_dir}"
 
 
 def test_job_positions_cut_every_kind_of_motion_source_to_the_video(study):
-    from ddcccae_core import audio, bvh
+    from ddcccae_core.speech import audio
+    from ddcccae_core.motion import bvh
 
     by = {(s["segment"], s["condition"]): vid for vid, s in study.key["stimuli"].items() if not s["attention_check"]}
     job = {j["id"]: j for j in study.jobs}
@@ -340,7 +342,7 @@ def test_audio_length_without_soundfile_reads_the_wav_header():
 
 def test_stimuli_and_rating_page_run_inside_blender():
     for name in ("stimuli", "rating_page"):
-        tree = ast.parse((ROOT / "ddcccae_core" / f"{name}.py").read_text())
+        tree = ast.parse((ROOT / "ddcccae_core" / "study" / ("__init__.py" if name == "stimuli" else f"{name}.py")).read_text())
         top = {(n.module if isinstance(n, ast.ImportFrom) and n.level == 0 else
                 n.names[0].name if isinstance(n, ast.Import) else None) for n in tree.body}
         third_party = {m.split(".")[0] for m in top if m} - set(sys.stdlib_module_names) - {"__future__"}

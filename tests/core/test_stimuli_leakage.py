@@ -7,8 +7,11 @@ import shutil
 import numpy as np
 import pytest
 
-from ddcccae_core import bvh, library, metrics, stimuli
-from ddcccae_core.errors import StudyError
+from ddcccae_core.motion import bvh
+from ddcccae_core.matching import library
+from ddcccae_core.research import metrics
+from ddcccae_core import study as stimuli
+from ddcccae_core.common.errors import StudyError
 from tests.support import FIXTURES, GENEA2020_FBX, ROOT
 
 WAV = FIXTURES / "beat_scott" / "2_scott_0_1_1.wav"

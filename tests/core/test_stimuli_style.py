@@ -4,8 +4,9 @@ optionally a library, so one study compares model, matched, natural motion and t
 import numpy as np
 import pytest
 
-from ddcccae_core import library, stimuli
-from ddcccae_core.errors import StudyError
+from ddcccae_core.matching import library
+from ddcccae_core import study as stimuli
+from ddcccae_core.common.errors import StudyError
 from tests.support import FIXTURES, GENEA2020_FBX, ROOT
 
 WAV = FIXTURES / "beat_scott" / "2_scott_0_1_1.wav"

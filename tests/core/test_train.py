@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from ddcccae_core import audio, export, features, runtime, train
-from ddcccae_core.errors import ModelFileError
+from ddcccae_core.speech import audio, features
+from ddcccae_core.research import export, train
+from ddcccae_core.model import runtime
+from ddcccae_core.common.errors import ModelFileError
 from tests.support import FIXTURES, ROOT
 
 DATA = FIXTURES / "beat_scott"
@@ -170,7 +172,7 @@ def test_command_line_errors_are_one_line(tmp_path, capsys):
 
 
 def test_trained_embedding_becomes_a_table1_row(tiny_run, tmp_path):
-    from ddcccae_core import analysis, dataset, evaluate
+    from ddcccae_core.research import analysis, dataset, evaluate
 
     _, ckpt = tiny_run
     model = runtime.load_model(export.export_model(ckpt, tmp_path / "model"))
@@ -186,7 +188,7 @@ def test_trained_embedding_becomes_a_table1_row(tiny_run, tmp_path):
 
 
 def test_a_corpus_too_short_for_a_validation_part_still_trains(tmp_path):
-    from ddcccae_core import dataset
+    from ddcccae_core.research import dataset
 
     take = dataset.load_corpus(DATA, kind="wave")[0]
     short = take.part(0, 600, "first-30s")  # < 2 x 25 s: stays whole in training, nothing held out
@@ -228,7 +230,7 @@ def test_paper_preset_trains_from_the_genea_2020_release_layout(tmp_path):
 
 
 def test_the_training_manifest_of_a_model_exported_before_it_existed_is_derived_the_same():
-    from ddcccae_core import dataset
+    from ddcccae_core.research import dataset
 
     take = dataset.load_corpus(DATA, kind="mfcc")[0]
     parts, held_out = dataset.split_take(take, 25.0)

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import soundfile
 
-from ddcccae_core import audio, dataset, features, vad
+from ddcccae_core.speech import audio, features, vad
+from ddcccae_core.research import dataset
 from tests.support import FIXTURES
 
 BEAT = FIXTURES / "beat_scott"

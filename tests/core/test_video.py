@@ -1,4 +1,4 @@
-"""A contact sheet of a video (ddcccae_core.video.contact_sheet): one tile a second, in order,
+"""A contact sheet of a video (ddcccae_core.study.video.contact_sheet): one tile a second, in order,
 written atomically; bad options and inputs get one clear error and leave the PNG as it was."""
 
 import shutil
@@ -7,8 +7,8 @@ import subprocess
 import numpy as np
 import pytest
 
-from ddcccae_core import video
-from ddcccae_core.errors import OutputError
+from ddcccae_core.study import video
+from ddcccae_core.common.errors import OutputError
 
 FFMPEG = shutil.which("ffmpeg")
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import pytest
 
-from ddcccae_core import stimuli
+from ddcccae_core import study as stimuli
 from tests.slurm.plan import PLAN
 from tests.support import ROOT
 
