@@ -36,6 +36,7 @@ import numpy as np
 from ..speech import features
 from ..common import limits
 from ..common.errors import FeatureError, ModelFileError
+from .. import DEFAULT_MODEL_DIR
 from ..motion.skeleton import JOINTS, N_JOINTS
 
 FORMAT = "ddcccae-gestures-model"
@@ -44,7 +45,6 @@ MODEL_JSON = "model.json"
 WEIGHTS_NPZ = "weights.npz"
 FPS = 20.0
 MOTION_DIM = 3 * N_JOINTS  # 135
-from .. import DEFAULT_MODEL_DIR
 
 # Which networks each system runs, in order (model.json "system").
 CHAINS = {

@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..common.errors import SkeletonError
+from .. import DATA_DIR
+from ..common.errors import FeatureError, SkeletonError
 
 _FINGERS = ("Thumb", "Index", "Middle", "Ring", "Pinky")
 
@@ -75,7 +76,6 @@ MIRROR: np.ndarray = np.array([JOINT_INDEX[_mirror_name(n)] for n in JOINTS], dt
 #: Axis flipped by left/right mirroring in BVH/model space (X points to the character's left).
 MIRROR_AXIS = 0
 
-from .. import DATA_DIR
 
 
 def mirror_positions(positions: np.ndarray) -> np.ndarray:
@@ -112,3 +112,20 @@ def joint_indices(names: list[str] | tuple[str, ...]) -> np.ndarray:
 def trinity_skeleton_path() -> Path:
     """Path of the bundled Trinity skeleton BVH (57 joints, rest offsets in cm)."""
     return DATA_DIR / "trinity_skeleton.bvh"
+
+
+#: The two joints whose speed :func:`wrist_speed` adds (the matching's activity measure and
+#: the evaluation's).
+WRIST_JOINTS = ("RightHand", "LeftHand")
+
+
+def wrist_speed(positions) -> np.ndarray:
+    """``(T-1,)`` speed of both wrists, the two wrists' speeds added, cm per frame (positions
+    ``(T, 45, 3)`` model space, cm, T >= 2): the BEAT speaker's is 5.5 while he talks."""
+    p = np.asarray(positions, dtype=np.float64)
+    if p.ndim != 3 or p.shape[1:] != (N_JOINTS, 3) or p.shape[0] < 2:
+        raise FeatureError(f"positions: expected shape (T >= 2, {N_JOINTS}, 3), got {p.shape}")
+    if not np.isfinite(p).all():
+        raise FeatureError(f"positions: non-finite position (NaN/Inf) at frame {int(np.argwhere(~np.isfinite(p))[0, 0])}")
+    w = p[:, [JOINT_INDEX[j] for j in WRIST_JOINTS]]
+    return np.sqrt((np.diff(w, axis=0) ** 2).sum(axis=2)).sum(axis=1)

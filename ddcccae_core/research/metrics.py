@@ -24,7 +24,7 @@ import numpy as np
 
 from ..common.errors import FeatureError
 from ..speech import vad
-from ..motion.skeleton import JOINT_INDEX
+from ..motion.skeleton import JOINT_INDEX, WRIST_JOINTS, wrist_speed  # noqa: F401 (wrist_speed: a measure here too)
 
 #: Default local-CCA segment length in frames (10 s at 20 fps).
 LOCAL_CCA_SEGMENT = 200
@@ -342,7 +342,6 @@ def hellinger(hist_a, hist_b) -> float:
 #: Joints whose per-axis spread :func:`wrist_amplitude` measures, and the two that give the
 #: shoulder width (the upper-arm joints: Trinity's ``*Shoulder`` joints are the clavicles'
 #: roots and sit together on the spine).
-WRIST_JOINTS = ("RightHand", "LeftHand")
 SHOULDER_JOINTS = ("RightArm", "LeftArm")
 
 
@@ -378,12 +377,6 @@ PAUSE_MIN_S = 1.0
 ENVELOPE_S = 0.5
 
 
-def wrist_speed(positions) -> np.ndarray:
-    """``(T-1,)`` speed of both wrists, the two wrists' speeds added, cm per frame (positions
-    ``(T, 45, 3)``, cm): the BEAT speaker's is 5.5 while he talks."""
-    p = _as_positions("positions", positions, min_frames=2)
-    w = p[:, [JOINT_INDEX[j] for j in WRIST_JOINTS]].astype(np.float64)
-    return np.sqrt((np.diff(w, axis=0) ** 2).sum(axis=2)).sum(axis=1)
 
 
 def longest_still(positions, moving, *, threshold: float = 1e-3) -> int:

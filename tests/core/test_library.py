@@ -11,6 +11,8 @@ import pytest
 from ddcccae_core.motion import bvh, skeleton
 from ddcccae_core import cli
 from ddcccae_core.matching import library
+from ddcccae_core.matching.library import data, npz, sources
+from ddcccae_core.motion import proportions
 from ddcccae_core.common.errors import GestureError, LibraryError, OutputError
 from ddcccae_core.motion.skeleton import JOINT_INDEX, JOINTS
 from tests.rounding import U32
@@ -46,9 +48,9 @@ def _rewrite(src, dst, *, manifest=None, arrays=None, drop=()):
             if name in drop:
                 continue
             if name == "manifest" and manifest is not None:
-                data = library._npy_bytes(np.frombuffer(json.dumps(manifest).encode(), dtype=np.uint8))
+                data = npz._npy_bytes(np.frombuffer(json.dumps(manifest).encode(), dtype=np.uint8))
             elif arrays and name in arrays:
-                data = library._npy_bytes(arrays[name])
+                data = npz._npy_bytes(arrays[name])
             else:
                 data = zin.read(info)
             zout.writestr(info.filename, data)
@@ -102,7 +104,7 @@ def test_save_load_round_trip_is_exact_and_deterministic(mixed, tmp_path):
         assert got.dtype == want.dtype and np.array_equal(got, want), name
     assert back.manifest == mixed.manifest
     with zipfile.ZipFile(a) as zf:
-        assert sorted(zf.namelist()) == sorted(f"{n}.npy" for n in library._ARRAYS if n != "speech")
+        assert sorted(zf.namelist()) == sorted(f"{n}.npy" for n in data._ARRAYS if n != "speech")
     with np.load(a, allow_pickle=False) as npz:  # plain arrays any numpy reads
         assert npz["positions"].dtype == np.float32 and npz["manifest"].dtype == np.uint8
         assert json.loads(npz["manifest"].tobytes())["format"] == library.FORMAT
@@ -150,7 +152,7 @@ def test_mirror_doubles_the_clips_and_really_mirrors(mixed):
 
 def test_reproportioning_keeps_directions_and_sets_the_reference_lengths(mixed):
     beat = bvh.upper_body_positions(bvh.read_bvh(BEAT))
-    beat_lengths = library.bone_lengths(beat)
+    beat_lengths = proportions.bone_lengths(beat)
     # One side measures the float32 positions, the other the positions before that rounding:
     # each bone end differs by at most U32·|position|, then the length is cast to float32.
     # (A 3.9 cm bone far from the Hips differs by 0.8e-6 of its length.)
@@ -159,10 +161,10 @@ def test_reproportioning_keeps_directions_and_sets_the_reference_lengths(mixed):
     raw, mask, _ = library.source_positions(PYMO)
     clip = mixed.clip(2).astype(np.float64)
     carried = _idx(PYMO_CARRIED)
-    got = library.bone_lengths(clip)[carried]
+    got = proportions.bone_lengths(clip)[carried]
     assert np.allclose(got, mixed.bone_lengths[carried], rtol=1e-4)
     # PyMO is in inches with a short arm: its forearm really changed length
-    pymo_forearm = library.bone_lengths(np.nan_to_num(raw))[JOINT_INDEX["LeftHand"]]
+    pymo_forearm = proportions.bone_lengths(np.nan_to_num(raw))[JOINT_INDEX["LeftHand"]]
     assert abs(pymo_forearm - mixed.bone_lengths[JOINT_INDEX["LeftHand"]]) > 10
     # bone directions of the carried chain (Spine, arms) are the source's
     for j in _idx(["Spine"] + [f"{s}{k}" for s in ("Right", "Left") for k in ("Arm", "ForeArm", "Hand")]):
@@ -225,11 +227,11 @@ def test_metres_are_taken_to_centimetres(beat_positions):
 
 def test_mixed_libraries_share_one_body_whatever_the_order():
     lib = library.build([PYMO, BEAT])
-    pymo_lengths = library.bone_lengths(np.nan_to_num(library.source_positions(PYMO)[0]))
+    pymo_lengths = proportions.bone_lengths(np.nan_to_num(library.source_positions(PYMO)[0]))
     arm = _idx(["LeftArm", "LeftForeArm", "LeftHand"])
     assert np.allclose(lib.bone_lengths[arm], pymo_lengths[arm], rtol=1e-5)
     beat_in_lib = lib.clip(1).astype(np.float64)
-    assert np.allclose(library.bone_lengths(beat_in_lib)[arm], lib.bone_lengths[arm], rtol=1e-4)
+    assert np.allclose(proportions.bone_lengths(beat_in_lib)[arm], lib.bone_lengths[arm], rtol=1e-4)
 
 
 def test_joint_map_by_name_and_unknown_name():
@@ -414,8 +416,8 @@ def test_a_file_cannot_make_the_loader_allocate_what_its_manifest_does_not_say(m
         for info in zin.infolist():
             zout.writestr(info.filename, forged if info.filename == "positions.npy" else zin.read(info))
     read = []
-    real = library._read_member
-    monkeypatch.setattr(library, "_read_member", lambda zf, name: read.append(name) or real(zf, name))
+    real = npz._read_member
+    monkeypatch.setattr(npz, "_read_member", lambda zf, name: read.append(name) or real(zf, name))
     with pytest.raises(LibraryError, match=f"{path}: array 'positions' .*\\(1000000000, 45, 3\\)"):
         library.load(path)
     assert read == ["manifest"]
@@ -460,7 +462,7 @@ def test_a_failed_save_leaves_the_old_file_as_it_was(mixed, tmp_path, monkeypatc
     def boom(array):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(library, "_write_npy", lambda fh, array: boom(array))
+    monkeypatch.setattr(npz, "_write_npy", lambda fh, array: boom(array))
     with pytest.raises(OutputError, match="No space left"):
         library.save(mixed, out)
     assert out.read_bytes() == b"the user's old library"
@@ -529,7 +531,7 @@ def test_cli_info_on_a_bad_file_is_one_line(tmp_path, capsys):
 
 
 def test_options_are_checked_before_any_file_is_read(monkeypatch, beat_positions):
-    monkeypatch.setattr(library, "source_positions", lambda *a, **k: pytest.fail("read a source"))
+    monkeypatch.setattr(sources, "source_positions", lambda *a, **k: pytest.fail("read a source"))
     with pytest.raises(LibraryError, match="no joint map named"):
         library.build([BEAT], joint_map="nope")
     with pytest.raises(LibraryError, match="more than the 4000"):
@@ -542,7 +544,7 @@ def test_the_library_does_not_change_the_callers_arrays(beat_positions):
     clip = beat_positions.copy()
     lib = library.MotionLibrary(clip, np.array([0, len(clip)]), np.ones(45, dtype=bool), {})
     assert clip.flags.writeable and not lib.positions.flags.writeable
-    assert np.allclose(lib.bone_lengths, library.bone_lengths(clip))
+    assert np.allclose(lib.bone_lengths, proportions.bone_lengths(clip))
     with pytest.raises(LibraryError, match="int64"):
         library.MotionLibrary(clip, np.array([0, len(clip)], dtype=np.int32), np.ones(45, dtype=bool), {})
     with pytest.raises(LibraryError, match="strictly"):

@@ -8,7 +8,7 @@ import pytest
 from ddcccae_core.speech import audio, vad
 from ddcccae_core import cli, matching
 from ddcccae_core.research import dataset, evaluate, metrics
-from ddcccae_core.matching import library
+from ddcccae_core.matching import blend, generation, library, query
 from ddcccae_core.model import runtime
 from ddcccae_core.common.errors import GestureError, LibraryError
 from ddcccae_core.motion.skeleton import JOINT_INDEX, N_JOINTS
@@ -77,9 +77,9 @@ def test_chunked_matching_equals_one_pass(model, bundled, kittens, monkeypatch):
         assert (job.path == ref.path).mean() >= 0.9, chunk
     # Given the same model output, the search works in fixed blocks of decisions whatever the
     # chunk (jitter from default_rng([seed, block])): bit-identical on every machine.
-    whole, embedding = runtime.Generation, matching._predicted_embedding
+    whole, embedding = runtime.Generation, query._predicted_embedding
     monkeypatch.setattr(runtime, "Generation", lambda m, speech, chunk_frames: whole(m, speech, chunk_frames=100_000))
-    monkeypatch.setattr(matching, "_predicted_embedding", lambda m, speech, chunk: embedding(m, speech, 100_000))
+    monkeypatch.setattr(generation, "_predicted_embedding", lambda m, speech, chunk: embedding(m, speech, 100_000))
     for chunk in (16, 333):
         job = matching.make_generation(model, kittens, library=bundled, chunk_frames=chunk)
         assert np.array_equal(matching.run(job), one)
@@ -130,7 +130,7 @@ def test_the_limiter_catches_a_jump_without_lasting_drift():
     target = np.zeros((40, N_JOINTS, 3))
     target[20:] = 50.0                                        # a 50 cm pop
     vmax = np.full(N_JOINTS, 10.0)
-    out = matching._limit_speed(target.copy(), vmax)
+    out = blend._limit_speed(target.copy(), vmax)
     assert (_speeds(out) <= 10.0 + 1e-9).all()
     assert np.allclose(out[30:], 50.0) and np.allclose(out[:20], 0.0)
 
@@ -146,7 +146,7 @@ def test_continuation_never_crosses_a_clip_boundary(model, kittens, split):
     lengths = np.minimum(hop, len(out) - np.arange(len(job.path)) * hop)
     ends = job.path + lengths - 1
     assert (clip[job.path] == clip[ends]).all()              # no decision plays across a boundary
-    runs = matching._cut_runs(job._lib, job.path, lengths)
+    runs = blend._cut_runs(job._lib, job.path, lengths)
     assert all(clip[s] == clip[s + n - 1] for s, n in runs)
     assert sum(n for _, n in runs) == len(out)
     # and the library loop blends at every seam instead of playing on
