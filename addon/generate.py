@@ -30,7 +30,8 @@ from ..ddcccae_core import matching
 from ..ddcccae_core.model import runtime
 from ..ddcccae_core.speech import vad
 from ..ddcccae_core.common.errors import AudioError, BoneMapError, GestureError
-from ..ddcccae_core.motion.retarget import model_to_armature, quat_mul, solve
+from ..ddcccae_core.motion.retarget import model_to_armature, solve
+from ..ddcccae_core.motion.rotations import quat_mul
 from . import armature as rig_io
 from . import keyframes, library_files, strip_audio
 

@@ -13,7 +13,7 @@ import numpy as np
 
 import bpy
 
-from ..ddcccae_core.motion import retarget
+from ..ddcccae_core.motion import rotations
 from ..ddcccae_core.common.errors import BoneMapError, GestureError
 from . import armature, compat
 
@@ -33,7 +33,7 @@ def write_rotation_keys(obj: bpy.types.Object, action_name: str, bone_names, fra
         in each bone's own Euler order. Each bone is keyed in its ``rotation_mode``:
         quaternions become ``rotation_quaternion`` (signs made continuous, so interpolation
         takes the short way), ``rotation_euler`` (continuous angles in the bone's order,
-        ``retarget.continuous_euler``) or ``rotation_axis_angle``. Euler input needs every
+        ``rotations.continuous_euler``) or ``rotation_axis_angle``. Euler input needs every
         bone in an Euler mode.
     keep_previous: what happens to the object's current action: ``"NLA"`` pushes it into a
         new NLA track (still playing under the new one for bones the new action does not
@@ -140,16 +140,16 @@ def _bone_channels(bone, rotation: np.ndarray) -> tuple[str, np.ndarray]:
     """(property name, (T, C) values) for one bone from its (T, 3|4) rotations."""
     mode = bone.rotation_mode
     if rotation.shape[1] == 3:
-        if mode not in retarget.EULER_ORDERS:
+        if mode not in rotations.EULER_ORDERS:
             raise GestureError(f"Euler angles given for bone {bone.name!r}, whose rotation mode is "
                                f"{mode}: pass quaternions (T, B, 4) instead")
         return "rotation_euler", rotation
     norms = np.linalg.norm(rotation, axis=1)
     if (norms < 1e-8).any():
         raise GestureError(f"zero quaternion for bone {bone.name!r} at row {int(np.argmax(norms < 1e-8))}")
-    quat = retarget.make_continuous(rotation / norms[:, None])
+    quat = rotations.make_continuous(rotation / norms[:, None])
     if mode == 'QUATERNION':
         return "rotation_quaternion", quat
     if mode == 'AXIS_ANGLE':
-        return "rotation_axis_angle", retarget.quat_to_axis_angle(quat)
-    return "rotation_euler", retarget.continuous_euler(retarget.quat_to_matrix(quat), mode)
+        return "rotation_axis_angle", rotations.quat_to_axis_angle(quat)
+    return "rotation_euler", rotations.continuous_euler(rotations.quat_to_matrix(quat), mode)

@@ -33,7 +33,8 @@ import numpy as np
 from mathutils import Vector
 
 from ..ddcccae_core.study import video
-from ..ddcccae_core.study import LEGACY_QUALITY, StudyError, job_positions
+from ..ddcccae_core.common.errors import StudyError
+from ..ddcccae_core.study import LEGACY_QUALITY, job_positions
 from . import compat, generate, render, strip_audio
 
 FPS_MODEL = 20.0

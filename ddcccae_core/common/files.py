@@ -20,9 +20,11 @@ proved by creating (and removing) a file in the folder: ``os.access`` says yes t
 
 from __future__ import annotations
 
+import json
 import os
 import secrets
 import tempfile
+import tomllib
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -236,3 +238,35 @@ def check_output_dir(path: str | os.PathLike, *, what: str = "--out") -> Path:
                                                   else f"cannot create the folder ({folder} is not writable)"))
     _probe(folder, what, path)
     return path
+
+
+def _read_text(path: Path, what: str, error: type[Exception], kind: str) -> str:
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise error(f"{path}: no such {what}") from None
+    except IsADirectoryError:
+        raise error(f"{path} is a folder, not a {what} ({kind})") from None
+    except OSError as err:
+        raise error(f"{path}: cannot read the {what} ({err.strerror or err})") from None
+    except UnicodeDecodeError as err:
+        raise error(f"{path}: not a UTF-8 text file ({err})") from None
+
+
+def read_toml(path: str | os.PathLike, what: str, error: type[Exception]) -> dict:
+    """A TOML file's data (a plan, a training preset); every problem raises one ``error``
+    (a :class:`GestureError` subclass) naming the file and ``what`` it should be."""
+    path = Path(path)
+    try:
+        return tomllib.loads(_read_text(path, what, error, "TOML"))
+    except tomllib.TOMLDecodeError as err:
+        raise error(f"{path}: not valid TOML ({err})") from None
+
+
+def read_json(path: str | os.PathLike, what: str, error: type[Exception]):
+    """A JSON file's data (a job list, a key, results); like :func:`read_toml`."""
+    path = Path(path)
+    try:
+        return json.loads(_read_text(path, what, error, "JSON"))
+    except json.JSONDecodeError as err:
+        raise error(f"{path}: not valid JSON ({err})") from None

@@ -22,7 +22,8 @@ import numpy as np
 
 from . import bvh as bvh_io
 from ..common.errors import SkeletonError
-from .retarget import RigRest, matrix_to_euler, quat_to_matrix, solve
+from .retarget import RigRest, solve
+from .rotations import matrix_to_euler, quat_to_matrix
 from .skeleton import JOINTS, N_JOINTS
 
 #: BVH channel order (as written in CHANNELS) -> Blender's Euler order string, which names

@@ -46,7 +46,7 @@ from . import dataset, metrics
 from ..speech import features
 from .. import matching
 from ..model import runtime
-from ..common.errors import DatasetError, ModelFileError
+from ..common.errors import DatasetError
 from ..common.files import check_output_dir, write_text
 
 LABELS = {"mfcc": "M_MFCC", "dcccae": "M_DCCCAE", "d-dcccae": "M_D-DCCCAE"}

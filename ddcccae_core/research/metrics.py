@@ -353,7 +353,7 @@ def wrist_amplitude(positions) -> float:
     Dividing by the shoulder width makes bodies of any size (and any units) comparable;
     the evaluation reports it as a ratio to natural motion's (1 = the capture's amplitude).
     """
-    from ..motion.skeleton import JOINT_INDEX, N_JOINTS
+    from ..motion.skeleton import N_JOINTS
 
     p = _as_positions("wrist_amplitude", positions, min_frames=2)
     if p.shape[1] != N_JOINTS:

@@ -45,8 +45,8 @@ import numpy as np
 
 from ..common import limits
 from ..common.errors import StudyError
-from ..common.files import check_output_dir, check_output_path, write_text, writing
-from ..study import KEY_FORMAT, read_json
+from ..common.files import check_output_dir, check_output_path, read_json, write_text, writing
+from ..study import KEY_FORMAT
 
 ALPHA = 0.01           # Table 3's confidence level
 ALPHA_PAIRWISE = 0.05  # family-wise level of the Holm-Bonferroni corrected tests
@@ -75,7 +75,7 @@ class Ratings:
 def load_key(path) -> dict:
     """The study key (``key.json``): ``{"conditions": [...], "stimuli": {id: {...}}}``."""
     path = Path(path)
-    key = read_json(path, "key file (pass the key.json written by `plan` with --key)")
+    key = read_json(path, "key file (pass the key.json written by `plan` with --key)", StudyError)
     if not isinstance(key, dict) or key.get("format") != KEY_FORMAT or not isinstance(key.get("stimuli"), dict):
         raise StudyError(f"{path}: not a study key (format {KEY_FORMAT!r} expected)")
     for vid, info in key["stimuli"].items():
@@ -105,7 +105,7 @@ def load_key(path) -> dict:
 
 
 def _sessions(path: Path) -> list[dict]:
-    data = read_json(path, "results file")
+    data = read_json(path, "results file", StudyError)
     sessions = data if isinstance(data, list) else [data]
     for i, s in enumerate(sessions):
         if not isinstance(s, dict) or not isinstance(s.get("trials"), list):

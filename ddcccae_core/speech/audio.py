@@ -12,6 +12,7 @@ sample rates are integers in Hz.
 from __future__ import annotations
 
 import math
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -185,3 +186,34 @@ def validate_sample_rate(sr, *, what: str = "sample rate") -> int:
             or (isinstance(sr, float) and not sr.is_integer()):
         raise AudioError(f"{what} must be a positive integer in Hz, got {sr!r}")
     return int(sr)
+
+
+def audio_duration(path: Path) -> float:
+    """Length of an audio file in seconds (soundfile if installed, else the WAV header)."""
+    try:
+        import soundfile
+    except ImportError:  # inside Blender: read the RIFF header with the standard library
+        return _wav_duration(path)
+    try:
+        info = soundfile.info(str(path))
+    except (RuntimeError, soundfile.LibsndfileError, TypeError, ValueError) as err:
+        raise AudioError(f"{path}: not a readable audio file ({err})") from None
+    if info.frames <= 0 or info.samplerate <= 0:
+        raise AudioError(f"{path}: audio file has no samples")
+    return info.frames / info.samplerate
+
+def _wav_duration(path: Path) -> float:
+    data = path.read_bytes()
+    if len(data) < 12 or data[:4] != b"RIFF" or data[8:12] != b"WAVE":
+        raise AudioError(f"{path}: not a WAV file (install soundfile to read other formats)")
+    pos, byte_rate, n_data = 12, None, None
+    while pos + 8 <= len(data):
+        chunk, size = data[pos:pos + 4], struct.unpack_from("<I", data, pos + 4)[0]
+        if chunk == b"fmt " and size >= 16:
+            byte_rate = struct.unpack_from("<I", data, pos + 16)[0]
+        elif chunk == b"data":
+            n_data = min(size, len(data) - pos - 8)
+        pos += 8 + size + (size & 1)
+    if not byte_rate or not n_data:
+        raise AudioError(f"{path}: WAV file without a format or data chunk")
+    return n_data / byte_rate

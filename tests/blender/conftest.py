@@ -177,6 +177,7 @@ def core(extension):
     """The installed extension's copy of the core modules the retarget tests use."""
     class Core:
         retarget = extension.module("ddcccae_core.motion.retarget")
+        rotations = extension.module("ddcccae_core.motion.rotations")
         bonemap = extension.module("ddcccae_core.motion.bonemap")
         bvh = extension.module("ddcccae_core.motion.bvh")
         skeleton = extension.module("ddcccae_core.motion.skeleton")

@@ -197,7 +197,6 @@ def _swing_arms(arm, shoulder_names, keys=((1, 0.0), (6, -0.6), (12, 1.3))):
 
 
 def test_mixamo_style_rig_is_framed_on_its_skin_not_its_bones(render, tmp_path):
-    import numpy as np
 
     scene = bpy.context.scene
     arm, mesh = _mixamo_style(scene)

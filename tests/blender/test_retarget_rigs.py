@@ -331,7 +331,7 @@ def test_rest_matrix_equals_blenders_bone_matrix_local(core):
     bpy.ops.object.mode_set(mode='OBJECT')
     worst = 0.0
     for name, head, tail, roll in data:
-        m = core.retarget.rest_matrix(head, tail, roll)
+        m = core.rotations.rest_matrix(head, tail, roll)
         worst = max(worst, np.abs(m - np.array(obj.data.bones[name].matrix_local)).max())
     assert len(data) > 100 and worst < 1e-4  # float32 in Blender; a wrong roll convention is off by O(1)
 

@@ -10,7 +10,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from ddcccae_core.motion import bvh as bvh_mod
-from ddcccae_core.motion import retarget
+from ddcccae_core.motion import retarget, rotations
 from ddcccae_core.common.errors import BoneMapError, SkeletonError
 from ddcccae_core.motion.skeleton import JOINT_INDEX, JOINTS
 from tests.support import FIXTURES
@@ -297,8 +297,8 @@ def test_quaternions_and_eulers_are_continuous_through_full_turns():
         # away from gimbal lock (middle angle within 10 degrees of +-90) the angles move smoothly
         far = np.abs(np.cos(e[1:, "XYZ".index(order[1])])) > np.sin(np.radians(10))
         assert far.mean() > 0.8 and step[far].max() < 20.0, name
-        m = retarget.euler_to_matrix(e, order)
-        np.testing.assert_allclose(m, retarget.quat_to_matrix(q[:, b]), atol=1e-9)
+        m = rotations.euler_to_matrix(e, order)
+        np.testing.assert_allclose(m, rotations.quat_to_matrix(q[:, b]), atol=1e-9)
         kind, values = result.channel(name)
         assert kind == "rotation_euler" and values.shape == (n, 3)
     # the left hand turned three times about the forearm axis (1080 degrees); the forearm
@@ -310,26 +310,26 @@ def test_quaternions_and_eulers_are_continuous_through_full_turns():
     assert 500 < path("LeftHand") < 580 and 500 < path("LeftForeArm") < 700
 
 
-@pytest.mark.parametrize("order", retarget.EULER_ORDERS)
+@pytest.mark.parametrize("order", rotations.EULER_ORDERS)
 def test_euler_conversion_matches_scipy(order):
     e = RNG.uniform(-3, 3, (200, 3))
     e[:, "XYZ".index(order[1])] = RNG.uniform(-1.5, 1.5, 200)
-    m = retarget.euler_to_matrix(e, order)
+    m = rotations.euler_to_matrix(e, order)
     ref = Rotation.from_euler(order.lower(), e[:, ["XYZ".index(c) for c in order]]).as_matrix()
     np.testing.assert_allclose(m, ref, atol=1e-12)
-    back = retarget.matrix_to_euler(m, order)
-    np.testing.assert_allclose(retarget.euler_to_matrix(back, order), m, atol=1e-9)
+    back = rotations.matrix_to_euler(m, order)
+    np.testing.assert_allclose(rotations.euler_to_matrix(back, order), m, atol=1e-9)
     # gimbal lock: middle angle at 90 degrees still round-trips
     e[:, "XYZ".index(order[1])] = np.pi / 2
-    m = retarget.euler_to_matrix(e, order)
-    np.testing.assert_allclose(retarget.euler_to_matrix(retarget.matrix_to_euler(m, order), order), m, atol=1e-6)
+    m = rotations.euler_to_matrix(e, order)
+    np.testing.assert_allclose(rotations.euler_to_matrix(rotations.matrix_to_euler(m, order), order), m, atol=1e-6)
 
 
 def test_quaternion_matrix_round_trip_and_axis_angle_channel():
     q = Rotation.random(500, random_state=3).as_quat()[:, [3, 0, 1, 2]]
-    m = retarget.quat_to_matrix(q)
+    m = rotations.quat_to_matrix(q)
     np.testing.assert_allclose(m, Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_matrix(), atol=1e-12)
-    back = retarget.matrix_to_quat(m)
+    back = rotations.matrix_to_quat(m)
     np.testing.assert_allclose(np.abs(np.einsum("ti,ti->t", back, q)), 1.0, atol=1e-12)
     modes = ["AXIS_ANGLE" if n == "LeftArm" else "QUATERNION" for n in trinity_rig().names]
     rig = trinity_rig(modes=tuple(modes))
@@ -338,10 +338,10 @@ def test_quaternion_matrix_round_trip_and_axis_angle_channel():
     assert kind == "rotation_axis_angle"
     rv = aa[:, :1] * aa[:, 1:]
     np.testing.assert_allclose(Rotation.from_rotvec(rv).as_matrix(),
-                               retarget.quat_to_matrix(result.quaternions[:, rig.index("LeftArm")]), atol=1e-9)
+                               rotations.quat_to_matrix(result.quaternions[:, rig.index("LeftArm")]), atol=1e-9)
     # The rest pose keys as angle 0 about +Y (Blender's default axis), not a NaN axis.
-    np.testing.assert_array_equal(retarget.quat_to_axis_angle(np.array([1.0, 0, 0, 0])), [0, 0, 1, 0])
-    back = retarget.quat_from_axis_angle(aa[:, 1:], aa[:, 0])
+    np.testing.assert_array_equal(rotations.quat_to_axis_angle(np.array([1.0, 0, 0, 0])), [0, 0, 1, 0])
+    back = rotations.quat_from_axis_angle(aa[:, 1:], aa[:, 0])
     np.testing.assert_allclose(np.abs(np.einsum("ti,ti->t", back, result.quaternions[:, rig.index("LeftArm")])), 1.0,
                                atol=1e-12)
 
@@ -427,7 +427,7 @@ def test_bad_rigs_get_one_clear_error():
         retarget.solve(smooth_motion(3), moved, trinity_map(rig))
 
 
-@pytest.mark.parametrize("order", retarget.EULER_ORDERS)
+@pytest.mark.parametrize("order", rotations.EULER_ORDERS)
 def test_euler_stays_continuous_when_the_middle_angle_passes_90_degrees(order):
     t = np.linspace(0, 1, 500)
     mid = "XYZ".index(order[1])
@@ -436,9 +436,9 @@ def test_euler_stays_continuous_when_the_middle_angle_passes_90_degrees(order):
     wobble = np.zeros((500, 3))
     wobble[:, "XYZ".index(order[0])] = 0.3 * np.sin(6 * t)
     m = Rotation.from_rotvec(rotvec).as_matrix() @ Rotation.from_rotvec(wobble).as_matrix()
-    e = retarget.continuous_euler(m[:, None], order)[:, 0]
+    e = rotations.continuous_euler(m[:, None], order)[:, 0]
     assert np.degrees(np.abs(np.diff(e, axis=0))).max() < 10.0
-    np.testing.assert_allclose(retarget.euler_to_matrix(e, order), m, atol=1e-9)
+    np.testing.assert_allclose(rotations.euler_to_matrix(e, order), m, atol=1e-9)
     assert np.degrees(np.ptp(e[:, mid])) > 700  # the middle angle really went round
 
 

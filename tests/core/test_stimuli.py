@@ -12,8 +12,9 @@ import pytest
 import soundfile
 
 from ddcccae_core import study as stimuli
+from ddcccae_core.speech import audio
 from ddcccae_core.common.errors import GestureError
-from ddcccae_core.study import StudyError
+from ddcccae_core.common.errors import StudyError
 from tests.support import FIXTURES, GENEA2020_FBX, ROOT
 
 WAV = FIXTURES / "beat_scott" / "2_scott_0_1_1.wav"  # 64.1 s
@@ -337,7 +338,7 @@ def test_audio_length_without_soundfile_reads_the_wav_header():
     # Inside Blender there is no soundfile: the RIFF reader must agree with libsndfile,
     # also for this float WAV that the standard library's wave module refuses.
     info = soundfile.info(str(WAV))
-    assert stimuli._wav_duration(WAV) == pytest.approx(info.frames / info.samplerate, abs=1e-9)
+    assert audio._wav_duration(WAV) == pytest.approx(info.frames / info.samplerate, abs=1e-9)
 
 
 def test_stimuli_and_rating_page_run_inside_blender():

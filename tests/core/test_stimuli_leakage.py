@@ -4,7 +4,6 @@ searched without it; a model trained on a segment is named; both are recorded in
 import json
 import shutil
 
-import numpy as np
 import pytest
 
 from ddcccae_core.motion import bvh

@@ -4,6 +4,7 @@ optionally a library, so one study compares model, matched, natural motion and t
 import numpy as np
 import pytest
 
+from ddcccae_core.motion.skeleton import JOINTS
 from ddcccae_core.matching import library
 from ddcccae_core import study as stimuli
 from ddcccae_core.common.errors import StudyError
@@ -64,7 +65,7 @@ def test_model_and_matched_conditions_render_different_motion(tmp_path, other_li
     pos = {name: stimuli.job_positions(jobs[name]) for name in ("N", "SB", "SM", "SL")}
     n = round(jobs["SB"]["duration_s"] * 20)
     assert all(p.shape == (n, 45, 3) and np.isfinite(p).all() for p in pos.values())
-    wrist = [library.JOINTS.index(j) for j in ("LeftHand", "RightHand")]
+    wrist = [JOINTS.index(j) for j in ("LeftHand", "RightHand")]
     spread = {k: float(p[:, wrist].std(axis=0).mean()) for k, p in pos.items()}
     # The matched output moves like capture; the model's own output barely moves (the issue's
     # 1/6 - 1/8 of natural amplitude), and the two libraries give two different motions.

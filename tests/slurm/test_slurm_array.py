@@ -15,7 +15,6 @@ Every wait has a timeout; the cluster's daemons go at the end of the session.
 from __future__ import annotations
 
 import datetime as dt
-import os
 import re
 import subprocess
 import sys

@@ -63,3 +63,4 @@ from .data import (
 from .edit import frames_near, mirror_partner, without_frames
 from .npz import load, save
 
+__all__ = ["BUNDLED_LIBRARY", "FORMAT", "FORMAT_VERSION", "FPS", "MAX_FRAMES", "SPEECH_DIMS", "SPEECH_FEATURES", "LibraryCancelled", "MotionLibrary", "audio_beside", "build", "derive_idle", "describe", "find_sources", "frames_near", "from_clips", "load", "map_joints", "mirror_partner", "save", "source_positions", "source_speech", "without_frames"]
