@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Generate Gestures: speech -> model (-> motion matching) -> retarget -> keys in a new Action.
 
-The operator, the batch command line and the tests all call this module (STYLE.md: thin
+The operator, the batch command line and the tests all call this module (docs/architecture.md: thin
 operators, the work in functions with keyword options and ``report=`` / ``progress=``).
 
 Everything that can fail is checked before the scene is touched (options, armature, bone
@@ -16,7 +16,6 @@ and keyed from the strip's first audible frame (or the start-frame override) on.
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,8 +47,6 @@ BONE_SETS = {
 
 #: Choices of ``GenerateOptions.keep_previous`` (what keyframes.write_rotation_keys accepts).
 KEEP_PREVIOUS = ("NLA", "FAKE_USER")
-#: Seeds are numpy seeds: unsigned 32-bit.
-MAX_SEED = 2 ** 32 - 1
 
 
 @dataclass(frozen=True)
@@ -91,13 +88,8 @@ class GenerateOptions:
     def check(self) -> None:
         """GestureError naming the first option of the wrong type or out of range (called
         before anything is read or changed)."""
-        def number(name, lo, hi=None):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise GestureError(f"{name} must be a finite number, got {value!r}")
-            if value < lo or (hi is not None and value > hi):
-                span = f"between {lo:g} and {hi:g}" if hi is not None else f"≥ {lo:g}"
-                raise GestureError(f"{name} must be {span}, got {value:g}")
+        def number(name, lo, hi, *, integer=False):
+            limits.check_number(getattr(self, name), name, lo, hi, integer=integer)
 
         def text(name):
             if not isinstance(getattr(self, name), str):
@@ -105,17 +97,16 @@ class GenerateOptions:
 
         if self.style not in matching.STYLES:
             raise GestureError(f"style must be one of {', '.join(matching.STYLES)}, not {self.style!r}")
-        number("amplitude", 0.0)
+        number("amplitude", limits.AMPLITUDE_MIN, limits.AMPLITUDE_MAX)
         number("variety", 0.0, 1.0)
         number("pause_seconds", limits.PAUSE_SECONDS_MIN, limits.PAUSE_SECONDS_MAX)
         if not isinstance(self.rest, bool):
             raise GestureError(f"rest must be true or false, got {self.rest!r}")
         if self.start_frame is not None:
-            number("start_frame", -1048574, 1048574)  # Blender's frame range (MINAFRAME/MAXFRAME)
+            number("start_frame", limits.START_FRAME_MIN, limits.START_FRAME_MAX)
         if not isinstance(self.smoothing, bool):
             raise GestureError(f"smoothing must be true or false, got {self.smoothing!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:
-            raise GestureError(f"seed must be an integer from 0 to {MAX_SEED}, got {self.seed!r}")
+        number("seed", 0, limits.SEED_MAX, integer=True)
         if self.bones not in BONE_SETS:
             raise GestureError(f"bones must be one of {', '.join(BONE_SETS)}, not {self.bones!r}")
         if self.keep_previous not in KEEP_PREVIOUS:

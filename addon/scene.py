@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..ddcccae_core.common import limits
 from ..ddcccae_core.common.errors import GestureError
 from . import generate, strip_audio
 
@@ -81,7 +82,7 @@ def distinct_seeds(libraries: list[str], seeds: list[int]) -> list[int]:
     for lib, seed in zip(libraries, seeds):
         k = used.get(lib, 0)
         used[lib] = k + 1
-        out.append((int(seed) + k) % (generate.MAX_SEED + 1))
+        out.append((int(seed) + k) % (limits.SEED_MAX + 1))
     return out
 
 

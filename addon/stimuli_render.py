@@ -36,8 +36,9 @@ from ..ddcccae_core.study import video
 from ..ddcccae_core.common.errors import StudyError
 from ..ddcccae_core.study import LEGACY_QUALITY, job_positions
 from . import compat, generate, render, strip_audio
+from ..ddcccae_core.common.limits import MODEL_FPS
 
-FPS_MODEL = 20.0
+FPS_MODEL = MODEL_FPS
 
 
 def _import_character(path: str):

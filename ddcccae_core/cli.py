@@ -260,7 +260,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--library", help="motion library .npz for --style matched (default: the bundled BEAT library)")
     p.add_argument("--variety", default=0.5, type=limits.option("--variety", 0.0, 1.0),
                    help="0..1: 0 favours long continuous clips, 1 frequent cuts (default 0.5)")
-    p.add_argument("--seed", default=0, type=limits.option("--seed", 0, 2**32 - 1, integer=True), help="0..4294967295: the same seed gives the same motion (default 0)")
+    p.add_argument("--seed", default=0, type=limits.option("--seed", 0, limits.SEED_MAX, integer=True), help="0..4294967295: the same seed gives the same motion (default 0)")
     p.add_argument("--no-rest", action="store_true",
                    help="keep gesturing through pauses (default: rest in pauses, --style matched)")
     p.add_argument("--pause-seconds", default=0.7,

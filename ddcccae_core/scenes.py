@@ -195,7 +195,7 @@ def load_scene(path) -> Scene:
             rotation=_triple(path, where, c, "rotation", 3600.0),
             style=style, library=library,
             variety=float(_number(path, where, c, "variety", 0.5, 0.0, 1.0)),
-            seed=int(_number(path, where, c, "seed", 0, 0, 2**32 - 1, integer=True)),
+            seed=int(_number(path, where, c, "seed", 0, 0, limits.SEED_MAX, integer=True)),
             amplitude=float(_number(path, where, c, "amplitude", 1.0, limits.AMPLITUDE_MIN, limits.AMPLITUDE_MAX)),
             rest=c.get("rest", True),
             pause_seconds=float(_number(path, where, c, "pause_seconds", 0.7,

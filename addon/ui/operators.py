@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Operators of the Gestures panel: Generate Gestures, Export BVH, Render Preview.
 
-They are thin (STYLE.md): gather the scene's settings, call the plain functions in
+They are thin (docs/architecture.md): gather the scene's settings, call the plain functions in
 :mod:`generate`, :mod:`render` and :mod:`ddcccae_core.motion.bvh_export`, and turn core errors
 into reports. Generate Gestures runs modal with a timer in the UI (progress bar, status
 text, ESC cancels and leaves the scene as it was) and synchronously in background mode

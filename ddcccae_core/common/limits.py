@@ -17,6 +17,11 @@ import re
 
 from .errors import RangeError
 
+# The model's frame rate (fps): features, motion, libraries and model files all run at it
+# (the paper's 20 fps); every other rate is resampled to it.
+MODEL_FPS = 20.0
+# Seeds (--seed, a scene character's seed, matching): any unsigned 32-bit integer.
+SEED_MAX = 2**32 - 1
 # Frame rates, frames per second: BVH headers, --fps options, render settings.
 FPS_MIN, FPS_MAX = 1.0, 1000.0
 # Frames in one motion, read or produced (1,000,000 = 13.9 h at 20 fps, 2.3 h at 120 fps;

@@ -43,14 +43,12 @@ from .generation import MatchedGeneration, apply_amplitude, generate, make_gener
 from .options import (
     DEFAULT_STYLE,
     FPS,
-    PAUSE_SECONDS_MAX,
-    PAUSE_SECONDS_MIN,
     QUERIES,
     STYLES,
     MatchOptions,
     option_names,
 )
 
-__all__ = ["DEFAULT_STYLE", "FPS", "PAUSE_SECONDS_MAX", "PAUSE_SECONDS_MIN", "QUERIES", "STYLES", "MatchOptions",
+__all__ = ["DEFAULT_STYLE", "FPS", "QUERIES", "STYLES", "MatchOptions",
            "MatchedGeneration", "apply_amplitude", "generate", "library_loop", "make_generation", "option_names",
            "random_selection", "rest_frames", "run"]

@@ -30,10 +30,12 @@ def rest_frames(voice: np.ndarray, pause_seconds: float) -> np.ndarray:
             out[lo:hi] = True
     return out
 
+
 def _window_speed(speed: np.ndarray, first: np.ndarray, last: np.ndarray, window: int) -> np.ndarray:
     """Mean of ``speed`` (N,) over frames ``first .. first + window - 1`` (held at ``last``)."""
     idx = np.minimum(first[:, None] + np.arange(window)[None, :], last[:, None])
     return speed[idx].mean(axis=1)
+
 
 class _Activity:
     """The activity cost and the rest/speech split of every decision.

@@ -27,6 +27,7 @@ def _spring(x0: np.ndarray, v0: np.ndarray, tau: np.ndarray, y: float):
     e = np.exp(-y * t)
     return (x0 + j1 * t) * e, (v0 - y * j1 * t) * e
 
+
 def _render(lib: _Library, runs: list[tuple[int, int]], n_frames: int, halflife: float) -> np.ndarray:
     """Play ``runs`` of library frames one after the other with inertialised cuts.
 
@@ -68,6 +69,7 @@ def _render(lib: _Library, runs: list[tuple[int, int]], n_frames: int, halflife:
         prev_end = start + length - 1
     return _limit_speed(out, lib.vmax).astype(np.float32)
 
+
 def _limit_speed(out: np.ndarray, vmax: np.ndarray) -> np.ndarray:
     """Keep each joint's per-frame step at or below ``vmax`` (cm/frame, ``(45,)``).
 
@@ -98,6 +100,7 @@ def _limit_speed(out: np.ndarray, vmax: np.ndarray) -> np.ndarray:
         t += 1
     return out
 
+
 def _cut_runs(lib: _Library, starts: np.ndarray, lengths: np.ndarray) -> list[tuple[int, int]]:
     """Merge consecutive decisions that continue each other inside one clip into runs ``(start, length)``."""
     runs: list[list[int]] = []
@@ -107,6 +110,7 @@ def _cut_runs(lib: _Library, starts: np.ndarray, lengths: np.ndarray) -> list[tu
         else:
             runs.append([s, n])
     return [(a, b) for a, b in runs]
+
 
 def _valid_starts(lib: _Library, play: int) -> np.ndarray:
     """Frames a decision may start at: ``play`` frames fit before the clip's end."""

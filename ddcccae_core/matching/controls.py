@@ -14,14 +14,17 @@ from .generation import _load_library
 from .options import MatchOptions
 from .query import _check_library
 
+
 #: Frames per window of the random-selection control: the matched default's mean run length
 #: on the BEAT validation part (docs/matching.md), so both controls cut about as often.
 RANDOM_SEGMENT = 30
+
 
 def _check_n(n_frames) -> int:
     if isinstance(n_frames, bool) or not isinstance(n_frames, (int, np.integer)) or not 1 <= n_frames <= 10**8:
         raise GestureError(f"n_frames must be a whole number from 1 to 10**8, got {n_frames!r}")
     return int(n_frames)
+
 
 def random_selection(library, n_frames: int, *, seed: int, segment_frames: int = RANDOM_SEGMENT,
                      halflife: float = MatchOptions.blend_halflife) -> np.ndarray:
@@ -41,6 +44,7 @@ def random_selection(library, n_frames: int, *, seed: int, segment_frames: int =
     picks = starts[rng.integers(0, len(starts), k)]
     lengths = np.minimum(seg, n - np.arange(k) * seg)
     return _render(lib, _cut_runs(lib, picks, lengths), n, halflife)
+
 
 def library_loop(library, n_frames: int, *, halflife: float = MatchOptions.blend_halflife) -> np.ndarray:
     """Evaluation control: the library's gesturing clips (not the idle ones) played in order from

@@ -37,6 +37,7 @@ class _ModelGeneration:
     def __getattr__(self, name):  # progress, done, total_steps, steps_done, result, n_frames
         return getattr(self._job, name)
 
+
 class MatchedGeneration:
     """The 'matched' style, step by step: model chunks, then the features, the search blocks and
     the blend. Same interface as :class:`runtime.Generation`; :attr:`mean_pose` is the library's."""
@@ -175,6 +176,7 @@ class MatchedGeneration:
         self.result = _render(self._lib, _cut_runs(self._lib, path, lengths), self.n_frames, o.blend_halflife)
         self._search = None
 
+
 def _load_library(library):
     if library is None or (isinstance(library, str) and library == ""):
         from . import library as library_module  # the bundled library
@@ -183,6 +185,7 @@ def _load_library(library):
         from . import library as library_module
         return library_module.load(library)
     return library
+
 
 def _check_voice(voice, n_frames: int) -> np.ndarray:
     """The voice activity as ``(n_frames,)`` bool (None: speech throughout)."""
@@ -194,6 +197,7 @@ def _check_voice(voice, n_frames: int) -> np.ndarray:
     if abs(len(v) - n_frames) > 4:  # speech rows and motion frames of one file differ by < 4
         raise GestureError(f"voice has {len(v)} frames, the speech features {n_frames}: not the same audio")
     return vad.fit_frames(v, n_frames)
+
 
 def make_generation(model: runtime.GestureModel, speech: np.ndarray, *, style: str = DEFAULT_STYLE,
                     library=None, options: MatchOptions = MatchOptions(), chunk_frames: int = 2048,
@@ -224,6 +228,7 @@ def make_generation(model: runtime.GestureModel, speech: np.ndarray, *, style: s
     return MatchedGeneration(model, speech, _load_library(library), options, chunk_frames=chunk_frames,
                              voice=voice, mfcc=mfcc, avoid=avoid)
 
+
 def run(job, *, progress: Callable[[float], None] | None = None,
         cancel: Callable[[], bool] | None = None) -> np.ndarray:
     """Step a generation to its end; progress(fraction) after each step, cancel() before each
@@ -237,6 +242,7 @@ def run(job, *, progress: Callable[[float], None] | None = None,
         if finished:
             return job.result
 
+
 def generate(model: runtime.GestureModel, samples: np.ndarray, sr: int, *, style: str = DEFAULT_STYLE,
              library=None, options: MatchOptions = MatchOptions(), chunk_frames: int = 2048,
              progress: Callable[[float], None] | None = None,
@@ -249,6 +255,7 @@ def generate(model: runtime.GestureModel, samples: np.ndarray, sr: int, *, style
     job = make_generation(model, speech, style=style, library=library,
                           options=options, chunk_frames=chunk_frames, voice=voice, mfcc=mfcc)
     return run(job, progress=progress, cancel=cancel)
+
 
 def apply_amplitude(positions: np.ndarray, mean_pose: np.ndarray, amplitude: float) -> np.ndarray:
     """The one amplitude rule: ``mean_pose + amplitude · (positions − mean_pose)``.

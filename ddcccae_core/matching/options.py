@@ -15,13 +15,18 @@ from ..common import limits
 from ..common.errors import GestureError
 from ..model import runtime
 
+
 STYLES = ("matched", "model")
+
 
 DEFAULT_STYLE = "matched"
 
+
 QUERIES = ("motion", "embedding", "both")
 
+
 FPS = runtime.FPS
+
 
 #: Joints whose positions and velocities describe a gesture for the search (arms and head),
 #: with the weight each gets in the costs. Wrists carry a gesture, elbows its shape, the head
@@ -30,40 +35,45 @@ FEATURE_JOINTS: dict[str, float] = {
     "RightHand": 1.0, "LeftHand": 1.0, "RightForeArm": 0.6, "LeftForeArm": 0.6, "Head": 0.3,
 }
 
+
 #: A library without these (joint_mask False) cannot be matched: they are what gestures are.
 REQUIRED_JOINTS = ("RightForeArm", "RightHand", "LeftForeArm", "LeftHand")
 
+
 #: Query-window frames compared, as offsets from the decision frame (the window looks ahead).
 _BLOCK = 64  # decisions per distance block: fixed, so chunking never changes a result
+
 
 #: At most this many library frames are cut targets per decision (a larger library uses every
 #: n-th valid start; its continuations stay exact). 24,000 frames = 20 minutes at 20 fps.
 CUT_TARGETS = 24_000
 
-_SEED_MAX = 2**32 - 1
-
-#: Pause lengths (s) at which the hands may settle (``MatchOptions.pause_seconds``; limits.py).
-PAUSE_SECONDS_MIN, PAUSE_SECONDS_MAX = limits.PAUSE_SECONDS_MIN, limits.PAUSE_SECONDS_MAX
 
 #: Gesture preparation starts this long before the voice, retraction this long after its end
 #: (seconds; docs/matching.md, "Pauses and activity", has the measurement).
 PREPARE_S = 0.2
 
+
 RETRACT_S = 0.2
+
 
 #: Half-life (s) of the blends into and out of rest: a retraction takes longer than a cut.
 REST_HALFLIFE = 0.3
+
 
 #: Share of the activity cost a continuation pays: all of it (measured: a free continuation
 #: keeps playing a clip whose speed no longer fits the voice; docs/matching.md).
 CONTINUE_ACTIVITY = 1.0
 
+
 #: Cost of playing, at a decision, a library frame within ``hop`` frames of what another
 #: character plays at the same decision (``make_generation(avoid=)``): as the reuse cost.
 AVOID_COST = 2.0
 
+
 #: Cost that keeps idle clips out of speech and gestures out of rest.
 _MODE_COST = 1e3
+
 
 @dataclass(frozen=True)
 class MatchOptions:
@@ -128,31 +138,24 @@ class MatchOptions:
 
     def checked(self) -> "MatchOptions":
         """self, after checking every field's type and range (GestureError naming the field)."""
-        v = self.variety
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= float(v) <= 1.0:
-            raise GestureError(f"variety must be a number from 0 to 1, got {v!r}")
-        s = self.seed
-        if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or not 0 <= int(s) <= _SEED_MAX:
-            raise GestureError(f"seed must be a whole number from 0 to {_SEED_MAX}, got {s!r}")
+        limits.check_number(self.variety, "variety", 0.0, 1.0)
+        limits.check_number(self.seed, "seed", 0, limits.SEED_MAX, integer=True)
         if self.query not in QUERIES:
             raise GestureError(f"query must be one of {', '.join(QUERIES)}, got {self.query!r}")
         if not isinstance(self.rest, (bool, np.bool_)):
             raise GestureError(f"rest must be true or false, got {self.rest!r}")
         ints = {"hop": (1, 200), "window": (1, 400), "candidates": (1, 4096), "beam": (1, 1024)}
-        for name, (lo, hi) in ints.items():
-            x = getattr(self, name)
-            if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or not lo <= x <= hi:
-                raise GestureError(f"{name} must be a whole number from {lo} to {hi}, got {x!r}")
         reals = {"embedding_weight": (0.0, 1.0), "shape": (0.0, 1.0), "transition_weight": (0.0, 1e3), "cut_cost_min": (0.0, 1e3),
                  "cut_cost_max": (0.0, 1e3), "reuse_cost": (0.0, 1e3), "reuse_seconds": (0.0, 60.0),
                  "jitter": (0.0, 10.0), "blend_halflife": (0.01, 5.0),
-                 "pause_seconds": (PAUSE_SECONDS_MIN, PAUSE_SECONDS_MAX), "activity_weight": (0.0, 100.0),
+                 "pause_seconds": (limits.PAUSE_SECONDS_MIN, limits.PAUSE_SECONDS_MAX), "activity_weight": (0.0, 100.0),
                  "speech_weight": (0.0, 1.0)}
+        for name, (lo, hi) in ints.items():
+            limits.check_number(getattr(self, name), name, lo, hi, integer=True)
         for name, (lo, hi) in reals.items():
-            x = getattr(self, name)
-            if isinstance(x, bool) or not isinstance(x, (int, float)) or not lo <= float(x) <= hi:
-                raise GestureError(f"{name} must be a number from {lo:g} to {hi:g}, got {x!r}")
+            limits.check_number(getattr(self, name), name, lo, hi)
         return self
+
 
 def option_names() -> tuple[str, ...]:
     """The fields of :class:`MatchOptions`, for front ends that pass them through."""

@@ -45,6 +45,7 @@ class _Library:
     def n(self) -> int:
         return int(self.positions.shape[0])
 
+
 def _check_library(library) -> _Library:
     """LibraryError for a library that cannot be matched (empty, misshaped, no arm joints)."""
     try:
@@ -99,6 +100,7 @@ def _check_library(library) -> _Library:
                     mean_pose=pos[~idle].mean(axis=0).astype(np.float32) if (~idle).any()
                     else pos.mean(axis=0).astype(np.float32), idle=idle, speed=speed)
 
+
 def _velocity(pos: np.ndarray, starts: np.ndarray) -> np.ndarray:
     """Per-frame velocity (cm/frame) by central differences inside each clip: same shape."""
     vel = np.zeros_like(pos)
@@ -106,6 +108,7 @@ def _velocity(pos: np.ndarray, starts: np.ndarray) -> np.ndarray:
         if b - a >= 2:
             vel[a:b] = np.gradient(pos[a:b], axis=0)
     return vel
+
 
 def _motion_frames(pos: np.ndarray, starts: np.ndarray, lib: _Library,
                    fit: np.ndarray | None = None) -> np.ndarray:
@@ -118,10 +121,12 @@ def _motion_frames(pos: np.ndarray, starts: np.ndarray, lib: _Library,
     w = np.sqrt(np.concatenate([lib.weights, lib.weights]))
     return f * np.repeat(w, 3)[None, :]
 
+
 def _offsets(window: int) -> np.ndarray:
     """The frames of a window that enter its feature (about every third frame, ends included)."""
     k = max(1, min(window, 1 + (window - 1) // 3))
     return np.unique(np.round(np.linspace(0, window - 1, k)).astype(np.int64))
+
 
 def _windows(frames: np.ndarray, first: np.ndarray, last: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """Window features: per-frame features at ``first + offsets`` (held at ``last``), concatenated,
@@ -130,6 +135,7 @@ def _windows(frames: np.ndarray, first: np.ndarray, last: np.ndarray, offsets: n
     out = frames[idx].reshape(len(first), -1)
     out /= np.sqrt(frames.shape[1] * len(offsets))
     return np.ascontiguousarray(out, dtype=np.float32)
+
 
 def _embedding_frames(model: runtime.GestureModel, lib: _Library) -> np.ndarray:
     """g(Y) of every library frame's 7-frame window (edge-padded inside its clip), own-standardised."""
@@ -145,6 +151,7 @@ def _embedding_frames(model: runtime.GestureModel, lib: _Library) -> np.ndarray:
         idx = np.clip(t[:, None] + np.arange(-w, w + 1)[None, :], lib.start[t, None], lib.end[t, None] - 1)
         out[a:b] = g(y[idx].reshape(b - a, -1))
     return features.Standardiser.fit(out).apply(out)
+
 
 def _predicted_embedding(model: runtime.GestureModel, speech: np.ndarray, chunk: int) -> np.ndarray:
     """r(f(X)) per frame ``(T, embed)``, own-standardised; chunked like :class:`runtime.Generation`."""

@@ -43,7 +43,7 @@ FORMAT = "ddcccae-gestures-model"
 FORMAT_VERSION = 1
 MODEL_JSON = "model.json"
 WEIGHTS_NPZ = "weights.npz"
-FPS = 20.0
+FPS = limits.MODEL_FPS
 MOTION_DIM = 3 * N_JOINTS  # 135
 
 # Which networks each system runs, in order (model.json "system").

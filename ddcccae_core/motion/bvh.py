@@ -35,6 +35,7 @@ from ..common import limits
 from . import skeleton
 from ..common.errors import BVHError, FeatureError, SkeletonError
 from ..common.files import writing
+from ..common.limits import MODEL_FPS
 
 #: Channel names as written by the standard (matched case-insensitively when reading).
 CHANNEL_NAMES = ("Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation")
@@ -618,7 +619,7 @@ def _lowpass_kernel(ratio: float) -> np.ndarray:
     return h / h.sum()
 
 
-def resample_positions(x: np.ndarray, fps_in: float, fps_out: float = 20.0) -> np.ndarray:
+def resample_positions(x: np.ndarray, fps_in: float, fps_out: float = MODEL_FPS) -> np.ndarray:
     """Resample motion along its first (time) axis.
 
     x: ``(F, ...)`` positions (any trailing shape, e.g. ``(F, 45, 3)``) at ``fps_in``.
@@ -673,7 +674,7 @@ def resample_positions(x: np.ndarray, fps_in: float, fps_out: float = 20.0) -> n
 # The model's motion stream
 
 
-def upper_body_positions(bvh: BVH, fps: float = 20.0) -> np.ndarray:
+def upper_body_positions(bvh: BVH, fps: float = MODEL_FPS) -> np.ndarray:
     """The model's motion features from a BVH with the Trinity/BEAT/ZEGGS joint names.
 
     Returns ``(T, 45, 3)`` float32: global positions (forward kinematics) of

@@ -25,6 +25,7 @@ from ..common.errors import SkeletonError
 from .retarget import RigRest, solve
 from .rotations import matrix_to_euler, quat_to_matrix
 from .skeleton import JOINTS, N_JOINTS
+from ..common.limits import MODEL_FPS
 
 #: BVH channel order (as written in CHANNELS) -> Blender's Euler order string, which names
 #: the axis applied first: "Zrotation Xrotation Yrotation" means R = Rz·Rx·Ry, Blender 'YXZ'.
@@ -44,7 +45,7 @@ def trinity_rig() -> tuple[bvh_io.BVH, RigRest]:
     return rest, rig
 
 
-def positions_to_bvh(positions, fps: float = 20.0) -> bvh_io.BVH:
+def positions_to_bvh(positions, fps: float = MODEL_FPS) -> bvh_io.BVH:
     """Positions ``(T, 45, 3)`` (model space = BVH axes, Hips-relative, any unit) -> a
     :class:`bvh.BVH` of the Trinity skeleton with ``T`` frames at ``fps`` (default 20)."""
     positions = np.asarray(positions, dtype=np.float64)
@@ -73,6 +74,6 @@ def positions_to_bvh(positions, fps: float = 20.0) -> bvh_io.BVH:
     return replace(rest, motion=motion, frame_time=1.0 / fps, source="<generated>")
 
 
-def write_positions_bvh(path, positions, fps: float = 20.0) -> Path:
+def write_positions_bvh(path, positions, fps: float = MODEL_FPS) -> Path:
     """Write :func:`positions_to_bvh` to ``path``; returns the path."""
     return bvh_io.write_bvh(Path(path), positions_to_bvh(positions, fps))

@@ -16,14 +16,17 @@ from ..common.errors import LibraryError
 from . import skeleton
 from .skeleton import N_JOINTS, PARENTS
 
+
 #: An arm chain (upper arm + forearm) shorter than this many units means the clip is in metres.
 METRES_BELOW = 5.0
+
 
 def _bone_vectors(p: np.ndarray) -> np.ndarray:
     """``(..., 45, 3)`` vector of each joint from its parent (from the Hips origin for Spine)."""
     out = p - p[..., np.maximum(PARENTS, 0), :]
     out[..., PARENTS < 0, :] = p[..., PARENTS < 0, :]
     return out
+
 
 def bone_lengths(positions: np.ndarray) -> np.ndarray:
     """``(45,)`` float64 median over frames of each joint's distance to its parent (Spine: to
@@ -32,6 +35,7 @@ def bone_lengths(positions: np.ndarray) -> np.ndarray:
     norms = np.sqrt(np.einsum("...i,...i->...", bones, bones))
     return np.median(np.ascontiguousarray(norms.T), axis=1)  # joint-major: ~3x faster
 
+
 def _children() -> list[list[int]]:
     kids: list[list[int]] = [[] for _ in range(N_JOINTS)]
     for j, p in enumerate(PARENTS):
@@ -39,7 +43,9 @@ def _children() -> list[list[int]]:
             kids[int(p)].append(j)
     return kids
 
+
 _CHILDREN = _children()
+
 
 @lru_cache(maxsize=1)
 def _rest() -> np.ndarray:
@@ -53,6 +59,7 @@ def _rest() -> np.ndarray:
     out.flags.writeable = False
     return out
 
+
 def _swing(u: np.ndarray, v: np.ndarray, o: np.ndarray) -> np.ndarray:
     """Rotate the fixed vector ``o (3,)`` by the smallest rotation taking the unit vector
     ``u (3,)`` onto each unit vector ``v (T, 3)``; returns ``(T, 3)``."""
@@ -65,6 +72,7 @@ def _swing(u: np.ndarray, v: np.ndarray, o: np.ndarray) -> np.ndarray:
         a /= np.linalg.norm(a)
         out[opposite] = 2.0 * (a @ o) * a - o
     return out
+
 
 def fill_missing(positions: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Fill in the joints a source lacks (module docstring, "Filled joints").
@@ -97,6 +105,7 @@ def fill_missing(positions: np.ndarray, mask: np.ndarray) -> np.ndarray:
             out[:, j] = start + _turned_rest_offset(out, present, rest_bone, rest_len, j)
     return out
 
+
 def _between(out, present, rest, j, target) -> np.ndarray:
     """``(T, 3)``: joint ``j`` between its nearest carried ancestor A (or the Hips origin) and
     the carried joint ``target`` below it: the Trinity rest chain from A to ``target``, turned
@@ -115,6 +124,7 @@ def _between(out, present, rest, j, target) -> np.ndarray:
     v = span / np.maximum(norm, 1e-12)[:, None]
     turned = _swing(rest_span / rest_norm, v, rest[j] - rest_start)
     return start + turned * (norm / rest_norm)[:, None]
+
 
 def _turned_rest_offset(out, present, rest_bone, rest_len, j) -> np.ndarray:
     """``(T, 3)``: joint ``j``'s Trinity rest offset turned and scaled like the nearest
@@ -136,6 +146,7 @@ def _turned_rest_offset(out, present, rest_bone, rest_len, j) -> np.ndarray:
         a = p
     return np.broadcast_to(rest_bone[j], (out.shape[0], 3)).copy()
 
+
 def unit_scale(lengths: np.ndarray) -> float:
     """100.0 if a clip's arm chain (upper arm + forearm, mean of both sides) is shorter than
     5 units (metres), else 1.0 (centimetres). lengths: ``(45,)`` its :func:`bone_lengths`."""
@@ -144,6 +155,7 @@ def unit_scale(lengths: np.ndarray) -> float:
     if not chain > 0:
         raise LibraryError("the arm joints do not move apart (zero-length arms)")
     return 100.0 if chain < METRES_BELOW else 1.0
+
 
 def reproportion(positions: np.ndarray, reference: np.ndarray, lengths: np.ndarray | None = None) -> np.ndarray:
     """Re-proportion ``(T, 45, 3)`` positions to the ``(45,)`` reference bone lengths: each

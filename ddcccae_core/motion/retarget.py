@@ -51,6 +51,7 @@ import numpy as np
 
 from ..common.errors import BoneMapError, SkeletonError
 
+
 #: Rotation modes of Blender pose bones.
 from .rotations import (
     EULER_ORDERS,
@@ -66,13 +67,17 @@ from .rotations import (
 )
 from .skeleton import JOINT_INDEX, JOINTS, N_JOINTS, PARENT_NAMES
 
+
 ROTATION_MODES = ("QUATERNION", "AXIS_ANGLE") + EULER_ORDERS
+
 
 #: Directions shorter than this (relative to the motion's size) count as degenerate.
 _EPS_REL = 1e-6
 
+
 #: A rest frame within this angle of an axis-aligned frame is snapped to it.
 _SNAP_DEG = 25.0
+
 
 def _chain_children() -> dict[str, tuple[str, ...]]:
     """Each joint's child joints in the order tried as its "next joint down the chain"."""
@@ -90,15 +95,19 @@ def _chain_children() -> dict[str, tuple[str, ...]]:
             out[f"{side}Hand{finger}3"] = ()
     return out
 
+
 #: Joint -> the joints that continue its chain (first = the skeleton's own child).
 CHAIN_CHILDREN: dict[str, tuple[str, ...]] = _chain_children()
+
 
 #: The spine joints that share the shoulder-line twist, bottom to top.
 SPINE_JOINTS = ("Spine", "Spine1", "Spine2", "Spine3")
 
+
 #: Share of the hand's turn about the forearm axis (pronation) taken by the forearm bone;
 #: the hand keeps the rest. Half and half keeps a skinned wrist from collapsing.
 FOREARM_TWIST = 0.5
+
 
 @dataclass(frozen=True)
 class RigRest:
@@ -190,6 +199,7 @@ class RigRest:
         """``(B, 3)`` rest heads in armature space."""
         return self.matrices[:, :3, 3]
 
+
 @dataclass(frozen=True)
 class RetargetResult:
     """Solved rotations for every bone of the rig.
@@ -226,6 +236,7 @@ class RetargetResult:
             return "rotation_axis_angle", quat_to_axis_angle(q)
         return "rotation_quaternion", q
 
+
 def _unit_or_fill(v: np.ndarray, fallback: np.ndarray, eps: float) -> np.ndarray:
     """Normalise ``(T, 3)`` rows; rows shorter than ``eps`` take the previous good row
     (``fallback`` ``(3,)`` or ``(T, 3)`` before the first good one)."""
@@ -239,6 +250,7 @@ def _unit_or_fill(v: np.ndarray, fallback: np.ndarray, eps: float) -> np.ndarray
     fb = np.broadcast_to(fallback, v.shape)
     return np.where((idx >= 0)[:, None], out[np.maximum(idx, 0)], fb)
 
+
 def _fill_angle(angle: np.ndarray, good: np.ndarray) -> np.ndarray:
     """Forward-fill ``(T,)`` angles where ``good`` is False (0 before the first good one)."""
     if good.all():
@@ -246,11 +258,13 @@ def _fill_angle(angle: np.ndarray, good: np.ndarray) -> np.ndarray:
     idx = np.maximum.accumulate(np.where(good, np.arange(len(angle)), -1))
     return np.where(idx >= 0, angle[np.maximum(idx, 0)], 0.0)
 
+
 def _first_mapped(joints, where: dict[str, int]) -> str | None:
     for j in joints:
         if j in where:
             return j
     return None
+
 
 def chain_target(joint: str, mapped) -> tuple[str | None, str | None]:
     """The joint whose mapped bone's head the bone of ``joint`` points at (the next mapped
@@ -266,16 +280,19 @@ def chain_target(joint: str, mapped) -> tuple[str | None, str | None]:
         frontier = list(nxt)
     return None, first_child
 
+
 def _shoulder_line(mapped) -> tuple[str, str] | None:
     for part in ("Arm", "Shoulder", "ForeArm"):
         if f"Left{part}" in mapped and f"Right{part}" in mapped:
             return f"Right{part}", f"Left{part}"
     return None
 
+
 def _palm_line(side: str, mapped) -> tuple[str, str] | None:
     a = _first_mapped((f"{side}HandIndex1", f"{side}HandMiddle1"), mapped)
     b = _first_mapped((f"{side}HandPinky1", f"{side}HandRing1"), mapped)
     return (b, a) if a and b else None  # pinky side -> index side
+
 
 def model_to_armature(rig: RigRest, bone_map: dict[str, str]) -> np.ndarray:
     """The ``(3, 3)`` rotation taking model-space vectors (X left, Y up, Z forward) to the
@@ -316,6 +333,7 @@ def model_to_armature(rig: RigRest, bone_map: dict[str, str]) -> np.ndarray:
             return snapped
     return frame
 
+
 def check_positions(positions) -> np.ndarray:
     """Validate ``(T, 45, 3)`` model-space positions; returns float64. SkeletonError names
     the first non-finite frame and joint."""
@@ -330,6 +348,7 @@ def check_positions(positions) -> np.ndarray:
         raise SkeletonError(f"joint positions contain NaN/Inf ({int(bad.sum())} values), first at "
                             f"frame {t}, joint {JOINTS[j]}")
     return pos
+
 
 def check_bone_map(rig: RigRest, bone_map: dict[str, str]) -> dict[str, int]:
     """Validate a resolved joint -> bone map against the rig; returns joint -> bone index.
@@ -375,6 +394,7 @@ def check_bone_map(rig: RigRest, bone_map: dict[str, str]) -> dict[str, int]:
                                f"mapped_parents)")
     return where
 
+
 def with_mapped_parents(rig: RigRest, bone_map: dict[str, str]) -> RigRest:
     """The rig with each mapped bone re-parented to the bone of its nearest mapped ancestor
     joint (the lowest mapped bone keeps its own parent).
@@ -394,6 +414,7 @@ def with_mapped_parents(rig: RigRest, bone_map: dict[str, str]) -> RigRest:
         if p in where:
             parents[b] = where[p]
     return RigRest(rig.names, parents, rig.matrices, rig.lengths, rig.rotation_modes, rig.pose_basis)
+
 
 def solve(positions, rig: RigRest, bone_map: dict[str, str], *,
           model_axes: np.ndarray | None = None, mapped_parents: bool = False,

@@ -9,11 +9,13 @@ import numpy as np
 
 from ..common.errors import BoneMapError
 
+
 #: Rotation modes of Blender pose bones.
 
 
 #: Rotation modes of Blender pose bones.
 EULER_ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
+
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product ``a * b`` of ``(..., 4)`` quaternions (apply b, then a)."""
@@ -24,6 +26,7 @@ def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      aw * by - ax * bz + ay * bw + az * bx,
                      aw * bz + ax * by - ay * bx + az * bw], axis=-1)
 
+
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """``(..., 4)`` unit quaternions to ``(..., 3, 3)`` rotation matrices."""
     w, x, y, z = np.moveaxis(q, -1, 0)
@@ -32,6 +35,7 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
         np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
         np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
     ], axis=-2)
+
 
 def matrix_to_quat(m: np.ndarray) -> np.ndarray:
     """``(..., 3, 3)`` rotation matrices to ``(..., 4)`` unit quaternions with ``w >= 0``."""
@@ -59,10 +63,12 @@ def matrix_to_quat(m: np.ndarray) -> np.ndarray:
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     return q * np.where(q[..., :1] < 0, -1.0, 1.0)
 
+
 def quat_from_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """Rotation by ``angle`` (radians, ``(...)``) about unit ``axis`` ``(..., 3)``."""
     half = 0.5 * np.asarray(angle)
     return np.concatenate([np.cos(half)[..., None], np.sin(half)[..., None] * axis], axis=-1)
+
 
 def quat_to_axis_angle(q: np.ndarray) -> np.ndarray:
     """``(..., 4)`` unit quaternions (w, x, y, z) -> ``(..., 4)`` (angle [rad], axis x, y, z),
@@ -71,6 +77,7 @@ def quat_to_axis_angle(q: np.ndarray) -> np.ndarray:
     angle = 2.0 * np.arctan2(s, q[..., 0])
     axis = np.where(s[..., None] > 1e-12, q[..., 1:] / np.maximum(s, 1e-300)[..., None], [0.0, 1.0, 0.0])
     return np.concatenate([angle[..., None], axis], axis=-1)
+
 
 def quat_between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Shortest-arc rotation taking unit vectors ``u`` onto ``v`` (both ``(..., 3)``)."""
@@ -85,6 +92,7 @@ def quat_between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
         ax[small] = np.cross(ua[small], np.array([0.0, 0.0, 1.0]))
         q[anti] = np.concatenate([np.zeros((len(ua), 1)), ax], axis=-1)
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
 
 def rest_matrix(head, tail, roll: float) -> np.ndarray:
     """A bone's armature-space rest matrix from head, tail (armature units) and roll
@@ -113,10 +121,12 @@ def rest_matrix(head, tail, roll: float) -> np.ndarray:
     m[:3, 3] = head
     return m
 
+
 def _order_axes(order: str) -> tuple[int, int, int, float]:
     i, j, k = ("XYZ".index(c) for c in order)
     parity = 1.0 if (i, j, k) in ((0, 1, 2), (1, 2, 0), (2, 0, 1)) else -1.0
     return i, j, k, parity
+
 
 def matrix_to_euler(m: np.ndarray, order: str) -> np.ndarray:
     """``(..., 3, 3)`` rotations to ``(..., 3)`` Euler angles (radians, X/Y/Z slots as in
@@ -132,6 +142,7 @@ def matrix_to_euler(m: np.ndarray, order: str) -> np.ndarray:
     out[..., i], out[..., j], out[..., k] = a, b, c
     return out
 
+
 def euler_to_matrix(e: np.ndarray, order: str) -> np.ndarray:
     """Inverse of :func:`matrix_to_euler`: ``(..., 3)`` radians to ``(..., 3, 3)``."""
     e = np.asarray(e, dtype=np.float64)
@@ -143,6 +154,7 @@ def euler_to_matrix(e: np.ndarray, order: str) -> np.ndarray:
         r = quat_to_matrix(quat_from_axis_angle(np.broadcast_to(unit, e.shape), e[..., ax]))
         out = r @ out
     return out
+
 
 def continuous_euler(m: np.ndarray, order: str) -> np.ndarray:
     """Euler angles for a ``(T, N, 3, 3)`` rotation sequence that never jump. Returns
@@ -170,6 +182,7 @@ def continuous_euler(m: np.ndarray, order: str) -> np.ndarray:
                             (np.cumsum(flip, axis=0) % 2).astype(bool)])
     chosen = np.where(state[..., None], e2, e1)
     return np.unwrap(chosen, axis=0)
+
 
 def make_continuous(q: np.ndarray) -> np.ndarray:
     """Flip quaternion signs along axis 0 of ``(T, ..., 4)`` so consecutive frames never

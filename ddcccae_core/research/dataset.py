@@ -21,9 +21,10 @@ from ..speech import audio, features, vad
 from ..motion import bvh, skeleton
 from . import metrics
 from ..common.errors import DatasetError
+from ..common.limits import MODEL_FPS
 
 #: Model frame rate (Hz) of every stream.
-FPS = 20.0
+FPS = MODEL_FPS
 
 #: Audio file extensions a corpus may use (whatever libsndfile reads).
 AUDIO_EXTENSIONS = (".wav", ".flac", ".ogg")

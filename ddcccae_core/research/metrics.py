@@ -25,6 +25,7 @@ import numpy as np
 from ..common.errors import FeatureError
 from ..speech import vad
 from ..motion.skeleton import JOINT_INDEX, WRIST_JOINTS, wrist_speed  # noqa: F401 (wrist_speed: a measure here too)
+from ..common.limits import MODEL_FPS
 
 #: Default local-CCA segment length in frames (10 s at 20 fps).
 LOCAL_CCA_SEGMENT = 200
@@ -253,7 +254,7 @@ def local_cca(x, y, *, segment: int = LOCAL_CCA_SEGMENT, max_dims: int | None = 
 
 # --------------------------------------------------------------------------- GENEA numerical measures
 
-def average_jerk(positions, fps: float = 20.0) -> float:
+def average_jerk(positions, fps: float = MODEL_FPS) -> float:
     """Average jerk: mean over joints and frames of ``|| d^3 p / dt^3 ||``, in units/s^3.
 
     positions: ``(T, J, 3)`` joint positions (any units, e.g. cm), sampled at ``fps`` Hz, T >= 4.
@@ -264,7 +265,7 @@ def average_jerk(positions, fps: float = 20.0) -> float:
     return float(np.linalg.norm(np.diff(p, n=3, axis=0), axis=-1).mean() * fps ** 3)
 
 
-def average_acceleration(positions, fps: float = 20.0) -> float:
+def average_acceleration(positions, fps: float = MODEL_FPS) -> float:
     """Average acceleration: mean over joints and frames of ``|| d^2 p / dt^2 ||``, in units/s^2.
 
     positions: ``(T, J, 3)`` at ``fps`` Hz, T >= 3; 2nd finite difference times ``fps**2``.
@@ -274,14 +275,14 @@ def average_acceleration(positions, fps: float = 20.0) -> float:
     return float(np.linalg.norm(np.diff(p, n=2, axis=0), axis=-1).mean() * fps ** 2)
 
 
-def speed_values(positions, fps: float = 20.0) -> np.ndarray:
+def speed_values(positions, fps: float = MODEL_FPS) -> np.ndarray:
     """Joint speeds ``|| dp/dt ||`` between adjacent frames, in units/s: ``(T - 1, J)``."""
     fps = _check_fps(fps)
     p = _as_positions("speed_values", positions, min_frames=2)
     return np.linalg.norm(np.diff(p, n=1, axis=0), axis=-1) * fps
 
 
-def acceleration_values(positions, fps: float = 20.0) -> np.ndarray:
+def acceleration_values(positions, fps: float = MODEL_FPS) -> np.ndarray:
     """Joint acceleration magnitudes ``|| d^2p/dt^2 ||``, in units/s^2: ``(T - 2, J)``."""
     fps = _check_fps(fps)
     p = _as_positions("acceleration_values", positions, min_frames=3)

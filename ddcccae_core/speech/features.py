@@ -26,8 +26,9 @@ import numpy as np
 
 from .audio import resample, resampled_length, validate_audio, validate_sample_rate
 from ..common.errors import FeatureError
+from ..common import limits
 
-FPS = 20                      # feature and motion frame rate (frames per second)
+FPS = int(limits.MODEL_FPS)   # feature and motion frame rate (frames per second)
 
 # MFCC12_E_D_A, as configured in MFCC12_E_D_A_pyapi.conf with the paper's 100 ms / 50 ms.
 MFCC_FRAME_S = 0.1            # frame length, seconds

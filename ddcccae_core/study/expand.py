@@ -35,6 +35,7 @@ def _mismatch(plan: Plan) -> list[int]:
     raise StudyError(f"{plan.source}: mismatched condition: no way to give every segment the motion of "
                      "another, non-overlapping segment (add segments or spread them out)")
 
+
 def _donor_range(plan: Plan, seg: Segment, donor: Segment) -> tuple[float, float]:
     """The donor's motion for ``seg``'s video length, from the donor's own video start,
     moved earlier if it would run past the end of the donor's BVH."""
@@ -44,6 +45,7 @@ def _donor_range(plan: Plan, seg: Segment, donor: Segment) -> tuple[float, float
     if lo + length > total:
         lo = max(0.0, total - length)
     return lo, lo + length
+
 
 def _motion(plan: Plan, seg: Segment, cond: Condition, donor: Segment | None) -> dict:
     lead = plan.render["lead_in_s"]
@@ -63,6 +65,7 @@ def _motion(plan: Plan, seg: Segment, cond: Condition, donor: Segment | None) ->
         return {"kind": "mean_pose", "model": str(cond.model)}
     return {"kind": "mean_pose", "bvh": str(cond.bvh or seg.bvh)}
 
+
 def _job(plan: Plan, vid: str, seg: Segment, motion: dict, overlay: dict | None,
          framing: list[dict]) -> dict:
     start = seg.start_s - plan.render["lead_in_s"]
@@ -72,6 +75,7 @@ def _job(plan: Plan, vid: str, seg: Segment, motion: dict, overlay: dict | None,
         "with_audio": plan.with_audio, "motion": motion, "overlay": overlay, "render": dict(plan.render),
         "framing": [dict(m) for m in framing],
     }
+
 
 def _framing(plan: Plan, seg: Segment, donor: Segment | None) -> list[dict]:
     """The motions the camera of ``seg``'s videos is framed on: every captured motion its
@@ -93,6 +97,7 @@ def _framing(plan: Plan, seg: Segment, donor: Segment | None) -> list[dict]:
             found.append(motion)
     return found
 
+
 @dataclass
 class Study:
     """A plan expanded: ``jobs`` (render list), ``key`` (id -> meaning) and ``pages``."""
@@ -102,6 +107,7 @@ class Study:
     key: dict
     pages: dict  # participant id -> [{"id": "page-01", "videos": [ids in viewing order]}, ...]
     warnings: list = field(default_factory=list)  # "warning: ..." lines (leakage) for plan to print
+
 
 def expand(plan: Plan) -> Study:
     """Expand a plan into its jobs, key and participant pages (deterministic given the seed)."""
@@ -159,13 +165,16 @@ def expand(plan: Plan) -> Study:
            "leakage_warnings": warnings}
     return Study(plan=plan, jobs=jobs, key=key, pages=_pages(plan, ids_by_segment, pool), warnings=warnings)
 
+
 def plan_jobs(plan: Plan) -> list[dict]:
     """The render jobs of a plan (see :data:`JOB_FIELDS`); shortcut for ``expand(plan).jobs``."""
     return expand(plan).jobs
 
+
 def study_key(plan: Plan) -> dict:
     """The key: ``{"conditions": [...], "stimuli": {id: {"segment", "condition", ...}}}``."""
     return expand(plan).key
+
 
 def _pages(plan: Plan, ids_by_segment: list[list[str]], pool: list[tuple[int, str]]) -> dict:
     """participant id -> pages ``[{"id": "page-01", "videos": [ids]}]`` in viewing order."""

@@ -12,9 +12,10 @@ from ..common.files import read_json
 from ..common.errors import StudyError
 from .leakage import apply_exclusion
 from .plan import FORMAT_VERSION, JOBS_FORMAT, MOTION_KINDS
+from ..common.limits import MODEL_FPS
 
 
-def job_positions(job: dict, *, samples=None, sr: int | None = None, fps: float = 20.0):
+def job_positions(job: dict, *, samples=None, sr: int | None = None, fps: float = MODEL_FPS):
     """The upper-body motion of one job: ``(T, 45, 3)`` float32 joint positions relative to
     the Hips, BVH axes (Y up), the corpus's units, at ``fps``, ``T = round(duration_s · fps)``;
     frame 0 is the video's first frame (``audio.start_s``).
@@ -69,6 +70,7 @@ def job_positions(job: dict, *, samples=None, sr: int | None = None, fps: float 
         out = np.concatenate([out, np.repeat(out[-1:], n - len(out), axis=0)])
     return np.ascontiguousarray(out, dtype=np.float32)
 
+
 def parse_shard(text: str) -> tuple[int, int]:
     """``"I/N"`` (1 <= I <= N, e.g. ``$SLURM_ARRAY_TASK_ID/4`` with ``--array=1-4``) -> (I, N)."""
     try:
@@ -78,6 +80,7 @@ def parse_shard(text: str) -> tuple[int, int]:
     if n < 1 or not 1 <= i <= n:
         raise StudyError(f"--shard {text}: need 1 <= I <= N")
     return i, n
+
 
 def video_complete(job: dict, out_dir, path=None) -> bool:
     """Whether ``job``'s video (``out_dir / job['output']``, or ``path``) is a whole render:
@@ -91,12 +94,14 @@ def video_complete(job: dict, out_dir, path=None) -> bool:
                              duration_s=round(job["duration_s"] * fps) / fps,
                              with_audio=job["with_audio"], fps=fps)
 
+
 def shard(jobs: list[dict], i: int, n: int) -> list[dict]:
     """Shard ``i`` of ``n`` (1-based): every n-th job starting at job i, so shards get similar
     mixes of segments; the union of shards 1..n is ``jobs``, each job in exactly one."""
     if n < 1 or not 1 <= i <= n:
         raise StudyError(f"shard {i}/{n}: need 1 <= i <= n")
     return jobs[i - 1::n]
+
 
 def read_jobs(path) -> list[dict]:
     """The job list of a ``jobs.json`` written by :func:`write_study`."""

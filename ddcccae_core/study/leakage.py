@@ -14,12 +14,16 @@ import numpy as np
 
 from ..common.errors import StudyError
 from .plan import Condition, Plan, Segment
+from ..common.limits import MODEL_FPS
+
 
 #: A library frame within this distance of one of a segment's natural poses (cm, mean over
 #: the library's carried joints of the joint distance) is taken for the segment's own capture.
 LEAK_TOLERANCE_CM = 1.0
 
-LIBRARY_FPS = 20.0  # a library's frame rate (library.FPS, fixed by the format; numbers frames here)
+
+LIBRARY_FPS = MODEL_FPS  # a library's frame rate (library.FPS, fixed by the format; numbers frames here)
+
 
 def _natural(plan: Plan, path: Path) -> np.ndarray:
     """``(T, 45, 3)`` float32 upper-body positions of a BVH at 20 fps (read once per plan)."""
@@ -32,6 +36,7 @@ def _natural(plan: Plan, path: Path) -> np.ndarray:
         plan.cache[key] = bvh.upper_body_positions(motion, fps=LIBRARY_FPS)
     return plan.cache[key]
 
+
 def _plan_library(plan: Plan, path: Path | None):
     from ..matching import library
 
@@ -39,6 +44,7 @@ def _plan_library(plan: Plan, path: Path | None):
     if key not in plan.cache:
         plan.cache[key] = library.load(path)
     return plan.cache[key]
+
 
 def _merge(ranges: list[tuple[int, int]]) -> list[tuple[int, int]]:
     out: list[list[int]] = []
@@ -49,12 +55,14 @@ def _merge(ranges: list[tuple[int, int]]) -> list[tuple[int, int]]:
             out.append([a, b])
     return [(a, b) for a, b in out]
 
+
 def _generation_frames(plan: Plan, seg: Segment, cond: Condition, n_natural: int) -> tuple[int, int]:
     """Frames ``[n0, n1)`` of the segment's BVH (20 fps) the model condition runs on: the
     video plus ``context_s`` on each side."""
     offset = seg.bvh_offset_s
     lo = math.floor((seg.start_s - plan.render["lead_in_s"] - cond.context_s + offset) * LIBRARY_FPS)
     return max(0, lo), min(n_natural, math.ceil((seg.end_s + cond.context_s + offset) * LIBRARY_FPS))
+
 
 def _content_pairs(plan: Plan, library_path: Path | None, bvh_path: Path) -> tuple[np.ndarray, np.ndarray]:
     """``(library frames, take frames)``: every pair within :data:`LEAK_TOLERANCE_CM` of a
@@ -90,6 +98,7 @@ def _content_pairs(plan: Plan, library_path: Path | None, bvh_path: Path) -> tup
                                                 tolerance_cm=LEAK_TOLERANCE_CM)
             plan.cache[key] = (lf, grid[qi % len(grid)])
     return plan.cache[key]
+
 
 def library_overlap(plan: Plan, seg: Segment, cond: Condition) -> dict:
     """Does the library of matched condition ``cond`` hold ``seg``'s own capture, and which
@@ -166,6 +175,7 @@ def library_overlap(plan: Plan, seg: Segment, cond: Condition) -> dict:
                             "frames": [int(a), int(b)]})
     return {"found_by": found, "exclude": exclude}
 
+
 def _where(exclude: list[dict]) -> str:
     """'2_scott_0_1_1.bvh 7.00-20.50 s (and its mirror)' for messages."""
     parts = []
@@ -179,6 +189,7 @@ def _where(exclude: list[dict]) -> str:
         parts.append(f"{e['name']}{' (mirror)' if e['mirrored'] else ''} {a:.2f}-{b:.2f} s"
                      + (" and its mirror" if mirror else ""))
     return ", ".join(parts)
+
 
 def apply_exclusion(lib, exclude: list[dict], where: str = "job"):
     """``lib`` without the frames a job's ``motion.exclude`` lists (:func:`library_overlap`);
@@ -196,11 +207,13 @@ def apply_exclusion(lib, exclude: list[dict], where: str = "job"):
     return library_module.without_frames(lib, [(e["clip"], *e["frames"]) for e in exclude], mirror=False,
                                          reason="the rated segment's own capture (docs/stimuli.md, Leakage)")
 
+
 def _model_label(path: Path) -> str:
     try:
         return str(path.relative_to(Path.cwd()))
     except ValueError:
         return str(path)
+
 
 def leakage(plan: Plan) -> tuple[dict, list[str]]:
     """Leakage of every model condition on every segment (docs/stimuli.md, "Leakage").

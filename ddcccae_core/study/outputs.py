@@ -45,6 +45,7 @@ def hemvip_config(study: Study, participant: str, *, video_url: str = "videos/{i
     return {"testname": plan.name, "testId": plan.name, "userId": participant, "stopOnErrors": True,
             "remoteService": "/save", "pages": out_pages}
 
+
 def check_video_url(video_url: str) -> None:
     """A page video URL template must contain ``{id}`` and nothing else to fill in."""
     try:
@@ -54,6 +55,7 @@ def check_video_url(video_url: str) -> None:
     if not ok:
         raise StudyError(f"video URL {video_url!r} must contain {{id}} and no other {{...}} fields, "
                          "e.g. videos/{id}.mp4")
+
 
 def key_csv(key: dict) -> str:
     """The key as CSV: ``id, segment, audio, start_s, end_s, condition, attention_expected``."""
@@ -66,10 +68,12 @@ def key_csv(key: dict) -> str:
                     "" if check is None else check["expected"]])
     return buf.getvalue()
 
+
 def _write_json(path: Path, data) -> None:
     # Atomic (files.write_text): shards of one study on several machines all write the same
     # study files into one shared folder, and no reader may see half a file.
     write_text(path, json.dumps(data, indent=2, ensure_ascii=False) + "\n")
+
 
 def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", report=print, warn=None,
                 before_writing=None) -> Study:
@@ -112,13 +116,16 @@ def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", repor
               "(key: leakage)" if n_excl else ""))
     return study
 
+
 def _stderr(line: str) -> None:
     import sys
 
     print(line, file=sys.stderr)
 
+
 #: The quality of a study whose jobs.json predates the setting: Blender's default 8 samples.
 LEGACY_QUALITY = "high"
+
 
 def check_same_quality(out_dir, quality: str) -> None:
     """Refuse to (re)write a study folder whose ``jobs.json`` records another render quality

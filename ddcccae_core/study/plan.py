@@ -20,20 +20,28 @@ from ..motion import rig_files
 from . import rating_page
 from .ids import _segment_text
 
+
 JOBS_FORMAT = "ddcccae-stimulus-jobs"
+
 
 KEY_FORMAT = "ddcccae-stimulus-key"
 
+
 FORMAT_VERSION = 1
+
 
 #: Condition kinds a plan may use (paper §4: N, M, systems, simple anchors).
 KINDS = ("natural", "mismatched", "model", "mean_pose")
 
+
 ENGINES = ("WORKBENCH", "EEVEE", "CYCLES")
+
 
 LABELS = rating_page.LABELS  # the rating scale's bands, shown by the page
 
+
 HEMVIP_MAX_VIDEOS = 8  # HEMVIP's video page refuses more stimuli than this
+
 
 #: The fields of one job in ``jobs.json`` (the renderer's contract), for docs and tests.
 JOB_FIELDS = {
@@ -51,6 +59,7 @@ JOB_FIELDS = {
                "all of them, so each condition of a segment is seen through the identical camera",
 }
 
+
 MOTION_KINDS = {
     "bvh": "{'bvh': absolute path, 'start_s', 'end_s'}: natural motion from the BVH's own timeline "
            "(used for both N and the mismatched anchor M, so the job list does not reveal which)",
@@ -65,32 +74,44 @@ MOTION_KINDS = {
                  "mean upper-body joint positions of that BVH or the model's training motion mean",
 }
 
+
 _PLAN_KEYS = {"study", "render", "segments", "conditions", "participants", "attention"}
 
+
 _STUDY_KEYS = {"name", "seed", "with_audio", "question", "instructions"}
+
 
 #: What the renderers import as a character (``addon/stimuli_render.py``).
 CHARACTER_SUFFIXES = (".fbx", ".glb", ".gltf", ".blend")
 
+
 _RENDER_KEYS = {"character", "bonemap", "camera", "resolution", "fps", "engine", "lead_in_s", "quality"}
+
 
 _CAMERA_KEYS = {"framing", "margin", "location", "look_at", "lens_mm"}
 
+
 _SEGMENT_KEYS = {"audio", "bvh", "bvh_offset_s", "start_s", "end_s", "split_s", "first_s", "max_segments"}
+
 
 _CONDITION_KEYS = {"name", "kind", "bvh", "model", "context_s", "style", "library", "rest", "pause_seconds",
                    "allow_overlap"}
 
+
 _PARTICIPANT_KEYS = {"count", "pages", "prefix"}
 
+
 _ATTENTION_KEYS = {"per_participant", "pool", "tolerance", "text"}
+
 
 DEFAULT_QUESTIONS = {
     True: "How appropriate are the character's gestures for the speech?",
     False: "How human-like does the character's motion look?",
 }
 
+
 DEFAULT_ATTENTION_TEXT = "Attention! Please rate this video {score}."
+
 
 @dataclass(frozen=True)
 class Segment:
@@ -107,6 +128,7 @@ class Segment:
     def duration_s(self) -> float:
         return self.end_s - self.start_s
 
+
 @dataclass(frozen=True)
 class Condition:
     name: str
@@ -119,6 +141,7 @@ class Condition:
     rest: bool = True  # matched conditions: rest in pauses (matching.MatchOptions.rest)
     pause_seconds: float = 0.7  # matched conditions: the shortest pause the hands settle in
     allow_overlap: bool = False  # matched conditions: keep the segment's own capture in the library
+
 
 @dataclass
 class Plan:
@@ -143,8 +166,10 @@ class Plan:
     durations: dict = field(default_factory=dict)  # path -> seconds, measured once
     cache: dict = field(default_factory=dict, repr=False, compare=False)  # natural motion, libraries: read once
 
+
 def _fail(source: str, where: str, msg: str) -> StudyError:
     return StudyError(f"{source}: {where}: {msg}" if where else f"{source}: {msg}")
+
 
 def _table(value, source: str, where: str, allowed: set[str]) -> dict:
     if not isinstance(value, dict):
@@ -153,6 +178,7 @@ def _table(value, source: str, where: str, allowed: set[str]) -> dict:
     if unknown:
         raise _fail(source, where, f"unknown key {unknown[0]!r} (allowed: {', '.join(sorted(allowed))})")
     return value
+
 
 def _number(d: dict, key: str, source: str, where: str, default=None, *, positive=False,
             minimum: float | None = None) -> float:
@@ -167,6 +193,7 @@ def _number(d: dict, key: str, source: str, where: str, default=None, *, positiv
         raise _fail(source, where, f"{key} must be >= {minimum}, got {value!r}")
     return float(value)
 
+
 def _integer(d: dict, key: str, source: str, where: str, default: int, minimum: int,
              maximum: int | None = None) -> int:
     value = d.get(key, default)
@@ -176,6 +203,7 @@ def _integer(d: dict, key: str, source: str, where: str, default: int, minimum: 
         raise _fail(source, where, f"{key} must be an integer from {minimum} to {maximum} "
                                    f"(docs/limits.md), got {value!r}")
     return value
+
 
 def _bounded(d: dict, key: str, source: str, where: str, default, lo: float, hi: float, *,
              lo_open: bool = False) -> float:
@@ -188,13 +216,16 @@ def _bounded(d: dict, key: str, source: str, where: str, default, lo: float, hi:
     except RangeError as err:
         raise _fail(source, where, f"{err} (docs/limits.md)") from None
 
+
 _PREFIX_CHARS = set("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_-")
+
 
 def _string(d: dict, key: str, source: str, where: str, default=None) -> str:
     value = d.get(key, default)
     if not isinstance(value, str) or not value.strip():
         raise _fail(source, where, f"{key} must be a non-empty string, got {value!r}")
     return value
+
 
 def _path(d: dict, key: str, base: Path, source: str, where: str, *, directory=False) -> Path | None:
     if key not in d:
@@ -207,6 +238,7 @@ def _path(d: dict, key: str, base: Path, source: str, where: str, *, directory=F
         raise _fail(source, where, f"{key}: file not found: {path}")
     return path
 
+
 def _bvh_duration(path: Path, cache: dict | None = None) -> float:
     from ..motion import bvh  # the parser checks the file; its errors name the line
 
@@ -215,10 +247,12 @@ def _bvh_duration(path: Path, cache: dict | None = None) -> float:
         cache[("bvh", path)] = motion
     return motion.duration  # time of the last frame
 
+
 def _duration(plan_durations: dict, path: Path, kind: str, cache: dict | None = None) -> float:
     if path not in plan_durations:
         plan_durations[path] = audio_duration(path) if kind == "audio" else _bvh_duration(path, cache)
     return plan_durations[path]
+
 
 def load_plan(path) -> Plan:
     """Read and check a study plan (TOML); every problem raises one :class:`StudyError`
@@ -227,6 +261,7 @@ def load_plan(path) -> Plan:
     source = str(path)
     data = read_toml(path, "plan file", StudyError)
     return parse_plan(data, base=path.resolve().parent, source=source)
+
 
 def parse_plan(data: dict, *, base: Path, source: str = "<plan>") -> Plan:
     """Check a plan given as a dict (``tomllib`` output); relative paths resolve against ``base``."""
@@ -273,6 +308,7 @@ def parse_plan(data: dict, *, base: Path, source: str = "<plan>") -> Plan:
         raise _fail(source, "[attention]", f"per_participant = {plan.attention_per_participant} is more "
                                            f"than the {n_pages} pages a participant sees")
     return plan
+
 
 def _parse_render(r: dict, base: Path, source: str) -> dict:
     where = "[render]"
@@ -327,6 +363,7 @@ def _parse_render(r: dict, base: Path, source: str) -> dict:
         "quality": quality,
     }
 
+
 def _parse_conditions(items, base: Path, source: str) -> list[Condition]:
     if not isinstance(items, list) or not items:
         raise _fail(source, "", "the plan needs at least one [[conditions]] entry")
@@ -356,8 +393,8 @@ def _parse_conditions(items, base: Path, source: str) -> list[Condition]:
         allow_overlap = c.get("allow_overlap", False)
         if not isinstance(allow_overlap, bool):
             raise _fail(source, f"{where} ({name})", f"allow_overlap must be true or false, got {allow_overlap!r}")
-        from ..matching import PAUSE_SECONDS_MAX, PAUSE_SECONDS_MIN
-        pause_seconds = _bounded(c, "pause_seconds", source, where, 0.7, PAUSE_SECONDS_MIN, PAUSE_SECONDS_MAX)
+        pause_seconds = _bounded(c, "pause_seconds", source, where, 0.7, limits.PAUSE_SECONDS_MIN,
+                                 limits.PAUSE_SECONDS_MAX)
         cond = Condition(name=name, kind=kind, bvh=_path(c, "bvh", base, source, where),
                          model=_path(c, "model", base, source, where, directory=True),
                          context_s=_bounded(c, "context_s", source, where, 2.0, 0.0, limits.MAX_CONTEXT_S),
@@ -394,6 +431,7 @@ def _parse_conditions(items, base: Path, source: str) -> list[Condition]:
             read_model_json(cond.model)
         out.append(cond)
     return out
+
 
 def _parse_segments(items, base: Path, source: str, plan: Plan) -> list[Segment]:
     if not isinstance(items, list) or not items:
@@ -459,6 +497,7 @@ def _parse_segments(items, base: Path, source: str, plan: Plan) -> list[Segment]
             segments.append(Segment(audio=audio, start_s=float(start), end_s=float(end), bvh=bvh_path,
                                     bvh_offset_s=offset, label=label))
     return segments
+
 
 def _check_conditions_fit(plan: Plan) -> None:
     for cond in plan.conditions:

@@ -31,6 +31,7 @@ from ..common.errors import StudyError
 from ..common.files import write_text
 from .. import DATA_DIR
 
+
 PAGE_FORMAT = "ddcccae-rating-page"
 LABELS = ("Bad", "Poor", "Fair", "Good", "Excellent")  # 20-point bands from 0 to 100, as in GENEA 2020
 TEMPLATE = DATA_DIR / "rating_page.html"

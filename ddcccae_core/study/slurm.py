@@ -17,6 +17,7 @@ from pathlib import Path
 from ..common.errors import RangeError
 from ..common.limits import MAX_CPUS_PER_TASK, MAX_SLURM_TASKS, SLURM_MEM_MAX_MB, SLURM_MEM_MIN_MB, SLURM_TIME_MAX_S, SLURM_TIME_MIN_S, check_number
 
+
 SCRIPT = "render.sbatch"
 #: The array's ``--array=1-N`` line, read back by :func:`tasks_of_script`.
 _ARRAY_LINE = re.compile(r"^#SBATCH --array=1-(\d+)\s*$", re.MULTILINE)

@@ -17,6 +17,7 @@ from pathlib import Path
 from ..common.errors import GestureError
 from ..common.files import atomic_path, check_output_path
 
+
 #: Tiles a contact sheet may hold at most (a 10-minute video at one frame a second): bounds
 #: the image ffmpeg assembles in memory.
 MAX_TILES = 600

@@ -44,11 +44,11 @@ def test_generate_with_a_library_file_and_the_model_style(tmp_path, pymo_library
 @pytest.mark.parametrize("flags, message", [
     (["--style", "fancy"], "style must be one of matched, model, not 'fancy'"),
     (["--library", "no such library"], "no motion library 'no such library'"),
-    (["--variety", "1.5"], "variety must be between 0 and 1, got 1.5"),
-    (["--variety", "nan"], "variety must be a finite number"),
+    (["--variety", "1.5"], "variety must be a number from 0 to 1, got 1.5"),
+    (["--variety", "nan"], "variety must be a number from 0 to 1, got nan"),
     (["--seed", "-3"], "seed must be an integer from 0 to 4294967295, got -3"),
-    (["--pause-seconds", "0.1"], "pause_seconds must be between 0.3 and 10, got 0.1"),
-    (["--pause-seconds", "inf"], "pause_seconds must be a finite number"),
+    (["--pause-seconds", "0.1"], "pause_seconds must be a number from 0.3 to 10, got 0.1"),
+    (["--pause-seconds", "inf"], "pause_seconds must be a number from 0.3 to 10, got inf"),
     (["--style", "model", "--library", str(library.BUNDLED_LIBRARY)], "a library is used by style 'matched' only"),
     (["--style", "model", "--library", "x.npz"], "x.npz: file not found"),
 ])

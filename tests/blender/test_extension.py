@@ -14,10 +14,10 @@ from tests.blender.conftest import blender_ext_tool, blender_state, build_zip, m
 from tests.support import ROOT
 
 # Files of the repository that must never ship: development and torch-only code.
+# (the research tooling, torch included, is one folder that the manifest leaves out)
 FORBIDDEN_PREFIXES = ("tests/", "bench/", "docs/", "requirements/", "dist/", ".venv", ".ci/",
-                      ".git", "demo/", "examples/", "out/")
-FORBIDDEN_FILES = {"build.py", "pyproject.toml", "ddcccae_core/research/train.py", "ddcccae_core/research/model.py",
-                   "ddcccae_core/research/export.py"}
+                      ".git", "demo/", "examples/", "out/", "ddcccae_core/research/")
+FORBIDDEN_FILES = {"build.py", "pyproject.toml"}
 
 
 def test_zip_carries_the_runtime_and_nothing_else(extension):

@@ -286,7 +286,7 @@ def test_unknown_style_or_library_and_corrupt_files_change_nothing(lib, genea202
         run(style="fancy")
     with pytest.raises(lib.errors.LibraryError, match="no motion library 'nope'"):
         run(library="nope")
-    with pytest.raises(lib.errors.GestureError, match="variety must be between 0 and 1"):
+    with pytest.raises(lib.errors.GestureError, match="variety must be a number from 0 to 1"):
         run(variety=1.5)
     with pytest.raises(lib.errors.GestureError, match="seed must be an integer"):
         run(seed=-1)

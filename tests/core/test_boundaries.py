@@ -1,24 +1,60 @@
-"""The architecture's boundary rules (DESIGN.md), checked on the source itself."""
+"""The architecture's rules (docs/architecture.md), checked on the source itself.
+
+Every module of ``ddcccae_core`` and ``addon`` is found by walking the folders, so a module
+that moves or is added is checked without editing this file; a module a rule names that no
+longer exists fails the rule instead of being skipped.
+"""
 
 import ast
 import subprocess
 import sys
 
+import pytest
+
 from tests.support import ROOT
 
 FORBIDDEN = {"bpy", "mathutils", "bmesh", "aud"}
 CORE = ROOT / "ddcccae_core"
-
-# Modules that run inside Blender: numpy and the standard library only at import time.
-# (audio.py may import soundfile lazily inside the file reader, which Blender never calls.)
-NUMPY_RUNTIME = ["errors", "skeleton", "bvh", "audio", "features", "runtime", "retarget",
-                 "bonemap", "bvh_export", "stimuli", "rating_page", "video", "library", "files",
-                 "limits", "matching", "vad", "scenes", "rig_files", "metrics", "slurm"]
+ADDON = ROOT / "addon"
 BLENDER_SAFE_THIRD_PARTY = {"numpy"}
+
+#: What each package of the core may import (besides itself and ``common``): imports run one
+#: way, from the top of this list to the bottom, never back up. ``research`` (torch) is
+#: imported by ``cli`` only.
+LAYERS = {
+    "__init__": set(),  # the package itself: its version and data folders
+    "common": set(),
+    "speech": set(),
+    "motion": set(),
+    "model": {"speech", "motion"},
+    "matching": {"speech", "motion", "model"},
+    "study": {"speech", "motion", "model", "matching"},
+    "scenes": {"motion"},
+    "research": {"speech", "motion", "model", "matching", "study"},
+    "cli": {"speech", "motion", "model", "matching", "study", "research", "scenes"},
+    "__main__": {"cli"},
+}
+#: Modules that never run inside Blender (torch, the command line): everything else does.
+NOT_IN_BLENDER = ("research", "cli", "__main__")
+
+
+def module_name(path, root=CORE) -> str:
+    """``speech.audio`` for ddcccae_core/speech/audio.py, ``matching`` for its __init__.py."""
+    parts = list(path.relative_to(root).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts) or "__init__"
+
+
+def core_modules(root=CORE) -> dict[str, object]:
+    return {module_name(p, root): p for p in sorted(root.rglob("*.py"))}
+
+
+def _is_package(path) -> bool:
+    return path.name == "__init__.py"
 
 
 def _imports(path, top_level_only=False):
-    """(module, line) of every import; top_level_only: those that run when the file is imported."""
+    """(top-level module name, line) of every absolute import; top_level_only: those that run
+    when the file is imported."""
     tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
     nodes = tree.body if top_level_only else ast.walk(tree)
     for node in nodes:
@@ -29,54 +65,172 @@ def _imports(path, top_level_only=False):
             yield node.module.split(".")[0], node.lineno
 
 
+def package_imports(path, modules: dict, root=CORE):
+    """(imported core module, line) for every import of ``path`` inside the core, lazy ones
+    inside functions too; relative imports are resolved against ``path``'s package."""
+    here = module_name(path, root).split(".")
+    package = here if _is_package(path) else here[:-1]
+    if here == ["__init__"]:
+        package = []
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.level:
+            base = package[:len(package) - node.level + 1] if node.level > 1 else package
+            if node.level - 1 > len(package):
+                continue  # above the core (the add-on's package): not a core module
+            target = base + (node.module.split(".") if node.module else [])
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("ddcccae_core"):
+            target = node.module.split(".")[1:]
+        else:
+            continue
+        for alias in node.names:
+            sub = ".".join(target + [alias.name])
+            name = sub if sub in modules else ".".join(target) or "__init__"
+            yield name, node.lineno
+
+
+def layer(module: str) -> str:
+    return module.split(".")[0]
+
+
 def test_core_never_imports_blender_modules():
     hits = [f"{p.relative_to(ROOT)}:{line} imports {mod}"
             for p in CORE.rglob("*.py") for mod, line in _imports(p) if mod in FORBIDDEN]
     assert hits == []
 
 
-def test_runtime_modules_import_only_numpy_and_stdlib():
+def blender_modules() -> list[str]:
+    return [m for m in core_modules() if layer(m) not in NOT_IN_BLENDER]
+
+
+def test_modules_that_run_inside_blender_import_only_numpy_and_stdlib():
     stdlib = set(sys.stdlib_module_names)
-    bad = []
-    for name in NUMPY_RUNTIME:
-        path = CORE / f"{name}.py"
-        if not path.exists():
-            continue
-        for mod, line in _imports(path, top_level_only=True):
-            if mod not in stdlib and mod not in BLENDER_SAFE_THIRD_PARTY and mod != "__future__":
-                bad.append(f"{name}.py:{line} imports {mod}")
+    modules = core_modules()
+    bad = [f"{modules[m].relative_to(ROOT)}:{line} imports {mod}" for m in blender_modules()
+           for mod, line in _imports(modules[m], top_level_only=True)
+           if mod not in stdlib and mod not in BLENDER_SAFE_THIRD_PARTY and mod != "__future__"]
     assert bad == []
 
 
-def test_importing_the_runtime_does_not_load_torch_or_scipy():
-    mods = ", ".join(f"ddcccae_core.{m}" for m in NUMPY_RUNTIME if (CORE / f"{m}.py").exists())
+def test_importing_every_module_blender_runs_loads_no_torch_or_scipy():
+    mods = " ".join("ddcccae_core" + ("" if m == "__init__" else f".{m}") for m in blender_modules())
     code = (f"import sys, importlib\n"
-            f"for m in '{mods}'.split(', '): importlib.import_module(m)\n"
+            f"for m in '{mods}'.split(): importlib.import_module(m)\n"
             f"print(sorted(k for k in ('torch', 'scipy', 'soundfile', 'sklearn') if k in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
 
 
-def _package_imports(path):
-    """Modules of ddcccae_core that ``path`` imports anywhere (lazy imports inside functions too)."""
-    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
-    for node in ast.walk(tree):
-        if isinstance(node, ast.ImportFrom) and node.level == 1:
-            if node.module:  # from .x import y
-                yield node.module.split(".")[0]
-            else:  # from . import x, y
-                yield from (alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.level == 0 and (node.module or "").startswith("ddcccae_core."):
-            yield node.module.split(".")[1]
-        elif isinstance(node, ast.Import):
-            yield from (a.name.split(".")[1] for a in node.names if a.name.startswith("ddcccae_core."))
+def layer_violations(root=CORE) -> list[str]:
+    modules = core_modules(root)
+    bad = []
+    for name, path in modules.items():
+        own = layer(name)
+        allowed = LAYERS.get(own)
+        if allowed is None:
+            bad.append(f"{path.relative_to(root)}: package {own!r} has no place in LAYERS (docs/architecture.md)")
+            continue
+        for target, line in package_imports(path, modules, root):
+            other = layer(target)
+            if other not in (own, "common", "__init__") and other not in allowed:
+                bad.append(f"{path.relative_to(root)}:{line} ({own}) imports {target} ({other})")
+    return bad
 
 
-def import_cycles() -> list[list[str]]:
-    """Every cycle of the package's import graph, as its strongly connected components."""
-    modules = {p.stem for p in CORE.glob("*.py")}
-    graph = {m: sorted({i for i in _package_imports(CORE / f"{m}.py") if i in modules} - {"__init__"})
-             for m in modules}
+def test_imports_run_one_way_and_only_the_command_line_imports_research():
+    assert layer_violations() == []
+
+
+def test_the_layer_check_finds_an_import_against_the_direction(tmp_path):
+    for pkg in ("common", "speech", "matching"):
+        (tmp_path / pkg).mkdir()
+        (tmp_path / pkg / "__init__.py").write_text("")
+    (tmp_path / "speech" / "audio.py").write_text("def f():\n    from ..matching import search\n")
+    (tmp_path / "matching" / "search.py").write_text("from ..speech import audio\nfrom ..common import limits\n")
+    (tmp_path / "common" / "limits.py").write_text("")
+    assert layer_violations(tmp_path) == ["speech/audio.py:2 (speech) imports matching.search (matching)"]
+
+
+def test_the_addon_imports_only_modules_that_run_inside_blender():
+    addon = {}
+    for path in ADDON.rglob("*.py"):
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.module and "ddcccae_core" in node.module:
+                rest = node.module.split("ddcccae_core")[1].strip(".")
+                for alias in node.names:
+                    addon[(rest + "." + alias.name).strip(".")] = f"{path.relative_to(ROOT)}:{node.lineno}"
+    assert addon, "the add-on's imports of the core were not found"
+    bad = [f"{where} imports ddcccae_core.{name}" for name, where in addon.items()
+           if layer(name) in NOT_IN_BLENDER]
+    assert bad == []
+
+
+def test_the_addon_imports_no_core_module_through_a_string():
+    hits = []
+    for path in ADDON.rglob("*.py"):
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Call):
+                for arg in ast.walk(node):
+                    if isinstance(arg, ast.Constant) and isinstance(arg.value, str) \
+                            and ("ddcccae_core." in arg.value or arg.value == "ddcccae_core") \
+                            and not arg.value.lstrip().startswith(("import ", "from ")) and " " not in arg.value:
+                        hits.append(f"{path.relative_to(ROOT)}:{node.lineno} {arg.value!r}")
+    assert hits == []
+
+
+def _literal_number(node) -> bool:
+    if isinstance(node, ast.Constant):
+        return isinstance(node.value, (int, float)) and not isinstance(node.value, bool)
+    if isinstance(node, ast.BinOp):
+        return _literal_number(node.left) and _literal_number(node.right)
+    if isinstance(node, ast.UnaryOp):
+        return _literal_number(node.operand)
+    if isinstance(node, ast.Tuple):
+        return bool(node.elts) and all(_literal_number(e) for e in node.elts)
+    return False
+
+
+def test_every_rate_seed_and_option_range_is_defined_once_in_limits():
+    """A frame rate, a seed bound or an option range written as a number outside
+    ``common/limits.py`` is a second definition: it takes its value from limits instead."""
+    import re
+
+    pattern = re.compile(r"(^|_)(FPS|SEED|RANGE)(_|$)")
+    hits = []
+    for path in list(CORE.rglob("*.py")) + list(ADDON.rglob("*.py")):
+        if path == CORE / "common" / "limits.py":
+            continue
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        for node in tree.body:
+            if isinstance(node, (ast.Assign, ast.AnnAssign)):
+                targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+                names = [n.id for t in targets for n in ast.walk(t) if isinstance(n, ast.Name)]
+                if node.value is not None and _literal_number(node.value) and any(pattern.search(n) for n in names):
+                    hits.append(f"{path.relative_to(ROOT)}:{node.lineno} {', '.join(names)}")
+    assert hits == []
+
+
+def test_limits_defines_the_model_rate_and_the_seed_bound():
+    from ddcccae_core.common import limits
+    from ddcccae_core.matching import library
+    from ddcccae_core.model import runtime
+    from ddcccae_core.speech import features
+
+    assert limits.MODEL_FPS == runtime.FPS == library.FPS == features.FPS == 20
+    assert limits.SEED_MAX == 2**32 - 1
+
+
+def import_cycles(root=CORE) -> list[list[str]]:
+    """Every cycle of the package's import graph (lazy imports too), as its strongly
+    connected components."""
+    modules = core_modules(root)
+    graph = {}
+    for m, path in modules.items():
+        deps = {t for t, _ in package_imports(path, modules, root)} - {m, "__init__"}
+        # a package's __init__ that re-exports its submodules is not a cycle with them
+        graph[m] = sorted(d for d in deps if d in modules and not (m.startswith(d + ".") and _is_package(modules[d])))
     index, low, stack, on_stack, out = {}, {}, [], set(), []
 
     def visit(v):  # Tarjan's algorithm
@@ -97,7 +251,7 @@ def import_cycles() -> list[list[str]]:
                 component.append(w)
                 if w == v:
                     break
-            if len(component) > 1 or v in graph[v]:
+            if len(component) > 1:
                 out.append(sorted(component))
 
     for m in sorted(modules):
@@ -107,14 +261,37 @@ def import_cycles() -> list[list[str]]:
 
 
 def test_no_module_of_the_core_is_part_of_an_import_cycle():
-    # Lazy imports inside functions count too: the package reads top-down (e.g. stimuli uses
-    # rating_page, which takes plain data and never imports stimuli back).
+    # Lazy imports inside functions count too: the package reads top-down.
     assert import_cycles() == []
 
 
-def test_the_cycle_check_finds_a_cycle(tmp_path, monkeypatch):
+def test_the_cycle_check_finds_a_cycle(tmp_path):
     (tmp_path / "a.py").write_text("from . import b\n")
     (tmp_path / "b.py").write_text("def f():\n    from .a import x\n")
     (tmp_path / "c.py").write_text("from .a import y\n")
-    monkeypatch.setattr(sys.modules[__name__], "CORE", tmp_path)
-    assert import_cycles() == [["a", "b"]]
+    assert import_cycles(tmp_path) == [["a", "b"]]
+
+
+@pytest.mark.parametrize("rule", [test_imports_run_one_way_and_only_the_command_line_imports_research,
+                                  test_modules_that_run_inside_blender_import_only_numpy_and_stdlib])
+def test_the_rules_see_every_package(rule):
+    # A rule that walks no module would pass on anything: the walk must reach the subpackages.
+    names = set(core_modules())
+    assert {"common.limits", "speech.audio", "motion.skeleton", "model.runtime", "matching.search",
+            "matching.library.npz", "study.plan", "research.train", "cli"} <= names
+    rule()
+
+
+def test_every_file_the_code_and_docs_cite_exists():
+    """``docs/x.md``, ``ddcccae_core/…/y.py``, ``addon/…/z.py`` and ``presets/…`` paths written in
+    code, docs and the README point at files of this repository."""
+    import re
+
+    pattern = re.compile(r"(?<![\w/.])((?:docs|ddcccae_core|addon|presets|bench)/[\w/.-]*\w\.(?:md|py|toml|json|npz|html))")
+    sources = [p for p in ROOT.rglob("*") if p.suffix in (".py", ".md", ".toml") and p.is_file()
+               and not any(part.startswith(".") or part in ("tests", "build", "dist", "demo") for part in
+                           p.relative_to(ROOT).parts[:-1])]
+    missing = sorted({f"{p.relative_to(ROOT)}: {m}" for p in sources
+                      for m in pattern.findall(p.read_text(encoding="utf-8", errors="replace"))
+                      if not (ROOT / m).exists() and "*" not in m and "<" not in m})
+    assert missing == []

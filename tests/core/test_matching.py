@@ -283,7 +283,7 @@ def test_bad_inputs_give_one_clear_error(model, kittens, bundled, tmp_path):
         with pytest.raises(GestureError, match="variety must be a number from 0 to 1"):
             matching.make_generation(model, kittens, options=matching.MatchOptions(variety=bad))
     for bad in (1.5, "3", True, -1, 2**40):
-        with pytest.raises(GestureError, match="seed must be a whole number"):
+        with pytest.raises(GestureError, match="seed must be an integer from 0 to 4294967295"):
             matching.make_generation(model, kittens, options=matching.MatchOptions(seed=bad))
     with pytest.raises(GestureError, match="seed"):
         matching.random_selection(bundled, 10, seed=0.5)

@@ -14,46 +14,63 @@ from ...common.errors import LibraryError
 from ...motion import skeleton
 from ...motion.skeleton import JOINTS, N_JOINTS
 from ...motion.proportions import bone_lengths
+from ...common.limits import MODEL_FPS
+
 
 FORMAT = "ddcccae-gestures-library"
 
+
 FORMAT_VERSION = 2            # written when the library holds speech; version 1 otherwise
 
+
 READ_VERSIONS = (1, 2)
+
 
 #: Speech a library may store per frame (``build(speech=True)``): MFCC12_E_D_A, 20 fps.
 SPEECH_FEATURES, SPEECH_DIMS = "mfcc", 39
 
+
 #: A source's audio may differ from its motion in length by at most this (s).
 SPEECH_LENGTH_TOLERANCE_S = 0.5
 
+
 AUDIO_BESIDE = (".wav", ".flac", ".ogg")
 
-FPS = 20.0
+
+FPS = MODEL_FPS
+
 
 #: The bundled library: the BEAT take 2_scott_0_1_1 and its mirror image (CC BY-NC 4.0).
 BUNDLED_LIBRARY = DEFAULT_MODEL_DIR / "library.npz"
 
+
 #: Joints every library source must carry: without both arm chains there is nothing to match.
 REQUIRED_JOINTS = tuple(f"{s}{j}" for s in ("Right", "Left") for j in ("Arm", "ForeArm", "Hand"))
 
+
 #: Upper arm + forearm lengths (cm) that ``describe`` accepts without a units warning.
 PLAUSIBLE_ARM_CM = (30.0, 100.0)
+
 
 #: Most frames a library may hold (12 h at 20 fps, 467 MB of float32 positions): bounds what
 #: a file or a folder of sources can make the loader or builder allocate.
 MAX_FRAMES = int(12 * 3600 * FPS)
 
+
 #: Largest manifest member accepted (bytes of JSON).
 MAX_MANIFEST_BYTES = 16 * 1024 * 1024
+
 
 #: Longest licence text kept per source (characters).
 MAX_LICENCE_CHARS = 4000
 
+
 _ARRAYS = ("positions", "clip_starts", "joint_mask", "bone_lengths", "manifest", "speech")
+
 
 class LibraryCancelled(LibraryError):
     """The build was cancelled (``cancel()`` returned True); nothing was written."""
+
 
 @dataclass(frozen=True, eq=False)  # arrays inside: compare fields explicitly
 class MotionLibrary:
@@ -158,6 +175,7 @@ class MotionLibrary:
     def clip_index(self) -> np.ndarray:
         """``(N,)`` int64: the clip each frame belongs to."""
         return np.repeat(np.arange(self.n_clips, dtype=np.int64), np.diff(self.clip_starts))
+
 
 def describe(library: MotionLibrary) -> str:
     """What ``library info`` prints: size, clips, joints carried, reference, sources."""

@@ -31,6 +31,7 @@ def mirror_partner(library: MotionLibrary, c: int) -> int | None:
             return other
     return None
 
+
 def frames_near(library: MotionLibrary, positions: np.ndarray, *, tolerance_cm: float = 1.0,
                 chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
     """Which library frames hold (nearly) the poses of ``positions``: every pair (library
@@ -70,6 +71,7 @@ def frames_near(library: MotionLibrary, positions: np.ndarray, *, tolerance_cm: 
     if not out_l:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     return np.concatenate(out_l).astype(np.int64), np.concatenate(out_q).astype(np.int64)
+
 
 def without_frames(library: MotionLibrary, ranges: Iterable[tuple[int, int, int]], *,
                    mirror: bool = True, reason: str = "") -> MotionLibrary:

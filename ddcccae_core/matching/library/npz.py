@@ -28,6 +28,7 @@ from .data import (
 def _write_npy(fh, array: np.ndarray) -> None:
     np.lib.format.write_array(fh, np.ascontiguousarray(array), allow_pickle=False)
 
+
 def _npy_bytes(array: np.ndarray) -> bytes:
     """One array as the bytes of a ``.npy`` file."""
     import io
@@ -35,6 +36,7 @@ def _npy_bytes(array: np.ndarray) -> bytes:
     buf = io.BytesIO()
     _write_npy(buf, array)
     return buf.getvalue()
+
 
 def save(library: MotionLibrary, path) -> Path:
     """Write ``library`` to ``path`` (``.npz``): plain arrays ``positions`` float32,
@@ -65,6 +67,7 @@ def save(library: MotionLibrary, path) -> Path:
         raise OutputError(f"cannot write {path}: {err.strerror or err}") from None
     return path
 
+
 def _member_header(zf: zipfile.ZipFile, name: str, where: str):
     """(shape, dtype) of ``name.npy`` from its header alone, without reading the data."""
     try:
@@ -88,9 +91,11 @@ def _member_header(zf: zipfile.ZipFile, name: str, where: str):
                            f"({info.file_size} bytes for {shape} {dtype})")
     return tuple(shape), dtype
 
+
 def _read_member(zf: zipfile.ZipFile, name: str) -> np.ndarray:
     with zf.open(f"{name}.npy") as fh:
         return np.lib.format.read_array(fh, allow_pickle=False)
+
 
 def load(path=None) -> MotionLibrary:
     """Read a library written by :func:`save`; None = the bundled library.
@@ -114,6 +119,7 @@ def load(path=None) -> MotionLibrary:
     except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, OSError) as err:
         raise LibraryError(f"{where}: not a readable motion library (corrupt or truncated .npz: "
                            f"{err})") from None
+
 
 def _load_zip(zf: zipfile.ZipFile, where: str) -> MotionLibrary:
     shape, dtype = _member_header(zf, "manifest", where)

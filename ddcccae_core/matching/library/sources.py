@@ -31,9 +31,11 @@ from .data import (
 )
 from ...motion.proportions import bone_lengths, fill_missing, reproportion, unit_scale
 
+
 #: A carried joint whose bone is shorter than this fraction of the arm chain (upper arm +
 #: forearm) sits on its parent: it is filled in and masked out like a joint the source lacks.
 ON_PARENT_FRACTION = 0.01
+
 
 def _as_list(value, n: int, what: str) -> list:
     if isinstance(value, str) or value is None:
@@ -43,6 +45,7 @@ def _as_list(value, n: int, what: str) -> list:
         raise LibraryError(f"{what}: {len(value)} given for {n} clips")
     return value
 
+
 def _licence_text(text) -> str:
     if not isinstance(text, str):
         raise LibraryError(f"a licence must be text, got {type(text).__name__}")
@@ -50,6 +53,7 @@ def _licence_text(text) -> str:
         raise LibraryError(f"a licence text is {len(text)} characters long, more than the "
                            f"{MAX_LICENCE_CHARS} stored per source (give its name and a URL)")
     return text.strip()
+
 
 def from_clips(clips: Sequence[np.ndarray], *, names: Sequence[str], licences="",
                joint_mask=None, mirror: bool = False, details: Sequence[dict] | None = None,
@@ -186,6 +190,7 @@ def from_clips(clips: Sequence[np.ndarray], *, names: Sequence[str], licences=""
     return MotionLibrary(positions, np.asarray(starts, dtype=np.int64), library_mask, manifest,
                          reference.astype(np.float32), speech_out)
 
+
 def find_sources(sources: Iterable) -> list[Path]:
     """The BVH files of ``sources`` (files and/or folders, folders searched recursively for
     ``*.bvh`` in any case, sorted), in the order given. LibraryError for a missing path, a
@@ -212,6 +217,7 @@ def find_sources(sources: Iterable) -> list[Path]:
         raise LibraryError("no library sources given (BVH files or folders)")
     return files
 
+
 def _preset(joint_map: str):
     from ...motion import bonemap
 
@@ -227,6 +233,7 @@ def _preset(joint_map: str):
             return p
     names = ", ".join(repr(p.name) for p in presets)
     raise LibraryError(f"no joint map named {joint_map!r} (bundled: {names}; or a .json bone map file)")
+
 
 def map_joints(names: Sequence[str], joint_map=None, *, source: str = "") -> tuple[dict[str, str], str]:
     """Which joint of a BVH skeleton plays which model joint.
@@ -253,6 +260,7 @@ def map_joints(names: Sequence[str], joint_map=None, *, source: str = "") -> tup
     preset = _preset(joint_map)
     return dict(bonemap.resolve(preset, names).mapping), preset.name
 
+
 def _licence_beside(path: Path) -> tuple[str, str | None]:
     """(first line of a LICENSE/LICENCE/COPYING file in the BVH's folder, that file) or ("", None)."""
     for pattern in ("LICENSE*", "LICENCE*", "COPYING*"):
@@ -266,6 +274,7 @@ def _licence_beside(path: Path) -> tuple[str, str | None]:
                 first = next((line.strip() for line in head.splitlines() if line.strip()), "")
                 return first[:200], str(candidate)
     return "", None
+
 
 def source_positions(path, *, joint_map=None) -> tuple[np.ndarray, np.ndarray, dict]:
     """One BVH source in model space at 20 fps.
@@ -304,13 +313,17 @@ def source_positions(path, *, joint_map=None) -> tuple[np.ndarray, np.ndarray, d
                "bones": {j: mapping[j] for j in JOINTS if j in mapping}}
     return out, mask, details
 
+
 #: Derived idle clips (:func:`derive_idle`): seconds, the share of the capture's slow motion
 #: they keep, and the smoothing (s) that leaves only the slow part.
 IDLE_SECONDS = 30.0
 
+
 IDLE_SCALE = 0.15
 
+
 IDLE_SMOOTH_S = 1.5
+
 
 def derive_idle(positions: np.ndarray, *, seconds: float = IDLE_SECONDS) -> np.ndarray:
     """Idle motion derived from a gesturing capture ``(T, 45, 3)`` (20 fps, model space, cm):
@@ -340,6 +353,7 @@ def derive_idle(positions: np.ndarray, *, seconds: float = IDLE_SECONDS) -> np.n
     n = int(min(T, max(2, round(seconds * FPS))))
     slow = slow[:n]
     return rest[None] + IDLE_SCALE * (slow - slow.mean(axis=0, keepdims=True))
+
 
 def build(sources, *, mirror: bool = False, joint_map=None, licence: str = "",
           idle: Iterable = (), derive: bool = False, speech: bool = False,
@@ -416,6 +430,7 @@ def build(sources, *, mirror: bool = False, joint_map=None, licence: str = "",
                       speech=voices if speech and any(v is not None for v in voices) else None,
                       cancel=cancel)
 
+
 def audio_beside(path) -> Path | None:
     """The audio file of a BVH source: the same stem with .wav, .flac or .ogg (any case)."""
     path = Path(path)
@@ -423,6 +438,7 @@ def audio_beside(path) -> Path | None:
         if p.suffix.lower() in AUDIO_BESIDE and p.is_file():
             return p
     return None
+
 
 def source_speech(path, n_frames: int, info: dict | None = None) -> np.ndarray | None:
     """``(n_frames, 39)`` float32 MFCC of the audio beside BVH ``path`` (None without audio),
