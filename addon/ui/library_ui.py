@@ -22,37 +22,23 @@ import bpy
 
 from ...ddcccae_core.common.errors import GestureError, LibraryError
 from .. import library_build, library_files
-from . import operators, properties
+from . import operators, panels, properties
 
 
 def _user_library_names() -> set[str]:
     return {e.name for e in library_files.user_libraries()}
 
 
-class _Build:
+class _Build(operators.ModalTimer):
     """What the two build operators share: name/mirror/overwrite, the modal loop."""
 
     bl_options = {'REGISTER'}
 
-    _timer = None
     _work = None
 
-    def _modal_start(self, context, work) -> set:
+    def _start_work(self, context, work) -> set:
         self._work = work
-        wm = context.window_manager
-        wm.progress_begin(0, 100)
-        self._timer = wm.event_timer_add(0.01, window=context.window)
-        wm.modal_handler_add(self)
-        return {'RUNNING_MODAL'}
-
-    def _stop(self, context) -> None:
-        wm = context.window_manager
-        if self._timer is not None:
-            wm.event_timer_remove(self._timer)
-            self._timer = None
-        wm.progress_end()
-        if context.workspace is not None:
-            context.workspace.status_text_set(None)
+        return self._modal_start(context)
 
     def _cancel_work(self) -> None:
         raise NotImplementedError
@@ -149,7 +135,7 @@ class DDCCCAE_OT_library_from_files(_Build, bpy.types.Operator):
         except GestureError as err:
             self.report({'ERROR'}, str(err))
             return {'CANCELLED'}
-        return self._modal_start(context, work)
+        return self._start_work(context, work)
 
     def _cancel_work(self) -> None:
         if self._work is not None:
@@ -235,7 +221,7 @@ class DDCCCAE_OT_library_from_actions(_Build, bpy.types.Operator):
         except GestureError as err:
             self.report({'ERROR'}, str(err))
             return {'CANCELLED'}
-        return self._modal_start(context, work)
+        return self._start_work(context, work)
 
     def _cancel_work(self) -> None:
         if self._work is not None:
@@ -332,16 +318,8 @@ class _LibraryPanel:
         draw_library_panel(self.layout, context)
 
 
-class DDCCCAE_PT_library_view3d(_LibraryPanel, bpy.types.Panel):
-    """The motion libraries the Matched style draws from: yours and the bundled one"""
-    bl_space_type = 'VIEW_3D'
-    bl_parent_id = "DDCCCAE_PT_gestures_view3d"
-
-
-class DDCCCAE_PT_library_sequencer(_LibraryPanel, bpy.types.Panel):
-    """The motion libraries the Matched style draws from: yours and the bundled one"""
-    bl_space_type = 'SEQUENCE_EDITOR'
-    bl_parent_id = "DDCCCAE_PT_gestures_sequencer"
+DDCCCAE_PT_library_view3d, DDCCCAE_PT_library_sequencer = panels.sidebar_panels(
+    _LibraryPanel, "library", ("The motion libraries the Matched style draws from: yours and the bundled one",) * 2, parent="gestures")
 
 
 CLASSES = (DDCCCAE_OT_library_from_files, DDCCCAE_PG_action_choice, DDCCCAE_OT_library_from_actions,

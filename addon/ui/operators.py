@@ -75,14 +75,36 @@ def options_from_scene(context) -> generate.GenerateOptions:
         variety=props.variety, rest=props.rest_in_pauses, pause_seconds=props.pause_seconds)
 
 
-class ModalJobOperator:
+class ModalTimer:
+    """A modal operator's timer, progress bar and status text: started together, removed
+    together (also on an error), so nothing is left behind in the window."""
+
+    _timer = None
+
+    def _modal_start(self, context) -> set:
+        wm = context.window_manager
+        wm.progress_begin(0, 100)
+        self._timer = wm.event_timer_add(0.01, window=context.window)
+        wm.modal_handler_add(self)
+        return {'RUNNING_MODAL'}
+
+    def _stop(self, context) -> None:
+        wm = context.window_manager
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        wm.progress_end()
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
+
+
+class ModalJobOperator(ModalTimer):
     """What Generate Gestures and Generate All share: a job with ``step() -> bool``,
     ``progress`` and ``finish()``, run at once in background mode and from scripts
     (``execute``), modal with a timer in the UI (progress bar, status text, ESC cancels and
     changes nothing). A subclass gives ``_start(context)``, ``_done(job)``, ``_status(job)``,
     ``_label`` (the console's progress line) and ``_cancelled`` (the ESC report)."""
 
-    _timer = None
     _job = None
     _label = ""
     _cancelled = ""
@@ -111,20 +133,7 @@ class ModalJobOperator:
         except GestureError as err:
             self.report({'ERROR'}, str(err))
             return {'CANCELLED'}
-        wm = context.window_manager
-        wm.progress_begin(0, 100)
-        self._timer = wm.event_timer_add(0.01, window=context.window)
-        wm.modal_handler_add(self)
-        return {'RUNNING_MODAL'}
-
-    def _stop(self, context):
-        wm = context.window_manager
-        if self._timer is not None:
-            wm.event_timer_remove(self._timer)
-            self._timer = None
-        wm.progress_end()
-        if context.workspace is not None:
-            context.workspace.status_text_set(None)
+        return self._modal_start(context)
 
     def modal(self, context, event):
         if event.type == 'ESC':

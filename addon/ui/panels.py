@@ -83,15 +83,27 @@ class _GesturesPanel:
         row.operator("ddcccae.render_preview", icon='RENDER_ANIMATION')
 
 
-class DDCCCAE_PT_gestures_view3d(_GesturesPanel, bpy.types.Panel):
-    """Speech-driven gesture animation for the chosen armature"""
-    bl_space_type = 'VIEW_3D'
+#: The two sidebars every Gestures panel is shown in: space type and class-name suffix.
+SIDEBARS = (('VIEW_3D', "view3d"), ('SEQUENCE_EDITOR', "sequencer"))
 
 
-class DDCCCAE_PT_gestures_sequencer(_GesturesPanel, bpy.types.Panel):
-    """Speech-driven gesture animation from the chosen sound strip"""
-    bl_space_type = 'SEQUENCE_EDITOR'
+def sidebar_panels(base: type, name: str, tooltips: tuple[str, str], *, parent: str = "") -> tuple[type, type]:
+    """``base`` (``draw`` and the bl_* settings of a panel) as two panel classes, one per
+    sidebar (:data:`SIDEBARS`): ``DDCCCAE_PT_<name>_view3d`` and ``DDCCCAE_PT_<name>_sequencer``,
+    each a sub-panel of ``DDCCCAE_PT_<parent>_<sidebar>`` when ``parent`` is given. The
+    tooltips are the classes' docstrings (3D View first)."""
+    out = []
+    for (space, suffix), tooltip in zip(SIDEBARS, tooltips):
+        attrs = {"__doc__": tooltip, "bl_space_type": space, "__module__": base.__module__}
+        if parent:
+            attrs["bl_parent_id"] = f"DDCCCAE_PT_{parent}_{suffix}"
+        out.append(type(f"DDCCCAE_PT_{name}_{suffix}", (base, bpy.types.Panel), attrs))
+    return tuple(out)
 
+
+DDCCCAE_PT_gestures_view3d, DDCCCAE_PT_gestures_sequencer = sidebar_panels(
+    _GesturesPanel, "gestures", ("Speech-driven gesture animation for the chosen armature",
+                                 "Speech-driven gesture animation from the chosen sound strip"))
 
 CLASSES = (DDCCCAE_PT_gestures_view3d, DDCCCAE_PT_gestures_sequencer)
 register, unregister = bpy.utils.register_classes_factory(CLASSES)

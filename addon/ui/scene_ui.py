@@ -289,16 +289,8 @@ class _ScenePanel:
         draw_scene_panel(self.layout, context)
 
 
-class DDCCCAE_PT_scene_view3d(_ScenePanel, bpy.types.Panel):
-    """Several characters, each with its own sound strip, generated in one go"""
-    bl_space_type = 'VIEW_3D'
-    bl_parent_id = "DDCCCAE_PT_gestures_view3d"
-
-
-class DDCCCAE_PT_scene_sequencer(_ScenePanel, bpy.types.Panel):
-    """Several characters, each with its own sound strip, generated in one go"""
-    bl_space_type = 'SEQUENCE_EDITOR'
-    bl_parent_id = "DDCCCAE_PT_gestures_sequencer"
+DDCCCAE_PT_scene_view3d, DDCCCAE_PT_scene_sequencer = panels.sidebar_panels(
+    _ScenePanel, "scene", ("Several characters, each with its own sound strip, generated in one go",) * 2, parent="gestures")
 
 
 CLASSES = (DDCCCAE_OT_scene_fill, DDCCCAE_OT_scene_pair_add, DDCCCAE_OT_scene_pair_remove,

@@ -3,6 +3,7 @@ temporary folder: the user's own demo/ is never touched by the tests)."""
 
 import hashlib
 import json
+import re
 import shutil
 import subprocess
 
@@ -95,7 +96,19 @@ def test_demo_output_is_a_few_progress_lines_and_blenders_messages_go_to_a_log(d
     the FBX importer's warnings or Mesa's EGL errors (those are in demo.log, which it names)."""
     folder, stdout = demo
     lines = stdout.splitlines()
-    assert len(lines) <= 15, stdout
+    # A stage's progress line comes at its start and then at most every 10 s (a slow or busy
+    # machine shows more of them): those are counted against the stage's own duration.
+    progress = re.compile(r"^(\w[\w ]*?)(?: \d+x\d+ \w+)?: (\d+/\d+ \w+|\s*\d+ %)")
+    done = {m.group(1): float(m.group(2)) for m in
+            (re.match(r"^(\w[\w ]*?)(?: \d+x\d+ \w+)?: done in ([\d.]+) s", line) for line in lines) if m}
+    updates = {}
+    for line in lines:
+        m = progress.match(line)
+        if m:
+            updates[m.group(1)] = updates.get(m.group(1), 0) + 1
+    for stage, n in updates.items():
+        assert stage in done and n <= 2 + done[stage] / 10.0, (stage, n, stdout)
+    assert len(lines) - sum(updates.values()) <= 13, stdout
     for noise in ("Video append frame", "User property type", "EGL Error", "%generating"):
         assert noise not in stdout, noise
     assert any(ln.startswith("rendering 640x360 standard: done in") for ln in lines), stdout
