@@ -375,8 +375,14 @@ def generate_gestures(context, *, armature, strip=None, audio_path=None, options
     :class:`GestureJob` (``.action``: the new Action; ``.positions()``: the 20 fps motion).
     Raises GestureError subclasses with a message for the user; the scene is then unchanged.
     """
-    job = GestureJob(context, armature=armature, strip=strip, audio_path=audio_path,
-                     options=options, report=report)
+    return run_job(GestureJob(context, armature=armature, strip=strip, audio_path=audio_path,
+                              options=options, report=report), progress)
+
+
+def run_job(job, progress=None):
+    """Step a job (``step() -> bool``, ``progress``, ``finish()``: a :class:`GestureJob` or a
+    scene's) to its end synchronously, calling ``progress(fraction)`` after every step and
+    with 1.0 at the end; returns the finished job."""
     while not job.step():
         if progress is not None:
             progress(job.progress)

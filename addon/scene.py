@@ -243,14 +243,7 @@ class SceneJob:
 def generate_scene(context, pairs: list[Pair], *, report=print, progress=None,
                    look_at_speaker: bool = False) -> SceneJob:
     """Run a whole scene synchronously (background mode, scripts, tests); see :class:`SceneJob`."""
-    job = SceneJob(context, pairs, report=report, look_at_speaker=look_at_speaker)
-    while not job.step():
-        if progress is not None:
-            progress(job.progress)
-    if progress is not None:
-        progress(1.0)
-    job.finish()
-    return job
+    return generate.run_job(SceneJob(context, pairs, report=report, look_at_speaker=look_at_speaker), progress)
 
 
 

@@ -308,18 +308,9 @@ def draw_library_panel(layout, context) -> None:
     op.name, op.mirror = props.library_new_name, props.library_mirror
 
 
-class _LibraryPanel:
-    bl_region_type = 'UI'
-    bl_category = "Gestures"
-    bl_label = "Motion Library"
-    bl_options = {'DEFAULT_CLOSED'}
-
-    def draw(self, context):
-        draw_library_panel(self.layout, context)
-
-
 DDCCCAE_PT_library_view3d, DDCCCAE_PT_library_sequencer = panels.sidebar_panels(
-    _LibraryPanel, "library", ("The motion libraries the Matched style draws from: yours and the bundled one",) * 2, parent="gestures")
+    "library", "Motion Library", draw_library_panel,
+    ("The motion libraries the Matched style draws from: yours and the bundled one",) * 2, parent="gestures", closed=True)
 
 
 CLASSES = (DDCCCAE_OT_library_from_files, DDCCCAE_PG_action_choice, DDCCCAE_OT_library_from_actions,

@@ -62,47 +62,48 @@ def _draw_bone_map(layout, context) -> None:
     layout.label(text=bone_map_summary(obj), icon='GROUP_BONE')
 
 
-class _GesturesPanel:
-    bl_region_type = 'UI'
-    bl_category = "Gestures"
-    bl_label = "Gestures"
-
-    def draw(self, context):
-        layout = self.layout
-        properties.draw_settings(layout, context.scene)
-        _draw_bone_map(layout, context)
-        model_file = preferences.preferences(context).model_file
-        row = layout.row()
-        row.label(text=f"Model: {os.path.basename(os.path.dirname(bpy.path.abspath(model_file)))}"
-                  if model_file else "Model: bundled D-DCCCAE (BEAT, CC BY-NC 4.0)", icon='NETWORK_DRIVE')
-        col = layout.column(align=True)
-        col.scale_y = 1.3
-        col.operator("ddcccae.generate_gestures", icon='ARMATURE_DATA')
-        row = layout.row(align=True)
-        row.operator("ddcccae.export_bvh", icon='EXPORT')
-        row.operator("ddcccae.render_preview", icon='RENDER_ANIMATION')
+def draw_gestures_panel(layout, context) -> None:
+    """The Gestures panel: the settings, the bone map, the model and the buttons."""
+    properties.draw_settings(layout, context.scene)
+    _draw_bone_map(layout, context)
+    model_file = preferences.preferences(context).model_file
+    row = layout.row()
+    row.label(text=f"Model: {os.path.basename(os.path.dirname(bpy.path.abspath(model_file)))}"
+              if model_file else "Model: bundled D-DCCCAE (BEAT, CC BY-NC 4.0)", icon='NETWORK_DRIVE')
+    col = layout.column(align=True)
+    col.scale_y = 1.3
+    col.operator("ddcccae.generate_gestures", icon='ARMATURE_DATA')
+    row = layout.row(align=True)
+    row.operator("ddcccae.export_bvh", icon='EXPORT')
+    row.operator("ddcccae.render_preview", icon='RENDER_ANIMATION')
 
 
 #: The two sidebars every Gestures panel is shown in: space type and class-name suffix.
 SIDEBARS = (('VIEW_3D', "view3d"), ('SEQUENCE_EDITOR', "sequencer"))
 
 
-def sidebar_panels(base: type, name: str, tooltips: tuple[str, str], *, parent: str = "") -> tuple[type, type]:
-    """``base`` (``draw`` and the bl_* settings of a panel) as two panel classes, one per
-    sidebar (:data:`SIDEBARS`): ``DDCCCAE_PT_<name>_view3d`` and ``DDCCCAE_PT_<name>_sequencer``,
-    each a sub-panel of ``DDCCCAE_PT_<parent>_<sidebar>`` when ``parent`` is given. The
-    tooltips are the classes' docstrings (3D View first)."""
+def sidebar_panels(name: str, label: str, draw, tooltips: tuple[str, str], *, parent: str = "",
+                   closed: bool = False) -> tuple[type, type]:
+    """One panel of the Gestures tab as two panel classes, one per sidebar (:data:`SIDEBARS`):
+    ``DDCCCAE_PT_<name>_view3d`` and ``DDCCCAE_PT_<name>_sequencer``, drawn by
+    ``draw(layout, context)``, each a sub-panel of ``DDCCCAE_PT_<parent>_<sidebar>`` when
+    ``parent`` is given, collapsed at first with ``closed``. The tooltips are the classes'
+    docstrings (3D View first)."""
     out = []
     for (space, suffix), tooltip in zip(SIDEBARS, tooltips):
-        attrs = {"__doc__": tooltip, "bl_space_type": space, "__module__": base.__module__}
+        attrs = {"__doc__": tooltip, "__module__": draw.__module__, "bl_space_type": space,
+                 "bl_region_type": 'UI', "bl_category": "Gestures", "bl_label": label,
+                 "draw": lambda self, context: draw(self.layout, context)}
         if parent:
             attrs["bl_parent_id"] = f"DDCCCAE_PT_{parent}_{suffix}"
-        out.append(type(f"DDCCCAE_PT_{name}_{suffix}", (base, bpy.types.Panel), attrs))
+        if closed:
+            attrs["bl_options"] = {'DEFAULT_CLOSED'}
+        out.append(type(f"DDCCCAE_PT_{name}_{suffix}", (bpy.types.Panel,), attrs))
     return tuple(out)
 
 
 DDCCCAE_PT_gestures_view3d, DDCCCAE_PT_gestures_sequencer = sidebar_panels(
-    _GesturesPanel, "gestures", ("Speech-driven gesture animation for the chosen armature",
+    "gestures", "Gestures", draw_gestures_panel, ("Speech-driven gesture animation for the chosen armature",
                                  "Speech-driven gesture animation from the chosen sound strip"))
 
 CLASSES = (DDCCCAE_PT_gestures_view3d, DDCCCAE_PT_gestures_sequencer)

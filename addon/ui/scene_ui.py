@@ -279,18 +279,9 @@ def draw_scene_panel(layout, context) -> None:
     col.operator(DDCCCAE_OT_generate_scene.bl_idname, icon='COMMUNITY')
 
 
-class _ScenePanel:
-    bl_region_type = 'UI'
-    bl_category = "Gestures"
-    bl_label = "Scene"
-    bl_options = {'DEFAULT_CLOSED'}
-
-    def draw(self, context):
-        draw_scene_panel(self.layout, context)
-
-
 DDCCCAE_PT_scene_view3d, DDCCCAE_PT_scene_sequencer = panels.sidebar_panels(
-    _ScenePanel, "scene", ("Several characters, each with its own sound strip, generated in one go",) * 2, parent="gestures")
+    "scene", "Scene", draw_scene_panel,
+    ("Several characters, each with its own sound strip, generated in one go",) * 2, parent="gestures", closed=True)
 
 
 CLASSES = (DDCCCAE_OT_scene_fill, DDCCCAE_OT_scene_pair_add, DDCCCAE_OT_scene_pair_remove,

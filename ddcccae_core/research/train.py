@@ -37,7 +37,6 @@ import dataclasses
 import json
 import math
 import time
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -50,7 +49,7 @@ from . import dataset
 from ..speech import features
 from ..common import limits
 from ..common.errors import DatasetError, ModelFileError, RangeError
-from ..common.files import check_output_dir, write_text, writing
+from ..common.files import check_output_dir, read_toml, write_text, writing
 from .export import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, load_checkpoint, model_from_checkpoint
 from .model import MOTION_DIM, GestureModel, ModelConfig, cca_correlation, json_ready, predict_sequence
 
@@ -99,26 +98,16 @@ def load_config(path: str | Path) -> tuple[ModelConfig, TrainConfig]:
 
     Raises ModelFileError naming the file for unreadable TOML or unknown settings.
     """
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ModelFileError(f"{path}: training config missing") from None
-    except IsADirectoryError:
-        raise ModelFileError(f"{path} is a folder, not a training config (TOML)") from None
-    except OSError as err:
-        raise ModelFileError(f"{path}: cannot read the training config ({err.strerror or err})") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise ModelFileError(f"{path}: not valid TOML ({err})") from None
+    data = read_toml(path, "training config", ModelFileError)
     return configs_from_dict(data, source=str(path))
 
 
 def load_card(path: str | Path) -> dict:
     """The optional ``[card]`` table of a preset (model-card notes copied into model.json)."""
-    try:
-        return dict(tomllib.loads(Path(path).read_text(encoding="utf-8")).get("card", {}))
-    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise ModelFileError(f"{path}: cannot read the [card] table ({err})") from None
+    card = read_toml(path, "training config", ModelFileError).get("card", {})
+    if not isinstance(card, dict):
+        raise ModelFileError(f"{path}: [card] must be a table, got {card!r}")
+    return dict(card)
 
 
 def configs_from_dict(data: dict, source: str = "config") -> tuple[ModelConfig, TrainConfig]:

@@ -28,6 +28,7 @@ def lib(extension):
         properties = extension.module("addon.ui.properties")
         operators = extension.module("addon.ui.operators")
         retarget = extension.module("ddcccae_core.motion.retarget")
+        skeleton = extension.module("ddcccae_core.motion.skeleton")
     folder = Lib.files.user_library_dir()
     shutil.rmtree(folder, ignore_errors=True)
     yield Lib
@@ -92,7 +93,7 @@ def test_library_from_an_action_holds_the_armatures_motion(lib, genea2020_rig, c
     assert library.joint_mask.all()  # the GENEA 2020 character carries all 45 joints
     assert library.manifest["sources"][0]["name"] == f"{rig.name}: swing"
     # The library's arm directions are the posed armature's, in model space.
-    joints = lib.core.JOINTS
+    joints = lib.skeleton.JOINTS
     worst = 0.0
     for k in (0, 13, 37, 59):
         scene.frame_set(1 + k)
@@ -124,9 +125,9 @@ def test_a_rig_without_fingers_gives_a_masked_library_resampled_to_20_fps(lib, g
     library = lib.core.load(path)
     assert library.n_clips == 2  # the clip and its mirror
     assert library.n_frames == 2 * 61  # 3 s at 20 fps, twice
-    fingers = [j for j in lib.core.JOINTS if "Hand" in j and j[-1].isdigit()]
-    mask = dict(zip(lib.core.JOINTS, library.joint_mask))
-    assert not any(mask[j] for j in fingers) and all(mask[j] for j in lib.core.JOINTS if j not in fingers)
+    fingers = [j for j in lib.skeleton.JOINTS if "Hand" in j and j[-1].isdigit()]
+    mask = dict(zip(lib.skeleton.JOINTS, library.joint_mask))
+    assert not any(mask[j] for j in fingers) and all(mask[j] for j in lib.skeleton.JOINTS if j not in fingers)
     assert np.isfinite(library.positions).all()
 
 
@@ -145,7 +146,7 @@ def test_generate_gestures_draws_from_the_users_library(lib, genea2020_rig, comp
     assert len({fc.data_path for fc in compat.action_fcurves(new, compat.active_slot(rig))}) == 45
 
     # Every generated frame's arms are (blends of) poses of this library, not of the bundled one.
-    arms = [lib.core.JOINTS.index(j) for j in ("LeftForeArm", "LeftHand", "RightForeArm", "RightHand")]
+    arms = [lib.skeleton.JOINTS.index(j) for j in ("LeftForeArm", "LeftHand", "RightForeArm", "RightHand")]
     pos = job.positions()[:, arms].reshape(len(job.positions()), -1)
     own = lib.core.load(lib.files.user_library_path("mine")).positions[:, arms].reshape(-1, len(arms) * 3)
     bundled = lib.core.load().positions[::4, arms].reshape(-1, len(arms) * 3)
@@ -169,7 +170,7 @@ def test_an_action_from_generate_gestures_becomes_a_library_with_the_same_motion
     library = lib.core.load(path)
     generated = job.positions()
     assert library.n_frames == len(generated)
-    joints, parents = lib.core.JOINTS, lib.core.PARENTS
+    joints, parents = lib.skeleton.JOINTS, lib.skeleton.PARENTS
     chain = lib.retarget.CHAIN_CHILDREN
     # The directions the retargeting reproduces exactly: each bone towards the next joint of
     # its chain (a branch off it, e.g. the thumb from the hand, follows only the twist).
