@@ -2,27 +2,37 @@
 """The Blender side of D-DCCCAE Gestures: operators, panels, properties, rig I/O.
 
 Each submodule in :data:`SUBMODULES` has ``register()``/``unregister()``; they are registered
-in this order and unregistered in reverse. To add a module, import it and add it to the
-tuple (properties first: panels and operators read ``Scene.ddcccae``).
+in this order and unregistered in reverse. To add a module, import it in :func:`_submodules` and add it
+to the tuple (properties first: panels and operators read ``Scene.ddcccae``).
 """
 
-from .ui import bonemap_ui, library_ui, operators, panels, preferences, properties, scene_ui
 
-SUBMODULES = (
-    properties,
-    preferences,
-    operators,
-    panels,
-    library_ui,  # after panels: its panels are sub-panels of the Gestures panels
-    scene_ui,  # likewise
-    bonemap_ui,
-)
+def _submodules() -> tuple:
+    # Imported on first use, not with this package: the batch command (addon/headless)
+    # lives in it and answers a refused command line before bpy is imported.
+    from .ui import bonemap_ui, library_ui, operators, panels, preferences, properties, scene_ui
+
+    return (
+        properties,
+        preferences,
+        operators,
+        panels,
+        library_ui,  # after panels: its panels are sub-panels of the Gestures panels
+        scene_ui,  # likewise
+        bonemap_ui,
+    )
+
+
+def __getattr__(name: str):
+    if name == "SUBMODULES":
+        return _submodules()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def register() -> None:
     done = []
     try:
-        for module in SUBMODULES:
+        for module in _submodules():
             module.register()
             done.append(module)
     except Exception:
@@ -33,5 +43,5 @@ def register() -> None:
 
 
 def unregister() -> None:
-    for module in reversed(SUBMODULES):
+    for module in reversed(_submodules()):
         module.unregister()
