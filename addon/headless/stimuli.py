@@ -147,71 +147,144 @@ def cmd_stimuli(args) -> int:
 
 
 def _stimuli(args) -> int:
-    """Render every job of a study plan (or of one shard), ``--jobs`` at a time.
-
-    A job whose renderer process dies (a signal, or an exit without an ``error:`` line) is
-    started again, at most :data:`RETRIES` times, each death logged with its signal and the
-    end of its stderr; a renderer that died after its video was complete and verified counts
-    as done. An interrupt kills the renderers and removes their partial files; the next run
-    resumes with the jobs whose videos are not complete."""
-    import json
-    import subprocess
-    import tempfile
-
+    """Render every job of a study plan (or of one shard), ``--jobs`` at a time
+    (:class:`_Renders`); or ``--status``, or ``--slurm N``."""
     plan, out, i, n = check_stimuli(args)
     if args.status:
         return _stimuli_status(plan, out, args.slurm)
     if args.slurm is not None:
         return _stimuli_slurm(args, plan, out)
-    # The character is read once in the bounded import check first, as generate's --rig: a
-    # file that passes its structure checks but is still hostile fails here in one line,
-    # before any file is written, instead of in every renderer.
-    character = Path(study.load_plan(plan).render["character"])
-    with ImportCheck([(f"{plan}: [render] character {character}", character)], quiet=True) as check:
-        planned = study.write_study(plan, out, before_writing=check.finish)  # planned while it reads
-    jobs = study.shard(planned.jobs, i, n)
+    jobs = _planned_jobs(plan, out, i, n)
     # No bpy here: only the renderers need Blender (its import would delay the first one).
-
-    def complete(job, path=None) -> bool:
-        return study.video_complete(job, out, path)
-
-    pending = [j for j in jobs if not complete(j)]
+    pending = [j for j in jobs if not study.video_complete(j, out)]
     total = len(jobs)
     quality = jobs[0]["render"]["quality"] if jobs else "-"
-    env = dict(os.environ)
-    # Share the cores between the renderers instead of oversubscribing them: Mesa's software
-    # OpenGL (llvmpipe, what Workbench uses without a GPU) starts a thread per core in every
-    # process. The cores are the CPUs SLURM gave this task (SLURM_CPUS_PER_TASK), else the
-    # machine's. A rate set by the user wins.
-    slurm_cpus = os.environ.get("SLURM_CPUS_PER_TASK", "")
-    cores = int(slurm_cpus) if slurm_cpus.isdigit() and int(slurm_cpus) > 0 else (os.cpu_count() or 1)
-    env.setdefault("LP_NUM_THREADS", str(max(1, cores // args.jobs)))
+    env = _renderer_env(args.jobs)
     say(f"stimuli: shard {i}/{n}: {total} jobs, {total - len(pending)} already complete, "
         f"{len(pending)} to render with {args.jobs} process(es) of {env['LP_NUM_THREADS']} thread(s) "
         f"at quality {quality}")
     log = out / ("blender.log" if n == 1 else f"blender-shard{i}of{n}.log")
     with open(log, "a", encoding="utf-8") as f:  # appended: a resumed study keeps the earlier runs' messages
         f.write(f"===== batch.py stimuli {plan} (shard {i}/{n}), {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
-    progress = Progress(f"stimuli, shard {i}/{n}", "videos rendered")
-    already = total - len(pending)
+    renders = _Renders(out, total, pending, parallel=args.jobs, env=env, log=log,
+                       progress=Progress(f"stimuli, shard {i}/{n}", "videos rendered"))
+    renders.run()
+    if renders.progress.tty:
+        say()
+    failed = renders.failed
+    say(f"stimuli: {total - len(failed)}/{total} complete in {time.monotonic() - renders.t0:.1f} s "
+        f"-> {out / 'videos'}")
+    say(f"Blender's messages: {log}")
+    if failed:
+        for line in failed:
+            say(f"failed: {line}", err=True)
+        raise StimuliFailed(f"{len(failed)} of {total} stimuli failed")
+    return 0
+
+
+def _planned_jobs(plan: Path, out: Path, i: int, n: int) -> list[dict]:
+    """The study's files written (as ``plan`` does) and the jobs of shard ``i`` of ``n``.
+    The character is read once in the bounded import check first, as generate's --rig: a
+    file that passes its structure checks but is still hostile fails here in one line,
+    before any file is written, instead of in every renderer."""
+    character = Path(study.load_plan(plan).render["character"])
+    with ImportCheck([(f"{plan}: [render] character {character}", character)], quiet=True) as check:
+        planned = study.write_study(plan, out, before_writing=check.finish)  # planned while it reads
+    return study.shard(planned.jobs, i, n)
+
+
+def _renderer_env(parallel: int) -> dict[str, str]:
+    """The renderers' environment. Share the cores between the renderers instead of
+    oversubscribing them: Mesa's software OpenGL (llvmpipe, what Workbench uses without a
+    GPU) starts a thread per core in every process. The cores are the CPUs SLURM gave this
+    task (SLURM_CPUS_PER_TASK), else the machine's. A rate set by the user wins."""
+    env = dict(os.environ)
+    slurm_cpus = os.environ.get("SLURM_CPUS_PER_TASK", "")
+    cores = int(slurm_cpus) if slurm_cpus.isdigit() and int(slurm_cpus) > 0 else (os.cpu_count() or 1)
+    env.setdefault("LP_NUM_THREADS", str(max(1, cores // parallel)))
     env["PYTHONFAULTHANDLER"] = "1"  # a renderer that crashes names the Python line it was on
-    running: list[_Attempt] = []
-    failed: list[str] = []
-    finished = total - len(pending)
-    t0 = time.monotonic()
-    durations: list[float] = []
-    queue = [(job, 1) for job in pending]
-    # Jobs another process holds the claim of (a second run of the same shard, as SLURM's
-    # --requeue can start): tried again every second, after this run's own jobs.
-    busy: list[tuple[dict, int]] = []
-    retry_at = 0.0
-    told: set[str] = set()
-    started: list[float] = []
+    return env
 
-    def claim_path(job) -> Path:
-        return out / ".partial" / f"{job['id']}.lock"
 
-    def start(job, number, claim):
+class _Renders:
+    """The renderer processes of one ``stimuli`` run: at most ``parallel`` at once, each
+    rendering one pending job (``batch.py render-job``), one progress line for them all.
+
+    A job whose renderer process dies (a signal, or an exit without an ``error:`` line) is
+    started again, at most :data:`RETRIES` times, each death logged with its signal and the
+    end of its stderr; a renderer that died after its video was complete and verified counts
+    as done. A job is claimed (``DIR/.partial/<id>.lock``) before its renderer starts, so two
+    runs of one shard never render one video at once. An interrupt kills the renderers and
+    removes their partial files (:data:`process.RUN`); the next run resumes with the jobs
+    whose videos are not complete."""
+
+    def __init__(self, out: Path, total: int, pending: list[dict], *, parallel: int, env: dict,
+                 log: Path, progress: Progress):
+        self.out, self.total, self.parallel, self.env, self.log = out, total, parallel, env, log
+        self.progress = progress
+        self.pending = len(pending)
+        self.already = self.finished = total - len(pending)
+        self.queue = [(job, 1) for job in pending]  # (job, attempt number)
+        self.running: list[_Attempt] = []
+        # Jobs another process holds the claim of (a second run of the same shard, as SLURM's
+        # --requeue can start): tried again every second, after this run's own jobs.
+        self.busy: list[tuple[dict, int]] = []
+        self.retry_at = 0.0
+        self.told: set[str] = set()
+        self.failed: list[str] = []
+        self.durations: list[float] = []
+        self.first_started = False
+        self.t0 = time.monotonic()
+
+    def complete(self, job, path=None) -> bool:
+        return study.video_complete(job, self.out, path)
+
+    def run(self) -> None:
+        """Until every job is done or failed."""
+        self.t0 = time.monotonic()
+        while self.queue or self.running or self.busy:
+            if not self.queue and self.busy and time.monotonic() >= self.retry_at:
+                self.queue, self.busy = self.busy, []
+            self._start_queued()
+            time.sleep(0.05)  # a renderer's end is seen within 50 ms (a few polls cost nothing)
+            for attempt in list(self.running):
+                if attempt.proc.poll() is not None:
+                    self.running.remove(attempt)
+                    self._ended(attempt)
+
+    def _start_queued(self) -> None:
+        """Start queued jobs while fewer than ``parallel`` renderers run."""
+        while self.queue and len(self.running) < self.parallel:
+            job, number = self.queue.pop(0)
+            # Claimed before it starts, so that two runs of one shard never render one video
+            # at once (both would write DIR/.partial/<id>.mp4).
+            with RUN.lock:  # an interrupt removes the claim's file with the run's other files
+                claim = files.Claim.take(self.out / ".partial" / f"{job['id']}.lock")
+                if claim is not None:
+                    RUN.add_file(claim.path)
+            if claim is None:
+                if job["id"] not in self.told:
+                    self.told.add(job["id"])
+                    self.progress.note(f"{job['id']}: another process is rendering it; waiting for that one")
+                self.busy.append((job, number))
+                self.retry_at = time.monotonic() + 1.0
+                continue
+            if self.complete(job):  # the other process finished it meanwhile
+                with RUN.lock:
+                    claim.release()
+                    RUN.files.discard(claim.path)
+                self.finished += 1
+                say(("\n" if self.progress.tty else "")
+                    + f"[{self.finished}/{self.total}] {job['id']} done by another process")
+                continue
+            self._start(job, number, claim)
+
+    def _start(self, job, number, claim) -> None:
+        import json
+        import subprocess
+        import tempfile
+
+        out = self.out
         with RUN.lock:  # nothing is made between an interrupt's clean-up and the exit
             # Its own temporary folder: Blender's session folder (and a crash log) land there
             # and go with it even when the renderer is killed.
@@ -228,16 +301,17 @@ def _stimuli(args) -> int:
                 # (SIGKILL, a node failure) the claim lasts until the renderer has gone.
                 proc = subprocess.Popen(_worker_command(out, job_file), stdin=subprocess.DEVNULL,
                                         stdout=output, stderr=subprocess.STDOUT,
-                                        text=True, env=dict(env, TMPDIR=str(tmpdir)),
+                                        text=True, env=dict(self.env, TMPDIR=str(tmpdir)),
                                         pass_fds=() if claim.fd is None else (claim.fd,))
             RUN.procs.add(proc)
-        if not started and os.environ.get("SLURM_JOB_ID"):  # in the task's log: the scheduler's overhead
-            started.append(now := time.time())
+        if not self.first_started and os.environ.get("SLURM_JOB_ID"):  # in the task's log: the scheduler's overhead
+            self.first_started = True
+            now = time.time()
             say(f"slurm: first renderer started {time.strftime('%Y-%m-%dT%H:%M:%S', time.gmtime(now))}"
                 f".{int(now % 1 * 1000):03d}Z")
-        running.append(_Attempt(proc, job, number, time.monotonic(), tmpdir, partial, claim))
+        self.running.append(_Attempt(proc, job, number, time.monotonic(), tmpdir, partial, claim))
 
-    def forget(attempt):
+    def _forget(self, attempt) -> None:
         with RUN.lock:
             RUN.procs.discard(attempt.proc)
             shutil.rmtree(attempt.tmpdir, ignore_errors=True)
@@ -249,87 +323,51 @@ def _stimuli(args) -> int:
             attempt.claim.release()
             RUN.files.discard(attempt.claim.path)
 
-    while queue or running or busy:
-        if not queue and busy and time.monotonic() >= retry_at:
-            queue, busy = busy, []
-        while queue and len(running) < args.jobs:
-            job, number = queue.pop(0)
-            # Claimed before it starts, so that two runs of one shard never render one video
-            # at once (both would write DIR/.partial/<id>.mp4).
-            with RUN.lock:  # an interrupt removes the claim's file with the run's other files
-                claim = files.Claim.take(claim_path(job))
-                if claim is not None:
-                    RUN.add_file(claim.path)
-            if claim is None:
-                if job["id"] not in told:
-                    told.add(job["id"])
-                    progress.note(f"{job['id']}: another process is rendering it; waiting for that one")
-                busy.append((job, number))
-                retry_at = time.monotonic() + 1.0
-                continue
-            if complete(job):  # the other process finished it meanwhile
-                with RUN.lock:
-                    claim.release()
-                    RUN.files.discard(claim.path)
-                finished += 1
-                say(("\n" if progress.tty else "")
-                    + f"[{finished}/{total}] {job['id']} done by another process")
-                continue
-            start(job, number, claim)
-        time.sleep(0.05)  # a renderer's end is seen within 50 ms (a few polls cost nothing)
-        for attempt in list(running):
-            proc, job = attempt.proc, attempt.job
-            if proc.poll() is None:
-                continue
-            running.remove(attempt)
-            stderr = (attempt.tmpdir / "output.log").read_text(encoding="utf-8", errors="replace")
-            with open(log, "a", encoding="utf-8") as f:  # Blender's messages, job by job
-                f.write(f"===== {job['id']} (attempt {attempt.number}, exit {proc.returncode})\n{stderr}\n")
-            took = time.monotonic() - attempt.started
-            error_line = next((ln for ln in reversed(stderr.splitlines()) if ln.startswith("error:")), None)
-            status, note = "done", ""
-            if proc.returncode != 0 and complete(job, attempt.partial[0]) and not complete(job):
-                os.replace(attempt.partial[0], out / job["output"])  # died after a verified render
-            if proc.returncode == 0 and complete(job):
-                pass
-            elif complete(job):
-                note = (f" (its renderer then died with {signal_name(proc.returncode)}"
-                        if proc.returncode < 0 else f" (its renderer then exited {proc.returncode}") \
-                    + "; the video is complete and verified, so it counts)"
-            elif error_line is None and attempt.number <= RETRIES:
-                how = signal_name(proc.returncode) if proc.returncode < 0 else f"exit {proc.returncode}"
-                tail = "\n".join(f"    | {ln}" for ln in _stderr_tail(stderr))
-                say(("\n" if progress.tty else "")
-                    + f"[{finished}/{total}] {job['id']}: renderer died ({how}) after {took:.1f} s; "
-                      f"retrying ({attempt.number + 1} of {RETRIES + 1}); from its stderr:\n{tail}")
-                forget(attempt)
-                queue.insert(0, (job, attempt.number + 1))
-                continue
-            else:
-                how = signal_name(proc.returncode) if proc.returncode < 0 else f"exit {proc.returncode}"
-                reason = error_line or (f"renderer died ({how}) {attempt.number} times; last stderr: "
-                                        + (stderr.strip().splitlines() or ["(none)"])[-1])
-                failed.append(f"{job['id']}: {reason}")
-                status = "FAILED"
-            forget(attempt)
-            finished += 1
-            durations.append(took)
-            left = len(queue) + len(running) + len(busy)
-            eta = (sum(durations) / len(durations)) * left / args.jobs
-            if progress.tty and not note and status == "done":  # in place: frames done, time left
-                progress.update(finished - already, len(pending))
-            else:
-                say(("\n" if progress.tty else "")
-                    + f"[{finished}/{total}] {job['id']} {status} in {took:.1f} s{note}; about {eta:.0f} s left")
-    if progress.tty:
-        say()
-    say(f"stimuli: {total - len(failed)}/{total} complete in {time.monotonic() - t0:.1f} s -> {out / 'videos'}")
-    say(f"Blender's messages: {log}")
-    if failed:
-        for line in failed:
-            say(f"failed: {line}", err=True)
-        raise StimuliFailed(f"{len(failed)} of {total} stimuli failed")
-    return 0
+    def _ended(self, attempt) -> None:
+        """A renderer has exited: its messages to the log; its job done, failed or queued again."""
+        proc, job = attempt.proc, attempt.job
+        stderr = (attempt.tmpdir / "output.log").read_text(encoding="utf-8", errors="replace")
+        with open(self.log, "a", encoding="utf-8") as f:  # Blender's messages, job by job
+            f.write(f"===== {job['id']} (attempt {attempt.number}, exit {proc.returncode})\n{stderr}\n")
+        took = time.monotonic() - attempt.started
+        error_line = next((ln for ln in reversed(stderr.splitlines()) if ln.startswith("error:")), None)
+        how = signal_name(proc.returncode) if proc.returncode < 0 else f"exit {proc.returncode}"
+        status, note = "done", ""
+        if proc.returncode != 0 and self.complete(job, attempt.partial[0]) and not self.complete(job):
+            os.replace(attempt.partial[0], self.out / job["output"])  # died after a verified render
+        if proc.returncode == 0 and self.complete(job):
+            pass
+        elif self.complete(job):
+            note = (f" (its renderer then died with {signal_name(proc.returncode)}"
+                    if proc.returncode < 0 else f" (its renderer then exited {proc.returncode}") \
+                + "; the video is complete and verified, so it counts)"
+        elif error_line is None and attempt.number <= RETRIES:
+            tail = "\n".join(f"    | {ln}" for ln in _stderr_tail(stderr))
+            say(("\n" if self.progress.tty else "")
+                + f"[{self.finished}/{self.total}] {job['id']}: renderer died ({how}) after {took:.1f} s; "
+                  f"retrying ({attempt.number + 1} of {RETRIES + 1}); from its stderr:\n{tail}")
+            self._forget(attempt)
+            self.queue.insert(0, (job, attempt.number + 1))
+            return
+        else:
+            reason = error_line or (f"renderer died ({how}) {attempt.number} times; last stderr: "
+                                    + (stderr.strip().splitlines() or ["(none)"])[-1])
+            self.failed.append(f"{job['id']}: {reason}")
+            status = "FAILED"
+        self._forget(attempt)
+        self._count(job, status, note, took)
+
+    def _count(self, job, status: str, note: str, took: float) -> None:
+        """One more job ended: the progress line, or a line of its own with the time left."""
+        self.finished += 1
+        self.durations.append(took)
+        left = len(self.queue) + len(self.running) + len(self.busy)
+        eta = (sum(self.durations) / len(self.durations)) * left / self.parallel
+        if self.progress.tty and not note and status == "done":  # in place: frames done, time left
+            self.progress.update(self.finished - self.already, self.pending)
+        else:
+            say(("\n" if self.progress.tty else "")
+                + f"[{self.finished}/{self.total}] {job['id']} {status} in {took:.1f} s{note}; about {eta:.0f} s left")
 
 
 def cmd_render_job(args) -> int:
