@@ -36,22 +36,9 @@ from pathlib import Path
 import numpy as np
 
 from .common import limits
+from .common.cli_parser import Parser, UsageError
 from .common.errors import GestureError
 from .common.files import check_output_dir, check_output_path, write_npy
-
-
-class Parser(argparse.ArgumentParser):
-    """argparse with the project's contract: a usage mistake is one ``error:`` line, exit 2
-    (the default prints the whole usage text first). A negative number is a value
-    (``--amplitude -1e30`` is then refused by its range, not read as an option)."""
-
-    def __init__(self, *args, **kw):
-        super().__init__(*args, **kw)
-        self._negative_number_matcher = limits.NEGATIVE_NUMBER
-
-    def error(self, message: str):
-        command = self.prog.removeprefix("python -m ddcccae_core").strip()
-        self.exit(2, f"error: {command + ': ' if command else ''}{message} (see --help)\n")
 
 
 def _output(path: str, *inputs, suffixes=(".npy",)) -> Path:
@@ -340,6 +327,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)  # option types raise RangeError (a GestureError)
         return args.func(args)
+    except UsageError as err:  # argparse's mistakes: the sub-command, its message, where to look
+        command = err.prog.removeprefix("python -m ddcccae_core").strip()
+        print(f"error: {command + ': ' if command else ''}{err.message} (see --help)", file=sys.stderr)
     except GestureError as err:
         print(f"error: {_one_line(err)}", file=sys.stderr)
     except OSError as err:  # a file the checks could not foresee (vanished, I/O error, disk full)

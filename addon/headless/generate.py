@@ -8,10 +8,10 @@ import os
 import time
 from pathlib import Path
 
-from ...ddcccae_core.common import errors
+from ...ddcccae_core.common import errors, limits
 from ...ddcccae_core.motion import bvh_export
 from .import_check import ImportCheck, import_reason, import_rig, read_file
-from .options import FRAME_RANGE, check_generate
+from .options import check_generate
 from .process import CONSOLE, Progress, finished, import_bpy, outputs
 
 def sound_strip(bpy, compat, scene, audio: Path, frame: int):
@@ -74,9 +74,9 @@ def cmd_generate(args) -> int:
                                          options=options, progress=progress, report=generating.note)
     generating.close()
     first, last = job.action.frame_range
-    if last > FRAME_RANGE[1]:
+    if last > limits.START_FRAME_MAX:  # Blender's MAXFRAME: the last key must be a frame too
         raise errors.GestureError(f"the motion ends at frame {last:.0f}, past Blender's last frame "
-                                  f"{FRAME_RANGE[1]}: choose an earlier --start-frame or a lower --fps")
+                                  f"{limits.START_FRAME_MAX}: choose an earlier --start-frame or a lower --fps")
     scene.frame_start, scene.frame_end = int(first), int(round(last))
     with outputs() as output:
         blend_tmp = output(paths.out)

@@ -11,7 +11,7 @@ import sys
 from ...ddcccae_core.common.errors import GestureError
 from .generate import cmd_generate
 from .import_check import cmd_check_import
-from .options import UsageError, build_parser
+from .options import build_parser
 from .process import RUN, say, watch_signals
 from .scene import cmd_scene
 from .stimuli import cmd_render_job, cmd_stimuli
@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
         if os.environ.get("DDCCCAE_DEBUG"):
             raise
         say(f"error: {_one_line(err)}", err=True)
-        return 2 if isinstance(err, (UsageError, GestureError)) else 1
+        return 2 if isinstance(err, GestureError) else 1  # a usage mistake (cli_parser.UsageError) is one too
     finally:
         RUN.cleanup()
 

@@ -43,54 +43,40 @@ itself failed (a stimulus that would not render; the same one line); 130 interru
 from __future__ import annotations
 
 import argparse
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
 from ...ddcccae_core import scenes, study
 from ...ddcccae_core.common import errors, files, limits
+from ...ddcccae_core.common.cli_parser import Parser
 from ...ddcccae_core.motion import rig_files
 from ...ddcccae_core.study import slurm
 from .process import import_bpy
 
-# ----------------------------------------------------------------------------- limits
-# The allowed range of every number the batch command takes (docs/blender.md, "Batch").
-# The frame rate and picture size bounds are the project's (ddcccae_core/common/limits.py); the
-# frame bound is Blender's own (a scene frame lies in 0..MAXFRAME = 1048574).
-FPS_RANGE = (limits.FPS_MIN, limits.FPS_MAX)  # frames per second
-AMPLITUDE_RANGE = (0.0, 10.0)  # motion scale around the mean pose
-FRAME_RANGE = (0, 1_048_574)  # a scene frame; the last keyed one must fit too
-START_FRAME_RANGE = (limits.START_FRAME_MIN, limits.START_FRAME_MAX)  # negative frames are Blender's too
-RESOLUTION_RANGE = (16, limits.MAX_RESOLUTION)  # preview width and height, pixels, even
-JOBS_RANGE = (1, 64)  # renderer processes at once (each a Blender of ~0.3-1 GB)
+#: Rig files ``--rig`` imports (else it names an object in the open .blend).
 RIG_SUFFIXES = (".fbx", ".glb", ".gltf", ".bvh")
 
 
-class UsageError(Exception):
-    """A command line argparse refuses (exit 2, one line)."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def __init__(self, *args, **kw):
-        super().__init__(*args, **kw)
-        # a negative number is a value (--start-frame -2e6, --amplitude -1e30), refused by its range
-        self._negative_number_matcher = limits.NEGATIVE_NUMBER
-
-    def error(self, message):  # argparse prints the usage and exits; one line is the rule here
-        raise UsageError(f"{self.prog}: {message}")
-
-
 def _resolution(text: str) -> tuple[int, int]:
+    """``--resolution WxH``: even, from :data:`limits.MIN_RESOLUTION` to
+    :data:`limits.MAX_RESOLUTION` pixels each (the video encoder wants even sizes)."""
     try:
         w, h = text.lower().split("x")
-        return int(w), int(h)
+        width, height = int(w), int(h)
     except ValueError:
         raise argparse.ArgumentTypeError(f"resolution must look like 640x360, not {text!r}") from None
+    lo, hi = limits.MIN_RESOLUTION, limits.MAX_RESOLUTION
+    if not (lo <= width <= hi and lo <= height <= hi) or width % 2 or height % 2:
+        raise errors.RangeError(f"--resolution must be even and from {lo} to {hi} pixels each, "
+                                f"got {width}x{height}")
+    return width, height
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="batch.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    """The batch command line; every number is range-checked by its type (the ranges:
+    ddcccae_core/common/limits.py), so a bad one is refused before any file is looked at."""
+    parser = Parser(prog="batch.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     g = sub.add_parser("generate", help="speech -> gesture keys on a rig -> .blend (+ MP4, BVH)")
     g.add_argument("--audio", required=True, help="speech audio file (any format Blender plays)")
@@ -101,11 +87,17 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--blend", help="open this .blend first (same as passing it to blender)")
     g.add_argument("--model", default="", help="model folder (default: the bundled model)")
     g.add_argument("--bone-map", default="", help="bone map preset name or .json file (default: auto-detect)")
-    g.add_argument("--fps", type=float, help="scene frame rate, %g to %g (default: the scene's)" % FPS_RANGE)
-    g.add_argument("--start-frame", type=float,
-                   help="first keyed frame, %d to %d (default: the scene start)" % START_FRAME_RANGE)
-    g.add_argument("--amplitude", type=float, default=1.0,
-                   help="motion scale around the mean pose, %g to %g (default 1)" % AMPLITUDE_RANGE)
+    g.add_argument("--fps", type=limits.option("--fps", limits.FPS_MIN, limits.FPS_MAX, wording="batch",
+                                               unit=" frames per second"),
+                   help="scene frame rate, %g to %g (default: the scene's)" % (limits.FPS_MIN, limits.FPS_MAX))
+    g.add_argument("--start-frame", type=limits.option("--start-frame", limits.START_FRAME_MIN,
+                                                       limits.START_FRAME_MAX, wording="batch"),
+                   help="first keyed frame, %d to %d (default: the scene start)"
+                        % (limits.START_FRAME_MIN, limits.START_FRAME_MAX))
+    g.add_argument("--amplitude", default=1.0,
+                   type=limits.option("--amplitude", limits.AMPLITUDE_MIN, limits.AMPLITUDE_MAX, wording="batch"),
+                   help="motion scale around the mean pose, %g to %g (default 1)"
+                        % (limits.AMPLITUDE_MIN, limits.AMPLITUDE_MAX))
     g.add_argument("--no-smoothing", action="store_true", help="skip the post-filter")
     g.add_argument("--bones", choices=["ALL", "ARMS", "NO_HEAD"], default="ALL")
     g.add_argument("--style", default="matched",
@@ -120,8 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--pause-seconds", type=float, default=0.7,
                    help="the shortest pause in which the hands settle, 0.3 to 10 s (default 0.7)")
     g.add_argument("--resolution", type=_resolution, default=(640, 360),
-                   help="preview size, e.g. 640x360 (even, %d to %d each)" % RESOLUTION_RANGE)
-    g.add_argument("--engine", choices=["WORKBENCH", "EEVEE", "CYCLES"], default="WORKBENCH")
+                   help="preview size, e.g. 640x360 (even, %d to %d each)" % (limits.MIN_RESOLUTION,
+                                                                             limits.MAX_RESOLUTION))
+    g.add_argument("--engine", choices=study.ENGINES, default="WORKBENCH")
     g.add_argument("--quality", type=limits.check_quality, default=limits.DEFAULT_QUALITY,
                    help="preview anti-aliasing: draft (none), standard (SMAA after an unsampled render, "
                         "default), high (8 samples, the look of earlier versions) or a sample count of %s"
@@ -131,14 +124,16 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--out", required=True, help="the .blend to write")
     sc.add_argument("--preview", help="also render a preview MP4 of every character here")
     sc.add_argument("--resolution", type=_resolution, default=(640, 360),
-                    help="preview size, e.g. 640x360 (even, %d to %d each)" % RESOLUTION_RANGE)
+                    help="preview size, e.g. 640x360 (even, %d to %d each)" % (limits.MIN_RESOLUTION,
+                                                                              limits.MAX_RESOLUTION))
     sc.add_argument("--quality", type=limits.check_quality, default=limits.DEFAULT_QUALITY,
                     help="preview anti-aliasing: draft, standard (default) or high, as for generate")
     st = sub.add_parser("stimuli", help="render every stimulus of a study plan (MUSHRA-style test)")
     st.add_argument("plan", help="study plan TOML (see presets/stimuli/example.toml)")
     st.add_argument("--out", required=True, help="study folder: jobs, key, pages and videos/")
-    st.add_argument("--jobs", type=int, default=1,
-                    help="renderer processes in parallel, %d to %d (default 1)" % JOBS_RANGE)
+    st.add_argument("--jobs", type=limits.option("--jobs", 1, limits.MAX_JOBS, integer=True, wording="batch",
+                                                 unit=" renderer processes"), default=1,
+                    help="renderer processes in parallel, %d to %d (default 1)" % (1, limits.MAX_JOBS))
     st.add_argument("--shard", help="render only shard I of N, e.g. 2/4 (SLURM: $SLURM_ARRAY_TASK_ID/N)")
     st.add_argument("--slurm", type=limits.option("--slurm", 1, limits.MAX_SLURM_TASKS, integer=True),
                     metavar="N", help="render nothing here: write DIR/slurm/render.sbatch, a SLURM array of N "
@@ -166,17 +161,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # ----------------------------------------------------------------------------- checks before any work
-
-
-def _fmt(value) -> str:
-    return str(int(value)) if math.isfinite(value) and float(value).is_integer() and abs(value) < 1e15 else f"{value:g}"
-
-
-def _in_range(value, what: str, lo, hi, unit: str = "") -> None:
-    if value is None:
-        return
-    if not (math.isfinite(value) and lo <= value <= hi):
-        raise errors.GestureError(f"{what} must be from {_fmt(lo)} to {_fmt(hi)}{unit}, got {_fmt(value)}")
 
 
 def _input_file(path, what: str, suffixes=None) -> Path:
@@ -226,16 +210,9 @@ class GeneratePaths:
 
 
 def check_generate(args) -> GeneratePaths:
-    """Every option and path of ``generate``, before anything is read or written. Raises
-    GestureError (OutputError for outputs) with one line naming the option."""
-    _in_range(args.fps, "--fps", *FPS_RANGE, " frames per second")
-    _in_range(args.start_frame, "--start-frame", *START_FRAME_RANGE)
-    _in_range(args.amplitude, "--amplitude", *AMPLITUDE_RANGE)
-    width, height = args.resolution
-    lo, hi = RESOLUTION_RANGE
-    if not (lo <= width <= hi and lo <= height <= hi) or width % 2 or height % 2:
-        raise errors.GestureError(f"--resolution must be even and from {lo} to {hi} pixels each, "
-                                  f"got {width}x{height}")
+    """Every path of ``generate``, before anything is read or written (its numbers were
+    checked by their option types, ``limits.option``). Raises GestureError (OutputError for
+    outputs) with one line naming the option."""
     audio = _input_file(args.audio, "--audio")
     if audio.stat().st_size == 0:
         raise errors.GestureError(f"--audio {audio}: the file is empty")
@@ -279,11 +256,6 @@ def check_generate(args) -> GeneratePaths:
 def check_scene(args):
     """scene's file, characters and outputs before anything is read or written:
     (scenes.Scene, out, preview or None). GestureError with one line naming the entry."""
-    width, height = args.resolution
-    lo, hi = RESOLUTION_RANGE
-    if not (lo <= width <= hi and lo <= height <= hi) or width % 2 or height % 2:
-        raise errors.GestureError(f"--resolution must be even and from {lo} to {hi} pixels each, "
-                                  f"got {width}x{height}")
     plan = scenes.load_scene(_input_file(args.scene, "scene", (".toml",)))
     import_bpy()  # (the options' checks need bpy) with Blender's temp folder in the run's own
     from .. import generate
@@ -316,9 +288,6 @@ _SLURM_ONLY = ("partition", "time", "cpus_per_task", "mem", "blender", "submit")
 
 def check_stimuli(args) -> tuple[Path, Path, int, int]:
     """stimuli's options and paths before anything is written: (plan, out, shard i, n)."""
-    if not JOBS_RANGE[0] <= args.jobs <= JOBS_RANGE[1]:
-        raise errors.GestureError(f"--jobs must be from {JOBS_RANGE[0]} to {JOBS_RANGE[1]} renderer "
-                                  f"processes, got {args.jobs}")
     if args.slurm is None:
         for name in _SLURM_ONLY:
             if getattr(args, name) not in (None, False):

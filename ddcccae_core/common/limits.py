@@ -33,7 +33,7 @@ MAX_PARTICIPANTS = 10_000
 MAX_SEGMENTS = 1000  # after split_s expansion
 MIN_SEGMENT_S = 0.5  # split_s and end_s - start_s
 MAX_ATTENTION_POOL = 1000
-MAX_RESOLUTION = 7680  # width or height in pixels (8K UHD width)
+MIN_RESOLUTION, MAX_RESOLUTION = 16, 7680  # width or height in pixels (8K UHD width); a preview's even too
 MAX_LEAD_IN_S = 60.0
 MAX_CONTEXT_S = 60.0
 # Networks (model.json, training presets).
@@ -47,8 +47,8 @@ MAX_THREADS = 256
 ALPHA_MIN, ALPHA_MAX = 1e-6, 0.5
 # Blender-side options (addon/batch.py generate / stimuli).
 AMPLITUDE_MIN, AMPLITUDE_MAX = 0.0, 10.0  # motion scale around the mean pose (the panel's soft max is 2)
-START_FRAME_MIN, START_FRAME_MAX = -1_048_574, 1_048_574  # Blender's MINAFRAME..MAXFRAME
-MAX_JOBS = 64  # renderer processes in parallel
+START_FRAME_MIN, START_FRAME_MAX = -1_048_574, 1_048_574  # Blender's MINAFRAME..MAXFRAME (the last keyed frame too)
+MAX_JOBS = 64  # renderer processes in parallel (each a Blender of ~0.3-1 GB)
 # SLURM array jobs (batch.py stimuli --slurm N): Slurm's default MaxArraySize (1001) allows
 # task ids up to 1000; --cpus-per-task as Slurm's own nodes go (1024 CPUs); --time from one
 # minute (a task starts Blender at least) to 365 days; --mem from 1 MB to 16 TB per task.
@@ -74,7 +74,11 @@ RENDER_SAMPLES = (5, 8, 11, 16, 32)
 NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|infinity|nan)$", re.IGNORECASE)
 
 
-def _fmt(v: float) -> str:
+def _fmt(v: float, *, whole: bool = False) -> str:
+    """A limit or value as a message writes it: %g for floats; with ``whole`` (batch.py's
+    wording) a whole number as an integer (``1000000000``, not ``1e+09``)."""
+    if whole:
+        return str(int(v)) if math.isfinite(v) and float(v).is_integer() and abs(v) < 1e15 else f"{v:g}"
     return f"{v:g}" if isinstance(v, float) else str(v)
 
 
@@ -97,16 +101,37 @@ def check_number(value, what: str, lo: float, hi: float, *, integer: bool = Fals
     raise RangeError(f"{what} must be {kind} {span}, got {value!r}")
 
 
-def option(what: str, lo: float, hi: float, *, integer: bool = False, lo_open: bool = False):
+def option(what: str, lo: float, hi: float, *, integer: bool = False, lo_open: bool = False,
+           wording: str = "cli", unit: str = ""):
     """An argparse ``type=`` that parses and range-checks one option value. Its RangeError is
     not one argparse catches: it reaches the command's error handler as one ``error:`` line
-    naming the option and the range."""
+    naming the option and the range.
+
+    ``wording``: ``"cli"`` (``python -m ddcccae_core``): ``<what> must be a number from lo to
+    hi, got value``, text that is no number included. ``"batch"`` (``addon/batch.py``, whose
+    messages users and scripts already know, kept as they were): ``<what> must be from lo to
+    hi<unit>, got value`` (whole numbers written whole), and text that is no number is
+    argparse's own ``invalid float value: 'x'`` (``invalid int value``)."""
+    if wording not in ("cli", "batch") or (wording == "batch" and lo_open):
+        raise ValueError(f"option {what}: wording {wording!r}" + (" with lo_open" if lo_open else ""))
+
     def parse(text: str):
         try:
             value = int(text) if integer else float(text)
-        except ValueError:  # the same one line as an out-of-range number: what and the range
+        except ValueError:  # cli: the same one line as an out-of-range number: what and the range
+            if wording == "batch":
+                import argparse
+
+                raise argparse.ArgumentTypeError(f"invalid {'int' if integer else 'float'} value: {text!r}") from None
             value = text
-        return check_number(value, what, lo, hi, integer=integer, lo_open=lo_open)
+        if wording == "cli":
+            return check_number(value, what, lo, hi, integer=integer, lo_open=lo_open)
+        try:
+            return check_number(value, what, lo, hi, integer=integer)
+        except RangeError:
+            got = str(value) if integer else _fmt(value, whole=True)
+            raise RangeError(f"{what} must be from {_fmt(lo, whole=True)} to {_fmt(hi, whole=True)}{unit}, "
+                             f"got {got}") from None
     return parse
 
 
