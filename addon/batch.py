@@ -9,7 +9,6 @@ A script run with ``-P`` or ``python`` is not inside a package, and the add-on's
 relative imports: so this loads the repository as the extension package first.
 """
 
-import importlib
 import importlib.util
 import sys
 from pathlib import Path
@@ -32,4 +31,6 @@ def load_extension():
 
 if __name__ == "__main__":
     load_extension()
-    importlib.import_module(f"{PACKAGE}.addon.headless.main").run()
+    from ddcccae_gestures.addon.headless.main import run  # the package loaded above
+
+    run()

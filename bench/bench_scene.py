@@ -47,7 +47,9 @@ def character(name):
 
 
 def main() -> int:
-    generate, scene = batch._addon("generate"), batch._addon("scene")
+    batch.load_extension()
+    from ddcccae_gestures.addon import generate, scene
+
     quiet = lambda *a, **k: None  # noqa: E731
     with tempfile.TemporaryDirectory() as tmp:
         host = tiled(ROOT / "examples" / "dialogue_host.ogg", Path(tmp))

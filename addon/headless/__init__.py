@@ -7,7 +7,7 @@
     generate      generate: speech -> keys on a rig -> .blend (+ MP4, BVH)
     scene         scene: several characters, each with its own voice
     stimuli       stimuli: the renderer scheduler, SLURM arrays, --status, render-job
-    main          COMMANDS and main(): one ``error:`` line and the exit status
+    main          commands() and main(): one ``error:`` line and the exit status
 
 Nothing here imports bpy at import time: a refused command line is answered before Blender
 starts (``process.import_bpy`` imports it when the work begins).

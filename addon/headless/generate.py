@@ -9,7 +9,6 @@ import time
 from pathlib import Path
 
 from ...ddcccae_core.common import errors, limits
-from ...ddcccae_core.motion import bvh_export
 from .import_check import ImportCheck, import_reason, import_rig, read_file
 from .options import check_generate
 from .process import CONSOLE, Progress, finished, import_bpy, outputs
@@ -17,7 +16,7 @@ from .process import CONSOLE, Progress, finished, import_bpy, outputs
 def sound_strip(bpy, compat, scene, audio: Path, frame: int):
     used = {s.channel for s in compat.sequencer_strips(scene)}
     channel = next(c for c in range(1, 129) if c not in used)
-    return compat.newsound_strip(scene, audio.stem, str(audio), channel=channel, frame_start=frame)
+    return compat.new_sound_strip(scene, audio.stem, str(audio), channel=channel, frame_start=frame)
 
 
 
@@ -85,6 +84,8 @@ def cmd_generate(args) -> int:
         except RuntimeError as err:
             raise errors.OutputError(f"cannot write {paths.out}: {str(err).strip().splitlines()[0]}") from None
         if paths.bvh:
+            from ...ddcccae_core.motion import bvh_export
+
             bvh_export.write_positions_bvh(output(paths.bvh), job.positions(), fps=20.0)
         if paths.preview:
             rendering = Progress(f"rendering {args.resolution[0]}x{args.resolution[1]} {args.quality}",

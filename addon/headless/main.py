@@ -9,14 +9,18 @@ import os
 import sys
 
 from ...ddcccae_core.common.errors import GestureError
-from .generate import cmd_generate
-from .import_check import cmd_check_import
-from .options import build_parser
 from .process import RUN, say, watch_signals
-from .scene import cmd_scene
-from .stimuli import cmd_render_job, cmd_stimuli
 
-COMMANDS = {"generate": cmd_generate, "scene": cmd_scene, "stimuli": cmd_stimuli, "render-job": cmd_render_job,
+
+def commands() -> dict:
+    """The sub-commands by name. Imported once the signals are watched (numpy and the study
+    code take a while to import): Ctrl-C at any moment after the start is one line."""
+    from .generate import cmd_generate
+    from .import_check import cmd_check_import
+    from .scene import cmd_scene
+    from .stimuli import cmd_render_job, cmd_stimuli
+
+    return {"generate": cmd_generate, "scene": cmd_scene, "stimuli": cmd_stimuli, "render-job": cmd_render_job,
             "check-import": cmd_check_import}
 
 
@@ -34,8 +38,10 @@ def main(argv: list[str] | None = None) -> int:
     """Run one command; returns the exit status."""
     try:
         watch_signals()
+        from .options import build_parser
+
         args = build_parser().parse_args(_argv() if argv is None else argv)
-        return COMMANDS[args.command](args)
+        return commands()[args.command](args)
     except KeyboardInterrupt:  # only before the watcher runs, or when main() is called in a thread
         say("interrupted", err=True)
         return 130

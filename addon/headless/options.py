@@ -47,7 +47,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from ...ddcccae_core import scenes, study
+from ...ddcccae_core import study
 from ...ddcccae_core.common import errors, files, limits
 from ...ddcccae_core.common.cli_parser import Parser
 from ...ddcccae_core.motion import rig_files
@@ -256,6 +256,8 @@ def check_generate(args) -> GeneratePaths:
 def check_scene(args):
     """scene's file, characters and outputs before anything is read or written:
     (scenes.Scene, out, preview or None). GestureError with one line naming the entry."""
+    from ...ddcccae_core import scenes
+
     plan = scenes.load_scene(_input_file(args.scene, "scene", (".toml",)))
     import_bpy()  # (the options' checks need bpy) with Blender's temp folder in the run's own
     from .. import generate

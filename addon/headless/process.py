@@ -16,8 +16,6 @@ import threading
 import time
 from pathlib import Path
 
-from ...ddcccae_core.common import files
-
 #: The script users run; children (renderers, the import check) are started through it too.
 SCRIPT = Path(__file__).resolve().parent.parent / "batch.py"
 
@@ -225,6 +223,8 @@ def outputs():
     """Collect atomic outputs: ``add(path)`` gives the temporary path to write ``path``
     through (:func:`ddcccae_core.common.files.atomic_path`); all of them are moved into place
     together when the block ends normally, none when it raises."""
+    from ...ddcccae_core.common import files
+
     with contextlib.ExitStack() as stack:
         def add(path) -> Path:
             tmp = stack.enter_context(files.atomic_path(path))
