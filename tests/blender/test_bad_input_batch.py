@@ -23,9 +23,8 @@ import pytest
 
 from tests.blender import hostile_files
 from tests.slurm.plan import PLAN as SLURM_PLAN
-from tests.support import FIXTURES, GENEA2020_FBX, ROOT
+from tests.support import BATCH, FIXTURES, GENEA2020_FBX, batch, study_plan
 
-BATCH = ROOT / "addon" / "batch.py"
 SPEECH = FIXTURES / "speech" / "arctic_a0007.wav"  # 4.0 s
 OLD = {"o.blend": b"an earlier .blend", "p.mp4": b"an earlier preview", "o.bvh": b"an earlier BVH"}
 
@@ -101,8 +100,7 @@ def snapshot(folder: Path) -> dict:
 def run_batch(folder: Path, args, env_extra=None, **kwargs):
     env = dict(os.environ, TMPDIR=str(folder / "systmp"), **(env_extra or {}))
     env.pop("DDCCCAE_DEBUG", None)
-    return subprocess.run([sys.executable, str(BATCH), *args], cwd=folder, capture_output=True, text=True,
-                          timeout=300, env=env, **kwargs)
+    return batch(*args, cwd=folder, timeout=300, env=env, **kwargs)
 
 
 #: A small parent that runs its arguments and prints the peak memory (kB) of the largest
@@ -403,38 +401,10 @@ def test_a_good_run_leaves_only_its_outputs(folder):
     assert not list((folder / "systmp").iterdir())
 
 
-STUDY_PLAN = """
-[study]
-name = "broken character"
-seed = 3
-with_audio = false
-
-[render]
-character = "{character}"
-resolution = [160, 90]
-fps = 20
-lead_in_s = 0.25
-
-[[segments]]
-audio = "{fixtures}/beat_scott/2_scott_0_1_1.wav"
-bvh = "{fixtures}/beat_scott/2_scott_0_1_1.bvh"
-start_s = 12.0
-end_s = 13.0
-
-[[conditions]]
-name = "N"
-kind = "natural"
-
-[[conditions]]
-name = "MP"
-kind = "mean_pose"
-
-[participants]
-count = 1
-
-[attention]
-per_participant = 0
-"""
+def _study_plan(character) -> str:
+    """Two jobs: one segment, natural motion and the mean pose, one participant."""
+    return study_plan(name="broken character", seed=3, with_audio=False, character=character,
+                      segments=((12.0, 13.0),), conditions=("N", "MP"), participants=1)
 
 
 def _renderer_jobs(pid: int) -> dict[int, str]:
@@ -462,7 +432,7 @@ def test_a_stimuli_plan_with_a_broken_character_is_refused_before_anything_is_wr
     reading: one line naming the character before any study file or renderer (each renderer
     would otherwise import it again), in seconds and little memory."""
     plan = folder / "study.toml"
-    plan.write_text(STUDY_PLAN.format(character=folder / character, fixtures=FIXTURES))
+    plan.write_text(_study_plan(folder / character))
     before = snapshot(folder)
     done, took, peak_kb = run_measured(folder, ["stimuli", "study.toml", "--out", "study"])
     assert_refused(done, folder, before, 2, words)
@@ -477,7 +447,7 @@ def test_a_failed_stimuli_run_leaves_no_partial_folder_and_keeps_complete_videos
     from ddcccae_core import study as stimuli
 
     plan = folder / "study.toml"
-    plan.write_text(STUDY_PLAN.format(character=GENEA2020_FBX, fixtures=FIXTURES))
+    plan.write_text(_study_plan(GENEA2020_FBX))
     out = folder / "study"
     jobs = stimuli.write_study(plan, out, report=lambda *_: None).jobs
     assert len(jobs) == 2

@@ -2,23 +2,18 @@
 .blend it starts from an empty scene, so Blender's factory cube, camera and light never
 reach the saved file or the preview; with one, everything in it stays."""
 
-import subprocess
-import sys
-
 import bpy
 import pytest
 
 from tests.blender.frames import content_rows
-from tests.support import FIXTURES, GENEA2020_FBX, ROOT
+from tests.support import FIXTURES, GENEA2020_FBX, batch
 
-BATCH = ROOT / "addon" / "batch.py"
 SPEECH = FIXTURES / "speech" / "arctic_a0007.wav"  # 4.0 s
 GLTF = FIXTURES / "rigs" / "genea2023_model" / "GENEA_Model.gltf"
 
 
 def _batch(*args):
-    done = subprocess.run([sys.executable, str(BATCH), "generate", "--audio", str(SPEECH), *args],
-                          capture_output=True, text=True, timeout=900)
+    done = batch("generate", "--audio", SPEECH, *args)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     return done
 

@@ -2,8 +2,6 @@
 generate) and in rendered stimulus studies (addon/batch.py stimuli)."""
 
 import json
-import subprocess
-import sys
 
 import pytest
 
@@ -11,14 +9,9 @@ from ddcccae_core.matching import library
 from ddcccae_core import study as stimuli
 from ddcccae_core.study import video
 from tests.blender.build_options import AUDASPACE
-from tests.support import FIXTURES, GENEA2020_FBX, ROOT
+from tests.support import FIXTURES, GENEA2020_FBX, ROOT, batch
 
-BATCH = ROOT / "addon" / "batch.py"
 SPEECH = FIXTURES / "speech" / "arctic_a0009.wav"
-
-
-def _batch(*args, timeout=600):
-    return subprocess.run([sys.executable, str(BATCH), *args], capture_output=True, text=True, timeout=timeout)
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +26,7 @@ def test_generate_with_a_library_file_and_the_model_style(tmp_path, pymo_library
                          ("model", [])):
         out = tmp_path / f"{style}.blend"
         bvh = tmp_path / f"{style}.bvh"
-        done = _batch("generate", "--audio", str(SPEECH), "--rig", str(GENEA2020_FBX), "--out", str(out),
+        done = batch("generate", "--audio", str(SPEECH), "--rig", str(GENEA2020_FBX), "--out", str(out),
                       "--bvh", str(bvh), "--style", style, *extra)
         assert done.returncode == 0, done.stderr[-2000:]
         assert out.is_file() and bvh.is_file()
@@ -54,7 +47,7 @@ def test_generate_with_a_library_file_and_the_model_style(tmp_path, pymo_library
 ])
 def test_bad_style_options_are_one_line_and_write_nothing(tmp_path, flags, message):
     out = tmp_path / "o.blend"
-    done = _batch("generate", "--audio", str(SPEECH), "--rig", str(GENEA2020_FBX), "--out", str(out), *flags)
+    done = batch("generate", "--audio", str(SPEECH), "--rig", str(GENEA2020_FBX), "--out", str(out), *flags)
     assert done.returncode == 2  # a mistake in the input (docs/blender.md, exit statuses)
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], done.stderr
@@ -66,7 +59,7 @@ def test_a_corrupt_library_file_is_refused_and_left_as_it_was(tmp_path):
     broken.write_bytes(library.BUNDLED_LIBRARY.read_bytes()[:4000])
     content = broken.read_bytes()
     out = tmp_path / "o.blend"
-    done = _batch("generate", "--audio", str(SPEECH), "--rig", str(GENEA2020_FBX), "--out", str(out),
+    done = batch("generate", "--audio", str(SPEECH), "--rig", str(GENEA2020_FBX), "--out", str(out),
                   "--library", str(broken))
     lines = done.stderr.strip().splitlines()
     assert done.returncode == 2 and len(lines) == 1 and "broken.npz" in lines[0], done.stderr
@@ -113,7 +106,7 @@ def test_a_study_renders_model_and_matched_conditions(tmp_path, pymo_library):
     plan.write_text(PLAN.format(root=ROOT, rig=GENEA2020_FBX, fixtures=FIXTURES, library=pymo_library,
                                 with_audio=str(AUDASPACE).lower()))
     out = tmp_path / "out"
-    done = _batch("stimuli", str(plan), "--out", str(out), "--jobs", "2", timeout=900)
+    done = batch("stimuli", str(plan), "--out", str(out), "--jobs", "2", timeout=900)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     key = json.loads((out / "key.json").read_text())
     jobs = stimuli.read_jobs(out / "jobs.json")

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from tests.blender.build_options import AUDASPACE, needs_audio
-from tests.support import FIXTURES, GENEA2020_FBX, ROOT
+from tests.support import FIXTURES, GENEA2020_FBX, batch
 
 SPEECH = FIXTURES / "speech" / "arctic_a0009.wav"  # real speech, 16 kHz
 UPPER = {"Spine", "Spine1", "Spine2", "Spine3", "Neck", "Neck1", "Head"}
@@ -304,12 +304,8 @@ def test_one_undo_step_removes_the_generation(extension, compat, rig):
 
 
 def test_batch_failure_is_one_line(tmp_path):
-    import subprocess
-    import sys
-
-    done = subprocess.run([sys.executable, str(ROOT / "addon" / "batch.py"), "generate", "--audio",
-                           str(tmp_path / "missing.wav"), "--rig", str(GENEA2020_FBX), "--out", str(tmp_path / "o.blend")],
-                          capture_output=True, text=True, timeout=300)
+    done = batch("generate", "--audio", tmp_path / "missing.wav", "--rig", GENEA2020_FBX,
+                 "--out", tmp_path / "o.blend", timeout=300)
     assert done.returncode == 2  # a mistake in the input
     lines = done.stderr.strip().splitlines()
     assert lines[-1].startswith("error:") and "missing.wav" in lines[-1]

@@ -4,15 +4,13 @@ looks like the 8-sample render earlier versions made (SSIM), and nothing made fo
 
 import json
 import subprocess
-import sys
 
 import bpy
 import pytest
 
 from ddcccae_core import study as stimuli
-from tests.support import FIXTURES, GENEA2020_FBX, ROOT
+from tests.support import FIXTURES, GENEA2020_FBX, batch
 
-BATCH = ROOT / "addon" / "batch.py"
 ROBOT = FIXTURES / "rigs" / "RobotExpressive.glb"
 SPEECH = FIXTURES / "speech" / "arctic_a0007.wav"
 
@@ -143,10 +141,8 @@ kind = "natural"
 def test_batch_generate_shows_a_few_progress_lines_and_logs_blenders_messages(tmp_path):
     """``--quality draft --preview`` as a user runs it: the quality reaches the preview, the
     output is one line per stage, and Blender's own messages are in <out>.log, which it names."""
-    done = subprocess.run([sys.executable, str(BATCH), "generate", "--audio", str(SPEECH),
-                           "--rig", str(GENEA2020_FBX), "--out", str(tmp_path / "o.blend"),
-                           "--preview", str(tmp_path / "o.mp4"), "--resolution", "320x180", "--quality", "draft"],
-                          capture_output=True, text=True, timeout=600)
+    done = batch("generate", "--audio", SPEECH, "--rig", GENEA2020_FBX, "--out", tmp_path / "o.blend",
+                 "--preview", tmp_path / "o.mp4", "--resolution", "320x180", "--quality", "draft", timeout=600)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     lines = done.stdout.splitlines()
     assert len(lines) <= 10 and not done.stderr.strip(), done.stdout + done.stderr

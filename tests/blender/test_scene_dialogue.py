@@ -3,7 +3,6 @@
 
 import json
 import subprocess
-import sys
 
 import bpy
 import numpy as np
@@ -12,9 +11,8 @@ import pytest
 from ddcccae_core.speech import audio, vad
 from ddcccae_core.research import metrics
 from ddcccae_core.motion import skeleton
-from tests.support import FIXTURES, GENEA2020_FBX, ROOT
+from tests.support import FIXTURES, GENEA2020_FBX, ROOT, batch
 
-BATCH = ROOT / "addon" / "batch.py"
 EXAMPLE = ROOT / "examples" / "dialogue.toml"
 HOST, GUEST = ROOT / "examples" / "dialogue_host.ogg", ROOT / "examples" / "dialogue_guest.ogg"
 GLTF = FIXTURES / "rigs" / "genea2023_model" / "GENEA_Model.gltf"
@@ -123,8 +121,7 @@ def test_auto_pairs_by_name_then_by_channel(extension):
 
 
 def _batch(*args, timeout=900):
-    return subprocess.run([sys.executable, str(BATCH), "scene", *map(str, args)],
-                          capture_output=True, text=True, timeout=timeout)
+    return batch("scene", *args, timeout=timeout)
 
 
 def _streams(video):

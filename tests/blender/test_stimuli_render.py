@@ -15,61 +15,12 @@ import pytest
 from ddcccae_core import study as stimuli
 from ddcccae_core.study import video
 from tests.blender.build_options import AUDASPACE
-from tests.support import FIXTURES, GENEA2020_FBX, ROOT
-
-BATCH = ROOT / "addon" / "batch.py"
-
-PLAN = """
-[study]
-name = "ci"
-seed = 11
-with_audio = {with_audio}
-
-[render]
-character = "{rig}"
-resolution = [160, 90]
-fps = 20
-lead_in_s = 0.25
-
-[[segments]]
-audio = "{fixtures}/beat_scott/2_scott_0_1_1.wav"
-bvh = "{fixtures}/beat_scott/2_scott_0_1_1.bvh"
-start_s = 12.0
-end_s = 13.0
-
-[[segments]]
-audio = "{fixtures}/beat_scott/2_scott_0_1_1.wav"
-bvh = "{fixtures}/beat_scott/2_scott_0_1_1.bvh"
-start_s = 44.0
-end_s = 45.0
-
-[[conditions]]
-name = "N"
-kind = "natural"
-
-[[conditions]]
-name = "M"
-kind = "mismatched"
-
-[[conditions]]
-name = "SB"
-kind = "model"
-model = "{root}/ddcccae_core/models/default"
-
-[[conditions]]
-name = "MP"
-kind = "mean_pose"
-
-[participants]
-count = 2
-
-[attention]
-per_participant = 1
-"""
+from tests.support import BATCH, batch, study_plan
 
 
-def _batch(*args):
-    return subprocess.run([sys.executable, str(BATCH), *args], capture_output=True, text=True, timeout=900)
+
+def _plan(with_audio: bool) -> str:
+    return study_plan(name="ci", seed=11, with_audio=with_audio, attention=1)
 
 
 def _renderers(pid: int) -> list[int]:
@@ -101,7 +52,7 @@ def study(tmp_path_factory):
     command then resumes and renders the rest."""
     folder = tmp_path_factory.mktemp("study")
     plan = folder / "plan.toml"
-    plan.write_text(PLAN.format(root=ROOT, rig=GENEA2020_FBX, fixtures=FIXTURES, with_audio=str(AUDASPACE).lower()))
+    plan.write_text(_plan(AUDASPACE))
     out = folder / "out"
     systmp = folder / "systmp"
     systmp.mkdir()
@@ -139,7 +90,7 @@ def study(tmp_path_factory):
     assert not list((out / ".partial").glob("*")) and not list(systmp.iterdir())
     rendered = _complete(out, plan)
     assert rendered >= 1
-    done = _batch("stimuli", str(plan), "--out", str(out), "--jobs", "2")
+    done = batch("stimuli", str(plan), "--out", str(out), "--jobs", "2")
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert f"{rendered} already complete, {10 - rendered} to render" in done.stdout
     return plan, out, done.stdout
@@ -170,7 +121,7 @@ def test_rerun_skips_complete_videos_and_redoes_a_broken_one(study):
     jobs = stimuli.read_jobs(out / "jobs.json")
     broken = out / jobs[3]["output"]
     broken.write_bytes(broken.read_bytes()[:2000])  # an interrupted, truncated file
-    done = _batch("stimuli", str(plan), "--out", str(out))
+    done = batch("stimuli", str(plan), "--out", str(out))
     assert done.returncode == 0, done.stderr[-2000:]
     assert "9 already complete, 1 to render" in done.stdout
     assert video.is_complete(broken, duration_s=1.25, with_audio=AUDASPACE, fps=20)
@@ -180,7 +131,7 @@ def test_shards_cover_the_plan_exactly(study, tmp_path):
     plan, out, _ = study
     jobs = stimuli.read_jobs(out / "jobs.json")
     # Rendering shard 2/3 into the finished folder renders nothing and says so.
-    done = _batch("stimuli", str(plan), "--out", str(out), "--shard", "2/3")
+    done = batch("stimuli", str(plan), "--out", str(out), "--shard", "2/3")
     assert done.returncode == 0 and f"{len(stimuli.shard(jobs, 2, 3))} already complete" in done.stdout
     ids = [j["id"] for i in (1, 2, 3) for j in stimuli.shard(jobs, i, 3)]
     assert sorted(ids) == sorted(j["id"] for j in jobs)
@@ -189,7 +140,7 @@ def test_shards_cover_the_plan_exactly(study, tmp_path):
 def test_bad_plan_exits_with_one_line(tmp_path):
     plan = tmp_path / "bad.toml"
     plan.write_text("[study]\nname = 'x'\n")
-    done = _batch("stimuli", str(plan), "--out", str(tmp_path / "o"))
+    done = batch("stimuli", str(plan), "--out", str(tmp_path / "o"))
     assert done.returncode == 2  # a mistake in the plan
     assert done.stderr.strip().startswith("error:") and len(done.stderr.strip().splitlines()) == 1
 
@@ -206,7 +157,7 @@ def test_every_condition_of_a_segment_gets_one_camera_that_holds_head_and_hands(
     stimuli_render = extension.module("addon.stimuli_render")
     render = extension.module("addon.render")
     plan = tmp_path / "plan.toml"
-    plan.write_text(PLAN.format(root=ROOT, rig=GENEA2020_FBX, fixtures=FIXTURES, with_audio="false"))
+    plan.write_text(_plan(False))
     study = stimuli.expand(stimuli.load_plan(plan))
     cameras: dict[str, list] = {}
     for job in study.jobs:

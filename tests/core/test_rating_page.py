@@ -3,8 +3,6 @@ checks), rated in the offline page in headless Chromium (locked sliders, real H.
 the downloaded results), and those results through the analysis."""
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 from urllib.parse import urlparse
 
@@ -15,7 +13,7 @@ from ddcccae_core.study import rating_page, video
 from ddcccae_core.research import ratings
 from ddcccae_core import study as stimuli
 from ddcccae_core.common.errors import GestureError
-from tests.support import FIXTURES, GENEA2020_FBX, ROOT
+from tests.support import FIXTURES, batch, study_plan
 
 WAV = FIXTURES / "beat_scott" / "2_scott_0_1_1.wav"
 BVH = FIXTURES / "beat_scott" / "2_scott_0_1_1.bvh"
@@ -23,52 +21,7 @@ CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
-PLAN = f"""
-[study]
-name = "page-test"
-seed = 99
-with_audio = true
-
-[render]
-character = "{GENEA2020_FBX}"
-resolution = [160, 90]
-lead_in_s = 0.25
-
-[participants]
-count = 2
-
-[attention]
-per_participant = 1
-
-[[segments]]
-audio = "{WAV}"
-bvh = "{BVH}"
-start_s = 5.0
-end_s = 6.5
-
-[[segments]]
-audio = "{WAV}"
-bvh = "{BVH}"
-start_s = 20.0
-end_s = 21.5
-
-[[conditions]]
-name = "N"
-kind = "natural"
-
-[[conditions]]
-name = "M"
-kind = "mismatched"
-
-[[conditions]]
-name = "SB"
-kind = "model"
-model = "{ROOT / 'ddcccae_core' / 'models' / 'default'}"
-
-[[conditions]]
-name = "MP"
-kind = "mean_pose"
-"""
+PLAN = study_plan(name="page-test", seed=99, segments=((5.0, 6.5), (20.0, 21.5)), attention=1)
 SCORES = {"N": 81, "M": 47, "SB": 40, "MP": 12}
 
 
@@ -79,8 +32,7 @@ def study_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("study")
     plan = out / "plan.toml"
     plan.write_text(PLAN, encoding="utf-8")
-    done = subprocess.run([sys.executable, str(ROOT / "addon" / "batch.py"), "stimuli", str(plan),
-                           "--out", str(out), "--jobs", "2"], capture_output=True, text=True, timeout=900)
+    done = batch("stimuli", plan, "--out", out, "--jobs", "2")
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     study = stimuli.expand(stimuli.load_plan(plan))
     for job in study.jobs:  # every planned video, complete, named by its blinded id only

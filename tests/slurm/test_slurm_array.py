@@ -18,7 +18,6 @@ import datetime as dt
 import os
 import re
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -26,9 +25,8 @@ import pytest
 
 from ddcccae_core import study as stimuli
 from tests.slurm.plan import PLAN
-from tests.support import ROOT
+from tests.support import batch
 
-BATCH = ROOT / "addon" / "batch.py"
 TASKS = 3
 STUDY_FILES = ("jobs.json", "key.json", "key.csv", "rating_page.json", "rating_page.html",
                "hemvip/P01.json", "hemvip/P02.json")
@@ -37,8 +35,7 @@ JOB_TIMEOUT_S = 240
 
 
 def _batch(cluster, *args, timeout=JOB_TIMEOUT_S):
-    return subprocess.run([sys.executable, str(BATCH), *map(str, args)], capture_output=True, text=True,
-                          env=cluster.env, timeout=timeout)
+    return batch(*args, env=cluster.env, timeout=timeout)
 
 
 def _submit(cluster, plan, out) -> tuple[str, float]:
