@@ -8,7 +8,7 @@ from pathlib import Path
 import bpy
 
 #: The extension's own package (``bl_ext.<repo>.ddcccae_gestures``): the preferences' key.
-EXTENSION_PACKAGE = __package__.rpartition(".")[0]
+EXTENSION_PACKAGE = __package__.rsplit(".", 2)[0]  # this module is <package>.addon.ui.preferences
 
 
 class DDCCCAE_AP_preferences(bpy.types.AddonPreferences):
