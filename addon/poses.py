@@ -24,10 +24,10 @@ from dataclasses import dataclass, field
 import bpy
 import numpy as np
 
-from ..ddcccae_core import library as core_library
-from ..ddcccae_core import poses as core
-from ..ddcccae_core import retarget
-from ..ddcccae_core.errors import GestureError, LibraryError
+from ..ddcccae_core.common.errors import GestureError, LibraryError
+from ..ddcccae_core.matching import library as core_library
+from ..ddcccae_core.matching import poses as core
+from ..ddcccae_core.motion import rotations
 from . import compat, keyframes
 
 _BONE_PATH = re.compile(r'^pose\.bones\["((?:[^"\\]|\\.)*)"\]\.(\w+)$')
@@ -95,8 +95,8 @@ def to_quat(mode: str, values: np.ndarray) -> np.ndarray:
         axis = v[:, 1:]
         n = np.linalg.norm(axis, axis=1)
         axis = np.where(n[:, None] > 1e-12, axis / np.maximum(n, 1e-12)[:, None], [0.0, 1.0, 0.0])
-        return retarget.quat_from_axis_angle(axis, v[:, 0])
-    return retarget.matrix_to_quat(retarget.euler_to_matrix(v, mode))
+        return rotations.quat_from_axis_angle(axis, v[:, 0])
+    return rotations.matrix_to_quat(rotations.euler_to_matrix(v, mode))
 
 
 @dataclass

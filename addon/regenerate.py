@@ -16,9 +16,9 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
-from ..ddcccae_core import limits
-from ..ddcccae_core import poses as core
-from ..ddcccae_core.errors import GestureError
+from ..ddcccae_core.common import limits
+from ..ddcccae_core.common.errors import GestureError
+from ..ddcccae_core.matching import poses as core
 from . import compat, generate, keyframes, library_files
 from . import poses as pose_keys
 

@@ -4,7 +4,7 @@ The guide's workflow on the GENEA 2020 character and the bundled LibriVox excerp
 Generate Gestures (seed 1); Key Pose on the right arm pointing forward at 5 s; Generate
 again (the pose is kept); Regenerate Range over 8-11 s with seed 7. Each stage is rendered
 with the extension's own preview path (``render.render_preview``, Workbench, draft quality,
-small) and cut into frames with ``ddcccae_core.video.contact_sheet``:
+small) and cut into frames with ``ddcccae_core.study.video.contact_sheet``:
 
 * ``docs/animators_pose.png``: 4.5-5.5 s, every 0.25 s (5 frames), before keying (top) and after
   generating again with the pose kept (bottom; the middle column is the keyed frame);
@@ -39,7 +39,6 @@ def load_extension():
     from bench_poses import load_extension as load
     addon, core = load()
     from ddcccae_gestures.addon import render  # noqa: F401
-    from ddcccae_gestures.ddcccae_core import video  # noqa: F401
     return addon, core
 
 

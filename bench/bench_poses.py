@@ -28,6 +28,7 @@ from __future__ import annotations
 import importlib.util
 import sys
 import tempfile
+import types
 import time
 import wave
 from pathlib import Path
@@ -56,9 +57,13 @@ def load_extension():
     sys.modules["ddcccae_gestures"] = package
     spec.loader.exec_module(package)
     import ddcccae_gestures.addon as addon
-    import ddcccae_gestures.ddcccae_core as core
     from ddcccae_gestures.addon import generate, library_build, poses, regenerate  # noqa: F401
-    from ddcccae_gestures.ddcccae_core import library, metrics, poses as core_poses  # noqa: F401
+    from ddcccae_gestures.ddcccae_core.matching import library, poses as core_poses
+    from ddcccae_gestures.ddcccae_core.motion import proportions, retarget, skeleton
+    from ddcccae_gestures.ddcccae_core.research import metrics
+    from ddcccae_gestures.ddcccae_core.study import video
+    core = types.SimpleNamespace(library=library, poses=core_poses, proportions=proportions, retarget=retarget,
+                                 skeleton=skeleton, metrics=metrics, video=video)
     return addon, core
 
 
@@ -157,10 +162,10 @@ def bench_poses(addon, core, name, path, audio) -> bool:
     bound = P.speed_bound(lib.positions, lib.clip_starts, lib.joint_mask, keys.idle_frames(lib))
     mapped = np.array([j in bone for j in core.skeleton.JOINTS])
     # speeds in the library's proportions (a joint against the same joint of the capture)
-    lengths = lib.bone_lengths if lib.bone_lengths is not None else core.library.bone_lengths(lib.positions)
+    lengths = lib.bone_lengths if lib.bone_lengths is not None else core.proportions.bone_lengths(lib.positions)
     arm = P.arm_length(lib.positions)
-    v_pose = P.joint_speeds(core.library.reproportion(posed, lengths), FPS, arm)
-    v_base = P.joint_speeds(core.library.reproportion(base, lengths), FPS, arm)
+    v_pose = P.joint_speeds(core.proportions.reproportion(posed, lengths), FPS, arm)
+    v_base = P.joint_speeds(core.proportions.reproportion(base, lengths), FPS, arm)
     rows = np.zeros(len(posed), bool)
     choice = job.poses.windows
     frames = first + np.arange(len(posed))

@@ -22,12 +22,13 @@ def lib(extension):
         build = extension.module("addon.library_build")
         files = extension.module("addon.library_files")
         generate = extension.module("addon.generate")
-        core = extension.module("ddcccae_core.library")
-        errors = extension.module("ddcccae_core.errors")
+        core = extension.module("ddcccae_core.matching.library")
+        errors = extension.module("ddcccae_core.common.errors")
         keyframes = extension.module("addon.keyframes")
-        properties = extension.module("addon.properties")
-        operators = extension.module("addon.operators")
-        retarget = extension.module("ddcccae_core.retarget")
+        properties = extension.module("addon.ui.properties")
+        operators = extension.module("addon.ui.operators")
+        retarget = extension.module("ddcccae_core.motion.retarget")
+        skeleton = extension.module("ddcccae_core.motion.skeleton")
     folder = Lib.files.user_library_dir()
     shutil.rmtree(folder, ignore_errors=True)
     yield Lib
@@ -92,7 +93,7 @@ def test_library_from_an_action_holds_the_armatures_motion(lib, genea2020_rig, c
     assert library.joint_mask.all()  # the GENEA 2020 character carries all 45 joints
     assert library.manifest["sources"][0]["name"] == f"{rig.name}: swing"
     # The library's arm directions are the posed armature's, in model space.
-    joints = lib.core.JOINTS
+    joints = lib.skeleton.JOINTS
     worst = 0.0
     for k in (0, 13, 37, 59):
         scene.frame_set(1 + k)
@@ -124,9 +125,9 @@ def test_a_rig_without_fingers_gives_a_masked_library_resampled_to_20_fps(lib, g
     library = lib.core.load(path)
     assert library.n_clips == 2  # the clip and its mirror
     assert library.n_frames == 2 * 61  # 3 s at 20 fps, twice
-    fingers = [j for j in lib.core.JOINTS if "Hand" in j and j[-1].isdigit()]
-    mask = dict(zip(lib.core.JOINTS, library.joint_mask))
-    assert not any(mask[j] for j in fingers) and all(mask[j] for j in lib.core.JOINTS if j not in fingers)
+    fingers = [j for j in lib.skeleton.JOINTS if "Hand" in j and j[-1].isdigit()]
+    mask = dict(zip(lib.skeleton.JOINTS, library.joint_mask))
+    assert not any(mask[j] for j in fingers) and all(mask[j] for j in lib.skeleton.JOINTS if j not in fingers)
     assert np.isfinite(library.positions).all()
 
 
@@ -145,7 +146,7 @@ def test_generate_gestures_draws_from_the_users_library(lib, genea2020_rig, comp
     assert len({fc.data_path for fc in compat.action_fcurves(new, compat.active_slot(rig))}) == 45
 
     # Every generated frame's arms are (blends of) poses of this library, not of the bundled one.
-    arms = [lib.core.JOINTS.index(j) for j in ("LeftForeArm", "LeftHand", "RightForeArm", "RightHand")]
+    arms = [lib.skeleton.JOINTS.index(j) for j in ("LeftForeArm", "LeftHand", "RightForeArm", "RightHand")]
     pos = job.positions()[:, arms].reshape(len(job.positions()), -1)
     own = lib.core.load(lib.files.user_library_path("mine")).positions[:, arms].reshape(-1, len(arms) * 3)
     bundled = lib.core.load().positions[::4, arms].reshape(-1, len(arms) * 3)
@@ -169,7 +170,7 @@ def test_an_action_from_generate_gestures_becomes_a_library_with_the_same_motion
     library = lib.core.load(path)
     generated = job.positions()
     assert library.n_frames == len(generated)
-    joints, parents = lib.core.JOINTS, lib.core.PARENTS
+    joints, parents = lib.skeleton.JOINTS, lib.skeleton.PARENTS
     chain = lib.retarget.CHAIN_CHILDREN
     # The directions the retargeting reproduces exactly: each bone towards the next joint of
     # its chain (a branch off it, e.g. the thumb from the hand, follows only the twist).
@@ -286,7 +287,7 @@ def test_unknown_style_or_library_and_corrupt_files_change_nothing(lib, genea202
         run(style="fancy")
     with pytest.raises(lib.errors.LibraryError, match="no motion library 'nope'"):
         run(library="nope")
-    with pytest.raises(lib.errors.GestureError, match="variety must be between 0 and 1"):
+    with pytest.raises(lib.errors.GestureError, match="variety must be a number from 0 to 1"):
         run(variety=1.5)
     with pytest.raises(lib.errors.GestureError, match="seed must be an integer"):
         run(seed=-1)
@@ -316,7 +317,7 @@ class _Event:
 def _modal_driver(extension, op_name, work, **attrs):
     """The build operator's modal code on a stand-in for its instance (no event loop in
     background mode, so the test sends TIMER and ESC itself)."""
-    op = getattr(extension.module("addon.library_ui"), op_name)
+    op = getattr(extension.module("addon.ui.library_ui"), op_name)
 
     class Driver:
         _timer = None

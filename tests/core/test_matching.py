@@ -5,9 +5,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from ddcccae_core import audio, cli, dataset, evaluate, library, matching, metrics, runtime, vad
-from ddcccae_core.errors import GestureError, LibraryError
-from ddcccae_core.skeleton import JOINT_INDEX, N_JOINTS
+from ddcccae_core.speech import audio, vad
+from ddcccae_core import cli, matching
+from ddcccae_core.research import dataset, evaluate, metrics
+from ddcccae_core.matching import blend, generation, library, query
+from ddcccae_core.model import runtime
+from ddcccae_core.common.errors import GestureError, LibraryError
+from ddcccae_core.motion.skeleton import JOINT_INDEX, N_JOINTS
 from tests.support import FIXTURES, ROOT
 
 BEAT = FIXTURES / "beat_scott"
@@ -73,9 +77,9 @@ def test_chunked_matching_equals_one_pass(model, bundled, kittens, monkeypatch):
         assert (job.path == ref.path).mean() >= 0.9, chunk
     # Given the same model output, the search works in fixed blocks of decisions whatever the
     # chunk (jitter from default_rng([seed, block])): bit-identical on every machine.
-    whole, embedding = runtime.Generation, matching._predicted_embedding
+    whole, embedding = runtime.Generation, query._predicted_embedding
     monkeypatch.setattr(runtime, "Generation", lambda m, speech, chunk_frames: whole(m, speech, chunk_frames=100_000))
-    monkeypatch.setattr(matching, "_predicted_embedding", lambda m, speech, chunk: embedding(m, speech, 100_000))
+    monkeypatch.setattr(generation, "_predicted_embedding", lambda m, speech, chunk: embedding(m, speech, 100_000))
     for chunk in (16, 333):
         job = matching.make_generation(model, kittens, library=bundled, chunk_frames=chunk)
         assert np.array_equal(matching.run(job), one)
@@ -126,7 +130,7 @@ def test_the_limiter_catches_a_jump_without_lasting_drift():
     target = np.zeros((40, N_JOINTS, 3))
     target[20:] = 50.0                                        # a 50 cm pop
     vmax = np.full(N_JOINTS, 10.0)
-    out = matching._limit_speed(target.copy(), vmax)
+    out = blend._limit_speed(target.copy(), vmax)
     assert (_speeds(out) <= 10.0 + 1e-9).all()
     assert np.allclose(out[30:], 50.0) and np.allclose(out[:20], 0.0)
 
@@ -142,7 +146,7 @@ def test_continuation_never_crosses_a_clip_boundary(model, kittens, split):
     lengths = np.minimum(hop, len(out) - np.arange(len(job.path)) * hop)
     ends = job.path + lengths - 1
     assert (clip[job.path] == clip[ends]).all()              # no decision plays across a boundary
-    runs = matching._cut_runs(job._lib, job.path, lengths)
+    runs = blend._cut_runs(job._lib, job.path, lengths)
     assert all(clip[s] == clip[s + n - 1] for s, n in runs)
     assert sum(n for _, n in runs) == len(out)
     # and the library loop blends at every seam instead of playing on
@@ -279,7 +283,7 @@ def test_bad_inputs_give_one_clear_error(model, kittens, bundled, tmp_path):
         with pytest.raises(GestureError, match="variety must be a number from 0 to 1"):
             matching.make_generation(model, kittens, options=matching.MatchOptions(variety=bad))
     for bad in (1.5, "3", True, -1, 2**40):
-        with pytest.raises(GestureError, match="seed must be a whole number"):
+        with pytest.raises(GestureError, match="seed must be an integer from 0 to 4294967295"):
             matching.make_generation(model, kittens, options=matching.MatchOptions(seed=bad))
     with pytest.raises(GestureError, match="seed"):
         matching.random_selection(bundled, 10, seed=0.5)
@@ -444,7 +448,7 @@ def soundfile_write(path, x, sr):
 
 
 def test_speech_weight_needs_a_library_with_speech_and_the_inputs_mfcc(model, kittens, split):
-    from ddcccae_core import features
+    from ddcccae_core.speech import features
 
     train, valid = split
     speechless = matching.MatchOptions(speech_weight=0.5)

@@ -1,13 +1,15 @@
-"""The maths of Keep Keyed Poses and Regenerate Range (ddcccae_core/poses.py) on a real rig
+"""The maths of Keep Keyed Poses and Regenerate Range (ddcccae_core/matching/poses.py) on a real rig
 skeleton (the Trinity BVH's rest pose as a RigRest) and real library motion: exact at the
 keys, holds held, untouched away from them, smooth joins, windows within the speed bound."""
 
 import numpy as np
 import pytest
 
-from ddcccae_core import library, limits, poses, retarget
-from ddcccae_core.errors import GestureError, RangeError
-from ddcccae_core.skeleton import JOINT_INDEX, JOINTS
+from ddcccae_core.matching import library, poses
+from ddcccae_core.common import limits
+from ddcccae_core.motion import retarget, rotations
+from ddcccae_core.common.errors import GestureError, RangeError
+from ddcccae_core.motion.skeleton import JOINT_INDEX, JOINTS
 
 FPS = 30.0
 
@@ -24,7 +26,7 @@ def smooth_track(T, B, seed=0):
     for b in range(B):
         rv = np.cumsum(rng.normal(0, 0.01, (T, 3)), axis=0)
         angle = np.linalg.norm(rv, axis=1)
-        out[:, b] = retarget.quat_from_axis_angle(rv / np.maximum(angle, 1e-12)[:, None], angle)
+        out[:, b] = rotations.quat_from_axis_angle(rv / np.maximum(angle, 1e-12)[:, None], angle)
     return out
 
 
@@ -92,7 +94,7 @@ def test_close_spans_are_bridged_straight_from_pose_to_pose():
 def trinity_rig():
     """The Trinity skeleton's rest pose as a RigRest (one bone per joint, head at the joint,
     tail at its first child), with the bone map joint -> same name."""
-    from ddcccae_core import bvh
+    from ddcccae_core.motion import bvh
     skel = bvh.trinity_rest()
     names = list(skel.names)
     parents = np.asarray(skel.parents)
@@ -119,7 +121,7 @@ def test_forward_kinematics_of_the_rest_pose_is_the_rest_skeleton():
     np.testing.assert_allclose(pos[0], want @ axes, atol=1e-9)
     # a turned forearm moves the hand and the fingers, nothing above it
     turned = rest.copy()
-    turned[0, names.index("RightForeArm")] = retarget.quat_from_axis_angle(np.array([1.0, 0, 0]), np.array(1.0))
+    turned[0, names.index("RightForeArm")] = rotations.quat_from_axis_angle(np.array([1.0, 0, 0]), np.array(1.0))
     moved = np.linalg.norm(poses.joint_positions(rig, bone_map, names, turned)[0] - pos[0], axis=1) > 1e-9
     assert set(np.array(JOINTS)[moved]) == set(np.array(JOINTS)[poses.below(["RightForeArm"])])
 
@@ -143,7 +145,7 @@ def test_windows_grow_until_no_joint_outruns_the_bound():
     T = 200
     frames = np.arange(T, dtype=float)
     gen = np.tile([1.0, 0, 0, 0], (T, 2, 1))  # a still arm: only the blend moves it
-    pose = retarget.quat_from_axis_angle(np.array([0.0, 0, 1]), np.array(1.5))
+    pose = rotations.quat_from_axis_angle(np.array([0.0, 0, 1]), np.array(1.5))
     spans = {1: [poses.Span(100.0, 100.0, pose)]}
 
     def positions_of(q):
@@ -194,7 +196,9 @@ def test_frame_range_reads_negative_and_spaced_frames():
 def test_the_search_is_pulled_towards_keyed_poses_and_unchanged_without_them():
     """Real speech, the bundled model and library: with keyed moments (library poses, so they
     are reachable) the matched motion passes nearer them; with none it is the same motion."""
-    from ddcccae_core import audio, matching, runtime
+    from ddcccae_core.speech import audio
+    from ddcccae_core import matching
+    from ddcccae_core.research.model import runtime
     from tests.support import ROOT
     model, lib = runtime.load_model(), library.load()
     samples, sr = audio.load_audio(ROOT / "examples" / "speech_librivox_kittens.ogg")
@@ -216,7 +220,7 @@ def test_the_search_is_pulled_towards_keyed_poses_and_unchanged_without_them():
 
     assert gap(pulled) < 0.8 * gap(free)
     # the take as a whole still moves as much as the speech makes it
-    from ddcccae_core import metrics
+    from ddcccae_core.research import metrics
     assert metrics.wrist_amplitude(pulled) == pytest.approx(metrics.wrist_amplitude(free), rel=0.25)
 
 
