@@ -2,7 +2,7 @@
 """Keep Keyed Poses: the animator's keys in the armature's action, read before Generate.
 
 A key of any type but ``GENERATED`` on the rotation channel of a mapped bone is a pose to
-keep (``ddcccae_core.poses`` has the maths). :func:`read_poses` reads them and checks them
+keep (``ddcccae_core.matching.poses`` has the maths). :func:`read_poses` reads them and checks them
 (nothing is changed); the :class:`KeyedPoses` it returns then
 
 * gives the matching search the keyed moments (:meth:`KeyedPoses.targets`: the keyed pose

@@ -4,7 +4,7 @@
 The audio of A..B (with :data:`CONTEXT_S` of speech either side, so the model and the search
 see what comes before and after) is generated again with the panel's options (a new seed is
 the usual use); the new motion is faded in after A and out before B over a join chosen like
-the lead-ins of keyed poses (``ddcccae_core.poses.choose_join``: from 0.4 s up, within the
+the lead-ins of keyed poses (``ddcccae_core.matching.poses.choose_join``: from 0.4 s up, within the
 library's p99 joint speed), so position and speed are continuous at A and at B. The new
 action is a copy of the old one whose keys inside A..B are replaced: every key outside A..B
 keeps its value, type, interpolation and handles bit for bit. The previous action is kept as

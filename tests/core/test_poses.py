@@ -198,7 +198,7 @@ def test_the_search_is_pulled_towards_keyed_poses_and_unchanged_without_them():
     are reachable) the matched motion passes nearer them; with none it is the same motion."""
     from ddcccae_core.speech import audio
     from ddcccae_core import matching
-    from ddcccae_core.research.model import runtime
+    from ddcccae_core.model import runtime
     from tests.support import ROOT
     model, lib = runtime.load_model(), library.load()
     samples, sr = audio.load_audio(ROOT / "examples" / "speech_librivox_kittens.ogg")
