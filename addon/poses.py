@@ -25,9 +25,8 @@ import bpy
 import numpy as np
 
 from ..ddcccae_core.common.errors import GestureError, LibraryError
-from ..ddcccae_core.matching import library as core_library
 from ..ddcccae_core.matching import poses as core
-from ..ddcccae_core.motion import rotations
+from ..ddcccae_core.motion import proportions, rotations
 from . import compat, keyframes
 
 _BONE_PATH = re.compile(r'^pose\.bones\["((?:[^"\\]|\\.)*)"\]\.(\w+)$')
@@ -147,8 +146,8 @@ class KeyedPoses:
             self.unsampled = str(err)  # the poses are still kept by the blend, the search is not pulled
             return None
         lib_lengths = library.bone_lengths if library.bone_lengths is not None else \
-            core_library.bone_lengths(library.positions)
-        pos = core_library.reproportion(pos, lib_lengths)
+            proportions.bone_lengths(library.positions)
+        pos = proportions.reproportion(pos, lib_lengths)
         mask = np.zeros((len(frames), pos.shape[1]), bool)
         lib_mask = np.asarray(library.joint_mask, bool)
         for k, f in enumerate(frames):
@@ -283,10 +282,10 @@ def library_positions(rig, bone_map: dict, bones, lib):
     positions by forward kinematics, re-proportioned to the library's bone lengths (so a
     joint's speed compares with the same joint's in the capture whatever the rig's
     proportions), and the library's arm length, the unit of speeds."""
-    lengths = lib.bone_lengths if lib.bone_lengths is not None else core_library.bone_lengths(lib.positions)
+    lengths = lib.bone_lengths if lib.bone_lengths is not None else proportions.bone_lengths(lib.positions)
 
     def positions_of(quats):
-        return core_library.reproportion(core.joint_positions(rig, bone_map, bones, quats), lengths)
+        return proportions.reproportion(core.joint_positions(rig, bone_map, bones, quats), lengths)
 
     return positions_of, core.arm_length(lib.positions)
 
