@@ -35,8 +35,8 @@ keys that has one, a key at its worst frame: the frame where the dense motion is
 from the curve so far, i.e. the extreme of the motion against it (Douglas-Peucker on the
 played-back curve). A new key changes its own and its neighbours' handles, so each round
 re-evaluates the stretches next to new keys; each round adds at least one key, so at most T
-rounds. Every bone of one rotation mode is laid end to end and reduced in one numpy pass per
-round (:func:`reduce_bones`).
+rounds. The bones of one rotation mode are laid end to end (up to :data:`MAX_ROWS` frames x
+bones at a time) and reduced by one numpy step per round for all of them (:func:`reduce_bones`).
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ NEWTON_STEPS = 12
 #: sides (and it turns by more than the tolerance): every such frame is a key from the start
 #: (the extremes of a gesture, where an animator puts keys). Measured on a minute of
 #: generated motion (docs/blender.md, "Simplify"): 14.8 % of the dense keys at 1 degree
-#: against 14.7 % placing every key by error alone, in 0.26 s instead of 0.47 s.
+#: against 14.7 % placing every key by error alone, in 0.11 s instead of 0.18 s.
 STOP_RATIO = 4.0
 #: Rows (frames x bones) reduced in one pass. A round costs the pass's key count on top of the
 #: rows it re-evaluates, and a longer pass needs more rounds, so very long passes are slow:
@@ -277,8 +277,8 @@ def reduce_keys(frames, values, mode: str, tolerance_deg: float, *, keep_frames=
 
 
 def reduce_bones(frames, values, modes, tolerance_deg: float, *, keep_frames=None) -> list:
-    """:func:`reduce_keys` for B bones at once (one numpy pass per round over every bone with
-    the same rotation mode, instead of a Python loop per bone).
+    """:func:`reduce_keys` for B bones at once (one numpy step per round over the bones with
+    the same rotation mode, up to :data:`MAX_ROWS` rows at a time, not a Python loop per bone).
 
     frames: ``(T,)``; values: B arrays ``(T, C_b)``; modes: B rotation modes; keep_frames:
     frames every bone keys, or a mapping ``{bone index: frames}`` for some bones.
@@ -315,7 +315,7 @@ def reduce_bones(frames, values, modes, tolerance_deg: float, *, keep_frames=Non
     if tolerance_deg == 0.0 or n <= 2:
         return [np.arange(n) for _ in arrays]
     out = [None] * len(arrays)
-    per_pass = max(1, MAX_ROWS // n)  # bones laid end to end in one pass (bounded memory)
+    per_pass = max(1, MAX_ROWS // n)  # bones laid end to end in one pass (time, memory)
     for mode in dict.fromkeys(modes):  # one pass per rotation mode, in order of appearance
         same = [b for b, m in enumerate(modes) if m == mode]
         for start in range(0, len(same), per_pass):
