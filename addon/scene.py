@@ -29,7 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..ddcccae_core.errors import GestureError
+from ..ddcccae_core.common import limits
+from ..ddcccae_core.common.errors import GestureError
 from . import generate, strip_audio
 
 _SUFFIX = re.compile(r"\.\d{3}$")
@@ -81,7 +82,7 @@ def distinct_seeds(libraries: list[str], seeds: list[int]) -> list[int]:
     for lib, seed in zip(libraries, seeds):
         k = used.get(lib, 0)
         used[lib] = k + 1
-        out.append((int(seed) + k) % (generate.MAX_SEED + 1))
+        out.append((int(seed) + k) % (limits.SEED_MAX + 1))
     return out
 
 
@@ -242,14 +243,7 @@ class SceneJob:
 def generate_scene(context, pairs: list[Pair], *, report=print, progress=None,
                    look_at_speaker: bool = False) -> SceneJob:
     """Run a whole scene synchronously (background mode, scripts, tests); see :class:`SceneJob`."""
-    job = SceneJob(context, pairs, report=report, look_at_speaker=look_at_speaker)
-    while not job.step():
-        if progress is not None:
-            progress(job.progress)
-    if progress is not None:
-        progress(1.0)
-    job.finish()
-    return job
+    return generate.run_job(SceneJob(context, pairs, report=report, look_at_speaker=look_at_speaker), progress)
 
 
 

@@ -52,9 +52,10 @@ def load_extension():
     package = importlib.util.module_from_spec(spec)
     sys.modules["ddcccae_gestures"] = package
     spec.loader.exec_module(package)
-    from ddcccae_gestures.addon import compat, generate, keyframes, properties
-    from ddcccae_gestures.ddcccae_core import keyreduce, retarget
-    return generate, keyframes, compat, keyreduce, retarget, properties
+    from ddcccae_gestures.addon import compat, generate, keyframes
+    from ddcccae_gestures.addon.ui import properties
+    from ddcccae_gestures.ddcccae_core.motion import keyreduce, rotations
+    return generate, keyframes, compat, keyreduce, rotations, properties
 
 
 def speech_wav(generate, folder: Path, seconds: float = SECONDS) -> Path:
@@ -95,10 +96,10 @@ def curves_by_bone(compat, rig, action) -> dict:
     return {b: sorted(fcs, key=lambda fc: fc.array_index) for b, fcs in out.items()}
 
 
-def deviation(keyreduce, retarget, curves: dict, bones, frames, quats) -> tuple[np.ndarray, int]:
+def deviation(keyreduce, rotations, curves: dict, bones, frames, quats) -> tuple[np.ndarray, int]:
     """Degrees between Blender's evaluation of ``curves`` and the dense quaternions, every
     frame x keyed bone, and the number of keys."""
-    dense = retarget.make_continuous(quats / np.linalg.norm(quats, axis=2, keepdims=True))
+    dense = rotations.make_continuous(quats / np.linalg.norm(quats, axis=2, keepdims=True))
     errors, keys = [], 0
     for b, bone in enumerate(bones):
         fcs = curves[bone]
@@ -124,7 +125,7 @@ def decimate(rig, action_curves, **kwargs) -> None:
 
 
 def main() -> int:
-    generate, keyframes, compat, keyreduce, retarget, properties = load_extension()
+    generate, keyframes, compat, keyreduce, rotations, properties = load_extension()
     bpy.ops.wm.read_homefile(use_empty=False)  # a window with areas: graph.decimate needs one
     for obj in list(bpy.data.objects):
         bpy.data.objects.remove(obj)
@@ -151,7 +152,7 @@ def main() -> int:
         best = {k: min(v) for k, v in times.items()}
         bones, frames, quats = jobs[default].solve()
         assert np.array_equal(quats, jobs[0.0].solve()[2])  # the same motion both ways
-        errors, keys = deviation(keyreduce, retarget, curves_by_bone(compat, rig, jobs[default].action),
+        errors, keys = deviation(keyreduce, rotations, curves_by_bone(compat, rig, jobs[default].action),
                                  bones, frames, quats)
         dense_keys = len(frames) * len(bones) * 4
         share, ratio = keys / dense_keys, best[default] / best[0.0]
@@ -175,7 +176,7 @@ def main() -> int:
             action = keyframes.write_rotation_keys(rig, f"sweep {tol:g}", bones, frames, quats,
                                                    keep_previous="FAKE_USER", simplify=tol)
             took = time.perf_counter() - t0
-            err, n = deviation(keyreduce, retarget, curves_by_bone(compat, rig, action), bones, frames, quats)
+            err, n = deviation(keyreduce, rotations, curves_by_bone(compat, rig, action), bones, frames, quats)
             print(f"    {tol:7.2f}  {100 * n / dense_keys:6.1f}  {err.max():8.3f}  {err.mean():8.3f}  "
                   f"{np.percentile(err, 99):7.3f}  {took:8.2f}")
 
@@ -190,7 +191,7 @@ def main() -> int:
             t0 = time.perf_counter()
             decimate(rig, action, **kwargs)
             took = time.perf_counter() - t0
-            err, n = deviation(keyreduce, retarget, curves_by_bone(compat, rig, action), bones, frames, quats)
+            err, n = deviation(keyreduce, rotations, curves_by_bone(compat, rig, action), bones, frames, quats)
             print(f"    {label:26s}  {100 * n / dense_keys:6.1f}  {err.max():8.3f}  {err.mean():8.3f}  "
                   f"{np.percentile(err, 99):7.3f}  {took:7.2f}")
         best = long_take(generate, rig, Path(tmp), default)

@@ -35,23 +35,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import limits
-from .errors import GestureError
-from .files import check_output_dir, check_output_path, write_npy
-
-
-class Parser(argparse.ArgumentParser):
-    """argparse with the project's contract: a usage mistake is one ``error:`` line, exit 2
-    (the default prints the whole usage text first). A negative number is a value
-    (``--amplitude -1e30`` is then refused by its range, not read as an option)."""
-
-    def __init__(self, *args, **kw):
-        super().__init__(*args, **kw)
-        self._negative_number_matcher = limits.NEGATIVE_NUMBER
-
-    def error(self, message: str):
-        command = self.prog.removeprefix("python -m ddcccae_core").strip()
-        self.exit(2, f"error: {command + ': ' if command else ''}{message} (see --help)\n")
+from .common import limits
+from .common.cli_parser import Parser, UsageError
+from .common.errors import GestureError
+from .common.files import check_output_dir, check_output_path, write_npy
 
 
 def _output(path: str, *inputs, suffixes=(".npy",)) -> Path:
@@ -65,7 +52,7 @@ def _save_npy(path: str, array: np.ndarray) -> None:
 
 
 def cmd_features(args) -> int:
-    from . import audio, features
+    from .speech import audio, features
 
     _output(args.output, args.audio)
     samples, sr = audio.load_audio(args.audio)
@@ -78,7 +65,7 @@ def cmd_features(args) -> int:
 
 
 def cmd_positions(args) -> int:
-    from . import bvh
+    from .motion import bvh
 
     _output(args.output, args.motion)
     motion = bvh.read_bvh(args.motion)
@@ -87,11 +74,12 @@ def cmd_positions(args) -> int:
 
 
 def cmd_analyse(args) -> int:
-    from . import analysis
+    from .research import analysis
 
     extra = []
     if args.model:
-        from . import evaluate, runtime
+        from .research import evaluate
+        from .model import runtime
 
         for folder in args.model:
             extra += evaluate.analysis_streams(runtime.load_model(folder))
@@ -101,7 +89,7 @@ def cmd_analyse(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from . import train
+    from .research import train
 
     ckpt = train.train(args.config, args.data, args.out, system=args.system, resume=not args.restart,
                        progress=not args.quiet)
@@ -110,7 +98,7 @@ def cmd_train(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from . import export
+    from .research import export
 
     check_output_dir(args.out)  # before the metrics, the card and the checkpoint are read
     metrics = None
@@ -126,7 +114,7 @@ def cmd_export(args) -> int:
                                f"evaluation.json), got {type(metrics).__name__}")
     card = None
     if args.card:
-        from .train import load_card
+        from .research.train import load_card
 
         card = load_card(args.card)
     out = export.export_model(args.checkpoint, args.out, metrics=metrics, card=card)
@@ -135,7 +123,10 @@ def cmd_export(args) -> int:
 
 
 def cmd_generate(args) -> int:
-    from . import audio, files, matching, runtime
+    from .speech import audio
+    from .common import files
+    from . import matching
+    from .model import runtime
 
     # every option and the output path are checked before anything is loaded or computed
     if args.style not in matching.STYLES:
@@ -144,7 +135,7 @@ def cmd_generate(args) -> int:
     model = runtime.load_model(args.model)
     lib = None
     if args.style == "matched":
-        from . import library
+        from .matching import library
 
         lib = library.load(args.library)  # None: the bundled library; LibraryError names the file
     samples, sr = audio.load_audio(args.audio)
@@ -152,7 +143,7 @@ def cmd_generate(args) -> int:
                                     pause_seconds=args.pause_seconds, speech_weight=args.speech_weight)
     positions = matching.generate(model, samples, sr, style=args.style, library=lib, options=options)
     if out.suffix.lower() == ".bvh":
-        from .bvh_export import write_positions_bvh
+        from .motion.bvh_export import write_positions_bvh
 
         write_positions_bvh(out, positions, fps=runtime.FPS)  # atomic (bvh.write_bvh)
         print(f"wrote {out} ({len(positions)} frames at 20 fps, Trinity skeleton, style {args.style})")
@@ -163,7 +154,7 @@ def cmd_generate(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from . import evaluate
+    from .research import evaluate
 
     evaluate.run_evaluate([Path(m) for m in args.model], Path(args.data),
                           out=Path(args.out) if args.out else None, progress=not args.quiet)
@@ -171,14 +162,14 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_plan(args) -> int:
-    from . import stimuli
+    from . import study
 
-    stimuli.write_study(args.plan, args.out, video_url=args.video_url)
+    study.write_study(args.plan, args.out, video_url=args.video_url)
     return 0
 
 
 def cmd_ratings(args) -> int:
-    from . import ratings
+    from .research import ratings
 
     key = Path(args.key) if args.key else Path(args.results[0]).parent / "key.json"
     ratings.run_ratings(args.results, key_path=key, out=Path(args.out), alpha=args.alpha,
@@ -187,12 +178,12 @@ def cmd_ratings(args) -> int:
 
 
 def cmd_library(args) -> int:
-    from . import library
+    from .matching import library
 
     if args.action == "info":
         print(library.describe(library.load(args.library)))
         return 0
-    from .files import check_output_path
+    from .common.files import check_output_path
 
     files = library.find_sources(args.sources)
     out = check_output_path(args.out, what="--out", suffixes=(".npz",), inputs=files)
@@ -256,7 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--library", help="motion library .npz for --style matched (default: the bundled BEAT library)")
     p.add_argument("--variety", default=0.5, type=limits.option("--variety", 0.0, 1.0),
                    help="0..1: 0 favours long continuous clips, 1 frequent cuts (default 0.5)")
-    p.add_argument("--seed", default=0, type=limits.option("--seed", 0, 2**32 - 1, integer=True), help="0..4294967295: the same seed gives the same motion (default 0)")
+    p.add_argument("--seed", default=0, type=limits.option("--seed", 0, limits.SEED_MAX, integer=True), help="0..4294967295: the same seed gives the same motion (default 0)")
     p.add_argument("--no-rest", action="store_true",
                    help="keep gesturing through pauses (default: rest in pauses, --style matched)")
     p.add_argument("--pause-seconds", default=0.7,
@@ -336,6 +327,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)  # option types raise RangeError (a GestureError)
         return args.func(args)
+    except UsageError as err:  # argparse's mistakes: the sub-command, its message, where to look
+        command = err.prog.removeprefix("python -m ddcccae_core").strip()
+        print(f"error: {command + ': ' if command else ''}{err.message} (see --help)", file=sys.stderr)
     except GestureError as err:
         print(f"error: {_one_line(err)}", file=sys.stderr)
     except OSError as err:  # a file the checks could not foresee (vanished, I/O error, disk full)

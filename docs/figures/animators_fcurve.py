@@ -39,7 +39,7 @@ def main() -> int:
     matplotlib.use("Agg")  # files only, never a window
     import matplotlib.pyplot as plt
 
-    generate, _keyframes, compat, keyreduce, _retarget, properties = load_extension()
+    generate, _keyframes, compat, keyreduce, _rotations, properties = load_extension()
     tolerance = properties.DDCCCAE_PG_settings.__annotations__["simplify_tolerance"].keywords["default"]
     bpy.ops.wm.read_homefile(use_empty=True)
     bpy.ops.import_scene.fbx(filepath=str(RIG))

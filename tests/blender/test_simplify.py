@@ -4,19 +4,15 @@ stay within the tolerance of the dense motion at every frame in every rotation m
 frames are keys; the animator's own action is left as it was; the panel and the command line
 carry the option, and bad values are refused."""
 
-import subprocess
-import sys
-
 import bpy
 import numpy as np
 import pytest
 from mathutils import Quaternion
 
-from tests.support import FIXTURES, GENEA2020_FBX, ROOT
+from tests.support import FIXTURES, GENEA2020_FBX, batch
 
 SHORT = FIXTURES / "speech" / "arctic_a0009.wav"  # real speech, ~3.5 s
 MINUTE = FIXTURES / "speech" / "2_scott_0_2_2.wav"  # real speech, ~1 min
-BATCH = ROOT / "addon" / "batch.py"
 
 
 @pytest.fixture
@@ -31,7 +27,7 @@ def keyframes(extension):
 
 @pytest.fixture
 def keyreduce(extension):
-    return extension.module("ddcccae_core.keyreduce")
+    return extension.module("ddcccae_core.motion.keyreduce")
 
 
 def curves(compat, rig) -> list:
@@ -154,21 +150,21 @@ def test_the_animators_action_is_left_as_it_was(gen, compat, genea2020_rig):
 
 
 def test_panel_simplify_becomes_the_option(extension, genea2020_rig):
-    operators = extension.module("addon.operators")
+    operators = extension.module("addon.ui.operators")
     props = bpy.context.scene.ddcccae
     assert (props.simplify, props.simplify_tolerance) == (False, 1.0)  # dense unless asked
     assert operators.options_from_scene(bpy.context).simplify == 0.0
     props.simplify, props.simplify_tolerance = True, 2.5
     assert operators.options_from_scene(bpy.context).simplify == 2.5
     # Generate All: every row of the scene takes the panel's Simplify
-    ui = extension.module("addon.scene_ui")
+    ui = extension.module("addon.ui.scene_ui")
     row = props.scene_pairs.add()
     assert ui.row_options(operators.options_from_scene(bpy.context), props, row).simplify == 2.5
 
 
 @pytest.mark.parametrize("value", [-1.0, float("nan"), 45.5, "1"])
 def test_bad_simplify_is_refused_before_anything_changes(extension, gen, value, genea2020_rig):
-    errors = extension.module("ddcccae_core.errors")
+    errors = extension.module("ddcccae_core.common.errors")
     before = len(bpy.data.actions)
     with pytest.raises(errors.GestureError, match="simplify"):
         gen.generate_gestures(bpy.context, armature=genea2020_rig, audio_path=str(SHORT),
@@ -177,7 +173,7 @@ def test_bad_simplify_is_refused_before_anything_changes(extension, gen, value, 
 
 
 def test_bad_simplify_arguments_to_the_writer_change_nothing(extension, keyframes, genea2020_rig):
-    errors = extension.module("ddcccae_core.errors")
+    errors = extension.module("ddcccae_core.common.errors")
     frames = np.arange(1.0, 11.0)
     quats = np.tile([1.0, 0.0, 0.0, 0.0], (10, 1, 1))
     for kwargs, words in (({"interpolation": "LINEAR"}, "BEZIER"), ({"keep_frames": {"NoBone": [2.0]}}, "no keys"),
@@ -200,7 +196,7 @@ def test_batch_with_simplify_writes_fewer_generated_keys(tmp_path, compat, comma
         (tmp_path / "s.toml").write_text(f"[scene]\nfps = 24\n\n[[characters]]\nrig = '{GENEA2020_FBX}'\n"
                                          f"audio = '{SHORT}'\nsimplify = 1.5\n", encoding="utf-8")
         args = ["scene", str(tmp_path / "s.toml"), "--out", str(out)]
-    done = subprocess.run([sys.executable, str(BATCH), *args], capture_output=True, text=True, timeout=300)
+    done = batch(*args, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     bpy.ops.wm.open_mainfile(filepath=str(out))
     rig = next(o for o in bpy.data.objects if o.type == 'ARMATURE')

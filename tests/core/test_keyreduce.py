@@ -1,4 +1,4 @@
-"""Key reduction (ddcccae_core.keyreduce) on real captured motion: the error bound holds at
+"""Key reduction (ddcccae_core.motion.keyreduce) on real captured motion: the error bound holds at
 every frame in every rotation mode, the keys sit at the turning points, forced frames are
 kept, and degenerate or bad input is handled. Blender's own playback of the written curves is
 checked in tests/blender/test_simplify.py."""
@@ -8,11 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from ddcccae_core import bvh, keyreduce, retarget
-from ddcccae_core.errors import GestureError, RangeError
-from tests.support import FIXTURES
-
-BEAT_BVH = FIXTURES / "beat_scott" / "2_scott_0_1_1.bvh"  # real capture, 15 fps
+from ddcccae_core.common.errors import GestureError, RangeError
+from ddcccae_core.motion import bvh, keyreduce
+from ddcccae_core.motion import rotations
+from tests.support import BEAT_BVH  # real capture, 15 fps
 
 
 @pytest.fixture(scope="module")
@@ -21,7 +20,7 @@ def capture():
     take: its first 30 s at 15 fps, real motion with fast strokes."""
     take = bvh.read_bvh(BEAT_BVH)
     rot = bvh.local_rotations(take)[:450]
-    quats = retarget.make_continuous(retarget.matrix_to_quat(rot))
+    quats = rotations.make_continuous(rotations.matrix_to_quat(rot))
     moving = np.ptp(quats, axis=0).max(axis=1) > 1e-3
     return np.arange(1.0, len(quats) + 1), quats[:, moving]
 
@@ -31,8 +30,8 @@ def channels(quats: np.ndarray, mode: str) -> np.ndarray:
     if mode == "QUATERNION":
         return quats
     if mode == "AXIS_ANGLE":
-        return retarget.quat_to_axis_angle(quats)
-    return retarget.continuous_euler(retarget.quat_to_matrix(quats)[:, None], mode)[:, 0]
+        return rotations.quat_to_axis_angle(quats)
+    return rotations.continuous_euler(rotations.quat_to_matrix(quats)[:, None], mode)[:, 0]
 
 
 def played_error(frames, values, keys, mode) -> np.ndarray:
@@ -87,7 +86,7 @@ def test_keys_sit_on_the_turning_points():
     frames = np.arange(0.0, 240.0)
     phase = 2 * np.pi * (frames / 37.0 + 0.15 * np.sin(frames / 23.0))
     angle = np.radians(20.0) * np.sin(phase) + np.radians(5.0) * np.sin(frames / 61.0)
-    quats = retarget.quat_from_axis_angle(np.array([0.6, 0.0, 0.8]), angle)
+    quats = rotations.quat_from_axis_angle(np.array([0.6, 0.0, 0.8]), angle)
     keys = keyreduce.reduce_keys(frames, quats, "QUATERNION", 1.0)
     turns = np.flatnonzero((np.diff(angle)[:-1] > 0) != (np.diff(angle)[1:] > 0)) + 1
     assert len(turns) >= 10
@@ -142,7 +141,7 @@ def test_degenerate_curves():
     assert keyreduce.reduce_keys(frames, still, "QUATERNION", 1.0).tolist() == [0, 49]
     assert keyreduce.reduce_keys([5.0], still[:1], "QUATERNION", 1.0).tolist() == [0]
     assert keyreduce.reduce_keys([5.0, 6.0], still[:2], "QUATERNION", 1.0).tolist() == [0, 1]
-    moving = retarget.quat_from_axis_angle(np.array([0.0, 1.0, 0.0]), np.linspace(0, 1, 50))
+    moving = rotations.quat_from_axis_angle(np.array([0.0, 1.0, 0.0]), np.linspace(0, 1, 50))
     assert keyreduce.reduce_keys(frames, moving, "QUATERNION", 0.0).tolist() == list(range(50))
     assert keyreduce.reduce_bones(frames, [], [], 1.0) == []
 
