@@ -4,19 +4,15 @@ stay within the tolerance of the dense motion at every frame in every rotation m
 frames are keys; the animator's own action is left as it was; the panel and the command line
 carry the option, and bad values are refused."""
 
-import subprocess
-import sys
-
 import bpy
 import numpy as np
 import pytest
 from mathutils import Quaternion
 
-from tests.support import FIXTURES, GENEA2020_FBX, ROOT
+from tests.support import FIXTURES, GENEA2020_FBX, batch
 
 SHORT = FIXTURES / "speech" / "arctic_a0009.wav"  # real speech, ~3.5 s
 MINUTE = FIXTURES / "speech" / "2_scott_0_2_2.wav"  # real speech, ~1 min
-BATCH = ROOT / "addon" / "batch.py"
 
 
 @pytest.fixture
@@ -200,7 +196,7 @@ def test_batch_with_simplify_writes_fewer_generated_keys(tmp_path, compat, comma
         (tmp_path / "s.toml").write_text(f"[scene]\nfps = 24\n\n[[characters]]\nrig = '{GENEA2020_FBX}'\n"
                                          f"audio = '{SHORT}'\nsimplify = 1.5\n", encoding="utf-8")
         args = ["scene", str(tmp_path / "s.toml"), "--out", str(out)]
-    done = subprocess.run([sys.executable, str(BATCH), *args], capture_output=True, text=True, timeout=300)
+    done = batch(*args, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     bpy.ops.wm.open_mainfile(filepath=str(out))
     rig = next(o for o in bpy.data.objects if o.type == 'ARMATURE')
