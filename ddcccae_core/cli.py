@@ -165,8 +165,14 @@ def cmd_generate(args) -> int:
 def cmd_evaluate(args) -> int:
     from . import evaluate
 
-    evaluate.run_evaluate([Path(m) for m in args.model], Path(args.data),
-                          out=Path(args.out) if args.out else None, progress=not args.quiet)
+    from . import fgd, scoring
+
+    settings = fgd.Settings(window=args.fgd_window, epochs=args.fgd_epochs)
+    evaluate.run_evaluate([Path(m) for m in args.model or []], Path(args.data),
+                          out=Path(args.out) if args.out else None, progress=not args.quiet,
+                          measures=scoring.parse_measures(args.measures), motion=args.motion and Path(args.motion),
+                          motion_fps=args.motion_fps, fgd_settings=settings, encoder_seeds=args.fgd_seeds,
+                          encoder_dir=args.fgd_encoders and Path(args.fgd_encoders))
     return 0
 
 
@@ -269,8 +275,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, help="OUT.npy (positions (T, 45, 3)) or OUT.bvh")
     p.set_defaults(func=cmd_generate)
 
-    p = sub.add_parser("evaluate", help="Table 2 (MSE, local CCA), GENEA metrics, Table 1 embedding rows")
-    p.add_argument("--model", action="append", required=True, help="model folder (repeat for each system)")
+    p = sub.add_parser("evaluate", help="Table 2 (MSE, local CCA), GENEA metrics, FGD, BC, L1div, Table 1 "
+                                        "embedding rows, report.html")
+    p.add_argument("--model", action="append", help="model folder (repeat for each system)")
+    p.add_argument("--motion", help="folder of another system's BVH / .npy motion (or one sub-folder per system), "
+                                    "scored against the same floor (docs/metrics.md)")
+    p.add_argument("--motion-fps", default=20.0, type=limits.option("--motion-fps", limits.FPS_MIN, limits.FPS_MAX),
+                   help="frame rate of --motion .npy files (resampled to 20 fps; BVH files carry their own)")
+    p.add_argument("--measures", default="fgd,fgd_raw,bc,l1div",
+                   help="comma-separated subset of fgd,fgd_raw,bc,l1div (or none); default all")
+    p.add_argument("--fgd-window", default=30, type=limits.option("--fgd-window", limits.FGD_WINDOW_MIN,
+                                                                  limits.FGD_WINDOW_MAX, integer=True),
+                   help="FGD window in frames at 20 fps (even; default 30 = 1.5 s)")
+    p.add_argument("--fgd-epochs", default=40, type=limits.option("--fgd-epochs", 1, limits.FGD_EPOCHS_MAX,
+                                                                  integer=True),
+                   help="training epochs of each FGD autoencoder (default 40)")
+    p.add_argument("--fgd-seeds", default=3, type=limits.option("--fgd-seeds", limits.FGD_SEEDS_MIN,
+                                                                limits.FGD_SEEDS_MAX, integer=True),
+                   help="FGD autoencoder seeds (default 3; the spread over them is fgd_sd)")
+    p.add_argument("--fgd-encoders", help="folder for the FGD encoders (default OUT/fgd_encoders; reused "
+                                          "when the split and settings match)")
     p.add_argument("--data", required=True, help="the corpus the models were trained on")
     p.add_argument("--out", help="folder for evaluation.md and evaluation.csv (default: print only)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")

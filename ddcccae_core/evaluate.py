@@ -63,6 +63,7 @@ class SystemResult:
     """Metrics of one system; NaN where a split is empty or a metric does not apply."""
 
     label: str
+    kind: str = "model"  # scoring.KINDS: natural, model, matched, random, loop, mean
     train_mse: float = math.nan
     train_cca: float = math.nan
     valid_mse: float = math.nan
@@ -74,6 +75,10 @@ class SystemResult:
     wrist_amplitude: float = math.nan  # validation, ratio to the natural motion's
     pause_ratio: float = math.nan  # validation, wrist speed in pauses >= 1 s / elsewhere
     energy_correlation: float = math.nan  # validation, wrist-speed vs log-energy envelopes
+    fgd: float = math.nan  # validation; scoring.py / fgd.py
+    fgd_raw: float = math.nan
+    bc: float = math.nan
+    l1div: float = math.nan  # cm
     extra: dict = field(default_factory=dict)  # "sd": {field: sd over seeds}, "seeds": n
 
 
@@ -148,9 +153,9 @@ def training_library(train_parts: list[dataset.Take]):
                               idle=[False] * len(parts) + [True])
 
 
-def _seeded(label: str, runs: list[SystemResult]) -> SystemResult:
+def _seeded(label: str, runs: list[SystemResult], kind: str) -> SystemResult:
     """Mean of the runs' metrics, their sd in ``extra["sd"]``."""
-    out = SystemResult(label)
+    out = SystemResult(label, kind)
     sd = {}
     for name in SPREAD_FIELDS + ("train_mse", "train_cca"):
         values = np.array([getattr(r, name) for r in runs], dtype=np.float64)
@@ -163,15 +168,18 @@ def _seeded(label: str, runs: list[SystemResult]) -> SystemResult:
 
 
 def _library_rows(model: runtime.GestureModel, valid: list[dataset.Take], lib, seeds: int,
-                  controls: bool) -> list[SystemResult]:
-    """The matched system on ``model`` (``seeds`` seeds), and the two library controls."""
+                  controls: bool, outputs: dict | None = None) -> list[SystemResult]:
+    """The matched system on ``model`` (``seeds`` seeds), and the two library controls.
+    outputs: filled with ``{label: [per seed: [validation-part motions]]}``."""
+    outputs = {} if outputs is None else outputs
     std = model.motion_norm.std.reshape(-1, 3)
 
     energies = [p.energy for p in valid]
 
-    def result(label, pairs):
-        res = SystemResult(label, valid_mse=_mse(pairs, std), valid_cca=_pooled_cca(pairs))
+    def result(label, pairs, kind):
+        res = SystemResult(label, kind, valid_mse=_mse(pairs, std), valid_cca=_pooled_cca(pairs))
         _genea(res, pairs, energies)
+        outputs.setdefault(label, []).append([g for g, _ in pairs])
         return res
 
     rows = []
@@ -181,13 +189,14 @@ def _library_rows(model: runtime.GestureModel, valid: list[dataset.Take], lib, s
         pairs = [(matching.run(matching.make_generation(model, p.speech, library=lib, options=options,
                                                         voice=p.voice)), p.motion)
                  for p in valid]
-        runs.append(result(MATCHED.format(LABELS[model.system]), pairs))
-    rows.append(_seeded(MATCHED.format(LABELS[model.system]), runs))
+        runs.append(result(MATCHED.format(LABELS[model.system]), pairs, "matched"))
+    rows.append(_seeded(MATCHED.format(LABELS[model.system]), runs, "matched"))
     if controls:
         runs = [result(RANDOM_LIBRARY, [(matching.random_selection(lib, p.n_frames, seed=seed), p.motion)
-                                        for p in valid]) for seed in range(seeds)]
-        rows.append(_seeded(RANDOM_LIBRARY, runs))
-        rows.append(result(LIBRARY_LOOP, [(matching.library_loop(lib, p.n_frames), p.motion) for p in valid]))
+                                        for p in valid], "random") for seed in range(seeds)]
+        rows.append(_seeded(RANDOM_LIBRARY, runs, "random"))
+        rows.append(result(LIBRARY_LOOP, [(matching.library_loop(lib, p.n_frames), p.motion) for p in valid],
+                           "loop"))
     return rows
 
 
@@ -214,14 +223,18 @@ def _encoder(model: runtime.GestureModel, name: str) -> runtime.Dense | None:
 
 def evaluate(models: list[runtime.GestureModel], takes: dict[str, list[dataset.Take]], *,
              validation_seconds: float = dataset.VALID_SECONDS, progress: bool = False,
-             seeds: int = SEEDS, matched: bool = True) -> tuple[list[SystemResult], list[dict]]:
+             seeds: int = SEEDS, matched: bool = True,
+             outputs: dict | None = None) -> tuple[list[SystemResult], list[dict]]:
     """Metrics of every model, the matched system and its library controls, the mean-pose anchor.
 
     takes: the corpus loaded per speech kind (``{"wave": [...], "mfcc": [...]}``, same takes).
     seeds: runs of each seeded system. matched: False leaves the motion-matching rows out.
     The matched rows use the D-DCCCAE models (the first model when there is none).
+    outputs: filled with every row's validation-part motions, ``{label: [per seed: [(T, 45, 3)]]}``
+    (for :mod:`scoring`).
     Returns (Table 2 + GENEA rows, Table 1 embedding rows ``{label, train, valid}``).
     """
+    outputs = {} if outputs is None else outputs
     split = {k: dataset.split_validation(v, validation_seconds) for k, v in takes.items()}
     any_kind = next(iter(split))
     results, table1 = [], []
@@ -239,6 +252,7 @@ def evaluate(models: list[runtime.GestureModel], takes: dict[str, list[dataset.T
             setattr(res, f"{name}_mse", _mse(out[name], std))
             setattr(res, f"{name}_cca", _pooled_cca(out[name]))
         _genea(res, out["valid"], [p.energy for p in va])
+        outputs[res.label] = [[g for g, _ in out["valid"]]]
         results.append(res)
         if "speech_encoder" in model.nets:
             g = _encoder(model, "motion_encoder")
@@ -264,20 +278,23 @@ def evaluate(models: list[runtime.GestureModel], takes: dict[str, list[dataset.T
         lib = training_library(tr0)
         drivers = [m for m in models if m.system == "d-dcccae"] or models[:1]
         for i, model in enumerate(drivers):
-            results.extend(_library_rows(model, split[model.speech_kind][1], lib, seeds, controls=i == 0))
+            results.extend(_library_rows(model, split[model.speech_kind][1], lib, seeds, controls=i == 0,
+                                         outputs=outputs))
 
     # The anchor: the training mean pose for every frame (first model's statistics).
     ref = models[0]
     tr, va = split[any_kind]
-    anchor = SystemResult(MEAN_POSE)
+    anchor = SystemResult(MEAN_POSE, "mean")
     for name, parts in (("train", tr), ("valid", va)):
         pairs = [(runtime.mean_pose(ref, p.n_frames), p.motion) for p in parts]
         setattr(anchor, f"{name}_mse", _mse(pairs, ref.motion_norm.std.reshape(-1, 3)))
         setattr(anchor, f"{name}_cca", _pooled_cca(pairs))
         if name == "valid":
             _genea(anchor, pairs, [p.energy for p in parts])
+            outputs[MEAN_POSE] = [[g for g, _ in pairs]]
     results.append(anchor)
-    natural = SystemResult("natural motion")
+    natural = SystemResult("natural motion", "natural")
+    outputs[natural.label] = [[p.motion for p in va]]
     _genea(natural, [(p.motion, p.motion) for p in va], [p.energy for p in va])
     results.append(natural)
     return results, table1
@@ -333,34 +350,136 @@ def as_dict(results: list[SystemResult], table1: list[dict]) -> dict:
             out[f"{name}_sd"] = clean(sd)
         if isinstance(r.extra, dict) and "seeds" in r.extra:
             out["seeds"] = r.extra["seeds"]
+        out.update({k: clean(v) for k, v in (r.extra.get("columns", {}) if isinstance(r.extra, dict) else {}).items()})
         return out
     return {"table2": [row(r) for r in results],
             "table1": [{k: clean(v) for k, v in row.items()} for row in table1]}
 
 
-def run_evaluate(model_dirs: list[Path], data: Path, out: Path | None = None, *, progress: bool = True) -> dict:
+def _motion_rows(generated, split, outputs: dict) -> list[SystemResult]:
+    """Rows of the systems read with ``--motion`` (kind ``model``): GENEA measures where the files
+    are of the validation speech (aligned with the natural parts)."""
+    va = split[next(iter(split))][1]
+    rows = []
+    for g in generated:
+        res = SystemResult(g.label, "model")
+        if g.aligned:
+            _genea(res, [(m, p.motion) for m, p in zip(g.motions, va)], [p.energy for p in va])
+        outputs[g.label] = [g.motions]
+        rows.append(res)
+    return rows
+
+
+def _add_measures(results: list[SystemResult], outputs: dict, ref, generated=()) -> None:
+    """The field's measures (:func:`scoring.score`) into each row: values as fields, their sd
+    in ``extra["sd"]``, the FGD interval and comparison in ``extra["columns"]``."""
+    from . import scoring
+
+    loose = {g.label for g in generated if not g.aligned}
+    for r in results:
+        if r.label not in outputs:
+            continue
+        cols = scoring.score(ref, outputs[r.label], natural=r.kind == "natural", aligned=r.label not in loose)
+        if not isinstance(r.extra, dict):
+            r.extra = {}
+        for name in scoring.MEASURES:
+            if name in cols:
+                setattr(r, name, cols.pop(name))
+            if f"{name}_sd" in cols:
+                r.extra.setdefault("sd", {})[name] = cols.pop(f"{name}_sd")
+        r.extra["columns"] = cols
+
+
+def run_evaluate(model_dirs: list[Path], data: Path, out: Path | None = None, *, progress: bool = True,
+                 measures: tuple[str, ...] | None = None, motion: Path | None = None, motion_fps: float = 20.0,
+                 fgd_settings=None, encoder_seeds: int = 3, encoder_dir: Path | None = None,
+                 seeds: int = SEEDS) -> dict:
     """Load the models and the corpus, print the tables; write ``evaluation.md``, ``evaluation.csv``
-    (Table 2 + GENEA, one row per system), ``table1_embeddings.csv`` and ``evaluation.json``
-    (all of it, for ``export --metrics``) into ``out``."""
-    if not model_dirs:
-        raise DatasetError("no model folders given")
+    (Table 2 + GENEA + the field's measures, one row per system), ``table1_embeddings.csv``,
+    ``evaluation.json`` (all of it, for ``export --metrics``) and ``report.html`` with its PNGs
+    into ``out``.
+
+    measures: which of :data:`scoring.MEASURES` to add (default: all). motion: a folder of
+    another system's BVH / .npy files (:func:`scoring.load_generated`), scored beside the models
+    (or alone, without ``model_dirs``). fgd_settings (:class:`fgd.Settings`), encoder_seeds:
+    the FGD encoders, kept in ``encoder_dir`` (default ``out/fgd_encoders``) and reused there.
+    """
+    from . import scoring
+
+    measures = scoring.MEASURES if measures is None else tuple(measures)
+    if not model_dirs and motion is None:
+        raise DatasetError("no model folders and no --motion folder given")
     if out is not None:
         out = check_output_dir(out)  # before the work, not after it
+    if motion is not None:
+        scoring.motion_files(motion)  # a folder without motion files fails before any work
     models = [runtime.load_model(d) for d in model_dirs]
     seconds = float(models[0].meta.get("training", {}).get("config", {}).get("validation_seconds",
-                                                                              dataset.VALID_SECONDS))
-    kinds = sorted({m.speech_kind for m in models})
+                                                                              dataset.VALID_SECONDS)) \
+        if models else dataset.VALID_SECONDS
+    kinds = sorted({m.speech_kind for m in models}) or ["mfcc"]
     takes = {k: dataset.load_corpus(data, kind=k, progress=progress,
                                     report=lambda msg: print(msg, file=sys.stderr)) for k in kinds}
-    results, table1 = evaluate(models, takes, validation_seconds=seconds, progress=progress)
+    split = {k: dataset.split_validation(v, seconds) for k, v in takes.items()}
+    tr, va = split[kinds[0]]
+    if (measures or not models) and (not tr or not va):
+        raise DatasetError(f"{data}: no validation part (every take is shorter than 2 x {seconds:g} s) or no "
+                           f"training part; the measures score the validation parts against the training split")
+    window = (fgd_settings.window if fgd_settings is not None else 30)
+    generated = scoring.load_generated(motion, va, takes[kinds[0]], fps=motion_fps, window=window) \
+        if motion is not None else []
+    note = lambda msg: print(msg, file=sys.stderr)  # noqa: E731
+    for g in generated:
+        for n in g.notes:
+            note(n)
+    outputs: dict = {}
+    if models:
+        results, table1 = evaluate(models, takes, validation_seconds=seconds, progress=progress, seeds=seeds,
+                                   outputs=outputs)
+    else:
+        results, table1 = [], []
+        ref0 = scoring.Reference((), [p.motion for p in tr], [p.motion for p in va], None)
+        anchor = SystemResult(MEAN_POSE, "mean")
+        pairs = [(scoring.mean_pose(ref0, p.n_frames), p.motion) for p in va]
+        _genea(anchor, pairs, [p.energy for p in va])
+        outputs[MEAN_POSE] = [[g for g, _ in pairs]]
+        natural = SystemResult("natural motion", "natural")
+        _genea(natural, [(p.motion, p.motion) for p in va], [p.energy for p in va])
+        outputs[natural.label] = [[p.motion for p in va]]
+        results = [anchor, natural]
+    results[-2:-2] = _motion_rows(generated, split, outputs)  # before the mean pose and natural rows
+    ref = None
+    if measures:
+        onsets = scoring.take_onsets(data, {t.name for t in takes[kinds[0]]}) if "bc" in measures else None
+        folder = encoder_dir if encoder_dir is not None else (out / "fgd_encoders" if out is not None else None)
+        ref = scoring.prepare(tr, va, measures=measures, onsets=onsets, settings=fgd_settings,
+                              encoder_seeds=encoder_seeds, folder=folder, report=note)
+        _add_measures(results, outputs, ref, generated)
     text = format_tables(results, table1)
-    note = (f"\nData: {data} ({sum(t.n_frames for t in takes[kinds[0]]) / 20:.1f} s, "
-            f"{len(takes[kinds[0]])} take(s)); validation = {seconds:g} s from the middle of each take.")
-    print(text + note)
     summary = as_dict(results, table1)
+    for row in summary["table2"]:
+        for name in scoring.MEASURES:
+            if name not in measures:
+                row.pop(name, None)
+        if ref is not None:
+            row.update(scoring.tags(ref, data))
+    if ref is not None:
+        text += "\n\n" + scoring.format_table(summary["table2"], measures) + "\n\n" + scoring.describe(ref)
+        resolved = scoring.resolution(summary["table2"])
+        text += ("\n" + resolved) if resolved else ""
+    note_text = (f"\nData: {data} ({sum(t.n_frames for t in takes[kinds[0]]) / 20:.1f} s, "
+                 f"{len(takes[kinds[0]])} take(s)); validation = {seconds:g} s from the middle of each take.")
+    print(text + note_text)
     if out is not None:
-        write_text(out / "evaluation.md", text + "\n" + note + "\n")
-        write_text(out / "evaluation.json", json.dumps(dict(summary, data=str(data), validation_seconds=seconds),
+        extra = {}
+        if ref is not None and ref.encoders:
+            extra["fgd"] = {"settings": vars(ref.settings) if hasattr(ref.settings, "__dict__") else None,
+                            "encoders": [{"seed": e.seed, "sha256": e.sha256, "file": e.path.name if e.path else None}
+                                         for e in ref.encoders],
+                            "floor": vars(ref.floor), "check": ref.check}
+        write_text(out / "evaluation.md", text + "\n" + note_text + "\n")
+        write_text(out / "evaluation.json", json.dumps(_clean(dict(summary, data=str(data), validation_seconds=seconds,
+                                                                   measures=list(measures), **extra)),
                                                        indent=1) + "\n")
         for name, rows in (("evaluation.csv", summary["table2"]), ("table1_embeddings.csv", summary["table1"])):
             if not rows:
@@ -371,4 +490,19 @@ def run_evaluate(model_dirs: list[Path], data: Path, out: Path | None = None, *,
             writer.writeheader()
             writer.writerows(rows)
             write_text(out / name, buf.getvalue())
+        if ref is not None:
+            from . import report
+
+            report.write_report(out, summary["table2"], outputs, ref, va, title=f"Evaluation: {data}")
     return summary
+
+
+def _clean(v):
+    """JSON-ready copy: NaN -> None, numpy scalars -> Python numbers."""
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_clean(x) for x in v]
+    if isinstance(v, (np.floating, np.integer, np.bool_)):
+        v = v.item()
+    return None if isinstance(v, float) and math.isnan(v) else v

@@ -43,6 +43,11 @@ MAX_POSTFILTER_WINDOW = 1000  # frames
 MAX_EPOCHS = 100_000
 MAX_BATCH = 1_000_000
 MAX_THREADS = 256
+# FGD (evaluate): windows of 8 frames (0.4 s) to 30 s at 20 fps, even (stride N/2); encoder
+# seeds 1..20 (the spread needs at least 2; more than 20 costs minutes for nothing); epochs <= 2000.
+FGD_WINDOW_MIN, FGD_WINDOW_MAX = 8, 600
+FGD_SEEDS_MIN, FGD_SEEDS_MAX = 1, 20
+FGD_EPOCHS_MAX = 2000
 # Ratings analysis.
 ALPHA_MIN, ALPHA_MAX = 1e-6, 0.5
 # Blender-side options (addon/batch.py generate / stimuli).
