@@ -167,7 +167,7 @@ def cmd_evaluate(args) -> int:
 
     from . import fgd, scoring
 
-    settings = fgd.Settings(window=args.fgd_window, epochs=args.fgd_epochs)
+    settings = fgd.Settings(window=args.fgd_window, epochs=args.fgd_epochs).check()
     evaluate.run_evaluate([Path(m) for m in args.model or []], Path(args.data),
                           out=Path(args.out) if args.out else None, progress=not args.quiet,
                           measures=scoring.parse_measures(args.measures), motion=args.motion and Path(args.motion),

@@ -62,6 +62,7 @@ def speed_histograms(path: Path, labels: Sequence[str], outputs: dict, natural: 
     for ax in axes.ravel()[len(others):]:
         ax.axis("off")
     fig.suptitle("Joint-speed histograms on the validation parts (grey: natural motion)", fontsize=10)
+    fig.tight_layout()
     _save(fig, path)
     plt.close(fig)
 

@@ -366,6 +366,50 @@ case("evaluate/out-in-proc", "evaluate --model {model} --data {fx}/beat_scott --
 case("evaluate/model-speech-list", "evaluate --model {d}/model --data {fx}/beat_scott --quiet",
      lambda d: model_copy(d, edit=lambda m: m.update(speech=[])))
 
+
+def _npy(array: np.ndarray) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    np.save(buf, array)
+    return buf.getvalue()
+
+
+def _short_bvh(d: Path, name: str, frames: int) -> None:
+    """The BEAT take's BVH cut to its first ``frames`` frames (15 fps)."""
+    text = SCOTT_BVH.read_text()
+    head, motion = text.split("MOTION", 1)
+    lines = motion.strip().splitlines()
+    write(d, name, head + "MOTION\n" + f"Frames: {frames}\n" + lines[1] + "\n" + "\n".join(lines[2:2 + frames]) + "\n")
+
+
+def _short_corpus(d: Path) -> None:
+    """A corpus of one 4 s take: too short to split off 25 s of validation."""
+    import soundfile
+
+    x, sr = soundfile.read(str(SCOTT_WAV), dtype="float32")
+    (d / "corpus").mkdir()
+    soundfile.write(str(d / "corpus" / "take.wav"), x[:4 * sr], sr)
+    _short_bvh(d, "corpus/take.bvh", 60)
+
+
+GEN = "evaluate --motion {d}/gen --data {fx}/beat_scott --quiet"
+case("evaluate/motion-no-files", GEN, lambda d: write(d, "gen/readme.txt", b"no motion here\n"))
+case("evaluate/motion-missing", GEN)
+case("evaluate/motion-other-skeleton", GEN,
+     lambda d: write(d, "gen/2_scott_0_1_1.bvh", (FIXTURES / "pymo" / "AV_8Walk_Meredith_HVHA_Rep1.bvh").read_bytes()))
+case("evaluate/motion-shorter-than-a-window", GEN, lambda d: _short_bvh(d, "gen/2_scott_0_1_1.bvh", 10))
+case("evaluate/motion-length-fits-nothing", GEN, lambda d: _short_bvh(d, "gen/2_scott_0_1_1.bvh", 200))
+case("evaluate/motion-nan", GEN,
+     lambda d: write(d, "gen/x.npy", _npy(np.full((100, 45, 3), np.nan, np.float32))))
+case("evaluate/motion-npy-44-joints", GEN, lambda d: write(d, "gen/x.npy", _npy(np.zeros((100, 44, 3), np.float32))))
+case("evaluate/corpus-without-validation-part", "evaluate --motion {d}/gen --data {d}/corpus --quiet",
+     lambda d: (_short_corpus(d), write(d, "gen/take.npy", _npy(np.zeros((80, 45, 3), np.float32)))))
+case("evaluate/measures-unknown", "evaluate --model {model} --data {fx}/beat_scott --measures fgd,beats --quiet")
+case("evaluate/fgd-window-odd", "evaluate --model {model} --data {fx}/beat_scott --fgd-window 31 --quiet")
+case("evaluate/fgd-seeds-0", "evaluate --model {model} --data {fx}/beat_scott --fgd-seeds 0 --quiet")
+case("evaluate/no-model-no-motion", "evaluate --data {fx}/beat_scott --quiet")
+
 # --- train ------------------------------------------------------------------------------------
 case("train/config-missing", "train --config {d}/none.toml --data {fx}/beat_scott --out {d}/run --quiet")
 case("train/config-is-a-directory", "train --config {d}/cfg --data {fx}/beat_scott --out {d}/run --quiet",

@@ -149,12 +149,14 @@ def test_command_line_export_generate_evaluate(tiny_run, tmp_path, capsys):
     text = bvh_path.read_text()
     assert text.startswith("HIERARCHY") and f"Frames: {len(motion)}" in text and "Frame Time: 0.05" in text
 
+    # the FGD / BC path has its own tests (test_field_measures.py); L1div keeps this one quick
     assert cli.main(["evaluate", "--model", str(model_dir), "--data", str(DATA), "--out", str(tmp_path / "eval"),
-                     "--quiet"]) == 0
+                     "--quiet", "--measures", "l1div"]) == 0
     printed = capsys.readouterr().out
     assert "| M_D-DCCCAE | 7to7 |" in printed and "| mean pose |" in printed and "f(X) : g(Y)" in printed
     rows = (tmp_path / "eval" / "evaluation.csv").read_text().splitlines()
-    assert rows[0].startswith("label,train_mse,train_cca,valid_mse,valid_cca") and len(rows) == 7
+    assert rows[0].startswith("label,kind,train_mse,train_cca,valid_mse,valid_cca") and len(rows) == 7
+    assert [r.split(",")[1] for r in rows[1:]] == ["model", "matched", "random", "loop", "mean", "natural"]
     assert [r.split(",")[0] for r in rows[1:]] == ["M_D-DCCCAE", "matched (M_D-DCCCAE)", "random library",
                                                    "library loop", "mean pose", "natural motion"]
 
