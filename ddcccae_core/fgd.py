@@ -439,8 +439,8 @@ def shaped_noise(train_motions: Sequence[np.ndarray], norm: Normaliser, settings
     """``n`` noise windows ``(n, N, 135)`` (standardised units) with the training windows' own
     covariance: random Gaussian combinations of the centred training windows.
 
-    The validity check adds these to natural windows ("natural + heavy noise": the motion's
-    variance doubled, in the directions the motion itself uses). White noise is no test of an
+    The validity check adds these, scaled, to natural windows ("natural + heavy noise", in the
+    directions the motion itself uses; :data:`scoring.HEAVY_NOISE`). White noise is no test of an
     encoder: a 32-d embedding of 4050-d windows sees little of it (docs/metrics.md, measured).
     """
     w = windows(train_motions, norm, settings.window, settings.train_stride).reshape(-1, settings.window * DIMS)
