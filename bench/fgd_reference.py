@@ -7,13 +7,13 @@ validation part, R = 5, 10, 15, 20, 25, and scored against each other (3 encoder
 
 For each R: the floor (natural training motion against the R-s reference), matched, random
 library and library loop (3 seeds each of the seeded systems), their 95 % bootstrap intervals,
-and the paired difference matched - control: the same bootstrap draw of reference and test
-windows for both, its 95 % interval; "separated" when that interval excludes 0 (a sharper test
+and the paired difference matched - control: the same bootstrap draw of reference windows for
+both, its 95 % normal interval (± 1.96 bootstrap sd, as ``fgd.score``); "separated" when that interval excludes 0 (a sharper test
 than two overlapping intervals, which is what the report prints). The half-width of the
 difference interval is fitted as c / sqrt(R) and extrapolated to the R where it would fall
 below the measured difference: an estimate of the reference needed, labelled as such.
 
-    .venv/bin/python bench/fgd_reference.py [--seeds 3] [--encoders DIR]
+    .venv/bin/python bench/fgd_reference.py [--seeds 3] [--encoders DIR] [--window 30]
 """
 
 from __future__ import annotations
@@ -48,18 +48,22 @@ def paired(encs, ref_z, a_z, b_z, boot=300, seed=0):
         fa = np.mean([fgd.frechet(run[e][j], ref_z[e][i]) for run in a_z for e in range(len(encs))])
         fb = np.mean([fgd.frechet(run[e][k], ref_z[e][i]) for run in b_z for e in range(len(encs))])
         out.append(fa - fb)
-    return np.percentile(out, [2.5, 97.5])
+    centre = np.mean([fgd.frechet(run[e], ref_z[e]) for run in a_z for e in range(len(encs))]) - \
+        np.mean([fgd.frechet(run[e], ref_z[e]) for run in b_z for e in range(len(encs))])
+    half = 1.959964 * float(np.std(out))  # the normal interval, as fgd.score's
+    return centre - half, centre + half
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3, help="seeds of the matched and random-library systems")
     ap.add_argument("--encoders", help="folder to keep / reuse the FGD encoders in")
+    ap.add_argument("--window", type=int, default=30, help="FGD window in frames (30, 60, 90: GENEA 2022's)")
     args = ap.parse_args()
     takes = dataset.load_corpus(BEAT, kind="wave")
     tr, va = dataset.split_validation(takes)
     train = [p.motion for p in tr]
-    encs = fgd.encoders(train, fgd.Settings(), seeds=3, folder=args.encoders and Path(args.encoders),
+    encs = fgd.encoders(train, fgd.Settings(window=args.window), seeds=3, folder=args.encoders and Path(args.encoders),
                         mirrored=[skeleton.mirror_positions(m).astype(np.float32) for m in train])
     s = encs[0].settings
     model = runtime.load_model()
@@ -77,7 +81,7 @@ def main() -> int:
     print("|---|---|---|---|---|---|---|---|")
     widths = {"random library": [], "library loop": []}
     diffs = {"random library": [], "library loop": []}
-    for size in SIZES_S:
+    for size in [r for r in SIZES_S if r * 20 >= 2 * args.window]:
         n = int(size * 20)
         ref = [part.motion[:n]]
         _, ref_z = embed_all(encs, ref, s)
@@ -96,7 +100,7 @@ def main() -> int:
             cells.append(f"[{lo:.2f}, {hi:.2f}] " + ("separated" if lo > 0 or hi < 0 else "not separated"))
         print(f"| {size} | {fl.n_reference} | " + " | ".join(cells) + " |", flush=True)
     for name in ("random library", "library loop"):
-        r = np.array(SIZES_S, float)
+        r = np.array([r for r in SIZES_S if r * 20 >= 2 * args.window], float)
         w = np.array(widths[name])
         c = float(np.sum(w / np.sqrt(r)) / np.sum(1 / r))          # least squares of w = c / sqrt(R)
         d = abs(float(np.mean(diffs[name][-2:])))                    # difference at the largest references

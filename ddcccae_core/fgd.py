@@ -384,7 +384,8 @@ class Score:
 
     fgd: feature-space FGD, mean over encoder seeds (and over ``runs`` of a seeded system);
     fgd_sd: sd over encoder seeds; run_sd: sd over the system's runs (NaN for one run);
-    low, high: 2.5 / 97.5 % bootstrap interval over windows (reference and test resampled);
+    low, high: 95 % normal bootstrap interval over windows, ``fgd ± 1.96 sd`` of the FGD of
+        resampled reference and test windows;
     fgd_raw: FGD on the standardised windows themselves (raw pose space, no encoder);
     n_reference, n_test: window counts.
     """
@@ -406,8 +407,8 @@ def score(encs: Sequence[Encoder], reference: Sequence[np.ndarray], runs: Sequen
     reference: natural motions ``[(T, 45, 3), ...]`` (the validation parts); runs: one list of
     motions per run of the system (seeds), each covering the same parts. Windows use each
     encoder's normaliser and ``settings.scored_stride``. The bootstrap draws reference and test
-    window indices with replacement (the same draw for every encoder and run) and reports the
-    percentile interval of the mean FGD. FeatureError when either side has fewer than 2 windows.
+    window indices with replacement (the same draw for every encoder and run); the interval is
+    the mean FGD ± 1.96 sd of the resampled values. FeatureError when either side has fewer than 2 windows.
     """
     s = encs[0].settings
     norm = encs[0].norm
@@ -426,10 +427,15 @@ def score(encs: Sequence[Encoder], reference: Sequence[np.ndarray], runs: Sequen
     for _ in range(int(bootstrap)):
         i, j = rng.integers(0, n_ref, n_ref), rng.integers(0, n_test, n_test)
         boot.append(np.mean([frechet(tz[j], rz[i]) for rz, tzs in zip(ref_z, test_z) for tz in tzs]))
-    low, high = (np.percentile(boot, [2.5, 97.5]) if boot else (math.nan, math.nan))
+    mean = float(table.mean())
+    # normal interval from the bootstrap's spread: resampled window sets hold duplicates, which
+    # biases their Fréchet distance upwards (on the bundled take the whole 2.5-97.5 % percentile
+    # range of the floor lay above the floor itself), so the percentiles are not an interval of it
+    half = 1.959964 * float(np.std(boot)) if boot else math.nan
+    low, high = mean - half, mean + half
     fgd_raw = float(np.mean([frechet(t.reshape(len(t), -1), ref_w.reshape(n_ref, -1)) for t in test_w])) if raw \
         else math.nan
-    return Score(float(table.mean()), float(table.mean(axis=1).std()) if len(encs) > 1 else math.nan,
+    return Score(mean, float(table.mean(axis=1).std()) if len(encs) > 1 else math.nan,
                  float(table.mean(axis=0).std()) if len(runs) > 1 else math.nan,
                  float(low), float(high), fgd_raw, n_ref, n_test)
 

@@ -90,7 +90,7 @@ def test_validity_check_still_pose_and_heavy_noise_score_worse_than_the_floor(re
     assert c["ok"] and c["still"] > c["floor"] and c["noise"] > c["floor"]
     f = reference.floor
     assert f.n_reference == 32 and f.n_test == 48  # 25 s -> 32 windows; 2 x 19.4 s -> 2 x 24
-    assert f.low < f.fgd < f.high or f.low < f.high  # an interval, and a spread over seeds
+    assert f.low < f.fgd < f.high  # a normal bootstrap interval around the value, and a spread over seeds
     assert f.fgd_sd > 0
 
 
