@@ -429,8 +429,9 @@ def score(encs: Sequence[Encoder], reference: Sequence[np.ndarray], runs: Sequen
         boot.append(np.mean([frechet(tz[j], rz[i]) for rz, tzs in zip(ref_z, test_z) for tz in tzs]))
     mean = float(table.mean())
     # normal interval from the bootstrap's spread: resampled window sets hold duplicates, which
-    # biases their Fréchet distance upwards (on the bundled take the whole 2.5-97.5 % percentile
-    # range of the floor lay above the floor itself), so the percentiles are not an interval of it
+    # biases their Fréchet distance upwards (on the bundled take with a 10 s reference the whole
+    # 2.5-97.5 % percentile range of the floor lay above the floor itself), so the percentiles are
+    # not an interval of it
     half = 1.959964 * float(np.std(boot)) if boot else math.nan
     low, high = mean - half, mean + half
     fgd_raw = float(np.mean([frechet(t.reshape(len(t), -1), ref_w.reshape(n_ref, -1)) for t in test_w])) if raw \
