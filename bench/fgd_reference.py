@@ -104,9 +104,10 @@ def main() -> int:
         w = np.array(widths[name])
         c = float(np.sum(w / np.sqrt(r)) / np.sum(1 / r))          # least squares of w = c / sqrt(R)
         d = abs(float(np.mean(diffs[name][-2:])))                    # difference at the largest references
-        need = (c / d) ** 2 if d > 0 else float("inf")
-        print(f"matched vs {name}: half-width ~ {c:.2f} / sqrt(R s); difference ~ {d:.2f}; "
-              f"extrapolated reference needed ~ {need:.0f} s = {need / 60:.1f} min (estimate, not measured)")
+        needs = ", ".join(f"{delta:g}: {(c / delta) ** 2 / 60:.1f} min" for delta in (0.5, 1.0, 2.0))
+        print(f"matched vs {name}: half-width ~ {c:.2f} / sqrt(R s); measured difference ~ {d:.2f} "
+              f"(at the two largest R); reference needed to resolve a difference of {needs} "
+              f"(extrapolated, not measured)")
     return 0
 
 

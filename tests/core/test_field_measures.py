@@ -3,10 +3,10 @@ report page, opened in headless Chromium with the network blocked."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import json
-import math
-import re
 
 import numpy as np
 import pytest
@@ -186,9 +186,15 @@ def evaluated(tmp_path_factory, reference, encoder_dir):
     m = bvh.upper_body_positions(bvh.read_bvh(TAKE.with_suffix(".bvh")))
     np.save(gen / "npy30" / "2_scott_0_1_1.npy", bvh.resample_positions(m, 20.0, 30.0).astype(np.float32))
     out = d / "out"
-    status = cli.main(["evaluate", "--motion", str(gen), "--data", str(BEAT), "--out", str(out), "--quiet",
-                       "--motion-fps", "30", "--fgd-epochs", str(EPOCHS), "--fgd-encoders", str(encoder_dir)])
-    assert status == 0
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        status = cli.main(["evaluate", "--motion", str(gen), "--data", str(BEAT), "--out", str(out), "--quiet",
+                           "--motion-fps", "30", "--fgd-epochs", str(EPOCHS), "--fgd-encoders", str(encoder_dir)])
+    assert status == 0, err.getvalue()
+    # mismatched frame rates are resampled, with a note; the session's encoders are reused
+    notes = err.getvalue()
+    assert "2_scott_0_1_1.bvh: resampled from 15 to 20 fps" in notes
+    assert "2_scott_0_1_1.npy: resampled from 30 to 20 fps" in notes and "retraining" not in notes
     with open(out / "evaluation.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     return out, {r["label"]: r for r in rows}
