@@ -17,7 +17,8 @@ from tests.support import ROOT
 FORBIDDEN_PREFIXES = ("tests/", "bench/", "docs/", "requirements/", "dist/", ".venv", ".ci/",
                       ".git", "demo/", "examples/", "out/")
 FORBIDDEN_FILES = {"build.py", "pyproject.toml", "ddcccae_core/train.py", "ddcccae_core/model.py",
-                   "ddcccae_core/export.py"}
+                   "ddcccae_core/export.py", "ddcccae_core/fgd.py", "ddcccae_core/scoring.py",
+                   "ddcccae_core/beats.py", "ddcccae_core/report.py"}
 
 
 def test_zip_carries_the_runtime_and_nothing_else(extension):
