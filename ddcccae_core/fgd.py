@@ -433,7 +433,7 @@ def score(encs: Sequence[Encoder], reference: Sequence[np.ndarray], runs: Sequen
     # 2.5-97.5 % percentile range of the floor lay above the floor itself), so the percentiles are
     # not an interval of it
     half = 1.959964 * float(np.std(boot)) if boot else math.nan
-    low, high = mean - half, mean + half
+    low, high = max(mean - half, 0.0), mean + half  # a Fréchet distance is >= 0
     fgd_raw = float(np.mean([frechet(t.reshape(len(t), -1), ref_w.reshape(n_ref, -1)) for t in test_w])) if raw \
         else math.nan
     return Score(mean, float(table.mean(axis=1).std()) if len(encs) > 1 else math.nan,

@@ -218,8 +218,8 @@ def describe(ref: Reference) -> str:
         lines.append(f"FGD: windows of {s.window} frames ({s.window / dataset.FPS:g} s), stride {s.scored_stride}; "
                      f"{len(ref.encoders)} encoder seeds (sha256 {ref.encoder_sha256[:16]}), latent {s.latent}, "
                      f"trained {s.epochs} epochs on the training split{' + mirror images' if s.mirror else ''}; "
-                     f"reference = natural validation motion ({f.n_reference} windows); interval = 95 % bootstrap "
-                     f"over windows.")
+                     f"reference = natural validation motion ({f.n_reference} windows); interval = 95 % normal "
+                     f"bootstrap over windows (± 1.96 sd of 200 draws).")
         lines.append(f"FGD floor (natural training motion vs the reference, {f.n_test} windows): {f.fgd:.3f} "
                      f"[{f.low:.3f}, {f.high:.3f}]. Validity check: still mean pose {c['still']:.3f}, natural + "
                      f"heavy noise {c['noise']:.3f}: " + ("both worse than the floor, as they must be."
