@@ -14,7 +14,7 @@ from scipy import linalg
 
 from ddcccae_core import audio, beats, bvh, cli, dataset, fgd, scoring
 from ddcccae_core.errors import FeatureError
-from tests.support import FIXTURES
+from tests.support import FIXTURES, ROOT
 
 BEAT = FIXTURES / "beat_scott"
 TAKE = BEAT / "2_scott_0_1_1"
@@ -281,3 +281,30 @@ def test_report_opens_offline_with_every_image_and_the_csv_numbers(evaluated, tm
             compared += 1
     assert compared >= 20
     assert (tmp_path / "report.png").stat().st_size > 50_000
+
+
+def test_evaluate_with_the_bundled_model_scores_every_row_and_kind(tmp_path, encoder_dir, reference):
+    from ddcccae_core import evaluate
+
+    out = tmp_path / "eval"
+    summary = evaluate.run_evaluate([ROOT / "ddcccae_core" / "models" / "default"], BEAT, out, progress=False,
+                                    fgd_settings=SETTINGS, encoder_dir=encoder_dir, seeds=2)
+    rows = {r["label"]: r for r in summary["table2"]}
+    assert [r["kind"] for r in summary["table2"]] == ["model", "matched", "random", "loop", "mean", "natural"]
+    matched, natural = rows["matched (M_D-DCCCAE)"], rows["natural motion"]
+    # seeded rows: the spread over the system's seeds beside BC and L1div, over encoder seeds beside FGD
+    assert {"bc_sd", "l1div_sd", "fgd_sd", "fgd_seed_sd"} <= set(matched) and matched["seeds"] == 2
+    assert "bc_sd" not in natural and natural["fgd"] == pytest.approx(reference.floor.fgd)
+    # the matched default moves as much as the capture (L1div target 0.8-1.2 x natural)
+    assert 0.8 <= matched["l1div"] / natural["l1div"] <= 1.2
+    # every row unresolved from the floor is named as such in the text; no ranking is printed
+    text = (out / "evaluation.md").read_text()
+    assert {r["fgd_vs_floor"] for r in rows.values()} <= {"worse", "better", "unresolved", "floor"}
+    unresolved = [k for k, r in rows.items() if r["fgd_vs_floor"] == "unresolved"]
+    if unresolved:
+        line = next(t for t in text.splitlines() if t.startswith("The reference is too small"))
+        assert all(k in line for k in unresolved)
+    assert "rank" not in text.replace("cannot rank", "")
+    assert "The field's measures" in text and "| matched (M_D-DCCCAE) | matched |" in text
+    assert (out / "report.html").exists() and all((out / n).stat().st_size > 10_000 for n in
+                                                  ("speed_histograms.png", "fgd_bars.png"))
