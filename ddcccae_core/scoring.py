@@ -307,9 +307,11 @@ class Generated:
     notes: list[str]
 
 
-def _read_motion(path: Path, fps: float) -> np.ndarray:
+def _read_motion(path: Path, fps: float) -> tuple[np.ndarray, float]:
+    """``(positions (T, 45, 3) float32 at 20 fps, the file's own frame rate)``."""
     if path.suffix.lower() == ".bvh":
-        return bvh.upper_body_positions(bvh.read_bvh(path), fps=dataset.FPS)  # resampled to 20 fps
+        b = bvh.read_bvh(path)
+        return bvh.upper_body_positions(b, fps=dataset.FPS), b.fps  # resampled to 20 fps
     try:
         a = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as err:
@@ -323,7 +325,7 @@ def _read_motion(path: Path, fps: float) -> np.ndarray:
         raise DatasetError(f"{path}: non-finite value (NaN/Inf) at frame {int(np.argwhere(~np.isfinite(a))[0, 0])}")
     if abs(fps - dataset.FPS) > 1e-6:
         a = bvh.resample_positions(a.astype(np.float64), fps, dataset.FPS)
-    return a.astype(np.float32)
+    return a.astype(np.float32), fps
 
 
 def motion_files(folder: Path) -> dict[str, list[Path]]:
@@ -364,14 +366,12 @@ def load_generated(folder: Path, valid_parts: Sequence[dataset.Take], takes: Seq
         parts: dict[str, np.ndarray] = {}
         loose, notes = [], []
         for path in paths:
-            m = _read_motion(path, fps)  # BVHError / SkeletonError name the file
+            m, rate = _read_motion(path, fps)  # BVHError / SkeletonError name the file
             if len(m) < window:
                 raise DatasetError(f"{path}: {len(m)} frames at 20 fps, shorter than one FGD window of {window} "
                                    f"frames ({window / dataset.FPS:g} s)")
-            if path.suffix.lower() == ".bvh" and abs(bvh.read_bvh(path).fps - dataset.FPS) > 1e-6:
-                notes.append(f"{path.name}: resampled from {bvh.read_bvh(path).fps:g} to 20 fps")
-            elif path.suffix.lower() == ".npy" and abs(fps - dataset.FPS) > 1e-6:
-                notes.append(f"{path.name}: resampled from {fps:g} to 20 fps")
+            if abs(rate - dataset.FPS) > 1e-6:
+                notes.append(f"{path.name}: resampled from {rate:g} to 20 fps")
             part = by_take.get(path.stem)
             if part is None:
                 loose.append(m)
