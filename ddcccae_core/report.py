@@ -87,7 +87,7 @@ def bc_raster(path: Path, labels: Sequence[str], outputs: dict, onsets: np.ndarr
     ax.set_xlim(0, SEGMENT_S)
     ax.set_xlabel("seconds from the start of the first validation part")
     ax.set_title("Audio onsets (librosa) and motion beats (wrist-speed minima) over one segment", fontsize=10)
-    ax.legend(fontsize=7, loc="upper right", ncol=3)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.22), ncol=3, frameon=False)  # off the rows
     _save(fig, path)
     plt.close(fig)
 
