@@ -418,6 +418,8 @@ def run_evaluate(model_dirs: list[Path], data: Path, out: Path | None = None, *,
         raise DatasetError("no model folders and no --motion folder given")
     if out is not None:
         out = check_output_dir(out)  # before the work, not after it
+    if encoder_dir is not None:
+        encoder_dir = check_output_dir(encoder_dir, what="--fgd-encoders")
     if motion is not None:
         scoring.motion_files(motion)  # a folder without motion files fails before any work
     models = [runtime.load_model(d) for d in model_dirs]

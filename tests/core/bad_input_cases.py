@@ -409,6 +409,8 @@ case("evaluate/measures-unknown", "evaluate --model {model} --data {fx}/beat_sco
 case("evaluate/fgd-window-odd", "evaluate --model {model} --data {fx}/beat_scott --fgd-window 31 --quiet")
 case("evaluate/fgd-seeds-0", "evaluate --model {model} --data {fx}/beat_scott --fgd-seeds 0 --quiet")
 case("evaluate/no-model-no-motion", "evaluate --data {fx}/beat_scott --quiet")
+case("evaluate/fgd-encoders-is-a-file", "evaluate --model {model} --data {fx}/beat_scott --fgd-encoders {d}/enc --quiet",
+     lambda d: write(d, "enc", SENTINEL))
 
 # --- train ------------------------------------------------------------------------------------
 case("train/config-missing", "train --config {d}/none.toml --data {fx}/beat_scott --out {d}/run --quiet")
