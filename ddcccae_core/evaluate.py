@@ -377,26 +377,6 @@ def _motion_rows(generated, split, outputs: dict) -> list[SystemResult]:
     return rows
 
 
-def _add_measures(results: list[SystemResult], outputs: dict, ref, generated=()) -> None:
-    """The field's measures (:func:`scoring.score`) into each row: values as fields, their sd
-    in ``extra["sd"]``, the FGD interval and comparison in ``extra["columns"]``."""
-    from . import scoring
-
-    loose = {g.label for g in generated if not g.aligned}
-    for r in results:
-        if r.label not in outputs:
-            continue
-        cols = scoring.score(ref, outputs[r.label], natural=r.kind == "natural", aligned=r.label not in loose)
-        if not isinstance(r.extra, dict):
-            r.extra = {}
-        for name in scoring.MEASURES:
-            if name in cols:
-                setattr(r, name, cols.pop(name))
-            if f"{name}_sd" in cols:
-                r.extra.setdefault("sd", {})[name] = cols.pop(f"{name}_sd")
-        r.extra["columns"] = cols
-
-
 def run_evaluate(model_dirs: list[Path], data: Path, out: Path | None = None, *, progress: bool = True,
                  measures: tuple[str, ...] | None = None, motion: Path | None = None, motion_fps: float = 20.0,
                  fgd_settings=None, encoder_seeds: int = 3, encoder_dir: Path | None = None,
@@ -463,7 +443,7 @@ def run_evaluate(model_dirs: list[Path], data: Path, out: Path | None = None, *,
         folder = encoder_dir if encoder_dir is not None else (out / "fgd_encoders" if out is not None else None)
         ref = scoring.prepare(tr, va, measures=measures, onsets=onsets, settings=fgd_settings,
                               encoder_seeds=encoder_seeds, folder=folder, report=note)
-        _add_measures(results, outputs, ref, generated)
+        scoring.add_measures(results, outputs, ref, generated)
     text = format_tables(results, table1)
     summary = as_dict(results, table1)
     for row in summary["table2"]:
@@ -487,9 +467,8 @@ def run_evaluate(model_dirs: list[Path], data: Path, out: Path | None = None, *,
                                          for e in ref.encoders],
                             "floor": vars(ref.floor), "check": ref.check}
         write_text(out / "evaluation.md", text + "\n" + note_text + "\n")
-        write_text(out / "evaluation.json", json.dumps(_clean(dict(summary, data=str(data), validation_seconds=seconds,
-                                                                   measures=list(measures), **extra)),
-                                                       indent=1) + "\n")
+        everything = dict(summary, data=str(data), validation_seconds=seconds, measures=list(measures), **extra)
+        write_text(out / "evaluation.json", json.dumps(scoring.json_clean(everything), indent=1) + "\n")
         for name, rows in (("evaluation.csv", summary["table2"]), ("table1_embeddings.csv", summary["table1"])):
             if not rows:
                 continue
@@ -504,14 +483,3 @@ def run_evaluate(model_dirs: list[Path], data: Path, out: Path | None = None, *,
 
             report.write_report(out, summary["table2"], outputs, ref, va, title=f"Evaluation: {data}")
     return summary
-
-
-def _clean(v):
-    """JSON-ready copy: NaN -> None, numpy scalars -> Python numbers."""
-    if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_clean(x) for x in v]
-    if isinstance(v, (np.floating, np.integer, np.bool_)):
-        v = v.item()
-    return None if isinstance(v, float) and math.isnan(v) else v

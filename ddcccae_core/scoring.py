@@ -202,6 +202,36 @@ def score(ref: Reference, runs: Sequence[Sequence[np.ndarray]], *, natural: bool
     return out
 
 
+def add_measures(results, outputs: dict, ref: Reference, generated=()) -> None:
+    """The field's measures (:func:`score`) into each of ``evaluate``'s ``SystemResult`` rows:
+    values as fields, their sd in ``extra["sd"]``, the FGD interval and comparison in
+    ``extra["columns"]``. outputs: ``{label: [per run: [validation-part motions]]}``."""
+    loose = {g.label for g in generated if not g.aligned}
+    for r in results:
+        if r.label not in outputs:
+            continue
+        cols = score(ref, outputs[r.label], natural=r.kind == "natural", aligned=r.label not in loose)
+        if not isinstance(r.extra, dict):
+            r.extra = {}
+        for name in MEASURES:
+            if name in cols:
+                setattr(r, name, cols.pop(name))
+            if f"{name}_sd" in cols:
+                r.extra.setdefault("sd", {})[name] = cols.pop(f"{name}_sd")
+        r.extra["columns"] = cols
+
+
+def json_clean(v):
+    """JSON-ready copy: NaN -> None, numpy scalars -> Python numbers."""
+    if isinstance(v, dict):
+        return {k: json_clean(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [json_clean(x) for x in v]
+    if isinstance(v, (np.floating, np.integer, np.bool_)):
+        v = v.item()
+    return None if isinstance(v, float) and math.isnan(v) else v
+
+
 def tags(ref: Reference, data: Path) -> dict:
     """The columns every row carries: what was scored and with which encoder."""
     out = {"dataset": str(data), "representation": REPRESENTATION, "fps": dataset.FPS}
