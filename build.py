@@ -18,6 +18,8 @@ Test tiers:
                 sequence_editor.sequences, and unlike the 4.2 wheel it has audio support)
     slurm       tests/slurm on .venv: a one-node SLURM cluster on localhost (slurmctld + slurmd,
                 Debian's slurm-wlm) renders a study as an array job, a task is cancelled and resumed
+    hemvip      tests/hemvip on .venv: HEMVIP's recorded runs (tests/fixtures/hemvip) against the
+                configs and `ratings`; with HEMVIP_DIR set, HEMVIP's own code runs live as well
 
 ``test`` takes ``--tier NAME`` (repeatable) and passes anything after ``--`` to pytest.
 """
@@ -61,6 +63,7 @@ TIERS = {
     "bpy-4.2": (".venv-bpy42", ["tests/blender"]),
     "bpy-4.5": (".venv-bpy45", ["tests/blender"]),
     "slurm": (".venv", ["tests/slurm"]),
+    "hemvip": (".venv", ["tests/hemvip"]),
 }
 
 

@@ -11,8 +11,13 @@
                                                   positions (T, 45, 3) at 20 fps, or a Trinity-skeleton BVH
     evaluate --model DIR [--model DIR ...] --data DIR [--out DIR]
                                                   the paper's Table 2, GENEA metrics, Table 1's embedding rows
-    plan PLAN.toml --out DIR                      a perceptual study: jobs.json, key.json/csv, HEMVIP configs, rating page
-    ratings RESULTS.json... --out DIR [--key KEY] Table 3 (median/mean with 0.01 CIs), pairwise Wilcoxon tests, box plot
+    plan PLAN.toml --out DIR [--video-urls MAP.csv]
+                                                  a perceptual study: jobs.json, key.json/csv, rating page, and
+                                                  HEMVIP configs once the videos have links (MAP.csv: id,file,url)
+    video-map STUDY --out MAP.csv                 the link map's template (id,file,url) for the rendered videos
+    ratings RESULTS.json... --out DIR [--key KEY] [--test-id NAME]
+                                                  Table 3 (median/mean with 0.01 CIs), pairwise Wilcoxon tests, box
+                                                  plot; from rating-page files, HEMVIP sessions or HEMVIP's export
     library build BVH_OR_DIR... --out LIB.npz [--mirror] [--joint-map NAME] [--licence TEXT] [--idle BVH] [--derive-idle] [--speech]
                                                   a motion library (20 fps model space) for matched generation
     library info [LIB.npz]                        a library's frames, clips, joints and sources (default: bundled)
@@ -173,7 +178,18 @@ def cmd_evaluate(args) -> int:
 def cmd_plan(args) -> int:
     from . import stimuli
 
-    stimuli.write_study(args.plan, args.out, video_url=args.video_url)
+    stimuli.write_study(args.plan, args.out, video_url=args.video_url,
+                        video_urls=Path(args.video_urls) if args.video_urls else None)
+    return 0
+
+
+def cmd_video_map(args) -> int:
+    from . import hemvip, stimuli
+
+    study = Path(args.study)
+    jobs = stimuli.read_jobs(study / "jobs.json")
+    out = check_output_path(Path(args.out), what="--out", suffixes=(".csv",), inputs=[study / "jobs.json"])
+    hemvip.write_map_template(jobs, study, out)
     return 0
 
 
@@ -182,7 +198,7 @@ def cmd_ratings(args) -> int:
 
     key = Path(args.key) if args.key else Path(args.results[0]).parent / "key.json"
     ratings.run_ratings(args.results, key_path=key, out=Path(args.out), alpha=args.alpha,
-                        alpha_pairwise=args.alpha_pairwise)
+                        alpha_pairwise=args.alpha_pairwise, test_id=args.test_id)
     return 0
 
 
@@ -280,12 +296,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("plan", help="study plan (TOML), e.g. presets/stimuli/example.toml")
     p.add_argument("--out", required=True, help="study folder (jobs.json, key.json, key.csv, hemvip/, rating_page.html)")
     p.add_argument("--video-url", default="videos/{id}.mp4",
-                   help="video location in the pages, formatted with {id} (default videos/{id}.mp4)")
+                   help="video location in the rating page, formatted with {id} (default videos/{id}.mp4)")
+    p.add_argument("--video-urls", metavar="MAP.csv",
+                   help="stimulus id -> Vimeo link (CSV id,file,url; default: the plan's [hemvip] video_urls): "
+                        "the HEMVIP configs are written with these links")
     p.set_defaults(func=cmd_plan)
+
+    p = sub.add_parser("video-map", help="the template of a study's video link map (id,file,url) for its rendered videos")
+    p.add_argument("study", help="study folder (jobs.json and the videos/ that batch.py stimuli rendered)")
+    p.add_argument("--out", required=True, help="the map to write (.csv); fill in its url column after uploading")
+    p.set_defaults(func=cmd_video_map)
 
     p = sub.add_parser("ratings", help="analyse ratings: Table 3, pairwise Wilcoxon tests, box plot")
     p.add_argument("results", nargs="+", help="results JSON from the rating page or HEMVIP-style sessions")
     p.add_argument("--key", help="the study's key.json (default: key.json beside the first results file)")
+    p.add_argument("--test-id", help="HEMVIP's test (its folder under configs/): sessions of other tests in an "
+                                     "export are ignored and counted (default: the study's name)")
     p.add_argument("--out", required=True, help="folder for table.md, table.csv, pairwise.md/.csv, boxplot.png")
     p.add_argument("--alpha", type=limits.option("--alpha", limits.ALPHA_MIN, limits.ALPHA_MAX), default=0.01,
                    help="confidence level of the CIs (default 0.01)")

@@ -3,10 +3,15 @@
 Input: result files from the offline rating page (:mod:`ddcccae_core.rating_page`) or
 HEMVIP-style results, both ``{"participant" | "userId", "trials": [{"page" | "id",
 "stimuli": [{"video", "score", "attention_check"?}]}]}`` (one session per file, or a list of
-sessions). HEMVIP's own session JSON (``trials[].responses[]`` with ``stimulus`` = the blinded
-id, as :func:`~.stimuli.hemvip_config` sets it, or ``"at"`` for its run-time-checked attention
-videos; non-``video`` trials skipped) is read too. Plus the study's key (``key.json`` from ``python -m ddcccae_core plan``), which
-maps each blinded video id to its condition and marks the attention checks.
+sessions). HEMVIP's results (:mod:`~.hemvip`) are read as HEMVIP saves them: a session as
+its finish page posts it (``sessionJSON=...`` or the JSON alone), or its database export
+(``tools/export_data.py``'s ``output.json``, a list of sessions; those of another ``testId``
+are ignored and counted). Each trial's ``responses[]`` hold ``stimulus`` (the blinded id, or
+an attention check in the flavour's form) and ``score`` (a string); non-``video`` trials are
+skipped. The participant is the plan's, found from the page ids (:func:`~.hemvip.page_id`);
+HEMVIP's own ``userId`` (a Prolific id) is kept beside it. Plus the study's key (``key.json``
+from ``python -m ddcccae_core plan``), which maps each blinded video id to its condition and
+marks the attention checks.
 
 Attention checks: a stimulus is a check if the key says so (``attention_check.expected``)
 or the result entry carries ``attention_check`` (its expected score, or ``true`` with the
@@ -43,7 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import limits
+from . import hemvip, limits
 from .errors import StudyError
 from .files import check_output_dir, check_output_path, write_text, writing
 from .stimuli import KEY_FORMAT, read_json
@@ -64,6 +69,8 @@ class Ratings:
     conditions: list[str] = field(default_factory=list)  # table order (the key's)
     participants_kept: list[str] = field(default_factory=list)
     participants_dropped: dict = field(default_factory=dict)  # participant -> reason
+    hemvip_users: dict = field(default_factory=dict)  # participant -> HEMVIP's userId (Prolific id)
+    sessions_ignored: int = 0  # sessions of another HEMVIP test in the exports given
 
     def scores(self, condition: str) -> np.ndarray:
         return np.array([s for c, s in zip(self.condition, self.score) if c == condition], dtype=np.float64)
@@ -104,13 +111,26 @@ def load_key(path) -> dict:
     return key
 
 
-def _sessions(path: Path) -> list[dict]:
-    data = read_json(path, "results file")
-    sessions = data if isinstance(data, list) else [data]
+def _read_results(path: Path):
+    """A results file's JSON, or the session of a saved HEMVIP form post (``sessionJSON=...``)."""
+    try:
+        return read_json(path, "results file")
+    except StudyError as err:
+        try:
+            posted = hemvip.parse_posted(path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError):
+            posted = None
+        if posted is None:
+            raise err from None
+        return posted
+
+
+def _sessions(path: Path, test_id: str | None = None) -> tuple[list[dict], int]:
+    sessions, ignored = hemvip.sessions_of(_read_results(path), path, test_id)
     for i, s in enumerate(sessions):
         if not isinstance(s, dict) or not isinstance(s.get("trials"), list):
             raise StudyError(f"{path}: session {i + 1} has no 'trials' list (not a ratings file)")
-    return sessions
+    return sessions, ignored
 
 
 def _expected(entry: dict, info: dict, where: str) -> tuple[float, float] | None:
@@ -127,18 +147,27 @@ def _expected(entry: dict, info: dict, where: str) -> tuple[float, float] | None
     raise StudyError(f"{where}: attention check without an expected score (neither the entry nor the key gives one)")
 
 
-def collect(result_paths, key: dict) -> Ratings:
+def collect(result_paths, key: dict, *, test_id: str | None = None) -> Ratings:
     """Read result files, check them against the key, drop attention checks and the
     participants who failed one. Raises :class:`StudyError` naming the file, participant,
-    trial and video for anything malformed (unknown video, score outside 0-100, ...)."""
+    trial and video for anything malformed (unknown video, score outside 0-100, ...).
+    ``test_id``: HEMVIP's test whose sessions count (default the key's study name)."""
     stimuli = key["stimuli"]
     out = Ratings(conditions=list(key.get("conditions") or sorted({s["condition"] for s in stimuli.values()})))
     seen: dict[str, str] = {}
+    test_id = test_id if test_id is not None else key.get("study")
     for path in map(Path, result_paths):
-        for si, session in enumerate(_sessions(path), 1):
-            pid = session.get("participant", session.get("userId"))
+        sessions, ignored = _sessions(path, test_id)
+        out.sessions_ignored += ignored
+        for si, session in enumerate(sessions, 1):
+            from_hemvip = hemvip.is_session(session)
+            pid = session.get("participant")
+            if not isinstance(pid, str):  # HEMVIP: 'participant' is the questionnaire
+                pid = (hemvip.participant_of(session, path, si) if from_hemvip else None) or session.get("userId")
             if not isinstance(pid, str) or not pid:
                 raise StudyError(f"{path}: session {si} has no participant id ('participant' or 'userId')")
+            if from_hemvip and isinstance(session.get("userId"), str):
+                out.hemvip_users[pid] = session["userId"]
             if pid in seen:
                 raise StudyError(f"{path}: participant {pid} also appears in {seen[pid]}")
             seen[pid] = str(path)
@@ -157,8 +186,8 @@ def collect(result_paths, key: dict) -> Ratings:
                     where = f"{path}: participant {pid}, trial {ti}, video {vid!r}"
                     if not isinstance(vid, str):
                         raise StudyError(f"{where}: the video id must be a string (the blinded id)")
-                    if vid == "at":
-                        continue  # HEMVIP's own attention check: checked (and failed) by HEMVIP at run time
+                    if from_hemvip:  # the blinded id behind HEMVIP's attention-check names
+                        vid = hemvip.resolve_stimulus(vid, page, pid, key, where)
                     if vid not in stimuli:
                         raise StudyError(f"{where}: not in the key (results of another study?)")
                     score = entry.get("score")
@@ -417,7 +446,7 @@ def _no_nan(v):
 
 
 def run_ratings(result_paths, *, key_path, out, alpha: float = ALPHA,
-                alpha_pairwise: float = ALPHA_PAIRWISE, report=print) -> dict:
+                alpha_pairwise: float = ALPHA_PAIRWISE, test_id: str | None = None, report=print) -> dict:
     """``python -m ddcccae_core ratings``: write ``table.md``, ``table.csv``, ``pairwise.md``,
     ``pairwise.csv``, ``boxplot.png`` and ``summary.json`` into ``out``; returns the summary."""
     for name, a in (("alpha", alpha), ("alpha_pairwise", alpha_pairwise)):
@@ -426,7 +455,7 @@ def run_ratings(result_paths, *, key_path, out, alpha: float = ALPHA,
     for name in ("table.md", "table.csv", "pairwise.md", "pairwise.csv", "boxplot.png", "summary.json"):
         check_output_path(out / name, what="--out", inputs=[key_path, *result_paths], create_parent=True)
     key = load_key(key_path)
-    r = collect(result_paths, key)
+    r = collect(result_paths, key, test_id=test_id)
     if not r.score:
         raise StudyError("no ratings left after dropping attention checks and the participants who failed them "
                          f"({len(r.participants_dropped)} dropped)")
@@ -440,10 +469,15 @@ def run_ratings(result_paths, *, key_path, out, alpha: float = ALPHA,
     write_text(out / "pairwise.csv", pairwise_csv(tests))
     box_plot(r, out / "boxplot.png", title=f"{key.get('study', 'study')}: {len(r.participants_kept)} participants")
     summary = {"study": key.get("study"), "participants_kept": r.participants_kept,
-               "participants_dropped": r.participants_dropped, "alpha": alpha, "alpha_pairwise": alpha_pairwise,
+               "participants_dropped": r.participants_dropped, "hemvip_users": r.hemvip_users,
+               "sessions_ignored": r.sessions_ignored, "alpha": alpha, "alpha_pairwise": alpha_pairwise,
                "table": table, "pairwise": tests, "leakage": notes}
     write_text(out / "summary.json", json.dumps(_no_nan(summary), indent=2) + "\n")
     report(table_markdown(table, alpha).rstrip())
+    for pid, why in r.participants_dropped.items():
+        report(f"dropped {pid}: {why}")
+    if r.sessions_ignored:
+        report(f"ignored {r.sessions_ignored} sessions of other HEMVIP tests (not testId {test_id or key.get('study')!r})")
     report(f"{len(r.participants_kept)} participants kept, {len(r.participants_dropped)} dropped; "
            f"wrote {out}/table.md, table.csv, pairwise.md, pairwise.csv, boxplot.png, summary.json")
     return summary

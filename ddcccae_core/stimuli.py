@@ -46,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import limits, rating_page, rig_files
+from . import hemvip, limits, rating_page, rig_files
 from .errors import GestureError, RangeError, StudyError
 from .files import check_output_dir, check_output_path, write_text
 from .matching import DEFAULT_STYLE, STYLES  # a model condition's style; the product's default
@@ -59,7 +59,7 @@ FORMAT_VERSION = 1
 KINDS = ("natural", "mismatched", "model", "mean_pose")
 ENGINES = ("WORKBENCH", "EEVEE", "CYCLES")
 LABELS = rating_page.LABELS  # the rating scale's bands, shown by the page
-HEMVIP_MAX_VIDEOS = 8  # HEMVIP's video page refuses more stimuli than this
+HEMVIP_MAX_VIDEOS = hemvip.MAX_VIDEOS  # HEMVIP's video page refuses more stimuli than this
 
 #: The fields of one job in ``jobs.json`` (the renderer's contract), for docs and tests.
 JOB_FIELDS = {
@@ -90,7 +90,7 @@ MOTION_KINDS = {
                  "mean upper-body joint positions of that BVH or the model's training motion mean",
 }
 
-_PLAN_KEYS = {"study", "render", "segments", "conditions", "participants", "attention"}
+_PLAN_KEYS = {"study", "render", "segments", "conditions", "participants", "attention", "hemvip"}
 _STUDY_KEYS = {"name", "seed", "with_audio", "question", "instructions"}
 #: What the renderers import as a character (``addon/stimuli_render.py``).
 CHARACTER_SUFFIXES = (".fbx", ".glb", ".gltf", ".blend")
@@ -158,6 +158,7 @@ class Plan:
     attention_pool: int = 0  # 0: one per segment
     attention_tolerance: float = 3.0
     attention_text: str = DEFAULT_ATTENTION_TEXT
+    hemvip: hemvip.Settings = field(default_factory=hemvip.Settings)  # the [hemvip] table
     source: str = "<plan>"
     durations: dict = field(default_factory=dict)  # path -> seconds, measured once
     cache: dict = field(default_factory=dict, repr=False, compare=False)  # natural motion, libraries: read once
@@ -338,6 +339,7 @@ def parse_plan(data: dict, *, base: Path, source: str = "<plan>") -> Plan:
         raise _fail(source, "[participants]", f"prefix must be up to 32 letters, digits, '_' or '-', "
                                               f"got {plan.participant_prefix!r}")
 
+    plan.hemvip = hemvip.parse_settings(data.get("hemvip", {}), base=base, source=source)
     att = _table(data.get("attention", {}), source, "[attention]", _ATTENTION_KEYS)
     plan.attention_per_participant = _integer(att, "per_participant", source, "[attention]", 1, 0)
     plan.attention_pool = _integer(att, "pool", source, "[attention]", 0, 0, limits.MAX_ATTENTION_POOL)
@@ -1001,10 +1003,13 @@ def expand(plan: Plan) -> Study:
                 stimuli[vid]["leakage"] = stimuli[base["id"]]["leakage"]
             pool.append((si, vid))
 
+    pages = _pages(plan, ids_by_segment, pool)
+    # The pages are in the key too: a HEMVIP session names a master attention check only "at",
+    # and its page id (hemvip.page_id) with these pages tells which check it was.
     key = {"format": KEY_FORMAT, "version": FORMAT_VERSION, "study": plan.name,
            "conditions": [c.name for c in plan.conditions], "stimuli": stimuli,
-           "leakage_warnings": warnings}
-    return Study(plan=plan, jobs=jobs, key=key, pages=_pages(plan, ids_by_segment, pool), warnings=warnings)
+           "leakage_warnings": warnings, "pages": pages}
+    return Study(plan=plan, jobs=jobs, key=key, pages=pages, warnings=warnings)
 
 
 def plan_jobs(plan: Plan) -> list[dict]:
@@ -1138,32 +1143,10 @@ def shard(jobs: list[dict], i: int, n: int) -> list[dict]:
 # ----------------------------------------------------------------------------- export
 
 
-def hemvip_config(study: Study, participant: str, *, video_url: str = "videos/{id}.mp4") -> dict:
-    """One participant's HEMVIP test configuration (``configs/<test>/<participant>.json``).
-
-    Video pages list ``[id, url]`` per stimulus; attention checks are ``["at", url,
-    expected_score]`` as HEMVIP's attention-check pages expect. ``video_url`` is formatted
-    with ``id`` (e.g. a CDN prefix). HEMVIP shows at most 8 videos per page.
-    """
-    plan, pages = study.plan, study.pages[participant]
-    out_pages = [{"type": "generic", "id": "instructions", "name": f"{plan.name}: instructions",
-                  "content": plan.instructions}]
-    for i, page in enumerate(pages, 1):
-        if len(page["videos"]) > HEMVIP_MAX_VIDEOS:
-            raise StudyError(f"{plan.source}: {len(page['videos'])} videos on a page; HEMVIP shows at "
-                             f"most {HEMVIP_MAX_VIDEOS}")
-        stimuli = []
-        for vid in page["videos"]:
-            check = study.key["stimuli"][vid]["attention_check"]
-            url = video_url.format(id=vid)
-            stimuli.append(["at", url, check["expected"]] if check else [vid, url])
-        out_pages.append({"type": "video", "id": page["id"], "name": f"Page {i} of {len(pages)}",
-                          "content": "Rate the videos shown below", "question": plan.question,
-                          "stimuli": stimuli})
-    out_pages.append({"type": "finish", "name": "Thank you", "content": "Thank you for your participation!",
-                      "showResults": False, "writeResults": True})
-    return {"testname": plan.name, "testId": plan.name, "userId": participant, "stopOnErrors": True,
-            "remoteService": "/save", "pages": out_pages}
+def hemvip_config(study: Study, participant: str, urls: dict, settings: hemvip.Settings | None = None) -> dict:
+    """One participant's HEMVIP test configuration: :func:`hemvip.config` (``urls``: id -> Vimeo
+    link; ``settings``: the plan's ``[hemvip]`` table unless given)."""
+    return hemvip.config(study, participant, urls, settings or study.plan.hemvip)
 
 
 def check_video_url(video_url: str) -> None:
@@ -1195,13 +1178,15 @@ def _write_json(path: Path, data) -> None:
     write_text(path, json.dumps(data, indent=2, ensure_ascii=False) + "\n")
 
 
-def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", report=print, warn=None,
-                before_writing=None) -> Study:
+def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", video_urls=None, report=print,
+                warn=None, before_writing=None) -> Study:
     """``python -m ddcccae_core plan``: write a study's files into ``out_dir``.
 
     ``jobs.json`` (render list), ``key.json`` + ``key.csv`` (keep these from participants),
     ``hemvip/<participant>.json`` and ``rating_page.html`` (offline page; the renderer puts the
     videos in ``videos/`` beside it). Participants get only ``rating_page.html`` + ``videos/``.
+    The HEMVIP configs are written once the videos have links: ``video_urls`` (a CSV map, see
+    :func:`hemvip.read_video_map`; default the plan's ``[hemvip] video_urls``).
     warn(line): each leakage warning (default: printed to stderr), before anything is written.
     before_writing(): called once the study is planned and its paths checked, before the first
     file is written; what it raises stops the run with nothing written (batch.py's import check).
@@ -1213,6 +1198,11 @@ def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", repor
         (warn or _stderr)(line)
     out = check_output_dir(out_dir)
     check_output_dir(out / "hemvip", what="--out")
+    map_path = video_urls or plan.hemvip.video_urls
+    seen = [v for pages in study.pages.values() for page in pages for v in page["videos"]]
+    urls = hemvip.read_video_map(map_path, study.key["stimuli"], flavour=plan.hemvip.flavour,
+                                 required=seen) if map_path else None
+    configs = {pid: hemvip_config(study, pid, urls) for pid in study.pages} if urls else {}
     for name in ("jobs.json", "key.json", "key.csv", "rating_page.json", "rating_page.html"):
         check_output_path(out / name, what="--out", inputs=[plan_path], create_parent=True)
     check_same_quality(out, plan.render["quality"])
@@ -1221,9 +1211,9 @@ def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", repor
     _write_json(out / "jobs.json", {"format": JOBS_FORMAT, "version": FORMAT_VERSION, "study": plan.name,
                                     "jobs": study.jobs})
     _write_json(out / "key.json", study.key)
+    for pid, cfg in configs.items():
+        _write_json(out / "hemvip" / f"{pid}.json", cfg)
     write_text(out / "key.csv", key_csv(study.key))
-    for pid in study.pages:
-        _write_json(out / "hemvip" / f"{pid}.json", hemvip_config(study, pid, video_url=video_url))
     page_config = rating_page.page_config(plan.name, question=plan.question, instructions=plan.instructions,
                                           with_audio=plan.with_audio, pages=study.pages, video_url=video_url)
     _write_json(out / "rating_page.json", page_config)
@@ -1232,6 +1222,8 @@ def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", repor
     n_excl = sum(1 for j in study.jobs if j["motion"].get("exclude") and j["overlay"] is None)
     report(f"wrote {out}: {len(study.jobs)} jobs ({len(plan.segments)} segments × {len(plan.conditions)} "
            f"conditions + {n_att} attention checks), key, {len(study.pages)} participant pages, rating_page.html"
+           + (f", HEMVIP {plan.hemvip.flavour} configs" if configs else
+              "; no HEMVIP configs until the videos have links (--video-urls MAP.csv, docs/stimuli.md)")
            + (f"; {n_excl} matched stimuli search their library without the segment's own capture "
               "(key: leakage)" if n_excl else ""))
     return study

@@ -487,6 +487,49 @@ def _segment_only_library(d: Path) -> None:
 
 case("plan/library-empty-after-exclusion", "plan {d}/p.toml --out {d}/study", _segment_only_library)
 
+def _video_map(rows=None, *, hemvip: str = ""):
+    """A plan (with ``hemvip`` as its [hemvip] table) and a link map: one Vimeo link for each
+    of its stimuli, then ``rows(ids)`` edits the rows ``[[id, file, url], ...]``."""
+    def setup(d: Path):
+        from ddcccae_core import stimuli
+
+        plan = write(d, "p.toml", plan_toml())
+        ids = list(stimuli.expand(stimuli.load_plan(plan)).key["stimuli"])  # the same with any [hemvip]
+        if hemvip:
+            write(d, "p.toml", plan_toml() + f"\n[hemvip]\n{hemvip}\n")
+        table = [[v, f"videos/{v}.mp4", f"https://vimeo.com/{900000000 + i}"] for i, v in enumerate(ids)]
+        if rows is not None:
+            table = rows(table)
+        write(d, "map.csv", "id,file,url\n" + "".join(",".join(r) + "\n" for r in table))
+    return setup
+
+
+_PM = "plan {d}/p.toml --out {d}/study --video-urls {d}/map.csv"
+case("plan/video-urls-unknown-id", _PM, _video_map(lambda t: t + [["zzzzzzzzzzzz", "videos/z.mp4", "https://vimeo.com/1"]]))
+case("plan/video-urls-duplicate-id", _PM, _video_map(lambda t: t + [t[0]]))
+case("plan/video-urls-missing-id", _PM, _video_map(lambda t: t[1:]))
+case("plan/video-urls-empty-url", _PM, _video_map(lambda t: [t[0][:2] + [""]] + t[1:]))
+case("plan/video-urls-not-http", _PM, _video_map(lambda t: [t[0][:2] + ["ftp://vimeo.com/1"]] + t[1:]))
+case("plan/video-urls-not-vimeo", _PM, _video_map(lambda t: [t[0][:2] + ["https://cdn.example.org/v.mp4"]] + t[1:]))
+case("plan/video-urls-no-url-column", _PM, lambda d: (write(d, "p.toml", plan_toml()), write(d, "map.csv", "id,file\n")))
+case("plan/video-urls-missing", _PM, lambda d: write(d, "p.toml", plan_toml()))
+case("plan/video-urls-binary", _PM, lambda d: (write(d, "p.toml", plan_toml()), write(d, "map.csv", b"\xff\xfe\x00" * 40)))
+case("plan/hemvip-flavour-unknown", _PM, _video_map(hemvip='flavour = "genea2024"'))
+case("plan/hemvip-flavour-a-number", _PM, _video_map(hemvip="flavour = 2023"))
+case("plan/hemvip-base-url-not-http", _PM, _video_map(hemvip='base_url = "study.example.org"'))
+case("plan/hemvip-unknown-key", _PM, _video_map(hemvip='flavor = "master"'))
+case("plan/hemvip-video-urls-missing", "plan {d}/p.toml --out {d}/study",
+     _video_map(hemvip='video_urls = "none.csv"'))
+case("video-map/study-missing", "video-map {d}/study --out {d}/map.csv")
+case("video-map/nothing-rendered", "video-map {d}/study --out {d}/map.csv",
+     lambda d: write(d, "study/jobs.json", {"format": "ddcccae-stimulus-jobs", "version": 1, "study": "t",
+                                            "jobs": [{"id": "aaaa", "output": "videos/aaaa.mp4"}]}))
+case("video-map/out-not-csv", "video-map {d}/study --out {d}/map.txt",
+     lambda d: (write(d, "study/jobs.json", {"format": "ddcccae-stimulus-jobs", "version": 1, "study": "t",
+                                             "jobs": [{"id": "aaaa", "output": "videos/aaaa.mp4"}]}),
+                write(d, "study/videos/aaaa.mp4", b"\0")))
+
+
 # --- ratings ----------------------------------------------------------------------------------
 def _ratings(results=None, key=None, *, extra=None):
     def setup(d: Path):
@@ -523,6 +566,28 @@ case("ratings/score-huge", _R, _ratings(results_json([{"video": "aaaa", "score":
 case("ratings/key-a-folder", "ratings {d}/r.json --key {d}/k --out {d}/table",
      _ratings(extra=lambda d: (d / "k").mkdir()))
 case("ratings/alpha-nan", _R + " --alpha nan", _ratings())
+
+
+def hemvip_session(responses, *, test_id="t", user="5f00000000000000000000a1", page="P01:page-01") -> dict:
+    """A session as HEMVIP's database export holds it (tools/export_data.py's output.json)."""
+    return {"_id": "6b2bf03be5f041c8b6783f91", "testId": test_id, "userId": user,
+            "participant": {"name": [], "response": []}, "config": f"/configs/{test_id}/{user}",
+            "trials": [{"id": page, "type": "video", "responses": [
+                {"stimulus": v, "score": sc, "comment": None, "time": 1000} for v, sc in responses]}],
+            "ended": "2026-12-23 16:00:00.000000"}
+
+
+_HV = [("aaaa", "80"), ("bbbb", "20")]
+case("ratings/hemvip-export-of-another-test", _R, _ratings([hemvip_session(_HV, test_id="other")]))
+case("ratings/hemvip-export-empty", _R, _ratings([]))
+case("ratings/hemvip-score-not-numeric", _R, _ratings([hemvip_session([("aaaa", "eighty"), ("bbbb", "20")])]))
+case("ratings/hemvip-score-empty", _R, _ratings([hemvip_session([("aaaa", ""), ("bbbb", "20")])]))
+case("ratings/hemvip-stimulus-not-in-key", _R, _ratings([hemvip_session([("zzzz", "80"), ("bbbb", "20")])]))
+case("ratings/hemvip-at-without-key-pages", _R, _ratings([hemvip_session([("at", "80"), ("bbbb", "20")])]))
+case("ratings/hemvip-pages-of-two-participants", _R,
+     _ratings([dict(hemvip_session(_HV), trials=hemvip_session(_HV)["trials"]
+                    + hemvip_session(_HV, page="P02:page-02")["trials"])]))
+case("ratings/hemvip-posted-body-broken", _R, _ratings("sessionJSON={\"testId\": "))
 case("ratings/alpha-above-1", _R + " --alpha 2", _ratings())
 case("ratings/alpha-pairwise-negative", _R + " --alpha-pairwise -0.5", _ratings())
 case("ratings/out-is-a-file", "ratings {d}/r.json --key {d}/key.json --out {d}/t2",

@@ -13,7 +13,7 @@ import pytest
 from scipy import stats
 
 from ddcccae_core import ratings
-from ddcccae_core.errors import GestureError
+from ddcccae_core.errors import GestureError, StudyError
 from ddcccae_core.stimuli import KEY_FORMAT
 from tests.support import ROOT
 
@@ -178,16 +178,54 @@ def test_hemvip_style_sessions_in_one_file(tmp_path):
 
 def test_hemvip_own_session_format(tmp_path):
     # What HEMVIP stores: trials[].responses[] keyed by the stimulus name of the page config
-    # (our blinded id; "at" for HEMVIP's attention check), scores as strings, other page types.
+    # (our blinded id; master's "at" for its attention check), scores as strings, the
+    # questionnaire in 'participant', HEMVIP's Prolific id in 'userId', other page types. The
+    # page ids carry the plan's participant, and the key's pages say which check "at" was.
     key = make_key(1)
-    session = {"userId": "prolific-1", "testId": "unit", "trials": [
-        {"id": "page-01", "type": "video", "responses": [
-            {"stimulus": "n01xxxxxxx", "score": "77", "time": 9000}, {"stimulus": "mp01xxxxxxx", "score": "15"},
-            {"stimulus": "at", "score": "40"}]},
-        {"id": "page-02", "type": "videopc", "responses": [{"stimulus": "n01xxxxxxx", "score": "1"}]}]}
+    key["pages"] = {"P07": [{"id": "page-01", "videos": ["n01xxxxxxx", "mp01xxxxxxx", "at01xxxxxxxx"]}]}
+    session = {"_id": "6b2b", "userId": "prolific-1", "testId": "unit",
+               "participant": {"name": ["age"], "response": ["31"]}, "trials": [
+                   {"id": "P07:page-01", "type": "video", "responses": [
+                       {"stimulus": "n01xxxxxxx", "score": "77", "time": 9000},
+                       {"stimulus": "mp01xxxxxxx", "score": "15"}, {"stimulus": "at", "score": "21"}]},
+                   {"id": "P07:page-02", "type": "videopc", "responses": [{"stimulus": "n01xxxxxxx", "score": "1"}]}]}
     r = ratings.collect([write(tmp_path, "hemvip.json", [session])], key)
-    assert r.participants_kept == ["prolific-1"]
+    assert r.participants_kept == ["P07"] and r.hemvip_users == {"P07": "prolific-1"}
     assert list(zip(r.condition, r.score)) == [("N", 77.0), ("MP", 15.0)]
+    session["trials"][0]["responses"][2]["score"] = "25"  # asked for 21, tolerance 3
+    r = ratings.collect([write(tmp_path, "hemvip.json", [session])], key)
+    assert r.participants_dropped == {"P07": "attention check failed: rated 25, asked for 21 (page P07:page-01)"}
+
+
+def test_hemvip_check_names_of_genea2022_and_genea2023(tmp_path):
+    key = make_key(1)
+    for name, score, dropped in (("at01xxxxxxxx_attn_check_21", "21", False), ("at01xxxxxxxx_attn_check_21", "30", True),
+                                 ("at01xxxxxxxx_att_poor", "22", False), ("at01xxxxxxxx_att_poor", "40", True)):
+        session = {"userId": "u", "testId": "unit", "trials": [{"id": "P01:page-01", "type": "video", "responses": [
+            {"stimulus": "n01xxxxxxx", "score": "60"}, {"stimulus": name, "score": score}]}]}
+        r = ratings.collect([write(tmp_path, "hemvip.json", session)], key)
+        assert (list(r.participants_dropped) == ["P01"]) is dropped, (name, score)
+    # a check name whose score or band is not the key's is no check of this study
+    session["trials"][0]["responses"][1]["stimulus"] = "at01xxxxxxxx_attn_check_50"
+    with pytest.raises(StudyError, match="not in the key"):
+        ratings.collect([write(tmp_path, "hemvip.json", session)], key)
+
+
+def test_hemvip_export_with_sessions_of_other_tests_and_posted_bodies(tmp_path):
+    key = make_key(1)
+    one = {"_id": "a", "userId": "u1", "testId": "unit", "trials": [{"id": "P01:page-01", "type": "video", "responses": [
+        {"stimulus": "n01xxxxxxx", "score": "60"}, {"stimulus": "m01xxxxxxx", "score": "20"}]}]}
+    other = dict(one, _id="b", userId="u2", testId="pilot")
+    r = ratings.collect([write(tmp_path, "output.json", [one, other])], key)
+    assert r.participants_kept == ["P01"] and r.sessions_ignored == 1
+    r = ratings.collect([write(tmp_path, "output.json", [one, other])], key, test_id="pilot")
+    assert r.participants_kept == ["P01"] and r.hemvip_users == {"P01": "u2"} and r.sessions_ignored == 1
+    with pytest.raises(StudyError, match="no sessions of test 'unit' \\(1 of other tests ignored"):
+        ratings.collect([write(tmp_path, "output.json", [other])], key)
+    # DataSender.js posts 'sessionJSON=' + the JSON, not URL-encoded; a saved body is read as it is
+    posted = tmp_path / "save.txt"
+    posted.write_text("sessionJSON=" + json.dumps(one), encoding="utf-8")
+    assert ratings.collect([posted], key).score == [60.0, 20.0]
 
 
 def test_ratings_command_writes_table3_pairwise_tests_and_box_plot(study, tmp_path):

@@ -285,26 +285,17 @@ def test_shards_partition_the_plan(study):
             stimuli.parse_shard(bad)
 
 
-def test_hemvip_configs_use_blinded_ids_and_attention_entries(study):
-    cfg = stimuli.hemvip_config(study, "P03", video_url="https://example.org/v/{id}.mp4")
-    assert cfg["userId"] == "P03" and cfg["pages"][0]["type"] == "generic" and cfg["pages"][-1]["type"] == "finish"
-    video_pages = [p for p in cfg["pages"] if p["type"] == "video"]
-    assert [p["name"] for p in video_pages] == ["Page 1 of 2", "Page 2 of 2"]
-    ats = [s for p in video_pages for s in p["stimuli"] if s[0] == "at"]
-    assert len(ats) == 1
-    vid = ats[0][1].rsplit("/", 1)[1][:-4]
-    assert study.key["stimuli"][vid]["attention_check"]["expected"] == ats[0][2]
-    for p, page in zip(video_pages, study.pages["P03"]):
-        assert [s[1] for s in p["stimuli"]] == [f"https://example.org/v/{v}.mp4" for v in page["videos"]]
-
-
 def test_plan_command_writes_the_study_folder_and_keeps_the_key_apart(tmp_path, model_dir):
     plan = write_plan(tmp_path, plan_text(model_dir))
     out = tmp_path / "study"
-    done = subprocess.run([sys.executable, "-m", "ddcccae_core", "plan", str(plan), "--out", str(out)],
-                          cwd=ROOT, capture_output=True, text=True)
+    ids = stimuli.expand(stimuli.load_plan(plan)).key["stimuli"]
+    links = tmp_path / "links.csv"  # the videos uploaded to Vimeo: HEMVIP configs are written
+    links.write_text("id,url\n" + "".join(f"{v},https://vimeo.com/{900 + i}\n" for i, v in enumerate(ids)))
+    done = subprocess.run([sys.executable, "-m", "ddcccae_core", "plan", str(plan), "--out", str(out),
+                           "--video-urls", str(links)], cwd=ROOT, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert "10 jobs (2 segments × 4 conditions + 2 attention checks)" in done.stdout
+    assert "HEMVIP master configs" in done.stdout
     jobs = stimuli.read_jobs(out / "jobs.json")
     key = json.loads((out / "key.json").read_text())
     assert {j["id"] for j in jobs} == set(key["stimuli"])

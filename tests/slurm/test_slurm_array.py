@@ -30,8 +30,8 @@ from tests.support import ROOT
 
 BATCH = ROOT / "addon" / "batch.py"
 TASKS = 3
-STUDY_FILES = ("jobs.json", "key.json", "key.csv", "rating_page.json", "rating_page.html",
-               "hemvip/P01.json", "hemvip/P02.json")
+# (no hemvip/*.json: HEMVIP configs need the videos' links, `plan --video-urls`)
+STUDY_FILES = ("jobs.json", "key.json", "key.csv", "rating_page.json", "rating_page.html")
 #: No wait in this tier lasts longer (the whole 8-video study takes about 20 s on 2 cores).
 JOB_TIMEOUT_S = 240
 
