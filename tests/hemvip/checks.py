@@ -55,6 +55,7 @@ def check_plan_writes_these_configs(record: Path, tmp: Path) -> None:
     """``plan`` today writes exactly the configs HEMVIP played (same plan, flavour and map)."""
     run = load(record)
     text = EXAMPLE_PLAN.read_text(encoding="utf-8").replace('"../../', f'"{ROOT}/')
+    tmp.mkdir(parents=True, exist_ok=True)
     plan = tmp / "plan.toml"
     plan.write_text(text + f'\n[hemvip]\nflavour = "{run["branch"]}"\n', encoding="utf-8")
     done = subprocess.run([sys.executable, "-m", "ddcccae_core", "plan", str(plan), "--out", str(tmp / "study"),
@@ -147,6 +148,7 @@ def check_ratings_on_the_export(record: Path, tmp: Path) -> None:
     check_ratings_equal_the_browser(record, [record / "output.json"])
     # The command a researcher runs, with sessions of another HEMVIP test in the same export.
     other = dict(export[0], testId="another-test", _id="0" * 24)
+    tmp.mkdir(parents=True, exist_ok=True)
     mixed = tmp / "output.json"
     mixed.write_text(json.dumps(export + [other]))
     done = subprocess.run([sys.executable, "-m", "ddcccae_core", "ratings", str(mixed), "--key",
