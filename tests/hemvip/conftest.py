@@ -14,7 +14,10 @@ LIVE = bool(os.environ.get("HEMVIP_DIR"))
 collect_ignore = [] if LIVE else ["test_hemvip_live.py"]
 
 
-def pytest_report_header(config):
-    if LIVE:
-        return f"hemvip live run: HEMVIP_DIR={os.environ['HEMVIP_DIR']}"
-    return "hemvip live run: off (HEMVIP_DIR is not set); the recorded runs in tests/fixtures/hemvip are tested"
+def pytest_collection_finish(session):
+    # (a header hook would not be called: this conftest is read only once collection starts)
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    if reporter is not None:
+        reporter.write_line(f"hemvip live run: HEMVIP_DIR={os.environ['HEMVIP_DIR']}" if LIVE else
+                            "hemvip live run: off (HEMVIP_DIR is not set); the recorded runs in "
+                            "tests/fixtures/hemvip are tested")
