@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Generate Gestures: speech -> model (-> motion matching) -> retarget -> keys in a new Action.
 
-The operator, the batch command line and the tests all call this module (STYLE.md: thin
+The operator, the batch command line and the tests all call this module (docs/architecture.md: thin
 operators, the work in functions with keyword options and ``report=`` / ``progress=``).
 
 Everything that can fail is checked before the scene is touched (options, armature, bone
@@ -16,7 +16,6 @@ and keyed from the strip's first audible frame (or the start-frame override) on.
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,9 +23,14 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from ..ddcccae_core import bonemap, bvh, limits, matching, runtime, skeleton, vad
-from ..ddcccae_core.errors import AudioError, BoneMapError, GestureError
-from ..ddcccae_core.retarget import model_to_armature, quat_mul, solve
+from ..ddcccae_core.motion import bonemap, bvh, skeleton
+from ..ddcccae_core.common import limits
+from ..ddcccae_core import matching
+from ..ddcccae_core.model import runtime
+from ..ddcccae_core.speech import vad
+from ..ddcccae_core.common.errors import AudioError, BoneMapError, GestureError
+from ..ddcccae_core.motion.retarget import model_to_armature, solve
+from ..ddcccae_core.motion.rotations import quat_mul
 from . import armature as rig_io
 from . import keyframes, library_files, strip_audio
 
@@ -43,8 +47,6 @@ BONE_SETS = {
 
 #: Choices of ``GenerateOptions.keep_previous`` (what keyframes.write_rotation_keys accepts).
 KEEP_PREVIOUS = ("NLA", "FAKE_USER")
-#: Seeds are numpy seeds: unsigned 32-bit.
-MAX_SEED = 2 ** 32 - 1
 
 
 @dataclass(frozen=True)
@@ -65,7 +67,7 @@ class GenerateOptions:
     keep_previous: 'NLA' or 'FAKE_USER'. seed: 0..2**32-1, makes the library search
     deterministic (and seeds stochastic models; the bundled model is deterministic).
     rest: 'matched': rest in pauses of at least ``pause_seconds`` (0.3..10 s; the voice
-    activity of the audio, ``ddcccae_core.vad``); 'model' is the paper's output untouched.
+    activity of the audio, ``ddcccae_core.speech.vad``); 'model' is the paper's output untouched.
     """
 
     amplitude: float = 1.0
@@ -86,13 +88,8 @@ class GenerateOptions:
     def check(self) -> None:
         """GestureError naming the first option of the wrong type or out of range (called
         before anything is read or changed)."""
-        def number(name, lo, hi=None):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise GestureError(f"{name} must be a finite number, got {value!r}")
-            if value < lo or (hi is not None and value > hi):
-                span = f"between {lo:g} and {hi:g}" if hi is not None else f"≥ {lo:g}"
-                raise GestureError(f"{name} must be {span}, got {value:g}")
+        def number(name, lo, hi, *, integer=False):
+            limits.check_number(getattr(self, name), name, lo, hi, integer=integer)
 
         def text(name):
             if not isinstance(getattr(self, name), str):
@@ -100,17 +97,16 @@ class GenerateOptions:
 
         if self.style not in matching.STYLES:
             raise GestureError(f"style must be one of {', '.join(matching.STYLES)}, not {self.style!r}")
-        number("amplitude", 0.0)
+        number("amplitude", limits.AMPLITUDE_MIN, limits.AMPLITUDE_MAX)
         number("variety", 0.0, 1.0)
         number("pause_seconds", limits.PAUSE_SECONDS_MIN, limits.PAUSE_SECONDS_MAX)
         if not isinstance(self.rest, bool):
             raise GestureError(f"rest must be true or false, got {self.rest!r}")
         if self.start_frame is not None:
-            number("start_frame", -1048574, 1048574)  # Blender's frame range (MINAFRAME/MAXFRAME)
+            number("start_frame", limits.START_FRAME_MIN, limits.START_FRAME_MAX)
         if not isinstance(self.smoothing, bool):
             raise GestureError(f"smoothing must be true or false, got {self.smoothing!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:
-            raise GestureError(f"seed must be an integer from 0 to {MAX_SEED}, got {self.seed!r}")
+        number("seed", 0, limits.SEED_MAX, integer=True)
         if self.bones not in BONE_SETS:
             raise GestureError(f"bones must be one of {', '.join(BONE_SETS)}, not {self.bones!r}")
         if self.keep_previous not in KEEP_PREVIOUS:
@@ -379,8 +375,14 @@ def generate_gestures(context, *, armature, strip=None, audio_path=None, options
     :class:`GestureJob` (``.action``: the new Action; ``.positions()``: the 20 fps motion).
     Raises GestureError subclasses with a message for the user; the scene is then unchanged.
     """
-    job = GestureJob(context, armature=armature, strip=strip, audio_path=audio_path,
-                     options=options, report=report)
+    return run_job(GestureJob(context, armature=armature, strip=strip, audio_path=audio_path,
+                              options=options, report=report), progress)
+
+
+def run_job(job, progress=None):
+    """Step a job (``step() -> bool``, ``progress``, ``finish()``: a :class:`GestureJob` or a
+    scene's) to its end synchronously, calling ``progress(fraction)`` after every step and
+    with 1.0 at the end; returns the finished job."""
     while not job.step():
         if progress is not None:
             progress(job.progress)

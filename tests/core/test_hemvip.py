@@ -1,4 +1,4 @@
-"""HEMVIP configurations per flavour, the video link map and its template (ddcccae_core.hemvip).
+"""HEMVIP configurations per flavour, the video link map and its template (ddcccae_core.study.hemvip).
 
 What HEMVIP's own code does with these files is the hemvip tier's (tests/hemvip)."""
 
@@ -10,8 +10,9 @@ from types import SimpleNamespace
 
 import pytest
 
-from ddcccae_core import hemvip, stimuli
-from ddcccae_core.errors import StudyError
+from ddcccae_core import study as stimuli
+from ddcccae_core.study import hemvip
+from ddcccae_core.common.errors import StudyError
 from tests.core.bad_input_cases import plan_toml
 from tests.support import ROOT
 

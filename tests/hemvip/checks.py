@@ -16,7 +16,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from ddcccae_core import hemvip, ratings
+from ddcccae_core.research import ratings
+from ddcccae_core.study import hemvip
 from tests.support import ROOT
 
 EXAMPLE_PLAN = ROOT / "presets" / "stimuli" / "example.toml"
