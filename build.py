@@ -18,6 +18,8 @@ Test tiers:
                 sequence_editor.sequences, and unlike the 4.2 wheel it has audio support)
     slurm       tests/slurm on .venv: a one-node SLURM cluster on localhost (slurmctld + slurmd,
                 Debian's slurm-wlm) renders a study as an array job, a task is cancelled and resumed
+    hemvip      tests/hemvip on .venv: HEMVIP's recorded runs (tests/fixtures/hemvip) against the
+                configs and `ratings`; with HEMVIP_DIR set, HEMVIP's own code runs live as well
 
 ``test`` takes ``--tier NAME`` (repeatable) and passes anything after ``--`` to pytest.
 """
@@ -61,6 +63,7 @@ TIERS = {
     "bpy-4.2": (".venv-bpy42", ["tests/blender"]),
     "bpy-4.5": (".venv-bpy45", ["tests/blender"]),
     "slurm": (".venv", ["tests/slurm"]),
+    "hemvip": (".venv", ["tests/hemvip"]),
 }
 
 
@@ -237,8 +240,8 @@ def cmd_demo(args=None) -> int:
     DIR/demo.blend, a preview DIR/demo.mp4, the motion as DIR/demo.bvh and a contact sheet
     of the preview (one frame a second) as DIR/contact_sheet.png; DIR is ``--out``
     (default demo/). The character's FBX file is only read."""
-    from ddcccae_core.errors import GestureError  # standard library only, like this file
-    from ddcccae_core.limits import DEFAULT_QUALITY, check_quality
+    from ddcccae_core.common.errors import GestureError  # standard library only, like this file
+    from ddcccae_core.common.limits import DEFAULT_QUALITY, check_quality
 
     try:  # checked before the folder is made; batch.py checks it again
         quality = check_quality(getattr(args, "quality", None) or DEFAULT_QUALITY)
@@ -277,7 +280,7 @@ def cmd_demo(args=None) -> int:
     sheet = out / ("dialogue_contact_sheet.png" if dialogue else "contact_sheet.png")
     status = subprocess.run(
         [str(venv_python(".venv")), "-c",
-         "import sys; from ddcccae_core.video import contact_sheet; contact_sheet(sys.argv[1], sys.argv[2])",
+         "import sys; from ddcccae_core.study.video import contact_sheet; contact_sheet(sys.argv[1], sys.argv[2])",
          str(out / f"{stem}.mp4"), str(sheet)], cwd=ROOT).returncode
     if status == 0 and dialogue:
         log(f"demo: open {out / 'dialogue.blend'} in Blender; watch {out / 'dialogue.mp4'}; "

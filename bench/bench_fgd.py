@@ -26,7 +26,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ddcccae_core import audio, beats, dataset, fgd, metrics, scoring, skeleton  # noqa: E402
+from ddcccae_core.motion import skeleton  # noqa: E402
+from ddcccae_core.research import beats, dataset, fgd, metrics  # noqa: E402
+from ddcccae_core.speech import audio  # noqa: E402
 
 BEAT = ROOT / "tests" / "fixtures" / "beat_scott"
 TRAIN_TARGET_S, SCORE_TARGET_S = 60.0, 10.0

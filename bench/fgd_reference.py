@@ -27,7 +27,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ddcccae_core import dataset, evaluate, fgd, matching, runtime, skeleton  # noqa: E402
+from ddcccae_core import matching  # noqa: E402
+from ddcccae_core.model import runtime  # noqa: E402
+from ddcccae_core.motion import skeleton  # noqa: E402
+from ddcccae_core.research import dataset, evaluate, fgd  # noqa: E402
 
 BEAT = ROOT / "tests" / "fixtures" / "beat_scott"
 SIZES_S = (5, 10, 15, 20, 25)

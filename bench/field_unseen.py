@@ -22,7 +22,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ddcccae_core import audio, beats, dataset, evaluate, fgd, matching, runtime, scoring, vad  # noqa: E402
+from ddcccae_core import matching  # noqa: E402
+from ddcccae_core.model import runtime  # noqa: E402
+from ddcccae_core.research import beats, dataset, evaluate, fgd, scoring  # noqa: E402
+from ddcccae_core.speech import audio, vad  # noqa: E402
 
 BEAT = ROOT / "tests" / "fixtures" / "beat_scott"
 SPEECH = ROOT / "tests" / "fixtures" / "speech"

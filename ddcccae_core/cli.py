@@ -11,8 +11,13 @@
                                                   positions (T, 45, 3) at 20 fps, or a Trinity-skeleton BVH
     evaluate --model DIR [--model DIR ...] --data DIR [--out DIR]
                                                   the paper's Table 2, GENEA metrics, Table 1's embedding rows
-    plan PLAN.toml --out DIR                      a perceptual study: jobs.json, key.json/csv, HEMVIP configs, rating page
-    ratings RESULTS.json... --out DIR [--key KEY] Table 3 (median/mean with 0.01 CIs), pairwise Wilcoxon tests, box plot
+    plan PLAN.toml --out DIR [--video-urls MAP.csv]
+                                                  a perceptual study: jobs.json, key.json/csv, rating page, and
+                                                  HEMVIP configs once the videos have links (MAP.csv: id,file,url)
+    video-map STUDY --out MAP.csv                 the link map's template (id,file,url) for the rendered videos
+    ratings RESULTS.json... --out DIR [--key KEY] [--test-id NAME]
+                                                  Table 3 (median/mean with 0.01 CIs), pairwise Wilcoxon tests, box
+                                                  plot; from rating-page files, HEMVIP sessions or HEMVIP's export
     library build BVH_OR_DIR... --out LIB.npz [--mirror] [--joint-map NAME] [--licence TEXT] [--idle BVH] [--derive-idle] [--speech]
                                                   a motion library (20 fps model space) for matched generation
     library info [LIB.npz]                        a library's frames, clips, joints and sources (default: bundled)
@@ -35,23 +40,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import limits
-from .errors import GestureError
-from .files import check_output_dir, check_output_path, write_npy
-
-
-class Parser(argparse.ArgumentParser):
-    """argparse with the project's contract: a usage mistake is one ``error:`` line, exit 2
-    (the default prints the whole usage text first). A negative number is a value
-    (``--amplitude -1e30`` is then refused by its range, not read as an option)."""
-
-    def __init__(self, *args, **kw):
-        super().__init__(*args, **kw)
-        self._negative_number_matcher = limits.NEGATIVE_NUMBER
-
-    def error(self, message: str):
-        command = self.prog.removeprefix("python -m ddcccae_core").strip()
-        self.exit(2, f"error: {command + ': ' if command else ''}{message} (see --help)\n")
+from .common import limits
+from .common.cli_parser import Parser, UsageError
+from .common.errors import GestureError
+from .common.files import check_output_dir, check_output_path, write_npy
 
 
 def _output(path: str, *inputs, suffixes=(".npy",)) -> Path:
@@ -65,7 +57,7 @@ def _save_npy(path: str, array: np.ndarray) -> None:
 
 
 def cmd_features(args) -> int:
-    from . import audio, features
+    from .speech import audio, features
 
     _output(args.output, args.audio)
     samples, sr = audio.load_audio(args.audio)
@@ -78,7 +70,7 @@ def cmd_features(args) -> int:
 
 
 def cmd_positions(args) -> int:
-    from . import bvh
+    from .motion import bvh
 
     _output(args.output, args.motion)
     motion = bvh.read_bvh(args.motion)
@@ -87,11 +79,12 @@ def cmd_positions(args) -> int:
 
 
 def cmd_analyse(args) -> int:
-    from . import analysis
+    from .research import analysis
 
     extra = []
     if args.model:
-        from . import evaluate, runtime
+        from .research import evaluate
+        from .model import runtime
 
         for folder in args.model:
             extra += evaluate.analysis_streams(runtime.load_model(folder))
@@ -101,7 +94,7 @@ def cmd_analyse(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from . import train
+    from .research import train
 
     ckpt = train.train(args.config, args.data, args.out, system=args.system, resume=not args.restart,
                        progress=not args.quiet)
@@ -110,7 +103,7 @@ def cmd_train(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from . import export
+    from .research import export
 
     check_output_dir(args.out)  # before the metrics, the card and the checkpoint are read
     metrics = None
@@ -126,7 +119,7 @@ def cmd_export(args) -> int:
                                f"evaluation.json), got {type(metrics).__name__}")
     card = None
     if args.card:
-        from .train import load_card
+        from .research.train import load_card
 
         card = load_card(args.card)
     out = export.export_model(args.checkpoint, args.out, metrics=metrics, card=card)
@@ -135,7 +128,10 @@ def cmd_export(args) -> int:
 
 
 def cmd_generate(args) -> int:
-    from . import audio, files, matching, runtime
+    from .speech import audio
+    from .common import files
+    from . import matching
+    from .model import runtime
 
     # every option and the output path are checked before anything is loaded or computed
     if args.style not in matching.STYLES:
@@ -144,7 +140,7 @@ def cmd_generate(args) -> int:
     model = runtime.load_model(args.model)
     lib = None
     if args.style == "matched":
-        from . import library
+        from .matching import library
 
         lib = library.load(args.library)  # None: the bundled library; LibraryError names the file
     samples, sr = audio.load_audio(args.audio)
@@ -152,7 +148,7 @@ def cmd_generate(args) -> int:
                                     pause_seconds=args.pause_seconds, speech_weight=args.speech_weight)
     positions = matching.generate(model, samples, sr, style=args.style, library=lib, options=options)
     if out.suffix.lower() == ".bvh":
-        from .bvh_export import write_positions_bvh
+        from .motion.bvh_export import write_positions_bvh
 
         write_positions_bvh(out, positions, fps=runtime.FPS)  # atomic (bvh.write_bvh)
         print(f"wrote {out} ({len(positions)} frames at 20 fps, Trinity skeleton, style {args.style})")
@@ -163,9 +159,9 @@ def cmd_generate(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from . import evaluate
+    from .research import evaluate
 
-    from . import fgd, scoring
+    from .research import fgd, scoring
 
     settings = fgd.Settings(window=args.fgd_window, epochs=args.fgd_epochs).check()
     evaluate.run_evaluate([Path(m) for m in args.model or []], Path(args.data),
@@ -177,28 +173,40 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_plan(args) -> int:
-    from . import stimuli
+    from . import study
 
-    stimuli.write_study(args.plan, args.out, video_url=args.video_url)
+    study.write_study(args.plan, args.out, video_url=args.video_url,
+                      video_urls=Path(args.video_urls) if args.video_urls else None)
+    return 0
+
+
+def cmd_video_map(args) -> int:
+    from . import study
+    from .study import hemvip
+
+    folder = Path(args.study)
+    jobs = study.read_jobs(folder / "jobs.json")
+    out = check_output_path(Path(args.out), what="--out", suffixes=(".csv",), inputs=[folder / "jobs.json"])
+    hemvip.write_map_template(jobs, folder, out)
     return 0
 
 
 def cmd_ratings(args) -> int:
-    from . import ratings
+    from .research import ratings
 
     key = Path(args.key) if args.key else Path(args.results[0]).parent / "key.json"
     ratings.run_ratings(args.results, key_path=key, out=Path(args.out), alpha=args.alpha,
-                        alpha_pairwise=args.alpha_pairwise)
+                        alpha_pairwise=args.alpha_pairwise, test_id=args.test_id)
     return 0
 
 
 def cmd_library(args) -> int:
-    from . import library
+    from .matching import library
 
     if args.action == "info":
         print(library.describe(library.load(args.library)))
         return 0
-    from .files import check_output_path
+    from .common.files import check_output_path
 
     files = library.find_sources(args.sources)
     out = check_output_path(args.out, what="--out", suffixes=(".npz",), inputs=files)
@@ -262,7 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--library", help="motion library .npz for --style matched (default: the bundled BEAT library)")
     p.add_argument("--variety", default=0.5, type=limits.option("--variety", 0.0, 1.0),
                    help="0..1: 0 favours long continuous clips, 1 frequent cuts (default 0.5)")
-    p.add_argument("--seed", default=0, type=limits.option("--seed", 0, 2**32 - 1, integer=True), help="0..4294967295: the same seed gives the same motion (default 0)")
+    p.add_argument("--seed", default=0, type=limits.option("--seed", 0, limits.SEED_MAX, integer=True), help="0..4294967295: the same seed gives the same motion (default 0)")
     p.add_argument("--no-rest", action="store_true",
                    help="keep gesturing through pauses (default: rest in pauses, --style matched)")
     p.add_argument("--pause-seconds", default=0.7,
@@ -304,12 +312,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("plan", help="study plan (TOML), e.g. presets/stimuli/example.toml")
     p.add_argument("--out", required=True, help="study folder (jobs.json, key.json, key.csv, hemvip/, rating_page.html)")
     p.add_argument("--video-url", default="videos/{id}.mp4",
-                   help="video location in the pages, formatted with {id} (default videos/{id}.mp4)")
+                   help="video location in the rating page, formatted with {id} (default videos/{id}.mp4)")
+    p.add_argument("--video-urls", metavar="MAP.csv",
+                   help="stimulus id -> Vimeo link (CSV id,file,url; default: the plan's [hemvip] video_urls): "
+                        "the HEMVIP configs are written with these links")
     p.set_defaults(func=cmd_plan)
+
+    p = sub.add_parser("video-map", help="the template of a study's video link map (id,file,url) for its rendered videos")
+    p.add_argument("study", help="study folder (jobs.json and the videos/ that batch.py stimuli rendered)")
+    p.add_argument("--out", required=True, help="the map to write (.csv); fill in its url column after uploading")
+    p.set_defaults(func=cmd_video_map)
 
     p = sub.add_parser("ratings", help="analyse ratings: Table 3, pairwise Wilcoxon tests, box plot")
     p.add_argument("results", nargs="+", help="results JSON from the rating page or HEMVIP-style sessions")
     p.add_argument("--key", help="the study's key.json (default: key.json beside the first results file)")
+    p.add_argument("--test-id", help="HEMVIP's test (its folder under configs/): sessions of other tests in an "
+                                     "export are ignored and counted (default: the study's name)")
     p.add_argument("--out", required=True, help="folder for table.md, table.csv, pairwise.md/.csv, boxplot.png")
     p.add_argument("--alpha", type=limits.option("--alpha", limits.ALPHA_MIN, limits.ALPHA_MAX), default=0.01,
                    help="confidence level of the CIs (default 0.01)")
@@ -360,6 +378,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)  # option types raise RangeError (a GestureError)
         return args.func(args)
+    except UsageError as err:  # argparse's mistakes: the sub-command, its message, where to look
+        command = err.prog.removeprefix("python -m ddcccae_core").strip()
+        print(f"error: {command + ': ' if command else ''}{err.message} (see --help)", file=sys.stderr)
     except GestureError as err:
         print(f"error: {_one_line(err)}", file=sys.stderr)
     except OSError as err:  # a file the checks could not foresee (vanished, I/O error, disk full)

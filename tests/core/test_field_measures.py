@@ -12,8 +12,11 @@ import numpy as np
 import pytest
 from scipy import linalg
 
-from ddcccae_core import audio, beats, bvh, cli, dataset, fgd, scoring
-from ddcccae_core.errors import FeatureError
+from ddcccae_core import cli
+from ddcccae_core.common.errors import FeatureError
+from ddcccae_core.motion import bvh
+from ddcccae_core.research import beats, dataset, fgd, scoring
+from ddcccae_core.speech import audio
 from tests.support import FIXTURES, ROOT
 
 BEAT = FIXTURES / "beat_scott"
@@ -284,7 +287,7 @@ def test_report_opens_offline_with_every_image_and_the_csv_numbers(evaluated, tm
 
 
 def test_evaluate_with_the_bundled_model_scores_every_row_and_kind(tmp_path, encoder_dir, reference):
-    from ddcccae_core import evaluate
+    from ddcccae_core.research import evaluate
 
     out = tmp_path / "eval"
     summary = evaluate.run_evaluate([ROOT / "ddcccae_core" / "models" / "default"], BEAT, out, progress=False,

@@ -15,30 +15,26 @@ Every wait has a timeout; the cluster's daemons go at the end of the session.
 from __future__ import annotations
 
 import datetime as dt
-import os
 import re
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
-from ddcccae_core import stimuli
+from ddcccae_core import study as stimuli
 from tests.slurm.plan import PLAN
-from tests.support import ROOT
+from tests.support import batch
 
-BATCH = ROOT / "addon" / "batch.py"
 TASKS = 3
-STUDY_FILES = ("jobs.json", "key.json", "key.csv", "rating_page.json", "rating_page.html",
-               "hemvip/P01.json", "hemvip/P02.json")
+# (no hemvip/*.json: HEMVIP configs need the videos' links, `plan --video-urls`)
+STUDY_FILES = ("jobs.json", "key.json", "key.csv", "rating_page.json", "rating_page.html")
 #: No wait in this tier lasts longer (the whole 8-video study takes about 20 s on 2 cores).
 JOB_TIMEOUT_S = 240
 
 
 def _batch(cluster, *args, timeout=JOB_TIMEOUT_S):
-    return subprocess.run([sys.executable, str(BATCH), *map(str, args)], capture_output=True, text=True,
-                          env=cluster.env, timeout=timeout)
+    return batch(*args, env=cluster.env, timeout=timeout)
 
 
 def _submit(cluster, plan, out) -> tuple[str, float]:
