@@ -160,10 +160,13 @@ def expand(plan: Plan) -> Study:
                 stimuli[vid]["leakage"] = stimuli[base["id"]]["leakage"]
             pool.append((si, vid))
 
+    pages = _pages(plan, ids_by_segment, pool)
+    # The pages are in the key too: a HEMVIP session names a master attention check only "at",
+    # and its page id (hemvip.page_id) with these pages tells which check it was.
     key = {"format": KEY_FORMAT, "version": FORMAT_VERSION, "study": plan.name,
            "conditions": [c.name for c in plan.conditions], "stimuli": stimuli,
-           "leakage_warnings": warnings}
-    return Study(plan=plan, jobs=jobs, key=key, pages=_pages(plan, ids_by_segment, pool), warnings=warnings)
+           "leakage_warnings": warnings, "pages": pages}
+    return Study(plan=plan, jobs=jobs, key=key, pages=pages, warnings=warnings)
 
 
 def plan_jobs(plan: Plan) -> list[dict]:

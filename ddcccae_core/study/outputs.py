@@ -12,38 +12,16 @@ from pathlib import Path
 
 from ..common.errors import StudyError
 from ..common.files import check_output_dir, check_output_path, write_text
-from . import rating_page
+from . import hemvip, rating_page
 from .expand import Study, expand
 from .jobs import read_jobs
-from .plan import FORMAT_VERSION, HEMVIP_MAX_VIDEOS, JOBS_FORMAT, load_plan
+from .plan import FORMAT_VERSION, JOBS_FORMAT, load_plan
 
 
-def hemvip_config(study: Study, participant: str, *, video_url: str = "videos/{id}.mp4") -> dict:
-    """One participant's HEMVIP test configuration (``configs/<test>/<participant>.json``).
-
-    Video pages list ``[id, url]`` per stimulus; attention checks are ``["at", url,
-    expected_score]`` as HEMVIP's attention-check pages expect. ``video_url`` is formatted
-    with ``id`` (e.g. a CDN prefix). HEMVIP shows at most 8 videos per page.
-    """
-    plan, pages = study.plan, study.pages[participant]
-    out_pages = [{"type": "generic", "id": "instructions", "name": f"{plan.name}: instructions",
-                  "content": plan.instructions}]
-    for i, page in enumerate(pages, 1):
-        if len(page["videos"]) > HEMVIP_MAX_VIDEOS:
-            raise StudyError(f"{plan.source}: {len(page['videos'])} videos on a page; HEMVIP shows at "
-                             f"most {HEMVIP_MAX_VIDEOS}")
-        stimuli = []
-        for vid in page["videos"]:
-            check = study.key["stimuli"][vid]["attention_check"]
-            url = video_url.format(id=vid)
-            stimuli.append(["at", url, check["expected"]] if check else [vid, url])
-        out_pages.append({"type": "video", "id": page["id"], "name": f"Page {i} of {len(pages)}",
-                          "content": "Rate the videos shown below", "question": plan.question,
-                          "stimuli": stimuli})
-    out_pages.append({"type": "finish", "name": "Thank you", "content": "Thank you for your participation!",
-                      "showResults": False, "writeResults": True})
-    return {"testname": plan.name, "testId": plan.name, "userId": participant, "stopOnErrors": True,
-            "remoteService": "/save", "pages": out_pages}
+def hemvip_config(study: Study, participant: str, urls: dict, settings: hemvip.Settings | None = None) -> dict:
+    """One participant's HEMVIP test configuration: :func:`hemvip.config` (``urls``: id -> Vimeo
+    link; ``settings``: the plan's ``[hemvip]`` table unless given)."""
+    return hemvip.config(study, participant, urls, settings or study.plan.hemvip)
 
 
 def check_video_url(video_url: str) -> None:
@@ -75,13 +53,15 @@ def _write_json(path: Path, data) -> None:
     write_text(path, json.dumps(data, indent=2, ensure_ascii=False) + "\n")
 
 
-def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", report=print, warn=None,
-                before_writing=None) -> Study:
+def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", video_urls=None, report=print,
+                warn=None, before_writing=None) -> Study:
     """``python -m ddcccae_core plan``: write a study's files into ``out_dir``.
 
     ``jobs.json`` (render list), ``key.json`` + ``key.csv`` (keep these from participants),
     ``hemvip/<participant>.json`` and ``rating_page.html`` (offline page; the renderer puts the
     videos in ``videos/`` beside it). Participants get only ``rating_page.html`` + ``videos/``.
+    The HEMVIP configs are written once the videos have links: ``video_urls`` (a CSV map, see
+    :func:`hemvip.read_video_map`; default the plan's ``[hemvip] video_urls``).
     warn(line): each leakage warning (default: printed to stderr), before anything is written.
     before_writing(): called once the study is planned and its paths checked, before the first
     file is written; what it raises stops the run with nothing written (batch.py's import check).
@@ -93,6 +73,11 @@ def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", repor
         (warn or _stderr)(line)
     out = check_output_dir(out_dir)
     check_output_dir(out / "hemvip", what="--out")
+    map_path = video_urls or plan.hemvip.video_urls
+    seen = [v for pages in study.pages.values() for page in pages for v in page["videos"]]
+    urls = hemvip.read_video_map(map_path, study.key["stimuli"], flavour=plan.hemvip.flavour,
+                                 required=seen) if map_path else None
+    configs = {pid: hemvip_config(study, pid, urls) for pid in study.pages} if urls else {}
     for name in ("jobs.json", "key.json", "key.csv", "rating_page.json", "rating_page.html"):
         check_output_path(out / name, what="--out", inputs=[plan_path], create_parent=True)
     check_same_quality(out, plan.render["quality"])
@@ -101,9 +86,9 @@ def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", repor
     _write_json(out / "jobs.json", {"format": JOBS_FORMAT, "version": FORMAT_VERSION, "study": plan.name,
                                     "jobs": study.jobs})
     _write_json(out / "key.json", study.key)
+    for pid, cfg in configs.items():
+        _write_json(out / "hemvip" / f"{pid}.json", cfg)
     write_text(out / "key.csv", key_csv(study.key))
-    for pid in study.pages:
-        _write_json(out / "hemvip" / f"{pid}.json", hemvip_config(study, pid, video_url=video_url))
     page_config = rating_page.page_config(plan.name, question=plan.question, instructions=plan.instructions,
                                           with_audio=plan.with_audio, pages=study.pages, video_url=video_url)
     _write_json(out / "rating_page.json", page_config)
@@ -112,6 +97,8 @@ def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", repor
     n_excl = sum(1 for j in study.jobs if j["motion"].get("exclude") and j["overlay"] is None)
     report(f"wrote {out}: {len(study.jobs)} jobs ({len(plan.segments)} segments × {len(plan.conditions)} "
            f"conditions + {n_att} attention checks), key, {len(study.pages)} participant pages, rating_page.html"
+           + (f", HEMVIP {plan.hemvip.flavour} configs" if configs else
+              "; no HEMVIP configs until the videos have links (--video-urls MAP.csv, docs/stimuli.md)")
            + (f"; {n_excl} matched stimuli search their library without the segment's own capture "
               "(key: leakage)" if n_excl else ""))
     return study

@@ -17,7 +17,7 @@ from ..common.errors import GestureError, RangeError, StudyError
 from ..common.files import read_toml
 from ..matching import DEFAULT_STYLE, STYLES  # a model condition's style; the product's default
 from ..motion import rig_files
-from . import rating_page
+from . import hemvip, rating_page
 from .ids import _segment_text
 
 
@@ -40,7 +40,7 @@ ENGINES = ("WORKBENCH", "EEVEE", "CYCLES")
 LABELS = rating_page.LABELS  # the rating scale's bands, shown by the page
 
 
-HEMVIP_MAX_VIDEOS = 8  # HEMVIP's video page refuses more stimuli than this
+HEMVIP_MAX_VIDEOS = hemvip.MAX_VIDEOS  # HEMVIP's video page refuses more stimuli than this
 
 
 #: The fields of one job in ``jobs.json`` (the renderer's contract), for docs and tests.
@@ -75,7 +75,7 @@ MOTION_KINDS = {
 }
 
 
-_PLAN_KEYS = {"study", "render", "segments", "conditions", "participants", "attention"}
+_PLAN_KEYS = {"study", "render", "segments", "conditions", "participants", "attention", "hemvip"}
 
 
 _STUDY_KEYS = {"name", "seed", "with_audio", "question", "instructions"}
@@ -162,6 +162,7 @@ class Plan:
     attention_pool: int = 0  # 0: one per segment
     attention_tolerance: float = 3.0
     attention_text: str = DEFAULT_ATTENTION_TEXT
+    hemvip: hemvip.Settings = field(default_factory=hemvip.Settings)  # the [hemvip] table
     source: str = "<plan>"
     durations: dict = field(default_factory=dict)  # path -> seconds, measured once
     cache: dict = field(default_factory=dict, repr=False, compare=False)  # natural motion, libraries: read once
@@ -296,6 +297,7 @@ def parse_plan(data: dict, *, base: Path, source: str = "<plan>") -> Plan:
         raise _fail(source, "[participants]", f"prefix must be up to 32 letters, digits, '_' or '-', "
                                               f"got {plan.participant_prefix!r}")
 
+    plan.hemvip = hemvip.parse_settings(data.get("hemvip", {}), base=base, source=source)
     att = _table(data.get("attention", {}), source, "[attention]", _ATTENTION_KEYS)
     plan.attention_per_participant = _integer(att, "per_participant", source, "[attention]", 1, 0)
     plan.attention_pool = _integer(att, "pool", source, "[attention]", 0, 0, limits.MAX_ATTENTION_POOL)

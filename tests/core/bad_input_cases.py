@@ -366,6 +366,52 @@ case("evaluate/out-in-proc", "evaluate --model {model} --data {fx}/beat_scott --
 case("evaluate/model-speech-list", "evaluate --model {d}/model --data {fx}/beat_scott --quiet",
      lambda d: model_copy(d, edit=lambda m: m.update(speech=[])))
 
+
+def _npy(array: np.ndarray) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    np.save(buf, array)
+    return buf.getvalue()
+
+
+def _short_bvh(d: Path, name: str, frames: int) -> None:
+    """The BEAT take's BVH cut to its first ``frames`` frames (15 fps)."""
+    text = SCOTT_BVH.read_text()
+    head, motion = text.split("MOTION", 1)
+    lines = motion.strip().splitlines()
+    write(d, name, head + "MOTION\n" + f"Frames: {frames}\n" + lines[1] + "\n" + "\n".join(lines[2:2 + frames]) + "\n")
+
+
+def _short_corpus(d: Path) -> None:
+    """A corpus of one 4 s take: too short to split off 25 s of validation."""
+    import soundfile
+
+    x, sr = soundfile.read(str(SCOTT_WAV), dtype="float32")
+    (d / "corpus").mkdir()
+    soundfile.write(str(d / "corpus" / "take.wav"), x[:4 * sr], sr)
+    _short_bvh(d, "corpus/take.bvh", 60)
+
+
+GEN = "evaluate --motion {d}/gen --data {fx}/beat_scott --quiet"
+case("evaluate/motion-no-files", GEN, lambda d: write(d, "gen/readme.txt", b"no motion here\n"))
+case("evaluate/motion-missing", GEN)
+case("evaluate/motion-other-skeleton", GEN,
+     lambda d: write(d, "gen/2_scott_0_1_1.bvh", (FIXTURES / "pymo" / "AV_8Walk_Meredith_HVHA_Rep1.bvh").read_bytes()))
+case("evaluate/motion-shorter-than-a-window", GEN, lambda d: _short_bvh(d, "gen/2_scott_0_1_1.bvh", 10))
+case("evaluate/motion-length-fits-nothing", GEN, lambda d: _short_bvh(d, "gen/2_scott_0_1_1.bvh", 200))
+case("evaluate/motion-nan", GEN,
+     lambda d: write(d, "gen/x.npy", _npy(np.full((100, 45, 3), np.nan, np.float32))))
+case("evaluate/motion-npy-44-joints", GEN, lambda d: write(d, "gen/x.npy", _npy(np.zeros((100, 44, 3), np.float32))))
+case("evaluate/corpus-without-validation-part", "evaluate --motion {d}/gen --data {d}/corpus --quiet",
+     lambda d: (_short_corpus(d), write(d, "gen/take.npy", _npy(np.zeros((80, 45, 3), np.float32)))))
+case("evaluate/measures-unknown", "evaluate --model {model} --data {fx}/beat_scott --measures fgd,beats --quiet")
+case("evaluate/fgd-window-odd", "evaluate --model {model} --data {fx}/beat_scott --fgd-window 31 --quiet")
+case("evaluate/fgd-seeds-0", "evaluate --model {model} --data {fx}/beat_scott --fgd-seeds 0 --quiet")
+case("evaluate/no-model-no-motion", "evaluate --data {fx}/beat_scott --quiet")
+case("evaluate/fgd-encoders-is-a-file", "evaluate --model {model} --data {fx}/beat_scott --fgd-encoders {d}/enc --quiet",
+     lambda d: write(d, "enc", SENTINEL))
+
 # --- train ------------------------------------------------------------------------------------
 case("train/config-missing", "train --config {d}/none.toml --data {fx}/beat_scott --out {d}/run --quiet")
 case("train/config-is-a-directory", "train --config {d}/cfg --data {fx}/beat_scott --out {d}/run --quiet",
@@ -488,6 +534,49 @@ def _segment_only_library(d: Path) -> None:
 
 case("plan/library-empty-after-exclusion", "plan {d}/p.toml --out {d}/study", _segment_only_library)
 
+def _video_map(rows=None, *, hemvip: str = ""):
+    """A plan (with ``hemvip`` as its [hemvip] table) and a link map: one Vimeo link for each
+    of its stimuli, then ``rows(ids)`` edits the rows ``[[id, file, url], ...]``."""
+    def setup(d: Path):
+        from ddcccae_core import study as stimuli
+
+        plan = write(d, "p.toml", plan_toml())
+        ids = list(stimuli.expand(stimuli.load_plan(plan)).key["stimuli"])  # the same with any [hemvip]
+        if hemvip:
+            write(d, "p.toml", plan_toml() + f"\n[hemvip]\n{hemvip}\n")
+        table = [[v, f"videos/{v}.mp4", f"https://vimeo.com/{900000000 + i}"] for i, v in enumerate(ids)]
+        if rows is not None:
+            table = rows(table)
+        write(d, "map.csv", "id,file,url\n" + "".join(",".join(r) + "\n" for r in table))
+    return setup
+
+
+_PM = "plan {d}/p.toml --out {d}/study --video-urls {d}/map.csv"
+case("plan/video-urls-unknown-id", _PM, _video_map(lambda t: t + [["zzzzzzzzzzzz", "videos/z.mp4", "https://vimeo.com/1"]]))
+case("plan/video-urls-duplicate-id", _PM, _video_map(lambda t: t + [t[0]]))
+case("plan/video-urls-missing-id", _PM, _video_map(lambda t: t[1:]))
+case("plan/video-urls-empty-url", _PM, _video_map(lambda t: [t[0][:2] + [""]] + t[1:]))
+case("plan/video-urls-not-http", _PM, _video_map(lambda t: [t[0][:2] + ["ftp://vimeo.com/1"]] + t[1:]))
+case("plan/video-urls-not-vimeo", _PM, _video_map(lambda t: [t[0][:2] + ["https://cdn.example.org/v.mp4"]] + t[1:]))
+case("plan/video-urls-no-url-column", _PM, lambda d: (write(d, "p.toml", plan_toml()), write(d, "map.csv", "id,file\n")))
+case("plan/video-urls-missing", _PM, lambda d: write(d, "p.toml", plan_toml()))
+case("plan/video-urls-binary", _PM, lambda d: (write(d, "p.toml", plan_toml()), write(d, "map.csv", b"\xff\xfe\x00" * 40)))
+case("plan/hemvip-flavour-unknown", _PM, _video_map(hemvip='flavour = "genea2024"'))
+case("plan/hemvip-flavour-a-number", _PM, _video_map(hemvip="flavour = 2023"))
+case("plan/hemvip-base-url-not-http", _PM, _video_map(hemvip='base_url = "study.example.org"'))
+case("plan/hemvip-unknown-key", _PM, _video_map(hemvip='flavor = "master"'))
+case("plan/hemvip-video-urls-missing", "plan {d}/p.toml --out {d}/study",
+     _video_map(hemvip='video_urls = "none.csv"'))
+case("video-map/study-missing", "video-map {d}/study --out {d}/map.csv")
+case("video-map/nothing-rendered", "video-map {d}/study --out {d}/map.csv",
+     lambda d: write(d, "study/jobs.json", {"format": "ddcccae-stimulus-jobs", "version": 1, "study": "t",
+                                            "jobs": [{"id": "aaaa", "output": "videos/aaaa.mp4"}]}))
+case("video-map/out-not-csv", "video-map {d}/study --out {d}/map.txt",
+     lambda d: (write(d, "study/jobs.json", {"format": "ddcccae-stimulus-jobs", "version": 1, "study": "t",
+                                             "jobs": [{"id": "aaaa", "output": "videos/aaaa.mp4"}]}),
+                write(d, "study/videos/aaaa.mp4", b"\0")))
+
+
 # --- ratings ----------------------------------------------------------------------------------
 def _ratings(results=None, key=None, *, extra=None):
     def setup(d: Path):
@@ -524,6 +613,28 @@ case("ratings/score-huge", _R, _ratings(results_json([{"video": "aaaa", "score":
 case("ratings/key-a-folder", "ratings {d}/r.json --key {d}/k --out {d}/table",
      _ratings(extra=lambda d: (d / "k").mkdir()))
 case("ratings/alpha-nan", _R + " --alpha nan", _ratings())
+
+
+def hemvip_session(responses, *, test_id="t", user="5f00000000000000000000a1", page="P01:page-01") -> dict:
+    """A session as HEMVIP's database export holds it (tools/export_data.py's output.json)."""
+    return {"_id": "6b2bf03be5f041c8b6783f91", "testId": test_id, "userId": user,
+            "participant": {"name": [], "response": []}, "config": f"/configs/{test_id}/{user}",
+            "trials": [{"id": page, "type": "video", "responses": [
+                {"stimulus": v, "score": sc, "comment": None, "time": 1000} for v, sc in responses]}],
+            "ended": "2026-12-23 16:00:00.000000"}
+
+
+_HV = [("aaaa", "80"), ("bbbb", "20")]
+case("ratings/hemvip-export-of-another-test", _R, _ratings([hemvip_session(_HV, test_id="other")]))
+case("ratings/hemvip-export-empty", _R, _ratings([]))
+case("ratings/hemvip-score-not-numeric", _R, _ratings([hemvip_session([("aaaa", "eighty"), ("bbbb", "20")])]))
+case("ratings/hemvip-score-empty", _R, _ratings([hemvip_session([("aaaa", ""), ("bbbb", "20")])]))
+case("ratings/hemvip-stimulus-not-in-key", _R, _ratings([hemvip_session([("zzzz", "80"), ("bbbb", "20")])]))
+case("ratings/hemvip-at-without-key-pages", _R, _ratings([hemvip_session([("at", "80"), ("bbbb", "20")])]))
+case("ratings/hemvip-pages-of-two-participants", _R,
+     _ratings([dict(hemvip_session(_HV), trials=hemvip_session(_HV)["trials"]
+                    + hemvip_session(_HV, page="P02:page-02")["trials"])]))
+case("ratings/hemvip-posted-body-broken", _R, _ratings("sessionJSON={\"testId\": "))
 case("ratings/alpha-above-1", _R + " --alpha 2", _ratings())
 case("ratings/alpha-pairwise-negative", _R + " --alpha-pairwise -0.5", _ratings())
 case("ratings/out-is-a-file", "ratings {d}/r.json --key {d}/key.json --out {d}/t2",
