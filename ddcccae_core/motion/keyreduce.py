@@ -350,6 +350,8 @@ def _stops(dense_unit: np.ndarray, tolerance_deg: float) -> np.ndarray:
     speed = np.full(len(dense_unit), np.inf)
     speed[1:-1] = 1.0 - np.abs(np.einsum("ij,ij->i", dense_unit[2:], dense_unit[:-2]))
     dips = np.flatnonzero((speed[1:-1] < speed[:-2]) & (speed[1:-1] <= speed[2:])) + 1
+    dips = dips[speed[dips] > 0.0]  # a hold (the same pose frame after frame) is no turn: its
+    # ends get keys where the error needs them, or from keep_frames
     if len(dips) == 0:
         return dips
     finite = np.where(np.isfinite(speed), speed, 0.0)

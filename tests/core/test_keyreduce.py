@@ -135,6 +135,21 @@ def test_keep_frames_are_keys(capture):
     assert 332 in forced[1]
 
 
+def test_a_hold_needs_keys_only_at_its_ends():
+    """A pose held from frame 40 to 70 (the poses engineer keeps its ends): Blender's clamp
+    flattens both ends' handles (level neighbours), so the curve is exactly the pose in between
+    and no key lands inside."""
+    frames = np.arange(0.0, 120.0)
+    angle = np.radians(25.0) * np.sin(frames / 11.0)
+    angle[40:71] = angle[40]
+    quats = rotations.quat_from_axis_angle(np.array([0.0, 0.6, 0.8]), angle)
+    keys = keyreduce.reduce_keys(frames, quats, "QUATERNION", 0.5, keep_frames=[40.0, 70.0])
+    assert {40, 70} <= set(keys) and not set(keys) & set(range(41, 70))
+    played = keyreduce.evaluate(frames[keys], quats[keys], frames[40:71])
+    # the Bernstein weights sum to 1 up to rounding: the pose to 1 ulp
+    np.testing.assert_allclose(played, np.broadcast_to(quats[40], played.shape), rtol=0, atol=4e-16)
+
+
 def test_degenerate_curves():
     frames = np.arange(10.0, 60.0)
     still = np.tile([0.9, 0.1, 0.3, 0.3], (50, 1)) / np.linalg.norm([0.9, 0.1, 0.3, 0.3])
