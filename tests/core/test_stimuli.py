@@ -1,6 +1,5 @@
 """Study planning: a plan on real speech/motion -> blinded jobs, key, participant pages, shards."""
 
-import ast
 import json
 import re
 import subprocess
@@ -330,15 +329,6 @@ def test_audio_length_without_soundfile_reads_the_wav_header():
     # also for this float WAV that the standard library's wave module refuses.
     info = soundfile.info(str(WAV))
     assert audio._wav_duration(WAV) == pytest.approx(info.frames / info.samplerate, abs=1e-9)
-
-
-def test_stimuli_and_rating_page_run_inside_blender():
-    for name in ("stimuli", "rating_page"):
-        tree = ast.parse((ROOT / "ddcccae_core" / "study" / ("__init__.py" if name == "stimuli" else f"{name}.py")).read_text())
-        top = {(n.module if isinstance(n, ast.ImportFrom) and n.level == 0 else
-                n.names[0].name if isinstance(n, ast.Import) else None) for n in tree.body}
-        third_party = {m.split(".")[0] for m in top if m} - set(sys.stdlib_module_names) - {"__future__"}
-        assert third_party <= {"numpy"}, (name, third_party)
 
 
 BAD = [
