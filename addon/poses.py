@@ -1,8 +1,11 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Keep Keyed Poses: the animator's keys in the armature's action, read before Generate.
 
-A key of any type but ``GENERATED`` on the rotation channel of a mapped bone is a pose to
-keep (``ddcccae_core.matching.poses`` has the maths). :func:`read_poses` reads them and checks them
+A key of any type but ``GENERATED``, on a whole frame, on the rotation channel of a mapped
+bone is a pose to keep (``ddcccae_core.matching.poses`` has the maths). A key at a fractional
+frame is no pose: importers write them where a file's sample times fall between the scene's
+frames (a glTF key at 0.0533 s is frame 1.6 at 30 fps); they stay in the previous action,
+which Generate keeps, and are reported (docs/blender.md, "Keep Keyed Poses"). :func:`read_poses` reads them and checks them
 (nothing is changed); the :class:`KeyedPoses` it returns then
 
 * gives the matching search the keyed moments (:meth:`KeyedPoses.targets`: the keyed pose
@@ -36,6 +39,8 @@ _PROPERTY = {"QUATERNION": "rotation_quaternion", "AXIS_ANGLE": "rotation_axis_a
 _PAIRS = ("co", "handle_left", "handle_right")
 _ENUMS = ("interpolation", "type", "easing", "handle_left_type", "handle_right_type")
 _FLOATS = ("back", "amplitude", "period")
+#: A key this close to a whole frame (frames) is on it: float32 frames of imported keys.
+WHOLE_FRAME = 1e-4
 
 
 def rotation_property(pose_bone) -> str:
@@ -119,6 +124,7 @@ class KeyedPoses:
     columns: dict = field(default_factory=dict)  # bone name -> its column in the keys
     copied: set = field(default_factory=set)  # (data path, index) of the F-curves write() copied
     unsampled: str = ""  # why the keyed poses could not guide the search, if they could not
+    fractional: dict = field(default_factory=dict)  # bone name -> frames of its keys between frames
 
     @property
     def count(self) -> int:
@@ -235,6 +241,8 @@ class KeyedPoses:
             frames = pts["co"][:, 0]
             if path.endswith(".rotation_euler"):
                 _same_turn(pts, data)
+            ends = {float(frames[0]): (pts["handle_left"][0].copy(), pts["handle_right"][0].copy()),
+                    float(frames[-1]): (pts["handle_left"][-1].copy(), pts["handle_right"][-1].copy())}
             for k in range(len(data["co"])):
                 f = data["co"][k, 0]
                 hit = np.nonzero(frames == f)[0]
@@ -249,6 +257,7 @@ class KeyedPoses:
                 put += 1
             set_points(fc, pts)
             fc.update()
+            _keep_end_handles(fc, ends, data["co"][:, 0])
         for fc in self.fcurves:
             if (fc.data_path, fc.array_index) in have:
                 continue
@@ -260,6 +269,28 @@ class KeyedPoses:
             new.extrapolation = fc.extrapolation
             new.update()
         return put
+
+
+def _keep_end_handles(fc, ends: dict, put_back) -> None:
+    """A pose key put back before the first (after the last) generated key would make that
+    key an inner one, and Blender would turn its auto-clamped handles towards the pose,
+    bending the take's first (last) stretch away from the motion Simplify checked: the
+    generated key keeps the flat handles it had as the curve's end (type FREE). ``ends``:
+    frame -> (left, right) handle of the generated end keys before the poses were put back."""
+    lo, hi = min(ends), max(ends)
+    if not ((put_back < lo).any() or (put_back > hi).any()):
+        return
+    changed = False
+    for k in fc.keyframe_points:
+        frame = float(k.co[0])
+        if frame in ends and ((frame == lo and (put_back < lo).any()) or (frame == hi and (put_back > hi).any())):
+            if k.type != keyframes.KEY_TYPE:
+                continue  # the animator's key at the end: theirs as it was
+            k.handle_left_type = k.handle_right_type = 'FREE'
+            k.handle_left, k.handle_right = ends[frame]
+            changed = True
+    if changed:
+        fc.update()
 
 
 def _same_turn(pts: dict, data: dict) -> None:
@@ -325,6 +356,7 @@ def read_poses(armature, driven: set[str]) -> KeyedPoses | None:
     fcurves = compat.action_fcurves(action, slot)
     gen = generated_type()
     frames_of: dict[str, set] = {}
+    fractional: dict[str, set] = {}
     undriven: dict[str, list] = {}
     curves: dict[tuple, object] = {}
     for fc in fcurves:
@@ -339,6 +371,14 @@ def read_poses(armature, driven: set[str]) -> KeyedPoses | None:
         mine = pts["type"] != gen
         if not mine.any():
             continue
+        if bone in driven and prop == rotation_property(armature.pose.bones[bone]):
+            x = pts["co"][:, 0].astype(np.float64)
+            between = mine & (np.abs(x - np.round(x)) > WHOLE_FRAME)
+            if between.any():
+                fractional.setdefault(bone, set()).update(x[between].tolist())
+                mine &= ~between
+            if not mine.any():
+                continue
         if bone not in driven:
             undriven.setdefault(bone, []).extend(pts["co"][mine, 0].tolist())
             continue
@@ -362,11 +402,12 @@ def read_poses(armature, driven: set[str]) -> KeyedPoses | None:
             values[:, c] = [fc.evaluate(float(f)) for f in frames]
             keys[(path, c)] = {k: v[mine] for k, v in pts.items()}
         spans[bone] = core.spans_of(frames, to_quat(pb.rotation_mode, values))
-    if not spans and not undriven:
+    if not spans and not undriven and not fractional:
         return None
     for bone in undriven:
         undriven[bone] = sorted(set(undriven[bone]))
-    return KeyedPoses(armature, action, spans, keys, undriven, fcurves)
+    return KeyedPoses(armature, action, spans, keys, undriven, fcurves,
+                      fractional={b: sorted(f) for b, f in fractional.items()})
 
 
 def key_pose(armature, bone_names, frame: float, keytype: str = "KEYFRAME") -> int:
@@ -411,6 +452,12 @@ def poses_to_keep(armature, driven: set[str], *, keep: bool | None, report=print
         if keep:
             report(f"keep poses: '{armature.name}' has no keyed poses (no keys, or only "
                    "generated ones): nothing to keep")
+    if found is not None and found.fractional:
+        count = sum(len(f) for f in found.fractional.values())
+        listed = ", ".join(f"{b} ({', '.join(f'{f:g}' for f in fr[:3])}{' …' if len(fr) > 3 else ''})"
+                           for b, fr in list(found.fractional.items())[:4])
+        report(f"keep poses: {count} key(s) at fractional frames are not poses (an imported animation "
+               f"sampled between the scene's frames?); they stay in the previous action: {listed}")
     if found is not None and found.undriven:
         listed = ", ".join(f"{b} ({', '.join(f'{f:g}' for f in fr[:3])}{' …' if len(fr) > 3 else ''})"
                            for b, fr in list(found.undriven.items())[:4])

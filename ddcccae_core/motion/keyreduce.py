@@ -165,6 +165,8 @@ def _evaluate_stretches(xk, yk, hd, j, x) -> np.ndarray:
     (``xk[j] <= x <= xk[j + 1]``), of keys ``xk`` ``(n,)``, ``yk`` ``(n, C)`` with handles
     ``hd`` (:func:`handles`). What depends on the stretch only is computed once per stretch."""
     h1x, h1y, h2x, h2y = hd
+    if len(j) == 0:  # no frame between the keys asked about (every stretch a frame long)
+        return np.zeros((0, yk.shape[1]))
     step = np.diff(j)
     if (step >= 0).all():  # in order (the search's rows always are): no sort needed
         which = np.concatenate([[0], np.cumsum(step != 0)])

@@ -207,3 +207,95 @@ def test_batch_with_simplify_writes_fewer_generated_keys(tmp_path, compat, comma
     assert sum(len(fc.keyframe_points) for fc in fcs) < 0.5 * n_frames * len(fcs)
     assert {k.type for fc in fcs for k in fc.keyframe_points} == {'GENERATED'}
     assert {k.interpolation for fc in fcs for k in fc.keyframe_points} == {'BEZIER'}
+
+
+IMPORTED = FIXTURES / "rigs" / "RobotExpressive_imported_keys.glb"  # keys at frames 0 and 1.6
+
+
+def _first_seconds(extension, source, seconds, out):
+    """The first ``seconds`` of a speech file, as a 16-bit WAV at ``out`` (real speech, shorter)."""
+    import wave
+    samples, sr = extension.module("ddcccae_core.speech.audio").load_audio(source)
+    pcm = np.clip(samples[:int(seconds * sr)] * 32767.0, -32768, 32767).astype("<i2")
+    with wave.open(str(out), "wb") as w:
+        w.setnchannels(1)
+        w.setsampwidth(2)
+        w.setframerate(sr)
+        w.writeframes(pcm.tobytes())
+    return out
+
+
+def _played(compat, rig, bones, frames):
+    """(T, B, 4) unit quaternions of each bone as Blender plays the action's F-curves."""
+    by_path = {(fc.data_path, fc.array_index): fc for fc in curves(compat, rig)}
+    out = np.empty((len(frames), len(bones), 4))
+    for b, name in enumerate(bones):
+        fcs = [by_path[(f'pose.bones["{name}"].rotation_quaternion', c)] for c in range(4)]
+        out[:, b] = [[fc.evaluate(float(f)) for fc in fcs] for f in frames]
+    return out / np.linalg.norm(out, axis=2, keepdims=True)
+
+
+def test_simplified_take_on_an_imported_animation_stays_within_the_tolerance_of_dense(
+        extension, gen, compat, keyreduce, tmp_path):
+    """The issue's case: a glTF rig whose imported animation keys every bone at frames 0 and
+    1.6 (typed KEYFRAME by the importer), poses keyed at 40 and 120 and a hold 180-204, then
+    Generate with Keep Keyed Poses, dense and simplified. The fractional key is no pose
+    (reported, left in the previous action) in both; at every frame of the take and every
+    keyed bone the simplified take is within the tolerance of the dense one, 1e-3 to 10
+    degrees. The bound is the tolerance itself: the reduction aims below it by MARGIN_DEG
+    (1e-3 deg, or half of a tolerance under 2e-3 deg) for Blender's float32 keys and
+    arithmetic (~1e-5 deg), and both takes are read back from float32 F-curves."""
+    from mathutils import Quaternion
+    scene = bpy.context.scene
+    scene.render.fps = 30
+    bpy.ops.import_scene.gltf(filepath=str(IMPORTED))
+    rig = next(o for o in scene.objects if o.type == 'ARMATURE')
+    bpy.context.view_layer.objects.active = rig
+    speech = _first_seconds(extension, FIXTURES / "speech" / "espeak_pauses.wav", 8.0, tmp_path / "speech.wav")
+
+    def key(bone, frame, q):
+        pb = rig.pose.bones[bone]
+        pb.rotation_quaternion = q
+        pb.keyframe_insert("rotation_quaternion", frame=frame)
+
+    key("LowerArm.L", 40, Quaternion((1, 0, 0), 1.2))
+    key("UpperArm.R", 120, Quaternion((0, 0, 1), -0.8))
+    key("Torso", 180, Quaternion((0, 1, 0), 0.3))
+    key("Torso", 204, Quaternion((0, 1, 0), 0.3))
+    imported = rig.animation_data.action
+
+    def generate(simplify):
+        compat.assign_action(rig, imported)
+        reports = []
+        job = gen.generate_gestures(bpy.context, armature=rig, audio_path=str(speech), report=reports.append,
+                                    options=gen.GenerateOptions(keep_previous="FAKE_USER", keep_poses=True,
+                                                                seed=3, simplify=simplify))
+        bones, frames, _quats = job.solve()
+        return bones, frames, reports
+
+    bones, frames, reports = generate(0.0)
+    assert any("fractional frames are not poses" in r and "1.6" in r for r in reports), reports
+    assert any("kept 3 keyed pose(s)" in r for r in reports), reports
+    driven = {f'pose.bones["{name}"].rotation_quaternion' for name in bones}
+    keyed = {k.co[0] for fc in curves(compat, rig) if fc.data_path in driven for k in fc.keyframe_points
+             if k.type != 'GENERATED'}
+    assert keyed == {0.0, 40.0, 120.0, 180.0, 204.0}  # the poses, not the 1.6 key (bones left out of
+    # the map keep their keys: they are copied as they are)
+    dense = _played(compat, rig, bones, frames)
+    n_dense = len(frames) * len(bones)
+    results = {}
+    for tolerance in (1e-3, 0.1, 1.0, 5.0, 10.0):
+        b2, f2, _ = generate(tolerance)
+        assert list(b2) == list(bones) and np.array_equal(f2, frames)
+        played = _played(compat, rig, bones, frames)
+        error = keyreduce.rotation_error_deg(played.reshape(-1, 4), dense.reshape(-1, 4), "QUATERNION")
+        first = curves(compat, rig)
+        share = sum(len({k.co[0] for fc in first if fc.data_path == f'pose.bones["{name}"].rotation_quaternion'
+                         for k in fc.keyframe_points if frames[0] <= k.co[0] <= frames[-1]})
+                    for name in bones) / n_dense
+        results[tolerance] = (float(error.max()), share)
+        assert error.max() <= tolerance, (tolerance, error.max())
+        assert not any(abs(k.co[0] - 1.6) < 1e-3 for fc in first if fc.data_path in driven for k in fc.keyframe_points)
+    print("imported-animation rig, simplified vs dense:",
+          "; ".join(f"{t:g} deg: max {e:.4g} deg, {100 * s:.1f} % keys" for t, (e, s) in results.items()))
+    assert results[1.0][1] < 0.5 and results[10.0][1] < results[1e-3][1]

@@ -151,6 +151,44 @@ def test_a_hold_needs_keys_only_at_its_ends():
     np.testing.assert_allclose(played, np.broadcast_to(quats[40], played.shape), rtol=0, atol=4e-16)
 
 
+def jerky(capture) -> tuple:
+    """(frames, values, mode) of motion a reduction finds hard: the BEAT take's quaternions
+    with every 3rd frame kicked by up to 40 degrees about a random axis, holds of a few frames
+    and single-frame jumps (many stretches a frame long), in each rotation mode."""
+    frames, quats = capture
+    rng = np.random.default_rng(7)
+    q = quats[:200, :6].copy()
+    kick = rotations.quat_from_axis_angle(rng.normal(size=(len(q), 6, 3)) / 1.7,
+                                          np.radians(rng.uniform(0, 40, (len(q), 6))))
+    q[::3] = rotations.quat_mul(kick[::3], q[::3])
+    q[50:58] = q[50]  # a hold
+    q[90] = rotations.quat_mul(rotations.quat_from_axis_angle(np.array([1.0, 0, 0]), np.pi * 0.9), q[90])
+    q = rotations.make_continuous(q / np.linalg.norm(q, axis=-1, keepdims=True))
+    return frames[:200], q
+
+
+@pytest.mark.parametrize("tolerance", [1e-300, 1e-3, 0.01, 0.1, 0.5, 1.0, 2.0, 5.0, 10.0])
+@pytest.mark.parametrize("mode", ["QUATERNION", "XYZ", "AXIS_ANGLE"])
+def test_jerky_motion_at_tiny_and_large_tolerances_stays_within_them(capture, tolerance, mode):
+    """Issue 33: jerky motion failed at every tolerance up to 2 degrees (an IndexError once
+    every stretch left to check was a frame long). Now every frame of the played-back curves
+    is within the tolerance of the dense motion (max deviation); tolerances under the float32
+    key precision (1e-300) key every frame that moves, where the played value is the stored key."""
+    frames, quats = jerky(capture)
+    values = [channels(quats[:, j], mode) for j in range(quats.shape[1])]
+    found = keyreduce.reduce_bones(frames, values, [mode] * len(values), tolerance)
+    worst = max(played_error(frames, v, k, mode).max() for v, k in zip(values, found))
+    if tolerance < 1e-5:  # below float32: a key on every frame that moves at all, so the played
+        # curve is the float32 keys (Blender's dense keys are those same float32 values); against
+        # the float64 motion here that is float32 rounding, ~6e-8 relative: ~7e-6 degrees
+        assert all(len(k) > 0.9 * len(frames) for k in found)
+        assert worst < 2e-5
+    else:
+        assert worst <= tolerance, worst
+    if tolerance >= 1.0:
+        assert sum(map(len, found)) < len(frames) * len(values)  # fewer keys than dense
+
+
 def test_degenerate_curves():
     frames = np.arange(10.0, 60.0)
     still = np.tile([0.9, 0.1, 0.3, 0.3], (50, 1)) / np.linalg.norm([0.9, 0.1, 0.3, 0.3])
