@@ -184,10 +184,13 @@ def cmd_video_map(args) -> int:
     from . import study
     from .study import hemvip
 
+    from .study import outputs
+
     folder = Path(args.study)
     jobs = study.read_jobs(folder / "jobs.json")
+    outputs.check_not_a_study_file(args.out, folder)
     out = check_output_path(Path(args.out), what="--out", suffixes=(".csv",), inputs=[folder / "jobs.json"])
-    hemvip.write_map_template(jobs, folder, out)
+    hemvip.write_map_template(jobs, folder, out)  # over an existing map: its filled-in links kept
     return 0
 
 

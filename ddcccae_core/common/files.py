@@ -21,7 +21,9 @@ proved by creating (and removing) a file in the folder: ``os.access`` says yes t
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
 import secrets
 import tempfile
 import tomllib
@@ -29,6 +31,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterable, Iterator
 
+from . import limits
 from .errors import OutputError
 
 
@@ -263,10 +266,75 @@ def read_toml(path: str | os.PathLike, what: str, error: type[Exception]) -> dic
         raise error(f"{path}: not valid TOML ({err})") from None
 
 
+class _JSONBound(ValueError):
+    """A number or nesting past :mod:`limits`' JSON bounds (raised inside the parser)."""
+
+
+def _json_int(text: str) -> int:
+    digits = text.lstrip("-")
+    if len(digits) > 16 or abs(int(text)) > limits.JSON_MAX_INT:  # before int() meets 4,300 digits
+        shown = text if len(text) <= 24 else f"{text[:12]}…({len(digits)} digits)"
+        raise _JSONBound(f"the integer {shown} is out of range (at most ±2^53 = {limits.JSON_MAX_INT})")
+    return int(text)
+
+
+def _json_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        shown = text if len(text) <= 24 else f"{text[:12]}…({len(text)} characters)"
+        raise _JSONBound(f"the number {shown} is out of range (it overflows a 64-bit float)")
+    return value
+
+
+def _json_constant(text: str):
+    raise _JSONBound(f"{text} is not a JSON number (NaN and Infinity are not allowed)")
+
+
+_JSON_STRING = re.compile(r'"(?:[^"\\]|\\.)*"', re.S)
+
+
+def _json_depth(text: str) -> int:
+    """The deepest nesting of ``[`` / ``{`` in JSON ``text``, strings left out (no recursion)."""
+    import numpy as np  # here, so that this module stays standard-library at import
+
+    brackets = re.sub(r"[^\[\]{}]", "", _JSON_STRING.sub("", text)).encode("ascii")
+    if not brackets:
+        return 0
+    steps = np.frombuffer(brackets, np.uint8)
+    return int(np.cumsum(np.where((steps == ord("[")) | (steps == ord("{")), 1, -1)).max())
+
+
+def parse_json(text: str, source, error: type[Exception]):
+    """JSON ``text``'s data, from ``source`` (a path or a name for messages), within the bounds
+    of :mod:`limits` (size, depth, integers of 16 digits and ±2^53, finite floats): every
+    problem raises one ``error`` (a :class:`GestureError` subclass) naming the source, before
+    Python's parser recurses past its limit or a huge integer becomes an int or a float."""
+    if len(text) > limits.JSON_MAX_BYTES:
+        raise error(f"{source}: {len(text)} characters of JSON is more than the "
+                    f"{limits.JSON_MAX_BYTES // 2**20} MiB this program reads (docs/limits.md)")
+    depth = _json_depth(text)
+    if depth > limits.JSON_MAX_DEPTH:
+        raise error(f"{source}: JSON nested {depth} deep, more than the {limits.JSON_MAX_DEPTH} this program "
+                    "reads (docs/limits.md)")
+    try:
+        return json.loads(text, parse_int=_json_int, parse_float=_json_float, parse_constant=_json_constant)
+    except _JSONBound as err:
+        raise error(f"{source}: {err} (docs/limits.md)") from None
+    except json.JSONDecodeError as err:
+        raise error(f"{source}: not valid JSON ({err})") from None
+    except RecursionError:  # unbalanced brackets the depth count cannot see (inside a broken string)
+        raise error(f"{source}: JSON nested too deep") from None
+
+
 def read_json(path: str | os.PathLike, what: str, error: type[Exception]):
-    """A JSON file's data (a job list, a key, results); like :func:`read_toml`."""
+    """A JSON file's data (a job list, a key, results, HEMVIP sessions): like :func:`read_toml`,
+    within :func:`parse_json`'s bounds (a file over the size bound is not read)."""
     path = Path(path)
     try:
-        return json.loads(_read_text(path, what, error, "JSON"))
-    except json.JSONDecodeError as err:
-        raise error(f"{path}: not valid JSON ({err})") from None
+        size = path.stat().st_size if path.is_file() else 0
+    except OSError:
+        size = 0  # _read_text says why
+    if size > limits.JSON_MAX_BYTES:
+        raise error(f"{path}: {size} bytes is more than the {limits.JSON_MAX_BYTES // 2**20} MiB of JSON this "
+                    f"program reads (docs/limits.md)")
+    return parse_json(_read_text(path, what, error, "JSON"), path, error)

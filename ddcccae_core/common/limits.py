@@ -63,6 +63,15 @@ MAX_JOBS = 64  # renderer processes in parallel (each a Blender of ~0.3-1 GB)
 # dense motion at any frame (0 = a key every frame); past 45 degrees the curves no longer show
 # the motion they were made from (docs/blender.md, "Simplify").
 SIMPLIFY_MIN_DEG, SIMPLIFY_MAX_DEG = 0.0, 45.0
+# JSON files read (keys, job lists, HEMVIP sessions and exports, results; common/files.py
+# read_json / parse_json): at most 256 MiB of text, nested at most 64 deep (the project's
+# files nest 5 deep, HEMVIP's export 6; Python's own parser recurses and fails near 1000),
+# integers of at most 16 digits within +-2**53 (exact as float64: every number read may be
+# averaged; a 4,301-digit integer stops Python's int()), no NaN / Infinity, no float that
+# overflows (1e400).
+JSON_MAX_BYTES = 256 * 1024 * 1024
+JSON_MAX_DEPTH = 64
+JSON_MAX_INT = 2 ** 53
 # SLURM array jobs (batch.py stimuli --slurm N): Slurm's default MaxArraySize (1001) allows
 # task ids up to 1000; --cpus-per-task as Slurm's own nodes go (1024 CPUs); --time from one
 # minute (a task starts Blender at least) to 365 days; --mem from 1 MB to 16 TB per task.

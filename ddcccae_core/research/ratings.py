@@ -71,6 +71,8 @@ class Ratings:
     participants_dropped: dict = field(default_factory=dict)  # participant -> reason
     hemvip_users: dict = field(default_factory=dict)  # participant -> HEMVIP's userId (Prolific id)
     sessions_ignored: int = 0  # sessions of another HEMVIP test in the exports given
+    sessions_dropped: list = field(default_factory=list)  # later sessions of a HEMVIP userId seen before
+    trials_skipped: dict = field(default_factory=dict)  # reason -> how many trials were skipped for it
 
     def scores(self, condition: str) -> np.ndarray:
         return np.array([s for c, s in zip(self.condition, self.score) if c == condition], dtype=np.float64)
@@ -98,6 +100,16 @@ def load_key(path) -> dict:
             for field_ in ("expected", "tolerance"):
                 if field_ in check:
                     limits.check_number(check[field_], f"{where}: attention_check.{field_}", 0, 100)
+    pages = key.get("pages")
+    if pages is not None:  # participant -> [{"id": page, "videos": [ids]}] (master's "at" needs it)
+        if not isinstance(pages, dict):
+            raise StudyError(f"{path}: 'pages' must be an object of participant -> pages, got {type(pages).__name__}")
+        for pid, plist in pages.items():
+            if not isinstance(plist, list) or not all(
+                    isinstance(p, dict) and isinstance(p.get("id"), str) and isinstance(p.get("videos"), list)
+                    and all(isinstance(v, str) for v in p["videos"]) for p in plist):
+                raise StudyError(f"{path}: pages of participant {pid!r} must be a list of "
+                                 "{\"id\": page, \"videos\": [ids]} objects")
     conditions = key.get("conditions")
     if conditions is not None:
         if not isinstance(conditions, list) or not all(isinstance(c, str) and c for c in conditions):
@@ -113,16 +125,19 @@ def load_key(path) -> dict:
 
 def _read_results(path: Path):
     """A results file's JSON, or the session of a saved HEMVIP form post (``sessionJSON=...``)."""
+    prefix = b"sessionJSON="
     try:
+        with open(path, "rb") as fh:
+            posted = fh.read(len(prefix)) == prefix and path.stat().st_size <= limits.JSON_MAX_BYTES
+    except OSError:
+        posted = False  # read_json says why
+    if not posted:
         return read_json(path, "results file", StudyError)
-    except StudyError as err:
-        try:
-            posted = hemvip.parse_posted(path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError):
-            posted = None
-        if posted is None:
-            raise err from None
-        return posted
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise StudyError(f"{path}: cannot read the results file ({err})") from None
+    return hemvip.parse_posted(text, path)  # a saved form post, within read_json's bounds
 
 
 def _sessions(path: Path, test_id: str | None = None) -> tuple[list[dict], int]:
@@ -156,10 +171,21 @@ def collect(result_paths, key: dict, *, test_id: str | None = None) -> Ratings:
     out = Ratings(conditions=list(key.get("conditions") or sorted({s["condition"] for s in stimuli.values()})))
     seen: dict[str, str] = {}
     test_id = test_id if test_id is not None else key.get("study")
+    loaded = []
     for path in map(Path, result_paths):
         sessions, ignored = _sessions(path, test_id)
         out.sessions_ignored += ignored
+        loaded.append((path, sessions))
+    users = _first_complete_sessions(loaded, key)
+    for path, sessions in loaded:
         for si, session in enumerate(sessions, 1):
+            user = session.get("userId") if hemvip.is_session(session) else None
+            if isinstance(user, str) and user in users and users[user] != (str(path), si):
+                first_path, first_si = users[user]
+                out.sessions_dropped.append(
+                    f"{path} session {si} (HEMVIP userId {user}): the same person as {first_path} session "
+                    f"{first_si}, kept as their first complete session")
+                continue
             from_hemvip = hemvip.is_session(session)
             pid = session.get("participant")
             if not isinstance(pid, str):  # HEMVIP: 'participant' is the questionnaire
@@ -175,8 +201,13 @@ def collect(result_paths, key: dict, *, test_id: str | None = None) -> Ratings:
             for ti, trial in enumerate(session["trials"], 1):
                 if not isinstance(trial, dict):
                     raise StudyError(f"{path}: participant {pid}, trial {ti}: not an object")
-                if trial.get("type") not in (None, "video"):
-                    continue  # HEMVIP's other pages (pairwise 'videopc', questionnaires): not ratings
+                kind = trial.get("type")
+                if kind not in (None, "video"):  # HEMVIP's other pages (pairwise 'videopc',
+                    # questionnaires): not ratings, counted with the reason
+                    reason = (f"type {kind!r} is no rating page" if isinstance(kind, str) else
+                              f"type {json.dumps(kind)[:40]} is not a page type (a {type(kind).__name__})")
+                    out.trials_skipped[reason] = out.trials_skipped.get(reason, 0) + 1
+                    continue
                 entries = trial.get("stimuli", trial.get("responses"))
                 if not isinstance(entries, list):
                     raise StudyError(f"{path}: participant {pid}, trial {ti}: no 'stimuli' list")
@@ -218,6 +249,40 @@ def collect(result_paths, key: dict, *, test_id: str | None = None) -> Ratings:
     if not seen:
         raise StudyError("no results files given")
     return out
+
+
+def _complete(session: dict, key: dict) -> bool:
+    """Whether a HEMVIP session rated every page the key gives its participant (every video
+    of it); without pages in the key, whether it rated any video page."""
+    videos = [t for t in session["trials"] if isinstance(t, dict) and t.get("type") in (None, "video")
+              and isinstance(t.get("responses"), list)]
+    pid = None
+    for t in videos:
+        if isinstance(t.get("id"), str) and hemvip.PAGE_SEPARATOR in t["id"]:
+            pid = t["id"].rsplit(hemvip.PAGE_SEPARATOR, 1)[0]
+    pages = (key.get("pages") or {}).get(pid) if pid else None
+    if not pages:
+        return bool(videos)
+    rated = {t["id"].rsplit(hemvip.PAGE_SEPARATOR, 1)[1]: len(t["responses"]) for t in videos
+             if isinstance(t.get("id"), str) and hemvip.PAGE_SEPARATOR in t["id"]}
+    return all(rated.get(p["id"], 0) >= len(p["videos"]) for p in pages)
+
+
+def _first_complete_sessions(loaded, key: dict) -> dict:
+    """HEMVIP userId -> (file, session number) of the session of that person that counts: the
+    first complete one in the order given (files in order, sessions in file order: HEMVIP's
+    export lists them as saved), else the first. One person who reloads the page or takes the
+    test twice has several sessions (with a config each) and must weigh once."""
+    first, complete = {}, {}
+    for path, sessions in loaded:
+        for si, s in enumerate(sessions, 1):
+            user = s.get("userId") if hemvip.is_session(s) else None
+            if not isinstance(user, str) or not user:
+                continue
+            first.setdefault(user, (str(path), si))
+            if user not in complete and _complete(s, key):
+                complete[user] = (str(path), si)
+    return {user: complete.get(user, where) for user, where in first.items()}
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -470,7 +535,8 @@ def run_ratings(result_paths, *, key_path, out, alpha: float = ALPHA,
     box_plot(r, out / "boxplot.png", title=f"{key.get('study', 'study')}: {len(r.participants_kept)} participants")
     summary = {"study": key.get("study"), "participants_kept": r.participants_kept,
                "participants_dropped": r.participants_dropped, "hemvip_users": r.hemvip_users,
-               "sessions_ignored": r.sessions_ignored, "alpha": alpha, "alpha_pairwise": alpha_pairwise,
+               "sessions_ignored": r.sessions_ignored, "sessions_dropped": r.sessions_dropped,
+               "trials_skipped": r.trials_skipped, "alpha": alpha, "alpha_pairwise": alpha_pairwise,
                "table": table, "pairwise": tests, "leakage": notes}
     write_text(out / "summary.json", json.dumps(_no_nan(summary), indent=2) + "\n")
     report(table_markdown(table, alpha).rstrip())
@@ -478,6 +544,12 @@ def run_ratings(result_paths, *, key_path, out, alpha: float = ALPHA,
         report(f"dropped {pid}: {why}")
     if r.sessions_ignored:
         report(f"ignored {r.sessions_ignored} sessions of other HEMVIP tests (not testId {test_id or key.get('study')!r})")
+    for line in r.sessions_dropped:
+        report(f"dropped the session {line}")
+    report(f"{len(r.sessions_dropped)} duplicate sessions dropped (one HEMVIP userId, one participant)")
+    skipped = sum(r.trials_skipped.values())
+    report(f"{skipped} trials skipped" + (": " + "; ".join(f"{n} because {why}" for why, n in
+                                                          r.trials_skipped.items()) if skipped else ""))
     report(f"{len(r.participants_kept)} participants kept, {len(r.participants_dropped)} dropped; "
            f"wrote {out}/table.md, table.csv, pairwise.md, pairwise.csv, boxplot.png, summary.json")
     return summary

@@ -34,14 +34,13 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from urllib.parse import unquote_plus
+from urllib.parse import unquote_plus, urlsplit
 
 from ..common.errors import StudyError
-from ..common.files import write_text
+from ..common.files import parse_json, write_text
 
 FLAVOURS = ("master", "genea2022", "genea2023")
 DEFAULT_FLAVOUR = "master"
@@ -57,9 +56,18 @@ PAGE_SEPARATOR = ":"  # in page ids "<participant>:<page>"; participant prefixes
 GENEA2023_BANDS = {"bad": (-1, 23), "poor": (17, 43), "fair": (37, 63), "good": (57, 83), "excellent": (77, 101)}
 _BAND_OF = ("bad", "poor", "fair", "good", "excellent")  # score // 20 (100 -> excellent)
 _SETTING_KEYS = {"flavour", "base_url", "video_urls"}
-#: The URLs Vimeo's player accepts (@vimeo/player ``isVimeoUrl``), with a video path.
-_VIMEO = re.compile(r"^https?://((player|www)\.)?vimeo\.com/\S+$")
-_HTTP = re.compile(r"^https?://[^\s/?#]+(/\S*)?$")
+#: The hosts of Vimeo links (@vimeo/player's ``isVimeoUrl`` takes these and refuses the rest).
+VIMEO_HOSTS = ("vimeo.com", "www.vimeo.com", "player.vimeo.com")
+#: Longest link or base URL accepted (browsers and servers cut near 2,000-8,000 characters).
+MAX_URL_LENGTH = 2048
+#: What no link may hold: quotes, angle brackets, backslash, backtick, whitespace, control
+#: characters (they end an HTML attribute or a JavaScript string, or split a header).
+_UNSAFE = re.compile(r"[\"'<>\\`\s\x00-\x1f\x7f]")
+_HOST_LABEL = re.compile(r"^(?!-)[a-z0-9-]{1,63}(?<!-)$")
+_PATH_SEGMENT = re.compile(r"^[A-Za-z0-9._~-]+$")
+#: A Vimeo video's path: vimeo.com/<number>[/<private hash>] (also under channels/, groups/,
+#: showcase/, album/ ...), player.vimeo.com/video/<number>: word segments, one of them a number.
+_VIMEO_SEGMENT = re.compile(r"^[A-Za-z0-9_-]+$")
 _GENEA2022_CHECK = re.compile(r"^(?P<id>.+)_attn_check_(?P<score>[0-9]+)$")
 _GENEA2023_CHECK = re.compile(r"^(?P<id>.+)_att_(?P<label>[a-z]+)$")
 
@@ -79,10 +87,70 @@ def check_flavour(value, where: str = "[hemvip] flavour") -> str:
     return value
 
 
+def check_https_url(url, where: str, *, hosts=None, port: bool = False, query: bool = False) -> str:
+    """``url`` if it is a plain https address, parsed (:func:`urllib.parse.urlsplit`), not
+    pattern-matched: the scheme ``https``; an authority that is a host name (or dotted IPv4)
+    and nothing else: no user info (``vimeo.com@evil.example`` goes to evil.example), a port
+    only where ``port`` allows one; a path of plain segments; a query only where ``query``
+    allows one, never a fragment; no quotes, angle brackets, backslashes, spaces or control
+    characters anywhere; ASCII (a host in punycode); at most :data:`MAX_URL_LENGTH`
+    characters. ``hosts``: the host names allowed (default any). StudyError naming ``where``
+    and what is wrong otherwise. The one check of every address HEMVIP is given (``plan
+    --video-urls``, ``[hemvip] base_url``, the links ``video-map`` keeps)."""
+    if not isinstance(url, str):
+        raise StudyError(f"{where}: an address must be text, got {type(url).__name__}")
+    shown = repr(url if len(url) <= 80 else url[:60] + "…")
+    if len(url) > MAX_URL_LENGTH:
+        raise StudyError(f"{where}: {shown} is {len(url)} characters long, more than {MAX_URL_LENGTH}")
+    bad = _UNSAFE.search(url)
+    if bad:
+        raise StudyError(f"{where}: {shown} holds {bad.group()!r}: quotes, <, >, backslashes, backticks, spaces "
+                         "and control characters are refused in an address (docs/stimuli.md)")
+    if not url.isascii():
+        raise StudyError(f"{where}: {shown} is not ASCII (write the host in punycode)")
+    parts = urlsplit(url)
+    if parts.scheme != "https":
+        raise StudyError(f"{where}: {shown} is not an https:// address (http, other schemes and relative "
+                         "addresses are refused: the page and its ratings travel over https only)")
+    if "@" in parts.netloc:
+        raise StudyError(f"{where}: {shown} has user info before an '@' in its host part: a browser would "
+                         f"go to {parts.netloc.rsplit('@', 1)[1]!r}; give the host alone")
+    host = parts.hostname or ""
+    try:
+        number = parts.port
+    except ValueError:
+        raise StudyError(f"{where}: {shown} has a port that is not a number from 1 to 65535") from None
+    if not host or not all(_HOST_LABEL.match(label) for label in host.split(".")):
+        raise StudyError(f"{where}: {shown} has no valid host name (letters, digits, '-' and '.')")
+    if parts.netloc.lower() not in (host, f"{host}:{number}"):
+        raise StudyError(f"{where}: {shown}: only a host{' and a port' if port else ''} may stand between "
+                         "'https://' and the path")
+    if number is not None and (not port or number == 0):
+        raise StudyError(f"{where}: {shown} names a port" + (" (1-65535)" if port else
+                         "; this address takes none (give the address without ':port')"))
+    if hosts is not None and host not in hosts:
+        raise StudyError(f"{where}: {shown}: the host must be one of {', '.join(hosts)}, not {host!r}")
+    segments = parts.path.split("/")[1:] if parts.path else []
+    if any(seg in (".", "..") or (seg and not _PATH_SEGMENT.match(seg)) for seg in segments):
+        raise StudyError(f"{where}: {shown}: a path segment holds characters other than letters, digits and "
+                         "'._~-' (or is '.' / '..')")
+    if parts.fragment or url.endswith("#"):
+        raise StudyError(f"{where}: {shown} has a '#' fragment")
+    if (parts.query or url.endswith("?")) and not query:
+        raise StudyError(f"{where}: {shown} has a '?' query; this address takes none")
+    if parts.query and not all(re.fullmatch(r"[A-Za-z0-9._~-]+(=[A-Za-z0-9._~%-]*)?", kv)
+                               for kv in parts.query.split("&")):
+        raise StudyError(f"{where}: {shown}: the query must be name=value pairs of letters, digits and '._~-'")
+    return url
+
+
 def check_base_url(value, where: str = "[hemvip] base_url") -> str:
-    if not isinstance(value, str) or (value and not _HTTP.match(value)):
-        raise StudyError(f"{where} must be an http(s) address such as https://study.example.org, got {value!r}")
-    return value.rstrip("/")
+    """The address HEMVIP's back end is served at ('' = the page's own host): an https address
+    with a host, optionally a port and a path (:func:`check_https_url`); the configs post the
+    ratings to ``<base_url>/save``."""
+    if isinstance(value, str) and value == "":
+        return value
+    return check_https_url(value, where, port=True).rstrip("/")
 
 
 def parse_settings(table, *, base: Path, source: str) -> Settings:
@@ -135,47 +203,76 @@ def _marks_check(flavour: str, vid: str) -> bool:
 
 
 def check_url(url: str, flavour: str, where: str) -> str:
-    if not isinstance(url, str) or not _HTTP.match(url):
-        raise StudyError(f"{where}: {url!r} is not an http(s) URL")
-    if not _VIMEO.match(url):
+    """A stimulus's link: an https Vimeo video address (:func:`check_https_url`: no port, a
+    query allowed as Vimeo's embed options, hosts :data:`VIMEO_HOSTS`) whose path is word
+    segments with the video's number among them. HEMVIP hands it to ``new Vimeo.Player(el,
+    {url})`` (VideoVisualizer.js), which asks Vimeo's oEmbed for the player to embed."""
+    check_https_url(url, where, query=True)
+    host = urlsplit(url).hostname
+    segments = [seg for seg in urlsplit(url).path.split("/") if seg]
+    if host not in VIMEO_HOSTS:
         raise StudyError(f"{where}: {url!r} is not a Vimeo link; HEMVIP ({flavour}) plays every video through "
                          "the Vimeo player (VideoVisualizer.js), which refuses other addresses: upload the videos "
                          "to Vimeo and map each id to its vimeo.com link")
+    if not segments or not all(_VIMEO_SEGMENT.match(seg) for seg in segments) \
+            or not any(seg.isdigit() for seg in segments):
+        raise StudyError(f"{where}: {url!r} is not the address of a Vimeo video (vimeo.com/<number>, "
+                         "player.vimeo.com/video/<number>)")
     return url
 
 
-def read_video_map(path, ids, *, flavour: str, required=None) -> dict:
-    """``{stimulus id: URL}`` from a CSV with columns ``id`` and ``url`` (``file`` optional, as
-    :func:`map_template` writes). ``ids``: the study's stimulus ids; every id of ``required``
-    (default all of them: those the participants see) must have one Vimeo link. An id the
-    study does not have, an id listed twice or a URL that is not http(s) is an error naming
-    the row."""
-    path = Path(path)
+def _map_rows(path: Path, what: str = "video link map") -> tuple[list, list]:
+    """(header, [(line, row dict)]) of a link map CSV; StudyError naming the file (and line)
+    for a file that cannot be read or parsed (a field over :data:`MAX_URL_LENGTH` x 4 too)."""
     try:
         text = path.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
-        raise StudyError(f"{path}: no such video link map (CSV id,file,url)") from None
+        raise StudyError(f"{path}: no such {what} (CSV id,file,url)") from None
     except IsADirectoryError:
-        raise StudyError(f"{path} is a folder; expected a video link map (CSV id,file,url)") from None
+        raise StudyError(f"{path} is a folder; expected a {what} (CSV id,file,url)") from None
     except (OSError, UnicodeDecodeError) as err:
-        raise StudyError(f"{path}: cannot read the video link map ({err})") from None
-    rows = csv.DictReader(io.StringIO(text))
-    if not rows.fieldnames or not {"id", "url"} <= set(rows.fieldnames):
-        raise StudyError(f"{path}: a video link map needs the columns id and url (header id,file,url), "
-                         f"got {rows.fieldnames!r}")
-    ids = list(ids)
+        raise StudyError(f"{path}: cannot read the {what} ({err})") from None
+    reader = csv.DictReader(io.StringIO(text))
+    limit = csv.field_size_limit()
+    csv.field_size_limit(4 * MAX_URL_LENGTH)  # an id, a file name or a link: far below it
+    try:
+        header = reader.fieldnames
+        rows = [(reader.line_num, row) for row in reader]
+    except csv.Error as err:
+        raise StudyError(f"{path}: line {reader.line_num}: not a {what} row ({err}; a field holds at most "
+                         f"{4 * MAX_URL_LENGTH} characters)") from None
+    finally:
+        csv.field_size_limit(limit)
+    if not header or not {"id", "url"} <= set(header):
+        raise StudyError(f"{path}: a {what} needs the columns id and url (header id,file,url), got {header!r}")
+    return header, rows
+
+
+def _map_urls(path: Path, ids, flavour: str) -> dict:
+    """``{id: url}`` of every row of a link map (url '' where none is filled in), each link
+    checked (:func:`check_url`), each id one of ``ids`` and listed once."""
+    _header, rows = _map_rows(path)
     known, urls = set(ids), {}
-    for n, row in enumerate(rows, 2):
+    for n, row in rows:
         vid, url = (row.get("id") or "").strip(), (row.get("url") or "").strip()
         where = f"{path}: line {n}"
         if vid not in known:
             raise StudyError(f"{where}: id {vid!r} is not a stimulus of this study (a map of another study?)")
         if vid in urls:
             raise StudyError(f"{where}: id {vid!r} is listed twice")
-        if url:
-            urls[vid] = check_url(url, flavour, f"{where}, id {vid}")
-        else:
-            urls[vid] = ""
+        urls[vid] = check_url(url, flavour, f"{where}, id {vid}") if url else ""
+    return urls
+
+
+def read_video_map(path, ids, *, flavour: str, required=None) -> dict:
+    """``{stimulus id: URL}`` from a CSV with columns ``id`` and ``url`` (``file`` optional, as
+    :func:`map_template` writes). ``ids``: the study's stimulus ids; every id of ``required``
+    (default all of them: those the participants see) must have one Vimeo link. An id the
+    study does not have, an id listed twice or a link :func:`check_url` refuses is an error
+    naming the row."""
+    path = Path(path)
+    ids = list(ids)
+    urls = _map_urls(path, ids, flavour)
     missing = [v for v in dict.fromkeys(ids if required is None else required) if not urls.get(v)]
     if missing:
         more = f" and {len(missing) - 1} more" if len(missing) > 1 else ""
@@ -184,31 +281,44 @@ def read_video_map(path, ids, *, flavour: str, required=None) -> dict:
     return urls
 
 
-def map_template(jobs: list[dict], out_dir) -> tuple[str, int]:
-    """The CSV ``id,file,url`` (url empty) of every job whose video exists in ``out_dir``, and the
-    number of jobs whose video does not (yet)."""
+def map_template(jobs: list[dict], out_dir, urls: dict | None = None) -> tuple[str, int]:
+    """The CSV ``id,file,url`` of every job whose video exists in ``out_dir`` (url: the link in
+    ``urls`` if one is filled in there, else empty), and the number of jobs whose video does
+    not (yet)."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["id", "file", "url"])
     missing = 0
+    urls = urls or {}
     for job in jobs:
-        if (Path(out_dir) / job["output"]).is_file():
-            w.writerow([job["id"], job["output"], ""])
+        if (Path(out_dir) / job["output"]).is_file() or urls.get(job["id"]):
+            w.writerow([job["id"], job["output"], urls.get(job["id"], "")])
         else:
             missing += 1
     return buf.getvalue(), missing
 
 
-def write_map_template(jobs: list[dict], study_dir, out, *, report=print) -> Path:
+def write_map_template(jobs: list[dict], study_dir, out, *, flavour: str = DEFAULT_FLAVOUR, report=print) -> Path:
     """``python -m ddcccae_core video-map STUDY --out MAP.csv``: the link map's template for the
     videos of ``jobs`` (the study's job list) that ``stimuli`` rendered into ``STUDY/videos``;
-    fill in ``url`` after uploading. ``out`` must be checked by the caller."""
+    fill in ``url`` after uploading. ``out`` must be checked by the caller.
+
+    Over an existing map the links filled in there are kept (merged: a row per rendered video,
+    or per video that has a link, the link as it was), so running it again after more
+    videos are rendered loses no typed link. An existing file that is not a link map of this
+    study (another CSV, a map of another study, a link :func:`check_url` refuses) is refused
+    and left as it is."""
     study_dir, out = Path(study_dir), Path(out)
-    text, missing = map_template(jobs, study_dir)
+    kept = {}
+    if out.exists():
+        kept = _map_urls(out, [j["id"] for j in jobs], flavour)
+    text, missing = map_template(jobs, study_dir, kept)
     if missing == len(jobs):
         raise StudyError(f"{study_dir}: none of its {len(jobs)} videos is rendered yet (batch.py stimuli)")
     write_text(out, text)
+    filled = sum(1 for u in kept.values() if u)
     report(f"wrote {out}: {len(jobs) - missing} videos" + (f"; {missing} not rendered yet" if missing else "")
+           + (f"; kept the {filled} links filled in before" if filled else "")
            + "; fill in the url column, then: plan PLAN --out STUDY --video-urls " + str(out))
     return out
 
@@ -270,18 +380,24 @@ def is_session(s) -> bool:
             and any(isinstance(t, dict) and "responses" in t for t in s["trials"]))
 
 
-def parse_posted(text: str):
+def parse_posted(text: str, source="the posted session"):
     """The session of a posted form body ``sessionJSON=<json>`` (DataSender.js sends the JSON
-    without URL-encoding it; a body that was encoded is decoded), else ``None``."""
+    without URL-encoding it; a body that was encoded is decoded), read within
+    :func:`~..common.files.parse_json`'s bounds, else ``None`` (not a posted body). StudyError
+    naming ``source`` for a body whose JSON is broken or out of bounds."""
     if not text.startswith("sessionJSON="):
         return None
     body = text[len("sessionJSON="):]
-    for candidate in (body, unquote_plus(body)):
+    try:
+        return parse_json(body, source, StudyError)
+    except StudyError as err:
+        decoded = unquote_plus(body)
+        if decoded == body:
+            raise
         try:
-            return json.loads(candidate)
-        except json.JSONDecodeError:
-            continue
-    return None
+            return parse_json(decoded, source, StudyError)
+        except StudyError:
+            raise err from None
 
 
 def sessions_of(data, path, test_id: str | None) -> tuple[list, int]:

@@ -47,6 +47,26 @@ def key_csv(key: dict) -> str:
     return buf.getvalue()
 
 
+#: The files ``plan`` writes into a study folder (besides ``hemvip/*.json``), and the folders
+#: the study's own files live in: no other command writes over them.
+STUDY_FILES = ("jobs.json", "key.json", "key.csv", "rating_page.json", "rating_page.html")
+STUDY_FOLDERS = ("hemvip", "videos", "slurm", ".partial")
+
+
+def check_not_a_study_file(path, study_dir, what: str = "--out") -> None:
+    """StudyError when ``path`` is one of the study folder's own files (:data:`STUDY_FILES`, or
+    anything in its :data:`STUDY_FOLDERS`): ``video-map STUDY --out STUDY/key.csv`` would
+    overwrite the key with a link template."""
+    path, study_dir = Path(path).resolve(), Path(study_dir).resolve()
+    try:
+        rel = path.relative_to(study_dir)
+    except ValueError:
+        return
+    if rel.parts and (str(rel) in STUDY_FILES or rel.parts[0] in STUDY_FOLDERS):
+        raise StudyError(f"{what} {path}: that is the study's own {rel} (written by plan or stimuli); "
+                         "give the link map another name, e.g. STUDY/video_urls.csv")
+
+
 def _write_json(path: Path, data) -> None:
     # Atomic (files.write_text): shards of one study on several machines all write the same
     # study files into one shared folder, and no reader may see half a file.
@@ -78,7 +98,7 @@ def write_study(plan_path, out_dir, *, video_url: str = "videos/{id}.mp4", video
     urls = hemvip.read_video_map(map_path, study.key["stimuli"], flavour=plan.hemvip.flavour,
                                  required=seen) if map_path else None
     configs = {pid: hemvip_config(study, pid, urls) for pid in study.pages} if urls else {}
-    for name in ("jobs.json", "key.json", "key.csv", "rating_page.json", "rating_page.html"):
+    for name in STUDY_FILES:
         check_output_path(out / name, what="--out", inputs=[plan_path], create_parent=True)
     check_same_quality(out, plan.render["quality"])
     if before_writing is not None:

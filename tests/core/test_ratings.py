@@ -269,7 +269,9 @@ BAD = [
      r"participant P01, trial 1, video 'zzzzzzzzzzzz': not in the key"),
     ("score out of range", lambda s: s["trials"][1]["stimuli"][2].update(score=130),
      r"participant P01, trial 2, video .*: score must be a number from 0 to 100, got 130"),
-    ("NaN score", lambda s: s["trials"][0]["stimuli"][0].update(score=float("nan")), r"participant P01, trial 1, .*score must be a number from 0 to 100, got nan"),
+    # NaN is no JSON: refused when the file is read (common/files.parse_json), as in every reader
+    ("NaN score", lambda s: s["trials"][0]["stimuli"][0].update(score=float("nan")), r"NaN is not a JSON number"),
+    ("'nan' score", lambda s: s["trials"][0]["stimuli"][0].update(score="nan"), r"participant P01, trial 1, .*score must be a number from 0 to 100, got nan"),
     ("no trials", lambda s: s.pop("trials"), r"session 1 has no 'trials' list"),
     ("no participant", lambda s: s.pop("participant"), r"session 1 has no participant id"),
 ]
