@@ -108,12 +108,9 @@ def cmd_export(args) -> int:
     check_output_dir(args.out)  # before the metrics, the card and the checkpoint are read
     metrics = None
     if args.metrics:
-        import json
+        from .common.files import read_json
 
-        try:
-            metrics = json.loads(Path(args.metrics).read_text(encoding="utf-8"))
-        except (OSError, ValueError) as err:
-            raise GestureError(f"{args.metrics}: cannot read metrics JSON ({err})") from None
+        metrics = read_json(args.metrics, "metrics JSON (evaluate --out's evaluation.json)", GestureError)
         if not isinstance(metrics, dict):
             raise GestureError(f"{args.metrics}: metrics must be a JSON object (evaluate --out's "
                                f"evaluation.json), got {type(metrics).__name__}")

@@ -321,7 +321,7 @@ def parse_json(text: str, source, error: type[Exception]):
     except _JSONBound as err:
         raise error(f"{source}: {err} (docs/limits.md)") from None
     except json.JSONDecodeError as err:
-        raise error(f"{source}: not valid JSON ({err})") from None
+        raise error(f"{source}: not valid JSON (line {err.lineno} column {err.colno}: {err.msg})") from None
     except RecursionError:  # unbalanced brackets the depth count cannot see (inside a broken string)
         raise error(f"{source}: JSON nested too deep") from None
 

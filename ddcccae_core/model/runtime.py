@@ -25,7 +25,6 @@ naming the file. This module never imports torch (a test keeps it so).
 
 from __future__ import annotations
 
-import json
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +35,7 @@ import numpy as np
 from ..speech import features
 from ..common import limits
 from ..common.errors import FeatureError, ModelFileError
+from ..common.files import parse_json
 from .. import DEFAULT_MODEL_DIR
 from ..motion.skeleton import JOINTS, N_JOINTS
 
@@ -183,12 +183,12 @@ def read_model_json(model_dir: str | Path) -> dict:
     if not Path(model_dir).is_dir():
         raise ModelFileError(f"{model_dir}: not a model folder (expected {MODEL_JSON} and {WEIGHTS_NPZ} inside)")
     try:
-        meta = json.loads(path.read_text(encoding="utf-8"))
+        meta = parse_json(path.read_text(encoding="utf-8"), path, ModelFileError)
     except FileNotFoundError:
         raise _fail(path, "missing") from None
     except OSError as err:
         raise _fail(path, f"cannot read ({err.strerror or err})") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+    except UnicodeDecodeError as err:
         raise _fail(path, f"not valid JSON ({err})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise _fail(path, f"not a D-DCCCAE Gestures model (format {meta.get('format') if isinstance(meta, dict) else None!r})")

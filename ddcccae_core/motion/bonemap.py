@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..common.errors import BoneMapError
+from ..common.files import parse_json
 from .skeleton import JOINTS
 from .. import PACKAGE_DIR
 
@@ -195,13 +196,12 @@ def load_preset(path, *, user: bool = False) -> BoneMapPreset:
     """Read one preset file. BoneMapError (naming the file) if unreadable or invalid."""
     path = Path(path)
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise BoneMapError(f"{path}: bone map file not found") from None
     except (OSError, UnicodeDecodeError) as err:
         raise BoneMapError(f"{path}: cannot read bone map: {err}") from None
-    except json.JSONDecodeError as err:
-        raise BoneMapError(f"{path}: not valid JSON (line {err.lineno}: {err.msg})") from None
+    data = parse_json(text, path, BoneMapError)
     return parse_preset(data, path, user=user)
 
 

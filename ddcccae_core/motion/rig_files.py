@@ -19,12 +19,12 @@ format promises and refuse what breaks it, with one :class:`RigFileError` naming
 
 from __future__ import annotations
 
-import json
 import struct
 from pathlib import Path
 from urllib.parse import unquote
 
 from ..common.errors import GestureError
+from ..common.files import parse_json
 
 FBX_MAGIC = b"Kaydara FBX Binary  \x00\x1a\x00"
 FBX_VERSIONS = (7000, 7700)
@@ -98,9 +98,9 @@ def check_gltf(path) -> None:
             raise RigFileError(f"{path}: {size} bytes of glTF JSON, more than {MAX_GLTF_JSON}")
         text = path.read_bytes()
     try:
-        data = json.loads(text.decode("utf-8"))
-    except (UnicodeDecodeError, ValueError):
-        raise RigFileError(f"{path}: not glTF (its JSON does not parse)") from None
+        data = parse_json(text.decode("utf-8"), path, RigFileError)
+    except UnicodeDecodeError:
+        raise RigFileError(f"{path}: not glTF (its JSON is not UTF-8)") from None
     asset = data.get("asset") if isinstance(data, dict) else None
     if not isinstance(asset, dict) or "version" not in asset:
         raise RigFileError(f"{path}: not glTF (no 'asset' with a 'version')")
@@ -134,8 +134,8 @@ def import_size(path) -> int:
     if path.suffix.lower() != ".gltf" or size > MAX_GLTF_JSON:
         return size
     try:
-        data = json.loads(path.read_bytes().decode("utf-8"))
-    except (UnicodeDecodeError, ValueError, OSError):
+        data = parse_json(path.read_bytes().decode("utf-8"), path, RigFileError)
+    except (UnicodeDecodeError, RigFileError, OSError):
         return size
     if not isinstance(data, dict):
         return size

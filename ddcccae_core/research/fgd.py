@@ -34,7 +34,7 @@ import torch
 from torch import nn
 
 from ..common.errors import FeatureError, ModelFileError
-from ..common.files import write_bytes, write_text
+from ..common.files import read_json, write_bytes, write_text
 
 #: Version of the encoder file layout and of the network below; a change retrains.
 FORMAT = 1
@@ -327,7 +327,7 @@ def load_encoder(path: Path) -> Encoder:
     differs from the recorded one or the files are unreadable."""
     path = Path(path)
     try:
-        meta = json.loads(path.with_suffix(".json").read_text(encoding="utf-8"))
+        meta = read_json(path.with_suffix(".json"), "FGD encoder description", ModelFileError)
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
         settings = Settings(**meta["settings"])

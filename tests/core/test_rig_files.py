@@ -59,7 +59,9 @@ def test_broken_fbx_files_are_one_clear_error(tmp_path, make, message):
     ("r.glb", lambda: GLB.read_bytes()[:5000], "header says .* bytes, the file has 5000"),
     ("r.glb", lambda: b"glTF" + struct.pack("<IIII", 1, 20, 0, 0), "GLB version 1"),
     ("r.glb", lambda: os.urandom(100), "not a GLB file"),
-    ("r.gltf", lambda: b"{ nope", "its JSON does not parse"),
+    ("r.gltf", lambda: b"{ nope", "not valid JSON"),
+    ("r.gltf", lambda: b'{"asset": ' * 100 + b"{}" + b"}" * 100, "JSON nested 101 deep"),  # common/files bounds
+    ("r.gltf", lambda: b'{"asset": {"version": "2.0"}, "n": 1' + b"0" * 400 + b"}", "integer .* out of range"),
     ("r.gltf", lambda: b'{"scenes": []}', "no 'asset'"),
 ])
 def test_broken_gltf_files_are_one_clear_error(tmp_path, name, data, message):

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ...common.errors import LibraryError
+from ...common.files import parse_json
 from ...motion.skeleton import JOINTS, N_JOINTS
 from .data import (
     BUNDLED_LIBRARY,
@@ -127,8 +128,9 @@ def _load_zip(zf: zipfile.ZipFile, where: str) -> MotionLibrary:
         raise LibraryError(f"{where}: the manifest must be at most {MAX_MANIFEST_BYTES} bytes of "
                            f"uint8 JSON, got {shape} {dtype}")
     try:
-        manifest = json.loads(_read_member(zf, "manifest").tobytes().decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        manifest = parse_json(_read_member(zf, "manifest").tobytes().decode("utf-8"), f"{where}: the manifest",
+                              LibraryError)
+    except UnicodeDecodeError as err:
         raise LibraryError(f"{where}: the manifest is not valid JSON ({err})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
