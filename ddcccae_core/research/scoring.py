@@ -20,7 +20,8 @@ from typing import Callable, Sequence
 import numpy as np
 
 from . import beats, dataset
-from ..common.errors import DatasetError
+from ..common import limits
+from ..common.errors import DatasetError, RangeError
 from ..motion import bvh, skeleton
 
 #: The columns this module adds, in order (``--measures`` picks a subset).
@@ -338,15 +339,44 @@ class Generated:
     notes: list[str]
 
 
+def _check_npy_header(path: Path) -> None:
+    """A motion ``.npy``'s header alone, before its data is read: float positions ``(T, 45, 3)``
+    or ``(T, 135)``, T within :data:`limits.MAX_FRAMES`, and as many bytes as it says.
+    DatasetError naming the file otherwise."""
+    try:
+        with open(path, "rb") as fh:
+            version = np.lib.format.read_magic(fh)
+            read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            shape, _fortran, dtype = read(fh)
+            header = fh.tell()
+    except (OSError, ValueError, SyntaxError) as err:
+        raise DatasetError(f"{path}: not a readable .npy array ({err})") from None
+    if dtype.hasobject or not np.issubdtype(dtype, np.floating) or len(shape) not in (2, 3) \
+            or tuple(shape[1:]) not in ((45, 3), (135,)):
+        raise DatasetError(f"{path}: expected float positions of shape (T, 45, 3) or (T, 135) in the model's "
+                           f"joint order, got {dtype} {tuple(shape)}")
+    try:
+        limits.check_frames(int(shape[0]), str(path))
+    except RangeError as err:
+        raise DatasetError(str(err)) from None
+    expected = header + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    if path.stat().st_size != expected:
+        raise DatasetError(f"{path}: {path.stat().st_size} bytes, but its header says {tuple(shape)} {dtype} "
+                           f"({expected} bytes): truncated or padded")
+
+
 def _read_motion(path: Path, fps: float) -> tuple[np.ndarray, float]:
     """``(positions (T, 45, 3) float32 at 20 fps, the file's own frame rate)``."""
     if path.suffix.lower() == ".bvh":
         b = bvh.read_bvh(path)
         return bvh.upper_body_positions(b, fps=dataset.FPS), b.fps  # resampled to 20 fps
+    _check_npy_header(path)  # a header naming 10**12 frames fails here, naming the file
     try:
         a = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as err:
         raise DatasetError(f"{path}: not a readable .npy array ({err})") from None
+    except MemoryError:
+        raise DatasetError(f"{path}: out of memory reading the array") from None
     if a.ndim == 2 and a.shape[1] == 135:
         a = a.reshape(len(a), 45, 3)
     if a.ndim != 3 or a.shape[1:] != (45, 3) or not np.issubdtype(a.dtype, np.floating):

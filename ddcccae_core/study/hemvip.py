@@ -239,7 +239,7 @@ def _map_rows(path: Path, what: str = "video link map") -> tuple[list, list]:
         header = reader.fieldnames
         rows = [(reader.line_num, row) for row in reader]
     except csv.Error as err:
-        raise StudyError(f"{path}: line {reader.line_num}: not a {what} row ({err}; a field holds at most "
+        raise StudyError(f"{path}: after line {reader.line_num}: not a {what} row ({err}; a field holds at most "
                          f"{4 * MAX_URL_LENGTH} characters)") from None
     finally:
         csv.field_size_limit(limit)

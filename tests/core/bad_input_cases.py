@@ -10,7 +10,9 @@ Run as a script it measures the contract against the command line in subprocesse
 under a time limit and an address-space limit (so a case that hangs or allocates without
 bound is counted, not suffered), and prints the counts per entry point::
 
-    .venv/bin/python -m tests.core.bad_input_cases [--timeout 30] [--memory 4000000000]
+    .venv/bin/python -m tests.core.bad_input_cases [--timeout 30] [--memory 4000000000] [--notes "issue 33"]
+
+:data:`KEEPS` are runs that must succeed and keep what the user made (a filled-in link map).
 
 Placeholders in ``argv``: ``{d}`` the case's folder, ``{fx}`` tests/fixtures, ``{model}``
 the bundled model folder.
@@ -644,6 +646,138 @@ case("ratings/output-equals-results", "ratings {d}/table/summary.json --key {d}/
 case("ratings/out-in-proc", "ratings {d}/r.json --key {d}/key.json --out /proc/table", _ratings())
 
 
+# --- issue 33: the new options under hostile input (links, overwritten files, HEMVIP exports) ---
+# notes="issue 33: <kind>" marks them for `--notes "issue 33"` (the issue's counts); <kind> is
+# link (a link or base URL that must be refused), file (a file that must survive), crash (a
+# traceback before).
+_I33 = "issue 33: "
+
+
+def _link(url):
+    return _video_map(lambda t: [t[0][:2] + [url]] + t[1:])
+
+
+for _name, _url in [("script-in-link", 'https://vimeo.com/1"><script>alert(1)</script>'),
+                    ("javascript-path", "https://vimeo.com/javascript:alert(1)"),
+                    ("plain-http", "http://vimeo.com/900000000"),
+                    ("user-info", "https://vimeo.com@evil.example/1"),
+                    ("port", "https://vimeo.com:8443/1"),
+                    ("control-character", "https://vimeo.com/1\x07"),
+                    ("fragment-script", "https://vimeo.com/1#<img src=x onerror=alert(1)>")]:
+    case(f"plan/issue33-link-{_name}", _PM, _link(_url), notes=_I33 + "link")
+for _name, _base in [("user-info", "https://vimeo.com@evil.example"), ("quote", 'https://study.example.org/\\"x'),
+                     ("http", "http://study.example.org"), ("query", "https://study.example.org/?next=evil")]:
+    case(f"plan/issue33-base-url-{_name}", _PM, _video_map(hemvip=f'base_url = "{_base}"'), notes=_I33 + "link")
+case("plan/issue33-map-field-200kB", _PM, _video_map(lambda t: [t[0][:2] + ["https://vimeo.com/" + "1" * 200_000]] + t[1:]),
+     notes=_I33 + "crash")
+
+
+def _study_with_a_video(d: Path, *, key_csv: bool = True) -> None:
+    write(d, "study/jobs.json", {"format": "ddcccae-stimulus-jobs", "version": 1, "study": "t",
+                                 "jobs": [{"id": "aaaa", "output": "videos/aaaa.mp4"},
+                                          {"id": "bbbb", "output": "videos/bbbb.mp4"}]})
+    write(d, "study/videos/aaaa.mp4", b"\0")
+    if key_csv:
+        write(d, "study/key.csv", SENTINEL)
+
+
+_VM = "video-map {d}/study --out {d}/map.csv"
+case("video-map/issue33-out-is-the-study-key", "video-map {d}/study --out {d}/study/key.csv", _study_with_a_video,
+     notes=_I33 + "file")
+case("video-map/issue33-out-in-the-study-hemvip-folder", "video-map {d}/study --out {d}/study/hemvip/P01.csv",
+     lambda d: (_study_with_a_video(d), write(d, "study/hemvip/P01.csv", SENTINEL)), notes=_I33 + "file")
+case("video-map/issue33-out-is-another-csv", _VM,
+     lambda d: (_study_with_a_video(d), write(d, "map.csv", "name,score\nann,3\n")), notes=_I33 + "file")
+case("video-map/issue33-out-is-a-map-of-another-study", _VM,
+     lambda d: (_study_with_a_video(d), write(d, "map.csv", "id,file,url\nzzzz,videos/zzzz.mp4,https://vimeo.com/5\n")),
+     notes=_I33 + "file")
+case("video-map/issue33-out-holds-a-hostile-link", _VM,
+     lambda d: (_study_with_a_video(d), write(d, "map.csv", 'id,file,url\naaaa,videos/aaaa.mp4,http://vimeo.com/5\n')),
+     notes=_I33 + "link")
+
+
+def _digits(n: int) -> str:
+    return "1" + "0" * (n - 1)
+
+
+def _raw(name: str, text: str):
+    return lambda d: write(d, name, text)
+
+
+def _ratings_raw(results_text: str, key: dict | None = None):
+    return _ratings(extra=lambda d: (write(d, "r.json", results_text), write(d, "key.json", key or key_json())))
+
+
+case("ratings/issue33-score-401-digits", _R, _ratings_raw(
+    '{"participant": "P01", "trials": [{"page": "p", "stimuli": [{"video": "aaaa", "score": ' + _digits(401) + '}]}]}'),
+    notes=_I33 + "crash")
+case("ratings/issue33-attention-check-10-to-400", _R, _ratings_raw(
+    '{"participant": "P01", "trials": [{"page": "p", "stimuli": [{"video": "aaaa", "score": 50, "attention_check": '
+    + _digits(401) + '}]}]}'), notes=_I33 + "crash")
+case("ratings/issue33-integer-4401-digits", _R, _ratings_raw('{"participant": "P01", "n": ' + _digits(4401) + '}'),
+     notes=_I33 + "crash")
+case("ratings/issue33-float-overflows", _R, _ratings_raw(
+    '{"participant": "P01", "trials": [{"page": "p", "stimuli": [{"video": "aaaa", "score": 1e400}]}]}'),
+    notes=_I33 + "crash")
+case("ratings/issue33-nested-200000", _R, _ratings_raw("[" * 200_000), notes=_I33 + "crash")
+case("ratings/issue33-key-nested-200000", _R, _ratings(extra=lambda d: write(d, "key.json", "[" * 200_000)),
+     notes=_I33 + "crash")
+case("ratings/issue33-posted-session-huge-integer", _R, _ratings_raw(
+    'sessionJSON={"testId": "t", "userId": "u", "trials": [{"id": "P01:page-01", "type": "video", "responses": '
+    '[{"stimulus": "aaaa", "score": ' + _digits(500) + '}]}]}'), notes=_I33 + "crash")
+case("ratings/issue33-key-pages-a-list", _R,
+     _ratings([hemvip_session([("at", "80"), ("bbbb", "20")])], key=key_json(pages=[{"id": "page-01"}])),
+     notes=_I33 + "crash")
+case("ratings/issue33-key-pages-of-numbers", _R,
+     _ratings([hemvip_session([("at", "80"), ("bbbb", "20")])], key=key_json(pages={"P01": [5]})),
+     notes=_I33 + "crash")
+
+
+@dataclass
+class Keeps:
+    """A run that must succeed (exit 0) and keep what the user made: ``check(d)`` lists what
+    was lost (empty: nothing)."""
+
+    id: str
+    argv: list[str]
+    setup: Callable[[Path], None]
+    check: Callable[[Path], list[str]]
+    notes: str = ""
+
+    def args(self, d: Path) -> list[str]:
+        return [a.format(d=d, fx=FIXTURES, model=MODEL) for a in self.argv]
+
+
+def _filled_map(d: Path) -> None:
+    _study_with_a_video(d)
+    write(d, "study/videos/bbbb.mp4", b"\0")
+    write(d, "map.csv", "id,file,url\naaaa,videos/aaaa.mp4,https://vimeo.com/900000001\n")
+
+
+def _links_kept(d: Path) -> list[str]:
+    import csv
+
+    rows = {r["id"]: r["url"] for r in csv.DictReader((d / "map.csv").open())}
+    problems = [] if rows.get("aaaa") == "https://vimeo.com/900000001" else [f"the typed link of aaaa lost: {rows}"]
+    return problems + ([] if rows.get("bbbb") == "" else [f"no row for the new video bbbb: {rows}"])
+
+
+KEEPS = [Keeps("video-map/issue33-over-a-filled-in-map", _VM.split(), _filled_map, _links_kept, notes=_I33 + "file")]
+
+
+def _npy_header(d: Path, frames: int) -> None:
+    """A .npy whose header names ``frames`` float32 (T, 45, 3) frames over 100 real ones."""
+    import io
+
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": "<f4", "fortran_order": False, "shape": (frames, 45, 3)})
+    write(d, "gen/x.npy", buf.getvalue() + np.zeros((100, 45, 3), np.float32).tobytes())
+
+
+case("evaluate/issue33-npy-header-10-to-12-frames", GEN, lambda d: _npy_header(d, 10 ** 12), notes=_I33 + "crash")
+case("evaluate/issue33-npy-header-more-than-it-holds", GEN, lambda d: _npy_header(d, 5000), notes=_I33 + "crash")
+
+
 def _torch_save(path: Path, obj) -> None:
     import torch
 
@@ -685,7 +819,7 @@ def classify(status: int | None, stderr: str) -> str:
     return "unclear"
 
 
-def _measure(timeout: float, memory: int, only: str | None) -> None:
+def _measure(timeout: float, memory: int, only: str | None, notes: str | None = None) -> None:
     import collections
     import os
     import subprocess
@@ -697,7 +831,7 @@ def _measure(timeout: float, memory: int, only: str | None) -> None:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     with tempfile.TemporaryDirectory() as top:
         for i, c in enumerate(CASES):
-            if only and not c.id.startswith(only):
+            if (only and not c.id.startswith(only)) or (notes and not c.notes.startswith(notes)):
                 continue
             d = Path(top) / f"case{i:03d}"
             d.mkdir()
@@ -712,6 +846,8 @@ def _measure(timeout: float, memory: int, only: str | None) -> None:
             group = c.id.split("/")[0]
             counts[group]["tried"] += 1
             counts[group][kind] += 1
+            if kind == "accepted" and c.notes.endswith("link"):
+                counts[group]["links accepted"] += 1
             if any(h.startswith("changed") for h in harm):
                 counts[group]["destroyed"] += 1
             if any(h.startswith("new file") for h in harm):
@@ -719,7 +855,23 @@ def _measure(timeout: float, memory: int, only: str | None) -> None:
             last = (proc.stderr.strip().splitlines() or [""])[-1][:150]
             print(f"{kind:9s} rc={proc.returncode:<4} {c.id:45s} {last}" + (f"  [{'; '.join(harm)[:120]}]" if harm else ""),
                   flush=True)
-    cols = ["tried", "clear", "unclear", "traceback", "hang", "accepted", "destroyed", "wrote"]
+        for i, k in enumerate(KEEPS):
+            if (only and not k.id.startswith(only)) or (notes and not k.notes.startswith(notes)):
+                continue
+            d = Path(top) / f"keeps{i:03d}"
+            d.mkdir()
+            k.setup(d)
+            proc = subprocess.run(["timeout", "-s", "KILL", str(timeout), python, "-m", "ddcccae_core", *k.args(d)],
+                                  cwd=ROOT, capture_output=True, text=True, env=env)
+            lost = k.check(d)
+            kind = "traceback" if "Traceback" in proc.stderr else ("kept" if proc.returncode == 0 and not lost
+                                                                   else "refused" if proc.returncode == 2 else "lost")
+            group = k.id.split("/")[0]
+            counts[group]["tried"] += 1
+            counts[group]["traceback"] += kind == "traceback"
+            counts[group]["destroyed"] += bool(lost)
+            print(f"{kind:9s} rc={proc.returncode:<4} {k.id:45s} {'; '.join(lost)[:150]}", flush=True)
+    cols = ["tried", "clear", "unclear", "traceback", "hang", "accepted", "links accepted", "destroyed", "wrote"]
     print("\n| entry point | " + " | ".join(cols) + " |\n|---|" + "---:|" * len(cols))
     total = collections.Counter()
     for group, c in counts.items():
@@ -735,5 +887,6 @@ if __name__ == "__main__":
     p.add_argument("--timeout", type=float, default=30.0)
     p.add_argument("--memory", type=int, default=4_000_000_000, help="address-space limit, bytes")
     p.add_argument("--only", help="run the cases whose id starts with this")
+    p.add_argument("--notes", help='run the cases whose notes start with this (e.g. "issue 33")')
     a = p.parse_args()
-    _measure(a.timeout, a.memory, a.only)
+    _measure(a.timeout, a.memory, a.only, a.notes)
