@@ -183,8 +183,8 @@ def collect(result_paths, key: dict, *, test_id: str | None = None) -> Ratings:
             if isinstance(user, str) and user in users and users[user] != (str(path), si):
                 first_path, first_si = users[user]
                 out.sessions_dropped.append(
-                    f"{path} session {si} (HEMVIP userId {user}): the same person as {first_path} session "
-                    f"{first_si}, kept as their first complete session")
+                    f"session {si} of {path} (HEMVIP userId {user}): the same person as session {first_si} of "
+                    f"{first_path}, kept as their first complete session")
                 continue
             from_hemvip = hemvip.is_session(session)
             pid = session.get("participant")
@@ -545,7 +545,7 @@ def run_ratings(result_paths, *, key_path, out, alpha: float = ALPHA,
     if r.sessions_ignored:
         report(f"ignored {r.sessions_ignored} sessions of other HEMVIP tests (not testId {test_id or key.get('study')!r})")
     for line in r.sessions_dropped:
-        report(f"dropped the session {line}")
+        report(f"dropped {line}")
     report(f"{len(r.sessions_dropped)} duplicate sessions dropped (one HEMVIP userId, one participant)")
     skipped = sum(r.trials_skipped.values())
     report(f"{skipped} trials skipped" + (": " + "; ".join(f"{n} because {why}" for why, n in

@@ -163,6 +163,52 @@ def check_ratings_on_the_export(record: Path, tmp: Path) -> None:
     assert summary["sessions_ignored"] == 1
 
 
+def _as_participant(session: dict, pid: str, *, pages: int | None = None) -> dict:
+    """A copy of a saved session as if HEMVIP had served participant ``pid``'s config (its
+    page ids), keeping the first ``pages`` video pages (None: all): a reload, a second go."""
+    trials = [dict(t, id=f"{pid}{hemvip.PAGE_SEPARATOR}{t['id'].rsplit(hemvip.PAGE_SEPARATOR, 1)[1]}")
+              for t in session["trials"]]
+    return dict(session, _id=pid.lower() + "0" * 21, trials=trials[:pages] if pages else trials)
+
+
+def check_one_person_weighs_once(record: Path, tmp: Path) -> None:
+    """Issue 33: the "pass" rater's export session four times under their one HEMVIP userId, as
+    a person who reloads and takes the test again leaves it (HEMVIP hands each visit another
+    config): first an incomplete session (P03's config, one page), then the real one, then two
+    complete ones as P03 and P04. ``ratings`` keeps the first complete session (the real one),
+    drops the other three and prints each; trials of other page types are counted with why."""
+    run = load(record)
+    export = json.loads((record / "output.json").read_text())
+    who = participants(run)
+    first = next(s for s in export if s["userId"] == run["raters"]["pass"])
+    second = next(s for s in export if s["userId"] != run["raters"]["pass"])
+    others = sorted(set(json.loads((record / "key.json").read_text())["pages"]) - set(who.values()))[:2]
+    real = dict(first, trials=first["trials"] + [
+        dict(first["trials"][0], type=["video"]),  # a broken page type: skipped, counted
+        {"id": "pc-1", "type": "videopc", "responses": []}])  # HEMVIP's pairwise page: not ratings
+    sessions = [_as_participant(first, others[0], pages=1), real, _as_participant(first, others[0]),
+                _as_participant(first, others[1]), second]
+    tmp.mkdir(parents=True, exist_ok=True)
+    path = tmp / "output.json"
+    path.write_text(json.dumps(sessions))
+    done = subprocess.run([sys.executable, "-m", "ddcccae_core", "ratings", str(path), "--key",
+                           str(record / "key.json"), "--out", str(tmp / "table")], cwd=ROOT, capture_output=True,
+                          text=True)
+    assert done.returncode == 0, done.stderr
+    assert "3 duplicate sessions dropped (one HEMVIP userId, one participant)" in done.stdout, done.stdout
+    dropped = [line for line in done.stdout.splitlines() if line.startswith("dropped session ")]
+    assert [line.split()[2] for line in dropped] == ["1", "3", "4"], dropped
+    assert all(f"session 2 of {path}, kept as their first complete session" in line for line in dropped)
+    assert "2 trials skipped: 1 because type [\"video\"] is not a page type (a list); " \
+           "1 because type 'videopc' is no rating page" in done.stdout, done.stdout
+    assert "1 participants kept, 1 dropped" in done.stdout  # the real one kept; "miss" failed its check
+    summary = json.loads((tmp / "table" / "summary.json").read_text())
+    assert summary["participants_kept"] == [who["pass"]] and len(summary["sessions_dropped"]) == 3
+    assert summary["trials_skipped"] == {'type ["video"] is not a page type (a list)': 1,
+                                         "type 'videopc' is no rating page": 1}
+    print(done.stdout)
+
+
 def check_failures_as_hemvip_handles_them(record: Path) -> None:
     """master posts every missed check to remoteFailService (main.py marks FAILED on the second);
     genea2022 and genea2023 count misses and post only past 1 and 2 of them, so one miss posts

@@ -41,5 +41,9 @@ def test_ratings_on_hemvips_export(record, tmp_path):
     checks.check_ratings_on_the_export(record, tmp_path)
 
 
+def test_one_person_with_four_sessions_weighs_once(record, tmp_path):
+    checks.check_one_person_weighs_once(record, tmp_path)
+
+
 def test_missed_check_as_hemvip_handles_it(record):
     checks.check_failures_as_hemvip_handles_them(record)
