@@ -16,6 +16,7 @@ and keyed from the strip's first audible frame (or the start-frame override) on.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -337,6 +338,7 @@ class GestureJob:
         else:
             raise AudioError("no sound strip: add one in the Video Sequencer or choose it in the panel")
         self.start_frame = float(options.start_frame) if options.start_frame is not None else start
+        self.audio_sha256 = audio_fingerprint(samples, sr)  # the take's own audio, before any clip
         if span is not None:  # a scene: silence before and after this voice, so the motion
             # covers the whole scene and the character rests while the others speak
             lead = max(0, int(round((self.start_frame - span[0]) / self.fps * sr)))
@@ -424,6 +426,7 @@ class GestureJob:
                                         simplify=self.options.simplify,
                                         keep_frames=self.poses.keep_frames(self._keys[1]) if self.poses is not None else None)
         kept = self.poses.write(action, self.armature) if self.poses is not None else 0
+        action[AUDIO_PROPERTY] = self.audio_sha256  # Regenerate Range checks it is given the same audio
         if self.poses is not None and self.poses.spans:
             self.report(f"kept {self.poses.count - len(self.poses.ignored)} keyed pose(s) "
                         f"({kept} keys) on {len(self.poses.spans)} bone(s)")
@@ -443,6 +446,18 @@ class GestureJob:
                         f"frame, within {self.options.simplify:g}° of the dense motion")
         self.action = action
         return action
+
+
+#: The action's custom property holding :func:`audio_fingerprint` of the audio it was made from.
+AUDIO_PROPERTY = "ddcccae_audio_sha256"
+
+
+def audio_fingerprint(samples, rate: int) -> str:
+    """SHA-256 (hex) of mono samples as float32 and their rate: the audio a take came from.
+    The same strip or file read the same way gives the same value."""
+    h = hashlib.sha256(f"{int(rate)}:".encode())
+    h.update(np.ascontiguousarray(samples, dtype="<f4").tobytes())
+    return h.hexdigest()
 
 
 def generate_gestures(context, *, armature, strip=None, audio_path=None, options=GenerateOptions(),

@@ -90,6 +90,15 @@ class RangeJob:
         margin = CONTEXT_S * fps
         self.job = generate.GestureJob(context, armature=armature, strip=strip, audio_path=audio_path,
                                        options=options, report=self._quiet, clip=(a - margin, b + margin))
+        made_from = self.action.get(generate.AUDIO_PROPERTY)
+        if made_from is None:
+            report(f"action '{self.action.name}' does not record the audio it was generated from (made before "
+                   "takes kept it): make sure this is the take's own audio")
+        elif made_from != self.job.audio_sha256:
+            source = strip.name if strip is not None else audio_path
+            raise GestureError(f"'{source}' is not the audio action '{self.action.name}' was generated from: "
+                               "Regenerate Range redoes a stretch of a take with the take's own audio (the same "
+                               "sound strip or file); to use other audio, Generate Gestures again")
         self.options = options
         self.new_action = None
 

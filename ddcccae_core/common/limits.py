@@ -223,7 +223,12 @@ def frame_range(text, what: str = "--frames") -> tuple[int, int]:
         raise RangeError(f"{what} is empty: give the scene frames to redo as A-B, e.g. 100-190")
     m = _FRAME_RANGE.match(text)
     if not m:
-        raise RangeError(f"{what} must be two whole frames A-B (e.g. 100-190), got {text!r}")
+        shown = text if len(text) <= 40 else f"{text[:30]}… ({len(text)} characters)"
+        raise RangeError(f"{what} must be two whole frames A-B (e.g. 100-190), got {shown!r}")
+    for digits in (m.group(1), m.group(2)):  # before int(): Python refuses 4,301 digits with its own words
+        if len(digits.lstrip("-")) > len(str(START_FRAME_MAX)):
+            raise RangeError(f"{what}: a frame of {len(digits.lstrip('-'))} digits; Blender's frames run from "
+                             f"{START_FRAME_MIN} to {START_FRAME_MAX}")
     a, b = int(m.group(1)), int(m.group(2))
     check_frame_order(a, b, what)
     return a, b

@@ -191,6 +191,8 @@ CASES = {
     "frames one frame": (gen("--frames", "30-30"), "--frames|at least 3"),
     "frames not a range": (gen("--frames", "30:90"), "--frames|A-B|'30:90'"),
     "frames past Blender's last frame": (gen("--frames", "1-99999999"), "--frames|-1048574 to 1048574"),
+    "frames of 5000 digits": (gen("--frames", "1-" + "9" * 5000), "--frames|5000 digits|-1048574 to 1048574"),
+    "frames of 5000 characters": (gen("--frames", "x" * 5000), "--frames|A-B|5000 characters"),
     "frames with a whole-motion BVH": (gen("--frames", "30-90", "--bvh", "o.bvh"), "--bvh|--frames"),
     "keep poses with a value": (gen("--keep-poses=yes"), "--keep-poses|ignored explicit argument"),
     "jobs zero": (["stimuli", "plan.toml", "--out", "study", "--jobs", "0"], "--jobs|1 to 64"),

@@ -186,6 +186,13 @@ def test_bad_ranges_are_refused_and_nothing_changes(gen, redo, compat, rig):
     for text, words in (("", "empty"), ("a-b", "A-B"), ("9-3", "reversed")):
         with pytest.raises(err, match=words):
             redo.parse_frames(text)
+    # issue 33: audio other than the take's own (the action records its audio's SHA-256)
+    other = ROOT / "tests" / "fixtures" / "speech" / "arctic_a0009.wav"
+    assert rig.animation_data.action.get(gen.AUDIO_PROPERTY) == gen.audio_fingerprint(*gen.read_audio_file(str(SPEECH)))
+    with pytest.raises(err, match="arctic_a0009.wav' is not the audio action .* was generated from"):
+        redo.regenerate_range(bpy.context, armature=rig, frames=(10, 40), audio_path=str(other),
+                              options=gen.GenerateOptions(seed=2), report=lambda *_: None)
+    assert state() == before
     # an armature whose action is hand-made (no generated keys)
     hand = bpy.data.actions.new("hand-made")
     compat.assign_action(rig, hand)
@@ -237,6 +244,19 @@ def test_batch_frames_redoes_a_range_of_a_saved_take(compat, tmp_path):
         assert done.returncode == 2 and not bad.exists(), done.stderr
         lines = done.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error:") and words in lines[0], lines
+    # issue 33: --frames with audio other than the take's own is refused, the take untouched
+    other = ROOT / "tests" / "fixtures" / "speech" / "arctic_a0009.wav"
+    bad = tmp_path / "bad.blend"
+    done = _batch("generate", "--blend", str(take), "--rig", "Armature", "--audio", str(other),
+                  "--frames", "10-40", "--out", str(bad))
+    assert done.returncode == 2 and not bad.exists(), done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "is not the audio action" in lines[0] and "Generate Gestures again" in lines[0], lines
+    name_again, again = _dump(compat, take)
+    assert name_again == name_before and again.keys() == before.keys()
+    for path, arrays in before.items():
+        for x, y in zip(arrays, again[path]):
+            np.testing.assert_array_equal(x, y)
 
 
 def test_a_range_of_a_simplified_action_keeps_every_key_outside(gen, redo, compat, genea2020_rig):
