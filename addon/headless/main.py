@@ -9,7 +9,7 @@ import os
 import sys
 
 from ...ddcccae_core.common.errors import GestureError
-from .process import RUN, say, watch_signals
+from .process import RUN, note_blender_tempdir, say, watch_signals
 
 
 def commands() -> dict:
@@ -38,6 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run one command; returns the exit status."""
     try:
         watch_signals()
+        note_blender_tempdir()  # inside Blender's own binary: its folder exists already
         from .options import build_parser
 
         args = build_parser().parse_args(_argv() if argv is None else argv)

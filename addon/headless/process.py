@@ -177,10 +177,18 @@ def import_bpy():
         os.environ["TMPDIR"] = str(own)
     import bpy
 
-    tempdir = getattr(bpy.app, "tempdir", "")
+    note_blender_tempdir()
+    return bpy
+
+
+def note_blender_tempdir() -> None:
+    """Blender's session folder (``bpy.app.tempdir``, ``blender_XXXXXX``) as something this run
+    removes, once bpy is imported: ``blender -b -P batch.py`` made it before this script
+    started, so a Ctrl-C before :func:`import_bpy` (while the options are checked) removes it too."""
+    bpy = sys.modules.get("bpy")
+    tempdir = getattr(getattr(bpy, "app", None), "tempdir", "") if bpy is not None else ""
     if tempdir and Path(tempdir).name.startswith("blender_"):
         RUN.add_dir(tempdir)
-    return bpy
 
 
 _SIGNALS = {signal.SIGINT: (130, "interrupted"), signal.SIGTERM: (143, "terminated")}

@@ -404,6 +404,34 @@ def test_ctrl_c_while_blender_starts_leaves_no_temp_folder(folder, after):
         assert snapshot(folder) == before
 
 
+def test_blenders_own_session_folder_is_removed_by_an_interrupted_run(extension):
+    """Issue 33: inside Blender's binary (``blender -b -P batch.py``) the session folder exists
+    before the script starts; it is noted at once, so a Ctrl-C while the options are checked
+    (before bpy is asked for) removes it too. Here the wheel's own folder stands in for it."""
+    process = extension.module("addon.headless.process")
+    tempdir = Path(bpy.app.tempdir)
+    assert tempdir.name.startswith("blender_")
+    process.RUN.dirs.discard(tempdir)
+    process.note_blender_tempdir()
+    try:
+        assert tempdir in process.RUN.dirs
+    finally:
+        process.RUN.dirs.discard(tempdir)  # this test process still needs it
+
+
+def test_a_test_session_of_an_old_wheel_leaves_no_blender_folder(tmp_path):
+    """Issue 33: before 5.0 the test session leaves with os._exit (tests/conftest.py), which
+    skipped Blender's removal of its blender_XXXXXX folder: one was left per run."""
+    own = tmp_path / "tmp"
+    own.mkdir()
+    done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--tier=bpy",
+                           "tests/blender/test_bad_input_batch.py", "-k", "digits"],
+                          cwd=Path(__file__).resolve().parents[2], capture_output=True, text=True,
+                          env=dict(os.environ, TMPDIR=str(own)), timeout=300)
+    assert done.returncode == 0, done.stdout[-2000:]
+    assert [p.name for p in own.iterdir() if p.name.startswith("blender_")] == []
+
+
 def test_a_good_run_leaves_only_its_outputs(folder):
     """The outputs replace the earlier ones; nothing else appears (no temporary files, and
     Blender's own temp folder is gone although the script ends with os._exit)."""

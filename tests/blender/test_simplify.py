@@ -209,6 +209,21 @@ def test_batch_with_simplify_writes_fewer_generated_keys(tmp_path, compat, comma
     assert {k.interpolation for fc in fcs for k in fc.keyframe_points} == {'BEZIER'}
 
 
+@pytest.mark.parametrize("tolerance", ["0.001", "1e-300"])
+def test_batch_with_a_tiny_simplify_tolerance_writes_the_take(tmp_path, compat, tolerance):
+    """Issue 33: both were an IndexError ("boolean index did not match") in the key search,
+    although in range. Now the take is written: Bézier keys on nearly every frame."""
+    out = tmp_path / "o.blend"
+    done = batch("generate", "--audio", str(SHORT), "--rig", str(GENEA2020_FBX), "--out", str(out),
+                 "--fps", "24", "--simplify", tolerance, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "Traceback" not in done.stderr
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    rig = next(o for o in bpy.data.objects if o.type == 'ARMATURE')
+    fcs = curves(compat, rig)
+    assert len(fcs) == 180 and {k.interpolation for fc in fcs for k in fc.keyframe_points} == {'BEZIER'}
+
+
 IMPORTED = FIXTURES / "rigs" / "RobotExpressive_imported_keys.glb"  # keys at frames 0 and 1.6
 
 
