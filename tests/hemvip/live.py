@@ -78,19 +78,27 @@ def branch_commits(hemvip_dir: Path, branches=BRANCHES) -> dict:
         raise LiveError(f"HEMVIP_DIR={hemvip_dir}: not a git clone of genea-workshop/hemvip")
     out = {}
     for b in branches:
-        done = subprocess.run(["git", "-C", str(hemvip_dir), "rev-parse", "--verify", "-q", f"{b}^{{commit}}"],
-                              capture_output=True, text=True)
-        if done.returncode != 0:
-            raise LiveError(f"HEMVIP_DIR={hemvip_dir}: has no branch {b!r} (git fetch it)")
-        out[b] = done.stdout.strip()
+        # a local branch (a --mirror clone has them all), else the remote's: a plain `git clone`
+        # checks out master and keeps the other branches as origin/<branch> only
+        for ref in (f"refs/heads/{b}", f"refs/remotes/origin/{b}"):
+            done = subprocess.run(["git", "-C", str(hemvip_dir), "rev-parse", "--verify", "-q", f"{ref}^{{commit}}"],
+                                  capture_output=True, text=True)
+            if done.returncode == 0:
+                out[b] = done.stdout.strip()
+                break
+        else:
+            raise LiveError(f"HEMVIP_DIR={hemvip_dir}: has no branch {b!r}, neither local nor origin/{b} "
+                            f"(git -C {hemvip_dir} fetch origin {b})")
     return out
 
 
-def export_branch(hemvip_dir: Path, branch: str, dest: Path) -> Path:
-    """The branch's files in ``dest`` (``git archive``: the tree as committed, nothing built)."""
+def export_branch(hemvip_dir: Path, branch: str, dest: Path, commit: str | None = None) -> Path:
+    """The branch's files in ``dest`` (``git archive`` of its commit, default the one
+    :func:`branch_commits` finds: the tree as committed, nothing built)."""
     dest.mkdir(parents=True)
     archive = dest.parent / f"{dest.name}.tar"
-    subprocess.run(["git", "-C", str(hemvip_dir), "archive", "-o", str(archive), branch], check=True)
+    commit = commit or branch_commits(hemvip_dir, (branch,))[branch]
+    subprocess.run(["git", "-C", str(hemvip_dir), "archive", "-o", str(archive), commit], check=True)
     with tarfile.open(archive) as tar:
         tar.extractall(dest, filter="data")
     archive.unlink()
@@ -436,7 +444,7 @@ def run_branch(hemvip_dir: Path, branch: str, commit: str, work: Path, *, python
 
     t0 = time.monotonic()
     run = Run(branch=branch, commit=commit)
-    tree = export_branch(hemvip_dir, branch, work / "hemvip")
+    tree = export_branch(hemvip_dir, branch, work / "hemvip", commit)
     study, media = plan_study(work, branch)
     key = json.loads((study / "key.json").read_text())
     test_id = key["study"]
@@ -467,16 +475,20 @@ def run_branch(hemvip_dir: Path, branch: str, commit: str, work: Path, *, python
 
 
 def player_js_path() -> Path:
-    """@vimeo/player's dist/player.js (``HEMVIP_VIMEO_PLAYER``: the file, or the npm folder it is in)."""
+    """@vimeo/player's dist/player.js (``HEMVIP_VIMEO_PLAYER``: the file, the package folder
+    ``node_modules/@vimeo/player``, or the folder where ``npm install @vimeo/player`` ran)."""
     where = os.environ.get("HEMVIP_VIMEO_PLAYER", "")
     if not where:
         raise LiveError("HEMVIP_VIMEO_PLAYER is not set: `npm install @vimeo/player` in a folder outside the "
-                        "repository and point it at node_modules/@vimeo/player")
+                        "repository and point it at that folder")
     p = Path(where)
-    p = p / "dist" / "player.js" if p.is_dir() else p
-    if not p.is_file():
-        raise LiveError(f"HEMVIP_VIMEO_PLAYER={where}: no @vimeo/player dist/player.js there")
-    return p
+    candidates = [p / "dist" / "player.js", p / "node_modules" / "@vimeo" / "player" / "dist" / "player.js"] \
+        if p.is_dir() else [p]
+    found = next((c for c in candidates if c.is_file()), None)
+    if found is None:
+        raise LiveError(f"HEMVIP_VIMEO_PLAYER={where}: no @vimeo/player dist/player.js there (nor in "
+                        "node_modules/@vimeo/player below it)")
+    return found
 
 
 def hemvip_python() -> str:
