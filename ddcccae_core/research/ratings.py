@@ -8,8 +8,11 @@ its finish page posts it (``sessionJSON=...`` or the JSON alone), or its databas
 (``tools/export_data.py``'s ``output.json``, a list of sessions; those of another ``testId``
 are ignored and counted). Each trial's ``responses[]`` hold ``stimulus`` (the blinded id, or
 an attention check in the flavour's form) and ``score`` (a string); non-``video`` trials are
-skipped. The participant is the plan's, found from the page ids (:func:`~.hemvip.page_id`);
-HEMVIP's own ``userId`` (a Prolific id) is kept beside it. Plus the study's key (``key.json``
+skipped and counted with the reason (``Ratings.trials_skipped``). The participant is the
+plan's, found from the page ids (:func:`~.hemvip.page_id`); HEMVIP's own ``userId`` (a
+Prolific id) is kept beside it, and is one person: of several sessions with one ``userId``
+only the first complete one counts, the others are dropped and listed
+(``Ratings.sessions_dropped``). Plus the study's key (``key.json``
 from ``python -m ddcccae_core plan``), which maps each blinded video id to its condition and
 marks the attention checks.
 

@@ -1,5 +1,8 @@
 """files.py: outputs land exactly where asked, complete or not at all."""
 
+import json
+import re
+
 import numpy as np
 import pytest
 
@@ -61,3 +64,40 @@ def test_check_output_dir_refuses_a_file_and_leaves_it(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["study"]  # the probe is gone
     write_text(new / "a.txt", "x")
     assert (new / "a.txt").read_text() == "x"
+
+
+# ----------------------------------------------------------------------------- JSON bounds
+
+
+@pytest.mark.parametrize("text, words", [
+    ("[" * 65 + "]" * 65, "nested 65 deep, more than the 64"),
+    ("[" * 200_000, "nested 200000 deep"),
+    ("1" + "0" * 4400, r"integer 100000000000…\(4401 digits\) is out of range"),
+    (str(2 ** 53 + 1), "out of range"),
+    ("-1e400", "number -1e400 is out of range"),
+    ('{"a": NaN}', "NaN is not a JSON number"),
+    ("[Infinity]", "Infinity is not a JSON number"),
+    ('{"a": 1', "not valid JSON \\(line 1 column 8"),
+])
+def test_json_past_its_bounds_is_one_error_naming_the_file(tmp_path, text, words):
+    from ddcccae_core.common.errors import StudyError
+    from ddcccae_core.common.files import read_json
+
+    path = tmp_path / "x.json"
+    path.write_text(text)
+    with pytest.raises(StudyError, match=f"^{re.escape(str(path))}: .*{words}"):
+        read_json(path, "test file", StudyError)
+
+
+def test_json_within_its_bounds_reads_as_json_does(monkeypatch):
+    from ddcccae_core.common import limits
+    from ddcccae_core.common.errors import StudyError
+    from ddcccae_core.common.files import parse_json
+
+    deep = "[" * 63 + "]" * 63  # 64 deep inside the object
+    data = {"s": "[[[[" * 100 + '\\"{', "big": 2 ** 53, "neg": -(2 ** 53), "f": 1.5e308, "tiny": 5e-324,
+            "deep": json.loads(deep)}
+    assert parse_json(json.dumps(data), "x", StudyError) == data
+    monkeypatch.setattr(limits, "JSON_MAX_BYTES", 2 ** 20)
+    with pytest.raises(StudyError, match="x: 1048577 characters of JSON is more than the 1 MiB"):
+        parse_json(" " * (2 ** 20 + 1), "x", StudyError)

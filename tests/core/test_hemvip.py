@@ -152,3 +152,44 @@ def test_the_key_holds_each_participants_pages(plan_path):
     page = next(p for p in pages if any(study.key["stimuli"][v]["attention_check"] for v in p["videos"]))
     vid = hemvip.resolve_stimulus("at", hemvip.page_id(pid, page["id"]), pid, study.key, "test")
     assert study.key["stimuli"][vid]["attention_check"] and vid in page["videos"]
+
+
+@pytest.mark.parametrize("url, words", [
+    ('https://vimeo.com/1"><script>alert(1)</script>', "holds '\"'"),
+    ("https://vimeo.com/javascript:alert(1)", "path segment"),
+    ("http://vimeo.com/1", "not an https:// address"),
+    ("https://vimeo.com@evil.example/1", "user info .* go to 'evil.example'"),
+    ("https://vimeo.com:443/1", "names a port"),
+    ("https://vimeo.com/1#t=3", "fragment"),
+    ("https://evil.example/vimeo.com/1", "not a Vimeo link"),
+    ("https://vimeo.com.evil.example/1", "not a Vimeo link"),
+    ("https://vimeo.com./1", "no valid host name"),
+    ("https://vimeo.com/", "not the address of a Vimeo video"),
+    ("https://vimeo.com/%2e%2e/1", "path segment"),
+    ("https://vimeo.com/1\n", "holds '\\\\n'"),
+    ("https://vimeo.com/1?a=<b>", "holds '<'"),
+    ("https://vimeo.com/" + "1" * 3000, "more than 2048"),
+    ("https://vimeo.com/1\u00e9", "not ASCII"),
+])
+def test_links_are_parsed_and_refused(url, words):
+    """Issue 33: one parsed check (check_https_url) for every address HEMVIP is given."""
+    with pytest.raises(StudyError, match=words):
+        hemvip.check_url(url, "master", "map")
+
+
+@pytest.mark.parametrize("base, words", [
+    ("https://vimeo.com@evil.example", "user info"), ('https://study.example.org/"', "holds '\"'"),
+    ("http://study.example.org", "not an https"), ("https://study.example.org/?x=1", "query"),
+    ("https://[::1]/", "no valid host"), ("https://x.org:0", "port"), ("https://x.org:99999", "port"),
+    ("https://x.org:", "only a host and a port"), ("study.example.org", "not an https"), (5, "must be text"),
+])
+def test_base_urls_are_parsed_and_refused(base, words):
+    with pytest.raises(StudyError, match=words):
+        hemvip.check_base_url(base)
+
+
+def test_good_base_urls_and_links_pass():
+    assert hemvip.check_base_url("") == ""
+    assert hemvip.check_base_url("https://study.example.org/") == "https://study.example.org"
+    assert hemvip.check_base_url("https://study.example.org:8443/hemvip") == "https://study.example.org:8443/hemvip"
+    assert hemvip.check_base_url("https://127.0.0.1:8000") == "https://127.0.0.1:8000"
