@@ -87,15 +87,14 @@ def check_flavour(value, where: str = "[hemvip] flavour") -> str:
     return value
 
 
-def check_https_url(url, where: str, *, hosts=None, port: bool = False, query: bool = False) -> str:
+def check_https_url(url, where: str, *, port: bool = False, query: bool = False) -> str:
     """``url`` if it is a plain https address, parsed (:func:`urllib.parse.urlsplit`), not
     pattern-matched: the scheme ``https``; an authority that is a host name (or dotted IPv4)
     and nothing else: no user info (``vimeo.com@evil.example`` goes to evil.example), a port
     only where ``port`` allows one; a path of plain segments; a query only where ``query``
     allows one, never a fragment; no quotes, angle brackets, backslashes, spaces or control
     characters anywhere; ASCII (a host in punycode); at most :data:`MAX_URL_LENGTH`
-    characters. ``hosts``: the host names allowed (default any). StudyError naming ``where``
-    and what is wrong otherwise. The one check of every address HEMVIP is given (``plan
+    characters. StudyError naming ``where`` and what is wrong otherwise. The one check of every address HEMVIP is given (``plan
     --video-urls``, ``[hemvip] base_url``, the links ``video-map`` keeps)."""
     if not isinstance(url, str):
         raise StudyError(f"{where}: an address must be text, got {type(url).__name__}")
@@ -128,8 +127,6 @@ def check_https_url(url, where: str, *, hosts=None, port: bool = False, query: b
     if number is not None and (not port or number == 0):
         raise StudyError(f"{where}: {shown} names a port" + (" (1-65535)" if port else
                          "; this address takes none (give the address without ':port')"))
-    if hosts is not None and host not in hosts:
-        raise StudyError(f"{where}: {shown}: the host must be one of {', '.join(hosts)}, not {host!r}")
     segments = parts.path.split("/")[1:] if parts.path else []
     if any(seg in (".", "..") or (seg and not _PATH_SEGMENT.match(seg)) for seg in segments):
         raise StudyError(f"{where}: {shown}: a path segment holds characters other than letters, digits and "
@@ -140,7 +137,8 @@ def check_https_url(url, where: str, *, hosts=None, port: bool = False, query: b
         raise StudyError(f"{where}: {shown} has a '?' query; this address takes none")
     if parts.query and not all(re.fullmatch(r"[A-Za-z0-9._~-]+(=[A-Za-z0-9._~%-]*)?", kv)
                                for kv in parts.query.split("&")):
-        raise StudyError(f"{where}: {shown}: the query must be name=value pairs of letters, digits and '._~-'")
+        raise StudyError(f"{where}: {shown}: the query must be name=value pairs of letters, digits and '._~-' "
+                         "(%-escapes in values)")
     return url
 
 
