@@ -21,7 +21,7 @@ style and a time: ``wave@2.5``, ``wave-right:active@2.5``. For each cue, in mode
 * **Joins.** The envelope is a quintic smoothstep over a lead-in before the clip's first
   frame and a lead-out after its last (the target held at the clip's first/last frame), the
   lead-in/lead-out of Keep Keyed Poses (``poses.smoothstep``, ``poses.WINDOWS_S``): each is
-  the shortest of 0.4 ... 1.2 s with which no joint moves faster than the capture's p99
+  the shortest of 0.4 ... 1.2 s (then 1.6, 2.0 s) with which no joint moves faster than the capture's p99
   (``poses.speed_bound`` of the library) or than the motion already does there.
 * **Outside each window** (lead-in + clip + lead-out) the positions are the speech motion's,
   bit for bit; so are the keys retargeted from them (every later step is frame by frame).
@@ -43,6 +43,10 @@ from ..motion.skeleton import JOINT_INDEX, JOINTS, N_JOINTS, PARENTS
 from .library import vocabulary
 from .options import FPS
 from .poses import WINDOWS_S, joint_speeds, smoothstep
+
+#: Joins tried after Keep Keyed Poses' ``WINDOWS_S`` (seconds): a whole-body gesture
+#: entered from a wide speech pose (a bow) may need longer to stay within the capture's speeds.
+LONGER_WINDOWS_S = (1.6, 2.0)
 
 _CUE = re.compile(r"^\s*([A-Za-z0-9-]+)(?::([A-Za-z0-9-]+))?\s*$")
 
@@ -257,10 +261,11 @@ def _blend_one(positions: np.ndarray, pc: Placed, lead_in: float, lead_out: floa
 
 
 def _join_rows(rows: np.ndarray, pc: Placed, lead_in: float, lead_out: float):
-    """Indices into ``rows`` of the lead-in (and the clip's first frame) and of the lead-out."""
+    """Indices into ``rows`` of the lead-in up to the clip's first frame and of the lead-out
+    from its last frame (the steps inside the clip are the capture's own)."""
     n = pc.length
-    a = np.nonzero((rows >= pc.first - lead_in) & (rows <= pc.first + 1))[0]
-    b = np.nonzero((rows >= pc.first + n - 2) & (rows <= pc.first + n - 1 + lead_out))[0]
+    a = np.nonzero((rows >= pc.first - lead_in) & (rows <= pc.first))[0]
+    b = np.nonzero((rows >= pc.first + n - 1) & (rows <= pc.first + n - 1 + lead_out))[0]
     return a, b
 
 
@@ -280,7 +285,7 @@ def apply(positions: np.ndarray, placed: list[Placed], *, bound: np.ndarray) -> 
     from .poses import arm_length
 
     arm = arm_length(out)
-    lengths = [s * FPS for s in WINDOWS_S]
+    lengths = [s * FPS for s in WINDOWS_S + LONGER_WINDOWS_S]
     for pc in placed:
         base_all = out.astype(np.float64)
         clip = np.asarray(pc.clip["positions"], np.float64)
@@ -330,3 +335,43 @@ def capture_bound(library) -> np.ndarray:
 
     lib = _check_library(library)
     return speed_bound(library.positions, library.clip_starts, library.joint_mask, lib.idle)
+
+
+# --------------------------------------------------------------------------- measures
+
+def _body_frame(p: np.ndarray) -> np.ndarray:
+    """Positions ``(T, 45, 3)`` turned to face +Z frame by frame (so 'sideways' is x)."""
+    return vocabulary.turn(p, -vocabulary.facing(p))
+
+
+def wave_measure(p: np.ndarray, side: str = "right") -> tuple[float, float]:
+    """``(frequency Hz, amplitude in arm lengths)`` of a wave in ``p`` ``(T, 45, 3)`` at 20
+    fps: the wrist's sideways offset from its shoulder in the body's frame; frequency from
+    the turning points of the same phase (peaks) over the time between the first and the
+    last, amplitude the median half peak-to-trough swing between consecutive turning points."""
+    S = "Right" if side == "right" else "Left"
+    q = _body_frame(np.asarray(p, np.float64))
+    x = (q[:, JOINT_INDEX[f"{S}Hand"], 0] - q[:, JOINT_INDEX[f"{S}Arm"], 0]) / vocabulary.arm_length(q)
+    k = np.arange(1, len(x) - 1)
+    peaks = k[(x[k] >= x[k - 1]) & (x[k] > x[k + 1])]
+    troughs = k[(x[k] <= x[k - 1]) & (x[k] < x[k + 1])]
+    if len(peaks) < 2 or len(troughs) < 1:
+        return 0.0, 0.0
+    freq = (len(peaks) - 1) / ((peaks[-1] - peaks[0]) / FPS)
+    turns = np.sort(np.concatenate([peaks, troughs]))
+    swings = np.abs(np.diff(x[turns])) / 2.0
+    return float(freq), float(np.median(swings))
+
+
+def spine_flexion(p: np.ndarray) -> np.ndarray:
+    """``(T,)`` degrees between the spine (Spine -> Neck) and the vertical."""
+    v = np.asarray(p, np.float64)[:, JOINT_INDEX["Neck"]] - np.asarray(p, np.float64)[:, JOINT_INDEX["Spine"]]
+    return np.degrees(np.arccos(np.clip(v[:, 1] / np.maximum(np.linalg.norm(v, axis=-1), 1e-12), -1, 1)))
+
+
+def arm_extension(p: np.ndarray, side: str = "right") -> np.ndarray:
+    """``(T,)`` shoulder-to-wrist distance over upper arm + forearm length (1 = straight)."""
+    S = "Right" if side == "right" else "Left"
+    q = np.asarray(p, np.float64)
+    a, f, h = (q[:, JOINT_INDEX[f"{S}{j}"]] for j in ("Arm", "ForeArm", "Hand"))
+    return np.linalg.norm(h - a, axis=-1) / (np.linalg.norm(f - a, axis=-1) + np.linalg.norm(h - f, axis=-1))
