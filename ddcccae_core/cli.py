@@ -19,6 +19,8 @@
                                                   Table 3 (median/mean with 0.01 CIs), pairwise Wilcoxon tests, box
                                                   plot; from rating-page files, HEMVIP sessions or HEMVIP's export
     library build BVH_OR_DIR... --out LIB.npz [--mirror] [--joint-map NAME] [--licence TEXT] [--idle BVH] [--derive-idle] [--speech]
+    library build --label NAME [--style S] [--stroke SECONDS] BVH... --out VOCAB.npz
+                                                  a gesture vocabulary (labelled clips) for cues
                                                   a motion library (20 fps model space) for matched generation
     library info [LIB.npz]                        a library's frames, clips, joints and sources (default: bundled)
 
@@ -42,7 +44,7 @@ import numpy as np
 
 from .common import limits
 from .common.cli_parser import Parser, UsageError
-from .common.errors import GestureError
+from .common.errors import GestureError, LibraryError
 from .common.files import check_output_dir, check_output_path, write_npy
 
 
@@ -208,6 +210,12 @@ def cmd_library(args) -> int:
         return 0
     from .common.files import check_output_path
 
+    if args.label or args.recipe:
+        return _build_vocabulary(args)
+    if args.style or args.stroke or args.root:
+        raise LibraryError("--style, --stroke and --root belong to a vocabulary: give --label (or --recipe)")
+    if not args.sources:
+        raise LibraryError("library build: give the BVH files or folders to build from")
     files = library.find_sources(args.sources)
     out = check_output_path(args.out, what="--out", suffixes=(".npz",), inputs=files)
     lib = library.build(files, mirror=args.mirror, joint_map=args.joint_map, licence=args.licence,
@@ -215,6 +223,49 @@ def cmd_library(args) -> int:
     library.save(lib, out)
     print(f"wrote {out} ({lib.n_frames} frames = {lib.seconds:.1f} s at 20 fps, {lib.n_clips} clip(s), "
           f"{int(lib.joint_mask.sum())} of 45 joints carried)")
+    return 0
+
+
+def _per_file(values, n: int, what: str, default=None) -> list:
+    """One value for every file, or one per file, from a repeatable option."""
+    if not values:
+        return [default] * n
+    if len(values) == 1:
+        return values * n
+    if len(values) != n:
+        raise LibraryError(f"{what}: give one for all {n} files or one per file, got {len(values)}")
+    return list(values)
+
+
+def _build_vocabulary(args) -> int:
+    """``library build --label NAME FILE.bvh ...`` (a gesture vocabulary of labelled clips)
+    or ``--recipe FILE.json --root DIR`` (the bundled vocabulary from its dataset)."""
+    from .common.files import check_output_path
+    from .matching import library
+    from .matching.library import vocabulary
+
+    if args.mirror or args.idle or args.derive_idle or args.speech:
+        raise LibraryError("--mirror, --idle, --derive-idle and --speech are for motion libraries, "
+                           "not for a vocabulary of labelled clips (--label)")
+    if args.recipe:
+        if args.label or args.sources or not args.root:
+            raise LibraryError("--recipe takes --root DIR (the dataset checkout) and no BVH files or --label")
+        out = check_output_path(args.out, what="--out", suffixes=(".npz",))
+        lib = vocabulary.build_recipe(args.recipe, args.root)
+    else:
+        if not args.sources:
+            raise LibraryError("--label: give the BVH files of the labelled clips")
+        files = library.find_sources(args.sources)
+        out = check_output_path(args.out, what="--out", suffixes=(".npz",), inputs=files)
+        n = len(files)
+        lib = vocabulary.build(files, labels=_per_file(args.label, n, "--label"),
+                               styles=_per_file(args.style, n, "--style", "normal"),
+                               strokes=_per_file(args.stroke, n, "--stroke"),
+                               joint_map=args.joint_map, licence=args.licence, user=True)
+    library.save(lib, out)
+    clips = ", ".join(f"{s['gesture']['label']}:{s['gesture']['style']} {s['seconds']:.2f} s "
+                      f"(stroke {s['gesture']['stroke'] / 20:.2f} s)" for s in lib.manifest["sources"])
+    print(f"wrote {out}: a gesture vocabulary of {lib.n_clips} clip(s): {clips}")
     return 0
 
 
@@ -339,7 +390,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("library", help="motion libraries for matched generation: build from BVH, info")
     lib_sub = p.add_subparsers(dest="action", required=True)
     q = lib_sub.add_parser("build", help="build a library (.npz) from BVH files and/or folders")
-    q.add_argument("sources", nargs="+", metavar="BVH_OR_DIR", help="BVH files, or folders searched recursively")
+    q.add_argument("sources", nargs="*", metavar="BVH_OR_DIR", help="BVH files, or folders searched recursively")
     q.add_argument("--out", required=True, help="library file to write (.npz)")
     q.add_argument("--mirror", action="store_true", help="add each source's left/right mirror image")
     q.add_argument("--joint-map", help="bone-map preset name or .json file for the BVH joint names "
@@ -353,6 +404,16 @@ def build_parser() -> argparse.ArgumentParser:
                         "for --speech-weight in generate")
     q.add_argument("--derive-idle", action="store_true",
                    help="add idle motion derived from the first source (for libraries without idle capture)")
+    q.add_argument("--label", action="append", default=[], metavar="NAME",
+                   help="build a gesture vocabulary for cues: each file is one labelled clip (e.g. wave-right, "
+                        "bow, my-shrug); once for all files or once per file")
+    q.add_argument("--style", action="append", default=[], metavar="STYLE",
+                   help="with --label: the clips' style (default normal); once for all or once per file")
+    q.add_argument("--stroke", action="append", default=[], type=float, metavar="SECONDS",
+                   help="with --label: the stroke in seconds of the take (default: detected); once per file")
+    q.add_argument("--recipe", metavar="JSON", help="build the bundled vocabulary from its recipe "
+                   "(ddcccae_core/data/gestures/recipe.json) and --root")
+    q.add_argument("--root", metavar="DIR", help="with --recipe: a checkout of the Bandai Namco Research Motion Dataset")
     q.set_defaults(func=cmd_library)
     q = lib_sub.add_parser("info", help="print a library's size, joints and sources")
     q.add_argument("library", nargs="?", help="library file (.npz; default: the bundled library)")

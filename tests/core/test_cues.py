@@ -286,3 +286,35 @@ def test_a_cue_near_the_end_plays_what_fits(speech_motion, vocab, bound):
     assert Q.shape == P.shape and np.isfinite(Q).all()
     Q0, (pc0,) = play(P, vocab, bound, "wave@0")
     assert np.isfinite(Q0).all()
+
+
+# --------------------------------------------------------------------------- library build --label
+
+def test_library_build_label_writes_a_vocabulary(tmp_path, capsys):
+    from ddcccae_core import cli
+
+    out = tmp_path / "mine.npz"
+    rc = cli.main(["library", "build", "--label", "guide", "--label", "wave-right", "--style", "calm",
+                   "--stroke", "1.0", "--stroke", "3.0", str(GUIDE_TAKE), str(WAVE_TAKE), "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    v = vocabulary.load(out)
+    assert v.find("guide", "calm")["stroke"] == 20 and v.find("wave-right", "calm")["stroke"] == 60
+    assert "gesture vocabulary of 2 clip(s)" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--label", "guide", "--stroke", "nan"], "stroke nan"),
+    (["--label", "guide", "--stroke", "-1"], "outside the clip"),
+    (["--label", "Guide!"], "gesture label"),
+    (["--label", "guide", "--mirror"], "not for a vocabulary"),
+    (["--style", "calm"], "give --label"),
+    (["--label", "a", "--label", "b", "--label", "c"], "one per file"),
+])
+def test_library_build_label_bad_input_one_line_nothing_written(tmp_path, capsys, extra, message):
+    from ddcccae_core import cli
+
+    out = tmp_path / "v.npz"
+    rc = cli.main(["library", "build", *extra, str(GUIDE_TAKE), str(WAVE_TAKE), "--out", str(out)])
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert rc == 2 and len(err) == 1 and message in err[0], err
+    assert not out.exists() and list(tmp_path.iterdir()) == []

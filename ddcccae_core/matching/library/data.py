@@ -213,4 +213,8 @@ def describe(library: MotionLibrary) -> str:
         lines.append(f"    {c:3d}  {s.get('name')}{flag}: {s.get('frames')} frames, "
                      f"{s.get('seconds')} s, joint map {s.get('joint_map', '-')}, "
                      f"licence: {s.get('licence') or 'not given'}")
+        g = s.get("gesture")
+        if isinstance(g, dict):  # a vocabulary's labelled clip (vocabulary.py)
+            lines.append(f"           gesture {g.get('label')}:{g.get('style')}, stroke at "
+                         f"{g.get('stroke', 0) / FPS:.2f} s, drives {g.get('chains')}")
     return "\n".join(lines)
