@@ -26,6 +26,7 @@ import numpy as np
 from ..ddcccae_core.motion import bonemap, bvh, skeleton
 from ..ddcccae_core.common import limits
 from ..ddcccae_core import matching
+from ..ddcccae_core.matching import cues as cue_core
 from ..ddcccae_core.model import runtime
 from ..ddcccae_core.speech import vad
 from ..ddcccae_core.common.errors import AudioError, BoneMapError, GestureError
@@ -74,6 +75,10 @@ class GenerateOptions:
     simplify: degrees, 0..45 (``limits.SIMPLIFY_*``): 0 keys every frame (LINEAR, as always);
     above, fewer Bézier keys per bone that play back within that many degrees of the dense
     motion at every frame (``keyframes.write_rotation_keys``, ``ddcccae_core.motion.keyreduce``).
+    cues: gesture cues ``"wave@2.5"``, ``"bow:active@11"`` (seconds from the audio's first
+    audible sample; ``ddcccae_core.matching.cues``). cue_markers: also read the scene's
+    timeline markers named after a gesture (``addon/cues.py``). vocabulary: the gesture
+    vocabulary ('' = the bundled one, else a ``.npz`` path).
     """
 
     amplitude: float = 1.0
@@ -92,6 +97,9 @@ class GenerateOptions:
     pause_seconds: float = 0.7
     keep_poses: bool | None = None
     simplify: float = 0.0
+    cues: tuple = ()
+    cue_markers: bool = False
+    vocabulary: str = ""
 
     def check(self) -> None:
         """GestureError naming the first option of the wrong type or out of range (called
@@ -123,8 +131,15 @@ class GenerateOptions:
         if self.keep_previous not in KEEP_PREVIOUS:
             raise GestureError(f"keep_previous must be one of {', '.join(KEEP_PREVIOUS)}, "
                                f"not {self.keep_previous!r}")
-        for name in ("bone_map", "model_dir", "action_name", "library"):
+        for name in ("bone_map", "model_dir", "action_name", "library", "vocabulary"):
             text(name)
+        if not isinstance(self.cues, (tuple, list)) or len(self.cues) > limits.MAX_CUES:
+            raise GestureError(f"cues must be a list of at most {limits.MAX_CUES} cues like 'wave@2.5'")
+        for c in self.cues:
+            if not isinstance(c, cue_core.Cue):
+                cue_core.parse(c)
+        if not isinstance(self.cue_markers, bool):
+            raise GestureError(f"cue_markers must be true or false, got {self.cue_markers!r}")
         if self.library and self.style != "matched":
             raise GestureError(f"a library is used by style 'matched' only, not by {self.style!r}")
 
@@ -337,6 +352,7 @@ class GestureJob:
         else:
             raise AudioError("no sound strip: add one in the Video Sequencer or choose it in the panel")
         self.start_frame = float(options.start_frame) if options.start_frame is not None else start
+        audio_start = self.start_frame  # where the voice's own audio starts: cues count from there
         if span is not None:  # a scene: silence before and after this voice, so the motion
             # covers the whole scene and the character rests while the others speak
             lead = max(0, int(round((self.start_frame - span[0]) / self.fps * sr)))
@@ -377,6 +393,27 @@ class GestureJob:
             chunk_frames=chunk_frames, voice=voice, poses=targets)
         self.duration = len(samples) / sr
         self._keys = None  # (bones, frames, quaternions) once solved
+        self.cues = self._place_cues(context, audio_start, clipped=clip is not None)
+
+    def _place_cues(self, context, audio_start: float, *, clipped: bool) -> list:
+        """The options' cues and (cue_markers) the scene's gesture markers, placed on this
+        job's 20 fps frames (CueError for a bad one; a Regenerate Range keeps the cues
+        inside its range only)."""
+        from . import cues as cue_markers
+
+        o = self.options
+        wanted = [c if isinstance(c, cue_core.Cue) else cue_core.parse(c) for c in o.cues]
+        if o.cue_markers:
+            found, _ignored = cue_markers.markers(self.scene)
+            wanted += [cue_core.Cue(name, style, (frame - audio_start) / self.fps) for name, style, frame in found]
+        if not wanted:
+            return []
+        shift = (audio_start - self.start_frame) / self.fps  # seconds of this job's audio before the voice's
+        local = [cue_core.Cue(c.name, c.style, c.seconds + shift) for c in wanted]
+        if clipped:
+            local = [c for c in local if 0.0 <= c.seconds <= len(self.speech) / 20.0]
+        vocab = cue_markers.load_vocabulary(o.vocabulary)
+        return cue_core.place(local, vocab, len(self.speech), mapped=set(self.target.resolution.mapping))
 
     @property
     def progress(self) -> float:
@@ -386,13 +423,18 @@ class GestureJob:
         """Run one model chunk; True when the motion is ready."""
         return self.generation.step()
 
-    def positions(self) -> np.ndarray:
+    def positions(self, *, with_cues: bool = True) -> np.ndarray:
         """Generated positions ``(T, 45, 3)`` at 20 fps, model space, amplitude applied
-        about the generation's mean pose (``matching.apply_amplitude``, the one rule)."""
+        about the generation's mean pose (``matching.apply_amplitude``, the one rule), the
+        cues played into it (``with_cues``; ``matching.cues.apply``)."""
         pos = self.generation.result
         if pos is None:
             raise GestureError("the generation has not finished")
         pos = matching.apply_amplitude(pos, self.generation.mean_pose, self.options.amplitude)
+        if with_cues and self.cues:
+            if not hasattr(self, "_with_cues"):
+                self._with_cues = cue_core.apply(pos, self.cues, bound=cue_core.capture_bound(self._speed_library()))
+            pos = self._with_cues.copy()
         if self.poses is not None and self.options.style == "matched":  # capture speed near poses
             pos = self.poses.limit(pos, start_frame=self.start_frame, fps=self.fps, library=self.library)
         return pos
@@ -405,6 +447,8 @@ class GestureJob:
         if self._keys is None:
             keys = self.target.solve_keys(self.positions(), start_frame=self.start_frame, fps=self.fps,
                                           head_yaw20=head_yaw20)
+            if self.cues:  # outside the cues' windows: the keys without cues, bit for bit
+                keys = self._splice_cues(keys, head_yaw20)
             if self.poses is not None:
                 keys = self.poses.apply(keys, target=self.target, library=self._speed_library(),
                                         fps=self.fps, report=self.report)
@@ -412,6 +456,29 @@ class GestureJob:
                                           simplify=self.options.simplify)
             self._keys = keys
         return self._keys
+
+    def _splice_cues(self, keys: tuple, head_yaw20) -> tuple:
+        base = self.target.solve_keys(self.positions(with_cues=False), start_frame=self.start_frame,
+                                      fps=self.fps, head_yaw20=head_yaw20)
+        inside = cue_core.scene_inside(keys[1], self.cues, start_frame=self.start_frame, fps=self.fps)
+        quats, mismatches = cue_core.splice_keys(base[2], keys[2], inside)
+        self.cue_inside = inside
+        for pc in self.cues:
+            lo, hi = pc.window
+            c = pc.clip
+            self.report(f"cue {pc.cue}: {c['label']}:{c['style']} ({pc.length / 20:.2f} s), stroke at frame "
+                        f"{self.start_frame + pc.stroke * self.fps / 20:g}, frames "
+                        f"{self.start_frame + max(lo, 0) * self.fps / 20:.0f}–{self.start_frame + hi * self.fps / 20:.0f}, "
+                        f"joins {pc.lead_in / 20:g} s / {pc.lead_out / 20:g} s")
+            if self.poses is not None:
+                a, b = self.start_frame + lo * self.fps / 20, self.start_frame + hi * self.fps / 20
+                held = sorted({bone for bone, spans in self.poses.spans.items()
+                               for sp in spans if sp.last >= a and sp.first <= b})
+                if held:
+                    self.report(f"cue {pc.cue}: keyed poses inside its frames win on {', '.join(held)}")
+        if mismatches:
+            self.report(f"{mismatches} bone(s) leave a cue with the other quaternion sign (a full extra turn)")
+        return keys[0], keys[1], quats
 
     def _speed_library(self):
         """The library whose joint speeds bound the blends into poses (the bundled one for 'model')."""

@@ -19,6 +19,7 @@ format; ``examples/dialogue.toml`` is one.
     style = "matched"            # optional, as batch.py generate: style, library, variety,
     seed = 0                     # seed, amplitude, rest, pause_seconds, bone_map,
     simplify = 1.0               # simplify (degrees, 0..45; 0 = a key every frame)
+    cues = ["wave@2.5"]          # gesture cues, seconds of this character's audio (a listener too)
 
 Relative paths resolve against the scene file's folder.
 """
@@ -40,7 +41,7 @@ MAX_CHARACTERS = 16
 MAX_DISTANCE_M = 1000.0
 _SCENE_KEYS = {"fps", "look_at_speaker"}
 _CHARACTER_KEYS = {"name", "rig", "audio", "location", "rotation", "style", "library", "variety",
-                   "seed", "amplitude", "rest", "pause_seconds", "bone_map", "simplify"}
+                   "seed", "amplitude", "rest", "pause_seconds", "bone_map", "simplify", "cues"}
 _STYLES = ("matched", "model")
 
 
@@ -67,6 +68,7 @@ class Character:
     pause_seconds: float = 0.7
     bone_map: str = ""
     simplify: float = 0.0
+    cues: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -191,6 +193,11 @@ def load_scene(path) -> Scene:
             library = str(_file(path, where, library, "library", (".npz",)))
         if not isinstance(c.get("rest", True), bool):
             raise _fail(path, where, f"rest must be true or false, got {c['rest']!r}")
+        # gesture cues, "wave@2.5" (seconds of this character's audio): their names and times are
+        # checked against the vocabulary and the audio when the scene is generated
+        cues = c.get("cues", [])
+        if not isinstance(cues, list) or not all(isinstance(x, str) for x in cues) or len(cues) > limits.MAX_CUES:
+            raise _fail(path, where, f'cues must be a list of at most {limits.MAX_CUES} texts like "wave@2.5", got {cues!r}')
         out.append(Character(
             name=name, rig=rig, audio=audio,
             location=_triple(path, where, c, "location", MAX_DISTANCE_M),
@@ -203,5 +210,6 @@ def load_scene(path) -> Scene:
             pause_seconds=float(_number(path, where, c, "pause_seconds", 0.7,
                                         limits.PAUSE_SECONDS_MIN, limits.PAUSE_SECONDS_MAX)),
             bone_map=c.get("bone_map", ""),
-            simplify=float(_number(path, where, c, "simplify", 0.0, limits.SIMPLIFY_MIN_DEG, limits.SIMPLIFY_MAX_DEG))))
+            simplify=float(_number(path, where, c, "simplify", 0.0, limits.SIMPLIFY_MIN_DEG, limits.SIMPLIFY_MAX_DEG)),
+            cues=tuple(cues)))
     return Scene(path=path, fps=fps, characters=tuple(out), look_at_speaker=look)

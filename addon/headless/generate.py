@@ -39,7 +39,7 @@ def cmd_generate(args) -> int:
             bone_map=args.bone_map, model_dir=args.model, start_frame=args.start_frame,
             style=args.style, library=args.library, variety=args.variety, seed=args.seed,
             rest=not args.no_rest, pause_seconds=args.pause_seconds, keep_poses=args.keep_poses,
-            simplify=args.simplify)
+            simplify=args.simplify, cues=tuple(args.cue), vocabulary=args.vocabulary)
         options.check()  # every option's type and range, before the scene is touched
         if options.style == "matched":  # a missing or corrupt library, too (kept loaded for the run)
             generate.library_files.load_library(options.library)

@@ -73,6 +73,13 @@ def _resolution(text: str) -> tuple[int, int]:
     return width, height
 
 
+def _cue(text: str):
+    """``--cue GESTURE[:STYLE]@SECONDS``; its CueError reaches the command's handler as one line."""
+    from ...ddcccae_core.matching import cues
+
+    return cues.parse(text)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The batch command line; every number is range-checked by its type (the ranges:
     ddcccae_core/common/limits.py), so a bad one is refused before any file is looked at."""
@@ -113,6 +120,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the shortest pause in which the hands settle, 0.3 to 10 s (default 0.7)")
     g.add_argument("--frames", help="regenerate only scene frames A-B of the rig's generated action "
                                     "(Regenerate Range; with --blend), e.g. 100-190")
+    g.add_argument("--cue", action="append", default=[], type=_cue, metavar="GESTURE@SECONDS",
+                   help="a gesture whose stroke lands at that time of the audio, e.g. wave@2.5, "
+                        "wave-left:active@4, bow@11 (repeatable; docs/animators.md, 'Gesture cues')")
+    g.add_argument("--vocabulary", default="", help="gesture vocabulary .npz for --cue (default: the bundled one "
+                                                   "and your own clips)")
     g.add_argument("--keep-poses", action=argparse.BooleanOptionalAction, default=None,
                    help="keep the poses keyed in the rig's action (default: when there are any)")
     g.add_argument("--simplify", type=limits.option("--simplify", limits.SIMPLIFY_MIN_DEG, limits.SIMPLIFY_MAX_DEG),
@@ -249,6 +261,8 @@ def check_generate(args) -> GeneratePaths:
         inputs.append(_input_file(args.bone_map, "--bone-map"))
     if args.library.lower().endswith(".npz"):
         inputs.append(_input_file(args.library, "--library"))
+    if args.vocabulary:
+        inputs.append(_input_file(args.vocabulary, "--vocabulary", (".npz",)))
     if args.model:
         model = Path(args.model).absolute()
         if not model.is_dir():
@@ -295,7 +309,7 @@ def scene_options(generate, c):
     return generate.GenerateOptions(amplitude=c.amplitude, style=c.style, library=c.library,
                                     variety=c.variety, seed=c.seed, rest=c.rest,
                                     pause_seconds=c.pause_seconds, bone_map=c.bone_map,
-                                    simplify=c.simplify,
+                                    simplify=c.simplify, cues=tuple(c.cues),
                                     action_name=c.name)  # named after the character, strip or not
 
 

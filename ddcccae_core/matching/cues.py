@@ -297,10 +297,13 @@ def apply(positions: np.ndarray, placed: list[Placed], *, bound: np.ndarray) -> 
                 lo_ = L if side == 1 else lengths[-1]
                 rows, new = _blend_one(base_all, pc, li, lo_)
                 if len(rows) < 2:
+                    pc.measures[("join_in" if side == 0 else "join_out") + "_speed_ratio"] = 0.0
                     chosen[side] = L
                     break
                 r = _join_rows(rows, pc, li, lo_)[side]
-                if len(r) < 2:
+                key = ("join_in" if side == 0 else "join_out") + "_speed_ratio"
+                if len(r) < 2:  # the join lies outside the take (a cue at its start or end)
+                    pc.measures[key] = 0.0
                     chosen[side] = L
                     break
                 speed = joint_speeds(new, FPS, arm)[r[1:]]
@@ -308,7 +311,7 @@ def apply(positions: np.ndarray, placed: list[Placed], *, bound: np.ndarray) -> 
                                  v_clip[:3].max(axis=0) if side == 0 else v_clip[-3:].max(axis=0))
                 limit = np.maximum(bound, own)
                 ratio = float((speed / limit).max())
-                pc.measures[("join_in" if side == 0 else "join_out") + "_speed_ratio"] = ratio
+                pc.measures[key] = ratio
                 if ratio <= 1.0 + 1e-9 or k == len(lengths) - 1:
                     chosen[side] = L
                     break
@@ -375,3 +378,46 @@ def arm_extension(p: np.ndarray, side: str = "right") -> np.ndarray:
     q = np.asarray(p, np.float64)
     a, f, h = (q[:, JOINT_INDEX[f"{S}{j}"]] for j in ("Arm", "ForeArm", "Hand"))
     return np.linalg.norm(h - a, axis=-1) / (np.linalg.norm(f - a, axis=-1) + np.linalg.norm(h - f, axis=-1))
+
+
+# --------------------------------------------------------------------------- keys
+
+def scene_inside(frames, placed: list[Placed], *, start_frame: float, fps: float) -> np.ndarray:
+    """``(F,)`` bool: the scene ``frames`` (keyed from ``start_frame`` at ``fps``) whose
+    positions some cue changes. A scene frame is resampled linearly from the 20 fps frames
+    either side of it (``bvh.resample_positions``), so it is inside when either is (or, for
+    the rounding of the resampler's times, the one before)."""
+    u = (np.asarray(frames, np.float64) - start_frame) * FPS / fps
+    k = np.floor(u).astype(np.int64)
+    inside = np.zeros(len(u), bool)
+    for pc in placed:
+        lo, hi = pc.window  # rows lo..hi-1 changed
+        inside |= (k + 1 >= lo) & (k - 1 < hi)
+    return inside
+
+
+def splice_keys(base, with_cues, inside) -> tuple[np.ndarray, int]:
+    """Regenerate Range's rule for cues: ``base`` (the keys without cues) and ``with_cues``
+    rotations ``(F, B, 4)`` -> ``base`` bit for bit where ``inside`` ``(F,)`` is False, and
+    ``with_cues`` inside, each stretch turned to the sign of the key before it (so the keys
+    stay continuous: q and -q are one rotation, not one key value). Returns ``(keys, sign
+    mismatches)``: stretches whose last key meets the key after it with the other sign
+    (a cue whose path turns a bone a full extra turn against the speech motion's)."""
+    out = np.array(base, dtype=np.asarray(base).dtype, copy=True)
+    new = np.asarray(with_cues)
+    inside = np.asarray(inside, bool)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], inside.astype(np.int8), [0]])))
+    mismatches = 0
+    for a, b in zip(edges[::2], edges[1::2]):
+        seg = np.array(new[a:b], np.float64)
+        ref = np.asarray(out[a - 1], np.float64) if a > 0 else seg[0]
+        # continuous within the stretch, starting from the key before it
+        dots = np.einsum("tbi,tbi->tb", seg[1:], seg[:-1])
+        flips = np.concatenate([np.zeros((1, seg.shape[1])), np.cumsum(dots < 0, axis=0)]) % 2
+        seg = np.where(flips[..., None] == 1, -seg, seg)
+        first = np.einsum("bi,bi->b", seg[0], ref)
+        seg = np.where((first < 0)[None, :, None], -seg, seg)
+        if b < len(out):
+            mismatches += int((np.einsum("bi,bi->b", seg[-1], np.asarray(out[b], np.float64)) < 0).sum())
+        out[a:b] = seg.astype(out.dtype)
+    return out, mismatches

@@ -266,50 +266,76 @@ def join_stretches(p: np.ndarray, stretches: list[tuple[int, int]]) -> np.ndarra
 def clip_from_bvh(path, *, label: str, style: str = "normal", stroke_s: float | None = None,
                   trim_s: tuple[float, float] | None = None, joint_map=None, licence: str = "",
                   attribution: str = "", user: bool = True) -> tuple[np.ndarray, np.ndarray, dict]:
-    """One labelled clip from a BVH take: ``(positions (T, 45, 3) float64 cm facing +Z, joint
-    mask (45,), gesture entry)``. trim_s: (start, end) seconds of the take to keep (None:
-    detected); stroke_s: the stroke in seconds of the take (None: detected). user: a user's
-    clip must be 0.3-30 s long and is not trimmed unless trim_s is given."""
-    from ...motion.proportions import bone_lengths, fill_missing, unit_scale
+    """One labelled clip from a BVH take (:func:`clip_from_positions` of its model-space
+    positions at 20 fps); the entry names the take."""
     from .sources import source_positions
+
+    parse_label(label)  # before the file is read
+    raw, mask, _info = source_positions(path, joint_map=joint_map)
+    return clip_from_positions(raw, mask, label=label, style=style, stroke_s=stroke_s, trim_s=trim_s,
+                               licence=licence, attribution=attribution, user=user, name=Path(path).name)
+
+
+def _seconds(value, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not math.isfinite(value):
+        raise LibraryError(f"{what} {value!r}: a number of seconds")
+    return float(value)
+
+
+def clip_from_positions(positions, mask, *, label: str, style: str = "normal", stroke_s=None, trim_s=None,
+                        licence: str = "", attribution: str = "", user: bool = True,
+                        name: str = "") -> tuple[np.ndarray, np.ndarray, dict]:
+    """One labelled clip: ``(positions (T, 45, 3) float64 cm facing +Z, joint mask (45,),
+    gesture entry)`` from model-space positions ``(T, 45, 3)`` at 20 fps (NaN or anything
+    in joints outside ``mask``; any units). trim_s: (start, end) seconds to keep (None:
+    detected, or with ``user`` the whole clip); stroke_s: the stroke in seconds of the input
+    (None: detected). A clip must be 0.3-30 s long (:data:`USER_CLIP_S`)."""
+    from ...motion.proportions import bone_lengths, fill_missing, unit_scale
 
     gesture, side = parse_label(label)
     if not isinstance(style, str) or not _LABEL.match(style):
         raise LibraryError(f"gesture style {style!r}: use lower-case letters and digits joined by '-'")
-    raw, mask, info = source_positions(path, joint_map=joint_map)
+    where = f"{name}: " if name else ""
+    mask = np.asarray(mask, bool)
+    lacking = [j for j in ("RightArm", "RightForeArm", "RightHand", "LeftArm", "LeftForeArm", "LeftHand")
+               if not mask[JOINT_INDEX[j]]]
+    if lacking:
+        raise LibraryError(f"{where}the skeleton lacks the arm joints {', '.join(lacking)}")
+    raw = np.asarray(positions, np.float64)
+    if not np.all(np.isfinite(raw[:, mask])):
+        raise LibraryError(f"{where}positions contain NaN or infinite values")
     carried = np.where(mask[None, :, None], raw, 0.0)
     scale = unit_scale(bone_lengths(carried))
     p = fill_missing(carried * scale, mask)
     p = turn(p, -_mean_angle(facing(p[: max(1, int(0.5 * FPS))])))
     T = len(p)
     if trim_s is not None:
-        a, b = (int(round(float(t) * FPS)) for t in trim_s)
+        if len(trim_s) != 2:
+            raise LibraryError(f"{where}trim {trim_s!r}: give (start, end) in seconds")
+        a, b = (int(round(_seconds(t, "trim") * FPS)) for t in trim_s)
         if not (0 <= a < b <= T):
-            raise LibraryError(f"{path}: trim {trim_s} lies outside the take (0-{T / FPS:.2f} s)")
+            raise LibraryError(f"{where}trim {tuple(trim_s)} lies outside the take (0-{T / FPS:.2f} s)")
+        stretches = [(a, b)]
     elif user:
-        a, b = 0, T
+        stretches = [(0, T)]
     else:
-        a, b = None, None
-    stretches = [(a, b)] if a is not None else trim(p, gesture, side, detect_stroke(p, gesture, side))
+        stretches = trim(p, gesture, side, detect_stroke(p, gesture, side))
     clip = join_stretches(p, stretches)
-    a, b = stretches[0][0], stretches[-1][1]
     seconds = len(clip) / FPS
     lo, hi = USER_CLIP_S
     if not (lo <= seconds <= hi):
-        raise LibraryError(f"{path}: a labelled clip must be {lo:g}-{hi:g} s long, this one is {seconds:.2f} s")
+        raise LibraryError(f"{where}a labelled clip must be {lo:g}-{hi:g} s long, this one is {seconds:.2f} s")
     detected = detect_stroke(clip, gesture, side)
     stroke = detected
     if stroke_s is not None:
-        if not (isinstance(stroke_s, (int, float)) and math.isfinite(stroke_s)):
-            raise LibraryError(f"stroke {stroke_s!r}: a number of seconds")
-        stroke = _clip_frame(stretches, int(round(float(stroke_s) * FPS)))
+        stroke = _clip_frame(stretches, int(round(_seconds(stroke_s, "stroke") * FPS)))
         if stroke is None:
-            raise LibraryError(f"{path}: stroke {stroke_s:g} s lies outside the clip "
-                               f"({a / FPS:.2f}-{b / FPS:.2f} s of the take)")
+            raise LibraryError(f"{where}stroke {stroke_s:g} s lies outside the clip "
+                               f"({stretches[0][0] / FPS:.2f}-{stretches[-1][1] / FPS:.2f} s of the take)")
     entry = {"label": label, "gesture": gesture, "side": side, "style": style,
              "stroke": int(stroke), "stroke_detected": int(detected),
              "trim_s": [[round(x / FPS, 3), round(y / FPS, 3)] for x, y in stretches],
-             "seconds": round(seconds, 3), "take": Path(path).name,
+             "seconds": round(seconds, 3), "take": name,
              "chains": chain_shares(clip), "attribution": attribution}
     if licence:
         entry["licence"] = licence
@@ -455,6 +481,16 @@ class Vocabulary:
             return match[0]
         normal = [c for c in found if c["style"] == "normal"]
         return (normal or found)[0]
+
+
+def merged(first: Vocabulary, then: Vocabulary) -> Vocabulary:
+    """One vocabulary of both: ``first``'s clips win a label and style both have (a user's
+    own clips over the bundled ones)."""
+    out = Vocabulary.__new__(Vocabulary)
+    out.library = first.library
+    have = {(c["label"], c["style"]) for c in first.clips}
+    out.clips = list(first.clips) + [c for c in then.clips if (c["label"], c["style"]) not in have]
+    return out
 
 
 def load(path=None) -> Vocabulary:

@@ -1,0 +1,167 @@
+"""Gesture cues on real rigs (the GENEA 2020 character and RobotExpressive.glb) with real
+speech: the wave's frequency and amplitude, the bow's flexion and the guide's extension
+measured on the rig's own keys (forward kinematics of the written rotations), every key
+outside the cue windows bit for bit the keys of the same take without cues, markers as
+cues, Add Cue, an action as a labelled clip, and bad cues refused with nothing changed."""
+
+import numpy as np
+import pytest
+
+import bpy
+
+from tests.support import FIXTURES, GENEA2020_FBX, ROOT
+
+SPEECH = ROOT / "examples" / "speech_librivox_kittens.ogg"
+ROBOT = FIXTURES / "rigs" / "RobotExpressive.glb"
+CUES = ("wave@3", "bow@8", "guide@11.5")
+
+
+@pytest.fixture
+def gen(extension):
+    return extension.module("addon.generate")
+
+
+@pytest.fixture
+def core(extension):
+    return extension.module("ddcccae_core.matching.cues")
+
+
+def import_rig(kind):
+    if kind == "genea2020":
+        bpy.ops.import_scene.fbx(filepath=str(GENEA2020_FBX))
+    else:
+        bpy.ops.import_scene.gltf(filepath=str(ROBOT))
+    arm = next(o for o in bpy.context.scene.objects if o.type == "ARMATURE")
+    arm.animation_data_clear()  # the robot's own clips are no keyed poses of this test
+    bpy.context.view_layer.objects.active = arm
+    bpy.context.scene.render.fps, bpy.context.scene.render.fps_base = 30, 1.0
+    return arm
+
+
+def curves(compat, obj):
+    action = obj.animation_data.action
+    out = {}
+    for fc in compat.action_fcurves(action, compat.slot_for(obj, action)):
+        co = np.empty(len(fc.keyframe_points) * 2, np.float32)
+        fc.keyframe_points.foreach_get("co", co)
+        out[(fc.data_path, fc.array_index)] = co.reshape(-1, 2)
+    return out
+
+
+def rig_positions20(extension, job):
+    """Model-space positions at 20 fps of the rig posed by the keys the job wrote."""
+    poses = extension.module("ddcccae_core.matching.poses")
+    bvh = extension.module("ddcccae_core.motion.bvh")
+    bones, frames, quats = job._keys
+    p = poses.joint_positions(job.target.rig, job.target.resolution.mapping, bones, quats)
+    return bvh.resample_positions(p, job.fps, 20.0)
+
+
+@pytest.mark.parametrize("kind", ["genea2020", "robot"])
+def test_cues_on_a_rig_land_their_strokes_and_leave_everything_else(extension, gen, core, compat, kind):
+    arm = import_rig(kind)
+    notes = []
+    plain = gen.generate_gestures(bpy.context, armature=arm, audio_path=str(SPEECH),
+                                  options=gen.GenerateOptions(seed=3, action_name="plain"), report=notes.append)
+    before = curves(compat, arm)
+    job = gen.generate_gestures(bpy.context, armature=arm, audio_path=str(SPEECH),
+                                options=gen.GenerateOptions(seed=3, cues=CUES, action_name="cued"),
+                                report=notes.append)
+    after = curves(compat, arm)
+    assert [n for n in notes if n.startswith("cue ")][:3] and len(job.cues) == 3
+    # keys outside the cue windows: identical (max |difference| = 0), keys inside: changed
+    cue_frames = job._keys[1][job.cue_inside]  # the scene frames some cue changes
+    assert 0 < len(cue_frames) < len(job._keys[1])
+    worst, changed, compared = 0.0, 0, 0
+    for path, co in before.items():
+        np.testing.assert_array_equal(after[path][:, 0], co[:, 0])
+        inside = np.isin(co[:, 0], cue_frames)
+        compared += int((~inside).sum())
+        worst = max(worst, float(np.abs(after[path][~inside, 1] - co[~inside, 1]).max()))
+        changed += int(np.abs(after[path][inside, 1] - co[inside, 1]).max() > 1e-3) if inside.any() else 0
+    print(f"[{kind}] keys outside the cue windows: {compared} compared, max |difference| {worst}; "
+          f"{changed} of {len(before)} F-curves changed inside")
+    assert worst == 0.0 and changed > 10, (worst, changed)
+    # the gestures, measured on the rig's own keys
+    P = rig_positions20(extension, job)
+    by = {pc.clip["gesture"]: pc for pc in job.cues}
+    wave = by["wave"]
+    rows = np.arange(wave.first, wave.first + wave.length)
+    rows = rows[(rows >= 0) & (rows < len(P))]
+    k = rows - wave.first
+    f_rig, a_rig = core.wave_measure(P[rows], "right")
+    f_clip, a_clip = core.wave_measure(wave.clip["positions"][k], "right")
+    print(f"[{kind}] wave: {f_rig:.3f} Hz vs clip {f_clip:.3f} Hz ({f_rig / f_clip:.3f}), "
+          f"amplitude {a_rig:.3f} vs {a_clip:.3f} arm lengths ({a_rig / a_clip:.3f})")
+    assert abs(f_rig / f_clip - 1) <= 0.15 and a_rig >= 0.8 * a_clip
+    bow = by["bow"]
+    flex = core.spine_flexion(P)
+    clip_flex = core.spine_flexion(bow.clip["positions"])[bow.clip["stroke"]]
+    near = flex[bow.stroke - 2:bow.stroke + 3]  # +-0.1 s at 20 fps
+    deepest = bow.stroke - 20 + int(np.argmax(flex[bow.stroke - 20:bow.stroke + 21]))
+    print(f"[{kind}] bow: flexion {near.max():.1f} deg vs clip {clip_flex:.1f} ({near.max() / clip_flex:.3f}), "
+          f"deepest {(deepest - bow.stroke) / 20:+.2f} s from the marker")
+    assert near.max() >= 0.8 * clip_flex and abs(deepest - bow.stroke) <= 2
+    guide = by["guide"]
+    ext = core.arm_extension(P, "right")[guide.stroke]
+    ref = core.arm_extension(guide.clip["positions"], "right")[guide.clip["stroke"]]
+    print(f"[{kind}] guide: extension {ext:.3f} vs clip {ref:.3f} ({ext / ref:.3f})")
+    assert ext >= 0.8 * ref
+    for pc in job.cues:
+        print(f"[{kind}] {pc.cue}: joins {pc.lead_in / 20:g} s / {pc.lead_out / 20:g} s, speed / capture p99 "
+              f"{pc.measures['join_in_speed_ratio']:.2f} / {pc.measures['join_out_speed_ratio']:.2f}")
+        assert max(pc.measures.values()) <= 1.05
+    assert plain.action.name == "plain" and job.action.name == "cued"
+
+
+def test_markers_are_cues_and_the_others_are_listed(extension, gen, genea2020_rig):
+    cues_mod = extension.module("addon.cues")
+    scene = bpy.context.scene
+    scene.render.fps = 30
+    scene.timeline_markers.new("wave:active", frame=int(scene.frame_start + 3 * 30))
+    scene.timeline_markers.new("F_01", frame=40)
+    scene.timeline_markers.new("cartwheel", frame=50)
+    found, ignored = cues_mod.markers(scene)
+    assert found == [("wave", "active", float(scene.frame_start + 90))] and ignored == ["F_01", "cartwheel"]
+    cues_mod.add_cue(scene, "bow", frame=int(scene.frame_start + 9 * 30))
+    with pytest.raises(Exception, match="no style 'sleepy'"):
+        cues_mod.add_cue(scene, "bow", "sleepy")
+    notes = []
+    job = gen.generate_gestures(bpy.context, armature=genea2020_rig, audio_path=str(SPEECH),
+                                options=gen.GenerateOptions(cue_markers=True), report=notes.append)
+    assert [str(pc.cue.name) for pc in job.cues] == ["wave", "bow"]
+    assert job.cues[0].clip["style"] == "active"
+
+
+def test_bad_cues_change_nothing(extension, gen, compat, genea2020_rig):
+    errors = extension.module("ddcccae_core.common.errors")
+    gen.generate_gestures(bpy.context, armature=genea2020_rig, audio_path=str(SPEECH),
+                          options=gen.GenerateOptions(action_name="take"), report=lambda *_: None)
+    keep = genea2020_rig.animation_data.action
+    n_actions = len(bpy.data.actions)
+    for cues, words in ((("cartwheel@2",), "unknown gesture"), (("wave:sleepy@2",), "no style"),
+                        (("wave@30",), "outside the audio"), (("wave@3", "guide@4"), "both move the right arm"),
+                        (("wave@",), "not a time"), (("wave",), "GESTURE@SECONDS")):
+        with pytest.raises(errors.GestureError, match=words):
+            gen.generate_gestures(bpy.context, armature=genea2020_rig, audio_path=str(SPEECH),
+                                  options=gen.GenerateOptions(cues=cues), report=lambda *_: None)
+        assert genea2020_rig.animation_data.action == keep and len(bpy.data.actions) == n_actions
+
+
+def test_a_cue_on_a_rig_without_that_arm_mapped_is_refused(extension, gen, genea2020_rig, tmp_path):
+    import json
+    bonemap = extension.module("ddcccae_core.motion.bonemap")
+    preset = json.loads((ROOT / "presets" / "bonemaps" / "trinity.json").read_text())
+    preset["name"] = "no left arm"
+    for j in ("{Side}Arm", "{Side}ForeArm", "{Side}Hand"):
+        preset["joints"].pop(j, None)
+    arms = {f"Right{j}": [f"Right{j}"] for j in ("Arm", "ForeArm", "Hand")}
+    preset["joints"].update(arms)
+    path = tmp_path / "right_only.json"
+    path.write_text(json.dumps(preset))
+    errors = extension.module("ddcccae_core.common.errors")
+    with pytest.raises(errors.GestureError, match="left arm.*no bone for LeftArm"):
+        gen.generate_gestures(bpy.context, armature=genea2020_rig, audio_path=str(SPEECH),
+                              options=gen.GenerateOptions(cues=("wave-left@3",), bone_map=str(path)),
+                              report=lambda *_: None)
+    del bonemap
