@@ -26,7 +26,7 @@ import numpy as np
 
 from ..ddcccae_core.motion import bonemap, retarget
 from ..ddcccae_core.common.errors import BoneMapError
-from .ui import preferences
+from . import extension
 
 #: Sub-folder of the extension's user folder that holds the user's bone-map presets.
 USER_BONEMAP_DIR = "bonemaps"
@@ -35,7 +35,7 @@ USER_BONEMAP_DIR = "bonemaps"
 def user_bonemap_dir(create: bool = False) -> Path:
     """The user's bone-map folder: ``extension_path_user(<this extension>, "bonemaps")``,
     outside the extension's own (replaceable) folder."""
-    return preferences.user_folder(USER_BONEMAP_DIR, create=create)
+    return extension.user_folder(USER_BONEMAP_DIR, create=create)
 
 
 def check_armature(obj) -> None:

@@ -24,7 +24,7 @@ import bpy
 
 from ..ddcccae_core.matching import library
 from ..ddcccae_core.common.errors import LibraryError
-from .ui import preferences
+from . import extension
 
 #: Sub-folder of the extension's user folder that holds the user's libraries.
 USER_LIBRARY_DIR = "libraries"
@@ -35,7 +35,7 @@ _NAME = re.compile(r"[\w][\w .\-]{0,63}")
 
 def user_library_dir(create: bool = False) -> Path:
     """The folder of the user's libraries (see the module docstring)."""
-    return preferences.user_folder(USER_LIBRARY_DIR, create=create)
+    return extension.user_folder(USER_LIBRARY_DIR, create=create)
 
 
 @dataclass(frozen=True)

@@ -1,14 +1,12 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""Add-on preferences: the default model file and the output folder; the user folder."""
+"""Add-on preferences: the default model file and the output folder."""
 
 import os
 import tempfile
-from pathlib import Path
 
 import bpy
 
-#: The extension's own package (``bl_ext.<repo>.ddcccae_gestures``): the preferences' key.
-EXTENSION_PACKAGE = __package__.rsplit(".", 2)[0]  # this module is <package>.addon.ui.preferences
+from ..extension import EXTENSION_PACKAGE
 
 
 class DDCCCAE_AP_preferences(bpy.types.AddonPreferences):
@@ -47,22 +45,6 @@ def output_directory(context=None) -> str:
     if bpy.data.filepath:
         return os.path.join(os.path.dirname(bpy.data.filepath), "gestures")
     return os.path.join(tempfile.gettempdir(), "ddcccae_gestures")
-
-
-def user_folder(name: str, create: bool = False) -> Path:
-    """A sub-folder of the extension's user folder (``extension_path_user(<extension>,
-    path=name)``): user data that survives updating or removing the extension (bone-map
-    presets, motion libraries), never inside the extension's own folder."""
-    try:
-        return Path(bpy.utils.extension_path_user(EXTENSION_PACKAGE, path=name, create=create))
-    except ValueError:
-        # Run from a source checkout (addon/batch.py), not installed as an extension: the
-        # same place Blender would use for an extension of this id in the user repository.
-        folder = (Path(bpy.utils.user_resource("EXTENSIONS", path=".user")) / "user_default"
-                  / EXTENSION_PACKAGE.rpartition(".")[2] / name)
-        if create:
-            folder.mkdir(parents=True, exist_ok=True)
-        return folder
 
 
 def register() -> None:

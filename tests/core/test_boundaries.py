@@ -295,3 +295,85 @@ def test_every_file_the_code_and_docs_cite_exists():
                       for m in pattern.findall(p.read_text(encoding="utf-8", errors="replace"))
                       if not (ROOT / m).exists() and "*" not in m and "<" not in m})
     assert missing == []
+
+
+#: The add-on's own layers (docs/architecture.md, "The add-on's layers"), bottom first: a
+#: module imports from its own layer and the layers listed for it, never upward.
+ADDON_LAYERS = {
+    "base": set(),  # extension (package name, user folder), compat (Blender versions)
+    "operations": {"base"},  # the work: generate, armature, keyframes, strip_audio, …
+    "ui": {"operations", "base"},  # properties, preferences, operators, panels
+    "headless": {"operations", "base"},  # batch commands (never the panel)
+    "entry": {"ui"},  # addon/__init__.py registers the UI
+    "batch": set(),  # addon/batch.py loads the package by path
+}
+ADDON_BASE = {"extension", "compat"}
+
+
+def addon_layer(module: str) -> str:
+    """The layer of an add-on module named as :func:`module_name` names it (root ``addon``)."""
+    top = module.split(".")[0]
+    if top in ("ui", "headless"):
+        return top
+    if module == "__init__":
+        return "entry"
+    if module == "batch":
+        return "batch"
+    return "base" if top in ADDON_BASE else "operations"
+
+
+def addon_imports(path, root=ADDON):
+    """(add-on module, line) of every relative import of ``path`` within the add-on, lazy
+    ones inside functions too (imports of the core, two or more levels up, are left out)."""
+    here = module_name(path, root).split(".")
+    package = here if _is_package(path) else here[:-1]
+    if here == ["__init__"]:
+        package = []
+    modules = core_modules(root)
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    for node in ast.walk(tree):
+        if not (isinstance(node, ast.ImportFrom) and node.level):
+            continue
+        if node.level - 1 > len(package):
+            continue  # above the add-on: the core
+        base = package[:len(package) - node.level + 1]
+        target = base + (node.module.split(".") if node.module else [])
+        if target and target[0] == "ddcccae_core":
+            continue
+        for alias in node.names:
+            sub = ".".join(target + [alias.name])
+            yield (sub if sub in modules else ".".join(target) or "__init__"), node.lineno
+
+
+def addon_layer_violations(root=ADDON) -> list[str]:
+    bad = []
+    for name, path in core_modules(root).items():
+        own = addon_layer(name)
+        for target, line in addon_imports(path, root):
+            other = addon_layer(target)
+            if other != own and other not in ADDON_LAYERS[own]:
+                bad.append(f"{path.relative_to(root)}:{line} ({own}) imports {target} ({other})")
+    return bad
+
+
+def test_the_addon_imports_run_down_its_layers():
+    names = set(core_modules(ADDON))
+    assert {"extension", "compat", "armature", "strip_audio", "ui.panels", "headless.generate"} <= names
+    assert addon_layer_violations() == []
+
+
+def test_the_addon_layer_check_finds_an_upward_import(tmp_path):
+    for pkg in ("ui", "headless"):
+        (tmp_path / pkg).mkdir()
+        (tmp_path / pkg / "__init__.py").write_text("")
+    (tmp_path / "__init__.py").write_text("")
+    (tmp_path / "armature.py").write_text("from ..ddcccae_core.motion import bonemap\nfrom .ui import preferences\n")
+    (tmp_path / "compat.py").write_text("def f():\n    from . import generate\n")
+    (tmp_path / "generate.py").write_text("from . import armature, compat\n")
+    (tmp_path / "ui" / "preferences.py").write_text("from .. import compat\n")
+    (tmp_path / "headless" / "run.py").write_text("from ..ui import preferences\nfrom .. import generate\n")
+    assert sorted(addon_layer_violations(tmp_path)) == [
+        "armature.py:2 (operations) imports ui.preferences (ui)",
+        "compat.py:2 (base) imports generate (operations)",
+        "headless/run.py:1 (headless) imports ui.preferences (ui)",
+    ]
