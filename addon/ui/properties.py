@@ -218,7 +218,7 @@ class DDCCCAE_PG_settings(bpy.types.PropertyGroup):
         description="The shortest pause (seconds) in which the hands settle to rest",
     )
     simplify: bpy.props.BoolProperty(
-        name="Simplify", default=False,
+        name="Simplify", default=True,
         description="Write few Bezier keys at the extremes of the motion, easy to edit, instead of a key "
                     "on every frame; every frame stays within the tolerance of the dense motion",
     )
@@ -257,47 +257,6 @@ def library_option(props) -> str:
     """The ``GenerateOptions.library`` value the settings choose: the file if one is given,
     else the chosen library's name ('' = bundled)."""
     return props.library_file or props.library
-
-
-def draw_settings(layout: bpy.types.UILayout, scene: bpy.types.Scene) -> None:
-    """Draw the settings into ``layout`` (shared by the 3D View and Sequencer panels)."""
-    props = settings(scene)
-    layout.use_property_split = True
-    layout.use_property_decorate = False
-    if scene.sequence_editor is not None:
-        layout.prop_search(props, "sound_strip", scene.sequence_editor,
-                           compat.sequencer_collection_names()[1], icon='SOUND')
-    else:
-        layout.prop(props, "sound_strip", icon='SOUND')
-    layout.prop(props, "armature", icon='ARMATURE_DATA')
-    col = layout.column(heading="Options")
-    col.prop(props, "style")
-    sub = col.column()
-    sub.active = props.style == 'MATCHED'
-    sub.prop(props, "library_choice")
-    sub.prop(props, "library_file")
-    sub.prop(props, "variety")
-    sub.prop(props, "rest_in_pauses")
-    row = sub.row()
-    row.active = props.rest_in_pauses
-    row.prop(props, "pause_seconds")
-    col.prop(props, "bones")
-    col.prop(props, "amplitude")
-    col.prop(props, "smoothing")
-    col.prop(props, "seed")
-    row = col.row(heading="Start Frame")
-    row.prop(props, "use_start_frame", text="")
-    sub = row.row()
-    sub.active = props.use_start_frame
-    sub.prop(props, "start_frame", text="")
-    row = col.row(heading="Simplify")
-    row.prop(props, "simplify", text="")
-    sub = row.row()
-    sub.active = props.simplify
-    sub.prop(props, "simplify_tolerance", text="Tolerance °")
-    layout.prop(props, "keep_poses")
-    layout.prop(props, "keep_previous")
-    layout.prop(props, "render_quality")
 
 
 def register() -> None:

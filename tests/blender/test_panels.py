@@ -8,37 +8,125 @@ import pytest
 
 
 class Layout:
-    """Records what a panel puts into its layout."""
+    """Records what a panel puts into its layout: a flat log of (kind, name) for the order, and
+    a tree (:attr:`items`) for :func:`cut_texts` to place every text at its width."""
 
-    def __init__(self, log):
-        self.log = log
-        self.use_property_split = self.use_property_decorate = False
-        self.active = True
+    def __init__(self, log, kind="column", factor=None, split_props=False, heading=""):
+        self.log, self.kind, self.factor, self.heading = log, kind, factor, heading
+        self.items = []  # Layout children and (kind, data, name, text, icon) entries
+        self.use_property_split = split_props
+        self.use_property_decorate = False
+        self.active = self.enabled = True
         self.scale_y = 1.0
 
-    def _child(self, *a, **k):
-        return Layout(self.log)
+    def _child(self, kind, factor=None, heading="", **k):
+        child = Layout(self.log, kind, factor, self.use_property_split, heading)
+        self.items.append(child)
+        return child
 
-    row = column = box = split = _child
+    def row(self, *, heading="", **k):
+        return self._child("row", heading=heading)
 
-    def operator(self, idname, **k):
+    def column(self, *, heading="", **k):
+        return self._child("column", heading=heading)
+
+    def box(self, **k):
+        return self._child("column")
+
+    def split(self, *, factor=0.5, **k):
+        return self._child("split", factor)
+
+    def operator(self, idname, text=None, icon='NONE', **k):
         self.log.append(("operator", idname))
+        self.items.append(("operator", None, idname, text, icon))
         return types.SimpleNamespace()  # operator properties the panel sets
 
-    def prop(self, data, name, **k):
+    def prop(self, data, name, text=None, icon='NONE', **k):
         self.log.append(("prop", name))
+        self.items.append(("prop", data, name, text, icon))
 
-    def prop_search(self, data, name, *a, **k):
+    def prop_search(self, data, name, *a, text=None, icon='NONE', **k):
         self.log.append(("prop", name))
+        self.items.append(("prop", data, name, text, icon))
 
-    def label(self, text="", **k):
+    def label(self, text="", icon='NONE', **k):
         self.log.append(("label", text))
+        self.items.append(("label", None, None, text, icon))
 
     def template_list(self, listtype, list_id, data, propname, *a, **k):
         self.log.append(("list", listtype))
 
     def separator(self, **k):
         pass
+
+
+#: The sidebar at its default width and UI scale 1.0 (Blender's UI_SIDEBAR_PANEL_WIDTH,
+#: 220 px), less the category tabs (20 px) and the panel's margins (2 x 10 px): 180 px of
+#: layout. The real window (the gui tier's OCR) is the final word; this check runs on every
+#: wheel and fails when a text outgrows the room the layout gives it.
+CONTENT_PX = 180
+#: Property split: the label column is 40 % of the row (Blender's UI_ITEM_PROP_SEP_DIVIDE).
+SPLIT = 0.4
+#: A button's or label's text margins (both sides) and an icon's width, px at UI scale 1.0.
+TEXT_MARGIN_PX, ICON_PX = 12, 20
+#: Blender's UI font size (11 pt at 72 dpi: 11 px at UI scale 1.0).
+FONT_PX = 11
+
+
+def _texts(node, width, out, split_props=None):
+    """(text, width it has, what) of every text ``node`` draws, placed as Blender's layout
+    does: a row shares its width equally, a split by its factor, a column gives each child all."""
+    split_props = node.use_property_split if split_props is None else split_props
+    n = len(node.items)
+    if node.heading:
+        out.append((node.heading, SPLIT * width - TEXT_MARGIN_PX, "heading"))
+    for i, item in enumerate(node.items):
+        if node.kind == "row":
+            w = width / n
+        elif node.kind == "split":
+            w = width * node.factor if i == 0 else width * (1 - node.factor) / max(n - 1, 1)
+        else:
+            w = width
+        if isinstance(item, Layout):
+            _texts(item, w, out)
+            continue
+        kind, data, name, text, icon = item
+        icon_px = ICON_PX if icon != 'NONE' else 0
+        if kind == "operator":
+            op = getattr(bpy.ops, name.split(".")[0])
+            label = text if text is not None else getattr(op, name.split(".")[1]).get_rna_type().name
+            out.append((label, w - TEXT_MARGIN_PX - icon_px, f"button {name}"))
+        elif kind == "label":
+            out.append((text, w - TEXT_MARGIN_PX - icon_px, "label"))
+        else:
+            rna = data.bl_rna.properties[name]
+            label = rna.name if text is None else text
+            if rna.type == 'BOOLEAN':  # the text sits beside the checkbox, right of the split
+                room = (1 - SPLIT) * w if split_props else w
+                out.append((label, room - TEXT_MARGIN_PX - ICON_PX, f"checkbox {name}"))
+                continue
+            if label and split_props:
+                out.append((label, SPLIT * w - TEXT_MARGIN_PX, f"label of {name}"))
+            if rna.type == 'ENUM':
+                value = getattr(data, name)
+                shown = next(it.name for it in rna.enum_items_static_ui or rna.enum_items
+                             if it.identifier == value) if rna.enum_items else value
+                room = (1 - SPLIT) * w if split_props else w
+                out.append((shown, room - TEXT_MARGIN_PX - ICON_PX, f"value of {name}"))  # and its arrow
+
+
+def cut_texts(panel_cls) -> list[str]:
+    """Every text of the panel that Blender would cut at the default sidebar width: measured
+    with Blender's own font (blf) at UI scale 1.0 against the room the layout gives it."""
+    import blf
+
+    root = Layout([])
+    panel_cls.draw(type("P", (), {"layout": root})(), bpy.context)
+    placed = []
+    _texts(root, CONTENT_PX, placed)
+    blf.size(0, FONT_PX)
+    return [f"{what}: {text!r} needs {blf.dimensions(0, text)[0]:.0f} px, has {room:.0f}"
+            for text, room, what in placed if text and blf.dimensions(0, text)[0] > room]
 
 
 @pytest.fixture
@@ -53,19 +141,78 @@ def _draw(panel_cls):
     return log
 
 
-@pytest.mark.parametrize("which", ["DDCCCAE_PT_gestures_view3d", "DDCCCAE_PT_gestures_sequencer"])
-def test_panel_shows_settings_bone_map_model_and_buttons(panels, which, genea2020_rig):
-    log = _draw(getattr(panels, which))
-    ops = [x for k, x in log if k == "operator"]
-    assert ops == ["ddcccae.generate_gestures", "ddcccae.regenerate_range", "ddcccae.key_pose",
-                   "ddcccae.export_bvh", "ddcccae.render_preview"]
-    props = {x for k, x in log if k == "prop"}
-    assert {"sound_strip", "armature", "bones", "amplitude", "smoothing", "keep_previous", "keep_poses",
-            "style", "library_choice", "library_file", "variety", "rest_in_pauses", "pause_seconds",
-            "render_quality"} <= props
-    labels = [x for k, x in log if k == "label"]
-    assert "Bone map: Trinity / GENEA 2020, 45/45 joints (unmapped: none)" in labels
-    assert any(t.startswith("Model: bundled") for t in labels)
+SIDEBARS = ("view3d", "sequencer")
+#: The sub-panels of the Gestures panel in the order they show, and what each holds.
+SUB_PANELS = {
+    "style": {"style", "library_choice", "library_file", "variety", "amplitude", "smoothing", "seed"},
+    "timing": {"rest_in_pauses", "pause_seconds", "use_start_frame", "start_frame"},
+    "keys": {"bones", "simplify", "simplify_tolerance", "keep_poses", "keep_previous"},
+    "output": {"render_quality"},
+    "bonemap": set(),
+}
+
+
+@pytest.mark.parametrize("sidebar", SIDEBARS)
+def test_panel_shows_its_target_then_generate_first_and_the_options_in_closed_sub_panels(
+        panels, sidebar, genea2020_rig):
+    main = getattr(panels, f"DDCCCAE_PT_gestures_{sidebar}")
+    log = _draw(main)
+    # What it acts on, then the button the user came for, first and large; nothing else.
+    assert [x for k, x in log if k == "prop"] == ["sound_strip", "armature"]
+    assert [x for k, x in log if k == "operator"] == [
+        "ddcccae.generate_gestures", "ddcccae.regenerate_range", "ddcccae.key_pose"]
+    assert ("label", "Map: 45/45 joints") in log
+    root = Layout([])
+    main.draw(type("P", (), {"layout": root})(), bpy.context)
+    big = [n for n in root.items if isinstance(n, Layout) for m in n.items if isinstance(m, Layout)
+           and m.scale_y >= 1.5 and m.items[0][2] == "ddcccae.generate_gestures"]
+    assert big, "Generate Gestures is not on a large row of its own"
+
+    # Every option is in a sub-panel, closed at first, of this sidebar's Gestures panel.
+    drawn = set()
+    for name, holds in SUB_PANELS.items():
+        sub = getattr(panels, f"DDCCCAE_PT_{name}_{sidebar}")
+        assert sub.bl_parent_id == main.__name__ and sub.bl_space_type == main.bl_space_type
+        assert sub.bl_category == "Gestures" and 'DEFAULT_CLOSED' in sub.bl_options
+        props = {x for k, x in _draw(sub) if k == "prop"}
+        assert holds == props, name
+        drawn |= props
+    assert len(drawn - {"use_start_frame", "simplify_tolerance"}) == 15  # the 15 option rows, none lost
+    output = [x for k, x in _draw(getattr(panels, f"DDCCCAE_PT_output_{sidebar}")) if k == "operator"]
+    assert output == ["ddcccae.export_bvh", "ddcccae.render_preview"]
+    labels = [x for k, x in _draw(getattr(panels, f"DDCCCAE_PT_style_{sidebar}")) if k == "label"]
+    assert " ".join(labels) == "Model: bundled D-DCCCAE (BEAT, CC BY-NC 4.0)"
+    bone_map = [x for k, x in _draw(getattr(panels, f"DDCCCAE_PT_bonemap_{sidebar}")) if k == "label"]
+    assert bone_map[:2] == ["Trinity / GENEA 2020", "45/45 joints mapped"]
+
+
+def test_both_sidebars_draw_the_same_panels_from_one_definition(panels, genea2020_rig):
+    names = [f"gestures"] + list(SUB_PANELS)
+    for name in names:
+        view3d, sequencer = (getattr(panels, f"DDCCCAE_PT_{name}_{s}") for s in SIDEBARS)
+        assert (view3d.bl_space_type, sequencer.bl_space_type) == ('VIEW_3D', 'SEQUENCE_EDITOR')
+        assert view3d.bl_label == sequencer.bl_label
+        assert _draw(view3d) == _draw(sequencer)
+        assert hasattr(bpy.types, view3d.__name__) and hasattr(bpy.types, sequencer.__name__)
+
+
+@pytest.mark.parametrize("name", ["gestures"] + list(SUB_PANELS))
+def test_no_text_of_the_panel_is_cut_at_the_default_sidebar_width(panels, name, genea2020_rig):
+    strip = bpy.context.scene.sequence_editor_create()
+    assert cut_texts(getattr(panels, f"DDCCCAE_PT_{name}_view3d")) == []
+
+
+def test_the_width_check_finds_a_cut_label(panels, genea2020_rig):
+    # The layout before this panel: two buttons of one row and a long bone map line.
+    class Old:
+        def draw(self, context):
+            row = self.layout.row(align=True)
+            row.operator("ddcccae.generate_gestures", icon='ARMATURE_DATA')
+            row.operator("ddcccae.regenerate_range", icon='FILE_REFRESH')
+            self.layout.label(text=panels.bone_map_summary(genea2020_rig), icon='GROUP_BONE')
+    cut = cut_texts(Old)
+    assert [c.split(":")[0] for c in cut] == ["button ddcccae.generate_gestures",
+                                              "button ddcccae.regenerate_range", "label"]
 
 
 def test_panel_reports_a_rig_no_preset_maps(panels):
@@ -77,8 +224,10 @@ def test_panel_reports_a_rig_no_preset_maps(panels):
     b = data.edit_bones.new("thing")
     b.head, b.tail = (0, 0, 0), (0, 0, 1)
     bpy.ops.object.mode_set(mode="OBJECT")
-    labels = [x for k, x in _draw(panels.DDCCCAE_PT_gestures_view3d) if k == "label"]
-    assert any(t.startswith("Bone map: ") and "no" in t.lower() for t in labels)
+    assert ("label", "No bone map") in _draw(panels.DDCCCAE_PT_gestures_view3d)
+    why = " ".join(x for k, x in _draw(panels.DDCCCAE_PT_bonemap_view3d) if k == "label")
+    assert "no" in why.lower() and "bone" in why.lower()
+    assert cut_texts(panels.DDCCCAE_PT_bonemap_view3d) == []
 
 
 @pytest.mark.parametrize("which", ["DDCCCAE_PT_library_view3d", "DDCCCAE_PT_library_sequencer"])

@@ -152,7 +152,12 @@ def test_the_animators_action_is_left_as_it_was(gen, compat, genea2020_rig):
 def test_panel_simplify_becomes_the_option(extension, genea2020_rig):
     operators = extension.module("addon.ui.operators")
     props = bpy.context.scene.ddcccae
-    assert (props.simplify, props.simplify_tolerance) == (False, 1.0)  # dense unless asked
+    # The panel simplifies at 1° unless told not to (docs/blender.md, "Simplify"); the
+    # functions' own default (batch.py, scripts) stays dense.
+    assert (props.simplify, props.simplify_tolerance) == (True, 1.0)
+    assert operators.options_from_scene(bpy.context).simplify == 1.0
+    assert extension.module("addon.generate").GenerateOptions().simplify == 0.0
+    props.simplify = False
     assert operators.options_from_scene(bpy.context).simplify == 0.0
     props.simplify, props.simplify_tolerance = True, 2.5
     assert operators.options_from_scene(bpy.context).simplify == 2.5
