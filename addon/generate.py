@@ -153,17 +153,16 @@ def load_model(model_dir: str = "") -> runtime.GestureModel:
 def read_audio_file(path: str, rate: int = strip_audio.READ_RATE) -> tuple[np.ndarray, int]:
     """Mono float32 samples of an audio file, for scripts without a sound strip.
 
-    Uses Blender's decoder where the build has one, else soundfile if installed, else the
-    standard library's WAV reader (PCM WAV only).
+    Uses Blender's decoder where the build has the ``aud`` module, else soundfile if
+    installed, else the standard library's WAV reader (PCM WAV only).
     """
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise AudioError(f"audio file not found: {path}")
     if os.path.getsize(path) == 0:
         raise AudioError(f"audio file is empty: {path}")
-    if strip_audio.has_audio_support():
-        import aud
-
+    aud = strip_audio.aud_module()  # None on Debian's Blender (and the 4.2 wheel)
+    if aud is not None:
         try:
             data = aud.Sound(path).rechannel(1).resample(rate, 3).data()
         except Exception as err:
