@@ -10,7 +10,7 @@ to the tuple (properties first: panels and operators read ``Scene.ddcccae``).
 def _submodules() -> tuple:
     # Imported on first use, not with this package: the batch command (addon/headless)
     # lives in it and answers a refused command line before bpy is imported.
-    from .ui import bonemap_ui, library_ui, operators, panels, preferences, properties, scene_ui
+    from .ui import bonemap_ui, cues_ui, library_ui, operators, panels, preferences, properties, scene_ui
 
     return (
         properties,
@@ -19,6 +19,7 @@ def _submodules() -> tuple:
         panels,
         library_ui,  # after panels: its panels are sub-panels of the Gestures panels
         scene_ui,  # likewise
+        cues_ui,  # likewise
         bonemap_ui,
     )
 

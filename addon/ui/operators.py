@@ -74,7 +74,8 @@ def options_from_scene(context) -> generate.GenerateOptions:
         library=properties.library_option(props) if props.style == 'MATCHED' else "",
         variety=props.variety, rest=props.rest_in_pauses, pause_seconds=props.pause_seconds,
         keep_poses=None if props.keep_poses else False,
-        simplify=props.simplify_tolerance if props.simplify else 0.0)
+        simplify=props.simplify_tolerance if props.simplify else 0.0,
+        cue_markers=True)  # timeline markers named after a gesture are cues (addon/cues.py)
 
 
 class ModalTimer:

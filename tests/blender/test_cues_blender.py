@@ -165,3 +165,54 @@ def test_a_cue_on_a_rig_without_that_arm_mapped_is_refused(extension, gen, genea
                               options=gen.GenerateOptions(cues=("wave-left@3",), bone_map=str(path)),
                               report=lambda *_: None)
     del bonemap
+
+
+def test_add_cue_operator_and_the_cues_panel(extension):
+    scene = bpy.context.scene
+    scene.frame_set(40)
+    assert bpy.ops.ddcccae.add_cue(gesture="guide", style="active") == {'FINISHED'}
+    assert [(m.name, m.frame) for m in scene.timeline_markers] == [("guide:active", 40)]
+    for suffix in ("view3d", "sequencer"):
+        assert hasattr(bpy.types, f"DDCCCAE_PT_cues_{suffix}")
+    ui = extension.module("addon.ui.cues_ui")
+    labels = []
+
+    class Layout:  # records what the panel draws
+        def column(self, **_):
+            return self
+
+        def label(self, text="", **_):
+            labels.append(text)
+
+        def operator(self, idname, **_):
+            labels.append(idname)
+
+    scene.timeline_markers.new("F_02", frame=5)
+    ui.draw_cues_panel(Layout(), bpy.context)
+    assert "40: guide:active" in labels and "ddcccae.add_cue" in labels
+    assert any("Not cues: F_02" in t for t in labels)
+
+
+def test_an_action_becomes_a_labelled_clip_and_a_cue_can_name_it(extension, gen, genea2020_rig, tmp_path):
+    cues_mod = extension.module("addon.cues")
+    vocabulary = extension.module("ddcccae_core.matching.library.vocabulary")
+    scene = bpy.context.scene
+    scene.render.fps = 30
+    # an action to learn from: a generated take of 3 s keyed on the character
+    gen.generate_gestures(bpy.context, armature=genea2020_rig, audio_path=str(ROOT / "tests" / "fixtures" / "speech" / "arctic_a0007.wav"),
+                          options=gen.GenerateOptions(action_name="shrug source"), report=lambda *_: None)
+    action = genea2020_rig.animation_data.action
+    notes = []
+    path = cues_mod.add_action_clip(bpy.context, armature=genea2020_rig, action=action, label="shrug",
+                                    style="calm", stroke_frame=action.frame_range[0] + 30, report=notes.append)
+    mine = vocabulary.load(path)
+    clip = mine.find("shrug", "calm")
+    assert clip["stroke"] == 20 and 0.3 <= len(clip["positions"]) / 20 <= 30 and notes
+    assert "shrug" in cues_mod.load_vocabulary("").gestures() and "wave" in cues_mod.load_vocabulary("").gestures()
+    job = gen.generate_gestures(bpy.context, armature=genea2020_rig, audio_path=str(SPEECH),
+                                options=gen.GenerateOptions(cues=("shrug:calm@4",)), report=lambda *_: None)
+    assert job.cues[0].clip["label"] == "shrug"
+    errors = extension.module("ddcccae_core.common.errors")
+    with pytest.raises(errors.GestureError, match="label"):
+        cues_mod.add_action_clip(bpy.context, armature=genea2020_rig, action=action, label="Bad Label")
+    path.unlink()
