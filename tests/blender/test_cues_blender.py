@@ -216,3 +216,66 @@ def test_an_action_becomes_a_labelled_clip_and_a_cue_can_name_it(extension, gen,
     with pytest.raises(errors.GestureError, match="label"):
         cues_mod.add_action_clip(bpy.context, armature=genea2020_rig, action=action, label="Bad Label")
     path.unlink()
+
+
+# --------------------------------------------------------------------------- batch.py
+
+SHORT = ROOT / "tests" / "fixtures" / "speech" / "arctic_a0007.wav"  # 4.0 s
+
+
+def _snapshot(folder):
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_batch_generate_with_cues_writes_the_take_and_bvh(tmp_path):
+    from tests.support import batch
+    out, bvh_out = tmp_path / "o.blend", tmp_path / "o.bvh"
+    done = batch("generate", "--audio", str(SHORT), "--rig", str(GENEA2020_FBX), "--out", str(out),
+                 "--bvh", str(bvh_out), "--cue", "wave-left@1.5", "--cue", "guide:active@2")
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert out.exists() and bvh_out.exists()
+    assert "cue wave-left@1.5" in done.stdout + done.stderr and "cue guide:active@2" in done.stdout + done.stderr
+
+
+@pytest.mark.parametrize("cue_args, words", [
+    (["--cue", "wave"], "--cue|GESTURE@SECONDS"),
+    (["--cue", "wave@-1"], "--cue|>= 0"),
+    (["--cue", "wave@nan"], "--cue|>= 0"),
+    (["--cue", "cartwheel@2"], "unknown gesture 'cartwheel'"),
+    (["--cue", "wave:sleepy@2"], "no style 'sleepy'"),
+    (["--cue", "wave@9"], "outside the audio|0-3.95 s"),
+    (["--cue", "wave@1.5", "--cue", "guide@2.5"], "both move the right arm"),
+])
+def test_batch_bad_cues_are_one_line_and_write_nothing(tmp_path, cue_args, words):
+    from tests.support import batch
+    (tmp_path / "o.blend").write_bytes(b"old take")
+    before = _snapshot(tmp_path)
+    done = batch("generate", "--audio", str(SHORT), "--rig", str(GENEA2020_FBX), "--out", str(tmp_path / "o.blend"),
+                 *cue_args, cwd=tmp_path)
+    lines = [ln for ln in done.stderr.splitlines() if ln.startswith("error:")]
+    assert done.returncode == 2 and len(lines) == 1, done.stderr[-2000:]
+    assert all(w.lower() in lines[0].lower() for w in words.split("|")), lines[0]
+    assert "Traceback" not in done.stderr + done.stdout
+    assert _snapshot(tmp_path) == before
+
+
+def test_a_scene_listener_can_wave(tmp_path):
+    """Dialogue: the guest waves while the host speaks (its own track is silent there)."""
+    from tests.support import batch
+    scene = tmp_path / "dialogue.toml"
+    text = (ROOT / "examples" / "dialogue.toml").read_text()
+    text = text.replace('rig = "genea2020_gesturer.fbx"', f'rig = "{GENEA2020_FBX}"')
+    for name in ("dialogue_host.ogg", "dialogue_guest.ogg"):
+        text = text.replace(f'audio = "{name}"', f'audio = "{ROOT / "examples" / name}"')
+    text = text.replace('rotation = [0.0, 0.0, -60.0]', 'rotation = [0.0, 0.0, -60.0]\ncues = ["wave@1.0"]')
+    scene.write_text(text)
+    out = tmp_path / "d.blend"
+    done = batch("scene", str(scene), "--out", str(out))
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "cue wave@1" in done.stdout + done.stderr
+    bad = scene.read_text().replace('cues = ["wave@1.0"]', 'cues = ["wave@1.0", "moonwalk@2"]')
+    scene.write_text(bad)
+    done = batch("scene", str(scene), "--out", str(tmp_path / "bad.blend"))
+    lines = [ln for ln in done.stderr.splitlines() if ln.startswith("error:")]
+    assert done.returncode == 2 and len(lines) == 1 and "moonwalk" in lines[0], done.stderr[-2000:]
+    assert not (tmp_path / "bad.blend").exists()
