@@ -57,6 +57,8 @@ FGD_EPOCHS_MAX = 2000
 ALPHA_MIN, ALPHA_MAX = 1e-6, 0.5
 # Gesture cues per take (--cue, timeline markers, a scene character's cues).
 MAX_CUES = 200
+# A labelled clip of a gesture vocabulary (library build --label, Action as Gesture), seconds.
+LABELLED_CLIP_MIN_S, LABELLED_CLIP_MAX_S = 0.3, 30.0
 # Blender-side options (addon/batch.py generate / stimuli).
 AMPLITUDE_MIN, AMPLITUDE_MAX = 0.0, 10.0  # motion scale around the mean pose (the panel's soft max is 2)
 START_FRAME_MIN, START_FRAME_MAX = -1_048_574, 1_048_574  # Blender's MINAFRAME..MAXFRAME (the last keyed frame too)

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ...common import limits
 from ...common.errors import LibraryError
 from ...motion import skeleton
 from ...motion.skeleton import JOINT_INDEX, N_JOINTS
@@ -55,8 +56,8 @@ GESTURES_FORMAT_VERSION = 1
 BUNDLED_VOCABULARY = Path(__file__).resolve().parents[2] / "data" / "gestures" / "vocabulary.npz"
 
 MIN_CLIP_S, MAX_CLIP_S = 1.5, 4.0
-#: A labelled clip the user builds must lie in this range (seconds).
-USER_CLIP_S = (0.3, 30.0)
+#: A labelled clip must lie in this range (seconds; ``limits.LABELLED_CLIP_*_S``).
+USER_CLIP_S = (limits.LABELLED_CLIP_MIN_S, limits.LABELLED_CLIP_MAX_S)
 PAD_S = 0.3
 ACTIVE_FRACTION = 0.1
 ARM_DRIVEN = 0.25
