@@ -432,7 +432,7 @@ class GestureJob:
         pos = matching.apply_amplitude(pos, self.generation.mean_pose, self.options.amplitude)
         if with_cues and self.cues:
             if not hasattr(self, "_with_cues"):
-                self._with_cues = cue_core.apply(pos, self.cues, bound=cue_core.capture_bound(self._speed_library()))
+                self._with_cues = cue_core.apply(pos, self.cues, bound=pose_keys.speed_bound(self._speed_library()))
             pos = self._with_cues.copy()
         if self.poses is not None and self.options.style == "matched":  # capture speed near poses
             pos = self.poses.limit(pos, start_frame=self.start_frame, fps=self.fps, library=self.library)

@@ -36,7 +36,7 @@ def _style_items(self, context):
         styles = cues.load_vocabulary("").styles(self.gesture)
     except GestureError:
         styles = []
-    _ITEMS["styles"] = [("", "Default", "normal, or the only style")] + [(s, s, "") for s in styles]
+    _ITEMS["styles"] = [("DEFAULT", "Default", "normal, or the only style")] + [(s, s, "") for s in styles]
     return _ITEMS["styles"]
 
 
@@ -55,7 +55,7 @@ class DDCCCAE_OT_add_cue(bpy.types.Operator):
 
     def execute(self, context):
         try:
-            marker = cues.add_cue(context.scene, self.gesture, self.style)
+            marker = cues.add_cue(context.scene, self.gesture, "" if self.style == "DEFAULT" else self.style)
         except GestureError as err:
             self.report({'ERROR'}, str(err))
             return {'CANCELLED'}

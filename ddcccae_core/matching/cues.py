@@ -7,7 +7,7 @@ style and a time: ``wave@2.5``, ``wave-right:active@2.5``. For each cue, in mode
 
 * **Placement.** The clip's stroke frame plays on the cue's frame ``round(seconds · 20)``;
   the clip is turned about the vertical to face where the speech motion faces over the
-  cue's window (the mean yaw of its shoulder line).
+  frames the clip plays (the mean yaw of its shoulder line).
 * **What it drives.** Each chain of the skeleton (spine, head, each arm) takes the clip's
   share for it (``vocabulary.chain_shares``, decided from the clip's motion when the
   vocabulary was built): a right-hand wave drives the right arm (1), the spine and head
@@ -183,50 +183,62 @@ def _unit(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _slerp_dirs(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Unit vectors ``a``, ``b`` ``(W, 3)`` interpolated on the sphere by ``w`` ``(W,)``."""
-    dot = np.clip(np.einsum("wi,wi->w", a, b), -1.0, 1.0)
+    """Unit vectors ``a``, ``b`` ``(..., 3)`` interpolated on the sphere by ``w`` ``(...)``."""
+    dot = np.clip(np.sum(a * b, axis=-1), -1.0, 1.0)
     theta = np.arccos(dot)
     s = np.sin(theta)
     small = s < 1e-6
     wa = np.where(small, 1.0 - w, np.sin((1.0 - w) * theta) / np.where(small, 1.0, s))
     wb = np.where(small, w, np.sin(w * theta) / np.where(small, 1.0, s))
-    out, _ = _unit(wa[:, None] * a + wb[:, None] * b)
+    out, _ = _unit(wa[..., None] * a + wb[..., None] * b)
     return out
 
 
 def _swing(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``(W, 3, 3)`` the smallest rotations taking unit vectors ``a`` onto ``b`` ``(W, 3)``."""
+    """``(..., 3, 3)`` the smallest rotations taking unit vectors ``a`` onto ``b`` ``(..., 3)``."""
     v = np.cross(a, b)
-    c = np.einsum("wi,wi->w", a, b)
-    K = np.zeros((len(a), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
-    return np.eye(3)[None] + K + (K @ K) / np.maximum(1.0 + c, 1e-9)[:, None, None]
+    c = np.sum(a * b, axis=-1)
+    K = np.zeros(a.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return np.eye(3) + K + (K @ K) / np.maximum(1.0 + c, 1e-9)[..., None, None]
+
+
+def _levels() -> list[np.ndarray]:
+    """The joints by depth in the skeleton (Spine first): each level's parents are done."""
+    depth = np.zeros(N_JOINTS, np.int64)
+    for j in range(N_JOINTS):
+        depth[j] = depth[PARENTS[j]] + 1 if PARENTS[j] >= 0 else 0
+    return [np.flatnonzero(depth == d) for d in range(int(depth.max()) + 1)]
+
+
+_LEVELS = _levels()
 
 
 def drive(base: np.ndarray, target: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """The blend of one cue (module docstring, "How"): ``base`` and ``target`` ``(W, 45, 3)``,
-    ``weights`` ``(W, 45)`` in [0, 1] -> ``(W, 45, 3)`` float64 with base's bone lengths."""
+    ``weights`` ``(W, 45)`` in [0, 1] -> ``(W, 45, 3)`` float64 with base's bone lengths.
+    Frame by frame; the joints of one depth of the skeleton at once."""
+    base = np.asarray(base, np.float64)
+    target = np.asarray(target, np.float64)
     W = len(base)
-    out = np.empty_like(base, dtype=np.float64)
-    rot = np.empty((N_JOINTS, W, 3, 3))
-    eye = np.broadcast_to(np.eye(3), (W, 3, 3))
-    for j in range(N_JOINTS):  # parents come first
-        p = int(PARENTS[j])
-        origin_b = base[:, p] if p >= 0 else 0.0
-        origin_t = target[:, p] if p >= 0 else 0.0
-        d_base, length = _unit(base[:, j] - origin_b)
-        carry = rot[p] if p >= 0 else eye
-        carried = np.einsum("wij,wj->wi", carry, d_base)
-        w = weights[:, j]
-        if np.any(w > 0):
-            d_t, _ = _unit(target[:, j] - origin_t)
-            d = _slerp_dirs(carried, d_t, w)
-            rot[j] = _swing(carried, d) @ carry
-        else:
-            d = carried
-            rot[j] = carry
-        out[:, j] = (out[:, p] if p >= 0 else 0.0) + length[:, None] * d
+    out = np.empty_like(base)
+    rot = np.empty((W, N_JOINTS, 3, 3))
+    for js in _LEVELS:
+        ps = PARENTS[js]
+        root = ps < 0
+        pp = np.where(root, 0, ps)
+        origin_b = np.where(root[None, :, None], 0.0, base[:, pp])
+        origin_t = np.where(root[None, :, None], 0.0, target[:, pp])
+        d_base, length = _unit(base[:, js] - origin_b)
+        carry = np.where(root[None, :, None, None], np.eye(3), rot[:, pp])
+        carried = np.einsum("wjik,wjk->wji", carry, d_base)
+        w = weights[:, js]
+        d_t, _ = _unit(target[:, js] - origin_t)
+        d = np.where((w > 0)[..., None], _slerp_dirs(carried, d_t, w), carried)
+        rot[:, js] = np.where((w > 0)[..., None, None], _swing(carried, d) @ carry, carry)
+        start = np.where(root[None, :, None], 0.0, out[:, pp])
+        out[:, js] = start + length[..., None] * d
     return out
 
 
@@ -241,23 +253,55 @@ def envelope(frames: np.ndarray, first: float, last: float, lead_in: float, lead
     return w
 
 
-def _blend_one(positions: np.ndarray, pc: Placed, lead_in: float, lead_out: float):
-    """``(rows, new rows)``: the output frames one cue changes and their positions."""
+def _facing_yaw(positions: np.ndarray, pc: Placed) -> float:
+    """The speech motion's mean facing (radians about +Y) over the frames the clip plays."""
+    T = len(positions)
+    a, b = max(0, min(T - 1, pc.first)), max(1, min(T, pc.first + pc.length))
+    yaw = vocabulary.facing(np.asarray(positions[a:b], np.float64))
+    return float(np.arctan2(np.sin(yaw).mean(), np.cos(yaw).mean()))
+
+
+def _inputs(positions: np.ndarray, pc: Placed, lead_in: float, lead_out: float, yaw: float,
+            part: tuple[float, float] | None = None):
+    """What :func:`drive` needs for the output frames one cue changes (only those in
+    ``part`` = (first, last) frames, if given): ``(rows, base, target, weights)``."""
     T = len(positions)
     clip = np.asarray(pc.clip["positions"], np.float64)
     n = len(clip)
     lo = max(0, int(math.floor(pc.first - lead_in)) + 1)
     hi = min(T, int(math.ceil(pc.first + n - 1 + lead_out)))
-    rows = np.arange(lo, hi)
-    if len(rows) == 0:
-        return rows, positions[rows].astype(np.float64)
+    if part is not None:
+        lo, hi = max(lo, int(math.floor(part[0]))), min(hi, int(math.ceil(part[1])) + 1)
+    rows = np.arange(lo, max(lo, hi))
     base = positions[rows].astype(np.float64)
-    yaw = float(np.arctan2(np.sin(vocabulary.facing(base)).mean(), np.cos(vocabulary.facing(base)).mean()))
-    held = clip[np.clip(rows - pc.first, 0, n - 1)]
-    target = vocabulary.turn(held, yaw)
+    target = vocabulary.turn(clip[np.clip(rows - pc.first, 0, n - 1)], yaw)
     e = envelope(rows, pc.first, pc.first + n - 1, lead_in, lead_out)
-    new = drive(base, target, e[:, None] * pc.shares[None, :])
-    return rows, new
+    return rows, base, target, e[:, None] * pc.shares[None, :]
+
+
+def _blend_one(positions: np.ndarray, pc: Placed, lead_in: float, lead_out: float, yaw: float):
+    """``(rows, new rows)``: the output frames one cue changes and their positions."""
+    rows, base, target, w = _inputs(positions, pc, lead_in, lead_out, yaw)
+    return rows, (drive(base, target, w) if len(rows) else base)
+
+
+def _joins(positions: np.ndarray, pc: Placed, side: int, lengths, lead_in: float, yaw: float) -> list:
+    """Every candidate join of one side (0: lead-in, 1: lead-out; the lead-in's length given
+    for the lead-out) blended in one :func:`drive` call (the blend is frame by frame): per
+    length ``(rows, new rows, lead_in, lead_out)``, only the join's frames and one either side."""
+    last = pc.first + pc.length - 1
+    parts = []
+    for L in lengths:
+        li, lo_ = (L, lengths[-1]) if side == 0 else (lead_in, L)
+        part = (pc.first - L - 1, pc.first + 1) if side == 0 else (last - 1, last + L + 1)
+        parts.append((_inputs(positions, pc, li, lo_, yaw, part), li, lo_))
+    cat = [np.concatenate([p[0][k] for p in parts]) for k in (1, 2, 3)]
+    new = drive(*cat) if len(cat[0]) else cat[0]
+    out, at = [], 0
+    for (rows, *_), li, lo_ in parts:
+        out.append((rows, new[at:at + len(rows)], li, lo_))
+        at += len(rows)
+    return out
 
 
 def _join_rows(rows: np.ndarray, pc: Placed, lead_in: float, lead_out: float):
@@ -290,33 +334,27 @@ def apply(positions: np.ndarray, placed: list[Placed], *, bound: np.ndarray) -> 
         base_all = out.astype(np.float64)
         clip = np.asarray(pc.clip["positions"], np.float64)
         v_clip = joint_speeds(clip, FPS, arm_length(clip))
+        yaw = _facing_yaw(base_all, pc)
         chosen = {}
         for side in (0, 1):  # lead-in, then lead-out: each the shortest within the speeds
-            for k, L in enumerate(lengths):
-                li = L if side == 0 else chosen.get(0, lengths[0])
-                lo_ = L if side == 1 else lengths[-1]
-                rows, new = _blend_one(base_all, pc, li, lo_)
-                if len(rows) < 2:
-                    pc.measures[("join_in" if side == 0 else "join_out") + "_speed_ratio"] = 0.0
-                    chosen[side] = L
-                    break
+            key = ("join_in" if side == 0 else "join_out") + "_speed_ratio"
+            chosen[side] = lengths[-1]
+            for k, (rows, new, li, lo_) in enumerate(_joins(base_all, pc, side, lengths, chosen.get(0, 0.0), yaw)):
                 r = _join_rows(rows, pc, li, lo_)[side]
-                key = ("join_in" if side == 0 else "join_out") + "_speed_ratio"
                 if len(r) < 2:  # the join lies outside the take (a cue at its start or end)
                     pc.measures[key] = 0.0
-                    chosen[side] = L
+                    chosen[side] = lengths[k]
                     break
                 speed = joint_speeds(new, FPS, arm)[r[1:]]
                 own = np.maximum(joint_speeds(base_all[rows], FPS, arm)[r[1:]].max(axis=0),
                                  v_clip[:3].max(axis=0) if side == 0 else v_clip[-3:].max(axis=0))
-                limit = np.maximum(bound, own)
-                ratio = float((speed / limit).max())
+                ratio = float((speed / np.maximum(bound, own)).max())
                 pc.measures[key] = ratio
-                if ratio <= 1.0 + 1e-9 or k == len(lengths) - 1:
-                    chosen[side] = L
+                if ratio <= 1.0 + 1e-9:
+                    chosen[side] = lengths[k]
                     break
         pc.lead_in, pc.lead_out = chosen[0], chosen[1]
-        rows, new = _blend_one(base_all, pc, pc.lead_in, pc.lead_out)
+        rows, new = _blend_one(base_all, pc, pc.lead_in, pc.lead_out, yaw)
         out[rows] = new.astype(np.float32)
     return out
 

@@ -172,6 +172,10 @@ def test_add_cue_operator_and_the_cues_panel(extension):
     scene.frame_set(40)
     assert bpy.ops.ddcccae.add_cue(gesture="guide", style="active") == {'FINISHED'}
     assert [(m.name, m.frame) for m in scene.timeline_markers] == [("guide:active", 40)]
+    scene.frame_set(90)
+    assert bpy.ops.ddcccae.add_cue(gesture="bow") == {'FINISHED'}  # the default style
+    assert scene.timeline_markers[-1].name == "bow"
+    scene.timeline_markers.remove(scene.timeline_markers[-1])
     for suffix in ("view3d", "sequencer"):
         assert hasattr(bpy.types, f"DDCCCAE_PT_cues_{suffix}")
     ui = extension.module("addon.ui.cues_ui")
