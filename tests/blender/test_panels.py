@@ -246,7 +246,8 @@ def test_motion_library_panel_lists_libraries_and_builds(extension, which):
         path.unlink()
     ops = [x for k, x in log if k == "operator"]
     assert ops == ["ddcccae.library_use", "ddcccae.library_use", "ddcccae.library_remove",
-                   "ddcccae.library_from_files", "ddcccae.library_from_actions"]
+                   "ddcccae.library_from_files", "ddcccae.library_from_actions",
+                   "ddcccae.gesture_from_action"]  # Action as Gesture (addon/ui/cues_ui.py)
     assert {"library_new_name", "library_mirror"} <= {x for k, x in log if k == "prop"}
     assert any(t == f"Folder: {folder}" for k, t in log if k == "label")
 
