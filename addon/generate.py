@@ -408,11 +408,24 @@ class GestureJob:
         if not wanted:
             return []
         shift = (audio_start - self.start_frame) / self.fps  # seconds of this job's audio before the voice's
-        local = [cue_core.Cue(c.name, c.style, c.seconds + shift) for c in wanted]
+        given = {cue_core.Cue(c.name, c.style, c.seconds + shift): c for c in wanted}
+        local = list(given)
         if clipped:
             local = [c for c in local if 0.0 <= c.seconds <= len(self.speech) / 20.0]
         vocab = cue_markers.load_vocabulary(o.vocabulary)
-        return cue_core.place(local, vocab, len(self.speech), mapped=set(self.target.resolution.mapping))
+        try:
+            placed = cue_core.place(local, vocab, len(self.speech), mapped=set(self.target.resolution.mapping))
+        except cue_core.CueError as err:  # name the cues and times as the user gave them
+            text = str(err)
+            if shift:
+                for mine, theirs in given.items():
+                    text = text.replace(f"cue {mine}:", f"cue {theirs}:").replace(f"cues {mine} ", f"cues {theirs} ")
+                    text = text.replace(f" and {mine} ", f" and {theirs} ")
+                text = text.replace("outside the audio", "outside the take's audio (from the voice's start)")
+            raise cue_core.CueError(text) from None
+        for pc in placed:  # reported as the user gave it (seconds of the voice's audio)
+            pc.cue = given[pc.cue]
+        return placed
 
     @property
     def progress(self) -> float:

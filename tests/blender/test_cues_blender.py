@@ -283,3 +283,56 @@ def test_a_scene_listener_can_wave(tmp_path):
     lines = [ln for ln in done.stderr.splitlines() if ln.startswith("error:")]
     assert done.returncode == 2 and len(lines) == 1 and "moonwalk" in lines[0], done.stderr[-2000:]
     assert not (tmp_path / "bad.blend").exists()
+
+
+# --------------------------------------------------------------------------- with the other tools
+
+def test_a_keyed_pose_inside_a_cue_wins_and_is_reported(extension, gen, genea2020_rig):
+    from mathutils import Quaternion
+    pose_keys = extension.module("addon.poses")
+    scene = bpy.context.scene
+    scene.render.fps = 30
+    rig = genea2020_rig
+    gen.generate_gestures(bpy.context, armature=rig, audio_path=str(SPEECH),
+                          options=gen.GenerateOptions(seed=2), report=lambda *_: None)
+    frame = int(scene.frame_start + 3 * 30)  # inside a wave cue at 3 s
+    bone = gen.RigTarget.prepare(rig).resolution.mapping["RightForeArm"]
+    scene.frame_set(frame)
+    q = Quaternion((0.9, 0.3, 0.2, 0.1)).normalized()
+    rig.pose.bones[bone].rotation_quaternion = q
+    pose_keys.key_pose(rig, [bone], frame)
+    notes = []
+    gen.generate_gestures(bpy.context, armature=rig, audio_path=str(SPEECH),
+                          options=gen.GenerateOptions(seed=2, cues=("wave@3",)), report=notes.append)
+    assert any("keyed poses inside its frames win" in n and bone in n for n in notes), notes
+    scene.frame_set(frame)
+    got = rig.pose.bones[bone].rotation_quaternion
+    assert abs(abs(got.dot(q)) - 1.0) < 1e-5  # float32 keys of a unit quaternion
+
+
+def test_cues_with_simplify_regenerate_range_and_bvh(extension, gen, compat, genea2020_rig, tmp_path):
+    redo = extension.module("addon.regenerate")
+    bvh = extension.module("ddcccae_core.motion.bvh")
+    scene = bpy.context.scene
+    scene.render.fps = 30
+    rig = genea2020_rig
+    job = gen.generate_gestures(bpy.context, armature=rig, audio_path=str(SPEECH),
+                                options=gen.GenerateOptions(seed=4, cues=("bow@6",), simplify=1.0),
+                                report=lambda *_: None)
+    # Simplify: fewer keys, and the bow is still there as Blender plays the curves
+    dense = len(job._keys[1])
+    curves = compat.action_fcurves(rig.animation_data.action, compat.slot_for(rig, rig.animation_data.action))
+    assert max(len(fc.keyframe_points) for fc in curves) < dense
+    # BVH export: the motion with the cue (20 fps, Trinity skeleton)
+    out = tmp_path / "take.bvh"
+    extension.module("ddcccae_core.motion.bvh_export").write_positions_bvh(out, job.positions())
+    assert bvh.read_bvh(out).n_frames == len(job.positions())
+    # Regenerate Range over the cue: the redo keeps the cue inside its range
+    scene.frame_start, scene.frame_end = (int(v) for v in rig.animation_data.action.frame_range)
+    a = int(scene.frame_start + 4 * 30)
+    b = int(scene.frame_start + 8 * 30)
+    notes = []
+    r = redo.regenerate_range(bpy.context, armature=rig, frames=(a, b), audio_path=str(SPEECH),
+                              options=gen.GenerateOptions(seed=9, cues=("bow@6",)), report=notes.append)
+    assert r.new_action is not None and [pc.cue.name for pc in r.job.cues] == ["bow"]
+    assert any(n.startswith("cue bow@6:") for n in notes), notes
