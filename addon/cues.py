@@ -55,31 +55,46 @@ def load_vocabulary(text: str = "") -> vocabulary.Vocabulary:
     return _CACHE[key]
 
 
-def markers(scene, vocab: vocabulary.Vocabulary | None = None) -> tuple[list, list]:
+def _for_whom(name: str) -> tuple[str, str]:
+    """``"Guest: wave:active"`` -> ``("Guest", "wave:active")``; no prefix -> ``("", name)``."""
+    who, sep, rest = name.partition(": ")
+    return (who.strip(), rest) if sep and who.strip() else ("", name)
+
+
+def markers(scene, vocab: vocabulary.Vocabulary | None = None, armature=None) -> tuple[list, list]:
     """The scene's timeline markers as cues: ``([(name, style, frame)], [names not understood])``,
     in frame order. A marker is a cue when its name is a gesture of ``vocab`` (default: the
-    bundled one) and its style, if given, one of that gesture's."""
+    bundled one and the user's clips) and its style, if given, one of that gesture's. A
+    marker ``"Guest: wave"`` is a cue of the armature object named Guest only (a scene of
+    several characters: a listener can wave); one without a name is every armature's.
+    armature: the armature generated (None: every marker counts, as the panel lists them)."""
     vocab = vocab or load_vocabulary("")
     names = set(vocab.gestures())
     found, ignored = [], []
     for m in sorted(scene.timeline_markers, key=lambda m: m.frame):
-        parsed = core.parse_name(m.name)
+        who, text = _for_whom(m.name)
+        parsed = core.parse_name(text)
         if parsed is None or parsed[0] not in names or (parsed[1] and parsed[1] not in vocab.styles(parsed[0])):
             ignored.append(m.name)
+            continue
+        if armature is not None and who and who != armature.name:
             continue
         found.append((parsed[0], parsed[1], float(m.frame)))
     return found, ignored
 
 
-def add_cue(scene, gesture: str, style: str = "", frame: int | None = None):
-    """A timeline marker named ``gesture`` (``gesture:style``) at ``frame`` (default: the
-    current frame); GestureError for a gesture or style the vocabulary does not have."""
+def add_cue(scene, gesture: str, style: str = "", frame: int | None = None, who: str = ""):
+    """A timeline marker named ``gesture`` (``gesture:style``; ``who: gesture`` for one
+    armature of several) at ``frame`` (default: the current frame); GestureError for a
+    gesture or style the vocabulary does not have."""
     vocab = load_vocabulary("")
     try:
         vocab.find(gesture, style)
     except GestureError as err:
         raise GestureError(f"Add Cue: {err}") from None
     name = f"{gesture}:{style}" if style else gesture
+    if who:
+        name = f"{who}: {name}"
     return scene.timeline_markers.new(name, frame=int(scene.frame_current if frame is None else frame))
 
 

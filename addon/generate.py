@@ -403,7 +403,8 @@ class GestureJob:
         o = self.options
         wanted = [c if isinstance(c, cue_core.Cue) else cue_core.parse(c) for c in o.cues]
         if o.cue_markers:
-            found, _ignored = cue_markers.markers(self.scene)
+            found, _ignored = cue_markers.markers(self.scene, cue_markers.load_vocabulary(o.vocabulary),
+                                                  armature=self.armature)
             wanted += [cue_core.Cue(name, style, (frame - audio_start) / self.fps) for name, style, frame in found]
         if not wanted:
             return []

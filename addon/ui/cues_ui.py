@@ -49,13 +49,18 @@ class DDCCCAE_OT_add_cue(bpy.types.Operator):
 
     gesture: bpy.props.EnumProperty(name="Gesture", items=_gesture_items)
     style: bpy.props.EnumProperty(name="Style", items=_style_items)
+    only: bpy.props.BoolProperty(name="This Armature Only", default=False,
+                                 description="Name the marker after the armature (\"Guest: wave\"): a cue of "
+                                             "this character only, in a scene of several")
 
     def invoke(self, context, event):
         return context.window_manager.invoke_props_dialog(self)
 
     def execute(self, context):
         try:
-            marker = cues.add_cue(context.scene, self.gesture, "" if self.style == "DEFAULT" else self.style)
+            armature = operators.chosen_armature(context) if self.only else None
+            marker = cues.add_cue(context.scene, self.gesture, "" if self.style == "DEFAULT" else self.style,
+                                  who=armature.name if armature is not None else "")
         except GestureError as err:
             self.report({'ERROR'}, str(err))
             return {'CANCELLED'}

@@ -131,6 +131,12 @@ def test_markers_are_cues_and_the_others_are_listed(extension, gen, genea2020_ri
                                 options=gen.GenerateOptions(cue_markers=True), report=notes.append)
     assert [str(pc.cue.name) for pc in job.cues] == ["wave", "bow"]
     assert job.cues[0].clip["style"] == "active"
+    # a marker named after another armature is that character's cue only (a scene of several)
+    scene.timeline_markers.new("Guest: guide", frame=int(scene.frame_start + 6 * 30))
+    scene.timeline_markers.new(f"{genea2020_rig.name}: raise-left", frame=int(scene.frame_start + 7 * 30))
+    found, _ = cues_mod.markers(scene, armature=genea2020_rig)
+    assert [f[0] for f in found] == ["wave", "raise-left", "bow"]  # in frame order
+    assert [f[0] for f in cues_mod.markers(scene)[0]] == ["wave", "guide", "raise-left", "bow"]
 
 
 def test_bad_cues_change_nothing(extension, gen, compat, genea2020_rig):
