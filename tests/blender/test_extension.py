@@ -187,3 +187,45 @@ def test_install_enable_disable_uninstall_in_a_fresh_blender(tmp_path):
     assert out["import_errors"] == {}, "shipped modules that fail inside Blender (numpy + stdlib only)"
     assert out["disable"] == ["FINISHED"] and not out["has_settings_after_disable"]
     assert out["uninstall"] == ["FINISHED"] and not out["exists_after_uninstall"]
+
+
+def test_without_numpy_enabling_shows_what_to_install_and_no_traceback(extension, monkeypatch, capfd):
+    # Debian's and Ubuntu's Blender run on the system Python, without numpy unless
+    # python3-numpy is installed: enabling must say so in the Gestures tab, not fail.
+    extension.disable()
+    try:
+        monkeypatch.setitem(sys.modules, "numpy", None)  # `import numpy` raises ImportError
+        capfd.readouterr()
+        extension.enable()
+        out = capfd.readouterr()
+        assert extension.enabled
+        assert "Traceback" not in out.out + out.err
+        assert "D-DCCCAE Gestures: numpy is missing" in out.out
+        assert "sudo apt install python3-numpy" in out.out
+        assert not hasattr(bpy.types.Scene, "ddcccae")  # nothing of the add-on itself
+        requirements = extension.module("addon.ui.requirements")
+        for panel in ("DDCCCAE_PT_requirements_view3d", "DDCCCAE_PT_requirements_sequencer"):
+            assert getattr(bpy.types, panel).bl_category == "Gestures"
+        labels = []
+
+        class Layout:
+            def column(self, **_k):
+                return self
+
+            def label(self, text="", **_k):
+                labels.append(text)
+
+        from tests.blender.test_panels import cut_texts
+
+        requirements.DDCCCAE_PT_requirements_view3d.draw(type("P", (), {"layout": Layout()})(), bpy.context)
+        assert labels[0] == "Cannot run here:" and labels[1] == "numpy is missing"
+        assert "sudo apt install python3-numpy" in " ".join(labels)
+        assert cut_texts(requirements.DDCCCAE_PT_requirements_view3d) == []
+        extension.disable()
+        assert not hasattr(bpy.types, "DDCCCAE_PT_requirements_view3d")
+        assert blender_state() == extension.state_before
+    finally:
+        monkeypatch.undo()
+        if not extension.enabled:
+            extension.enable()
+    assert "ddcccae" in bpy.types.Scene.bl_rna.properties.keys()

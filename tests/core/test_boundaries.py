@@ -377,3 +377,80 @@ def test_the_addon_layer_check_finds_an_upward_import(tmp_path):
         "compat.py:2 (base) imports generate (operations)",
         "headless/run.py:1 (headless) imports ui.preferences (ui)",
     ]
+
+
+#: Modules every Blender that runs the extension has (its own Python modules and the standard
+#: library); numpy is checked when the extension is enabled (addon/ui/requirements.py: Debian's
+#: and Ubuntu's Blender lack it unless python3-numpy is installed).
+ALWAYS_THERE = {"bpy", "mathutils", "_bpy", "ddcccae_gestures", "numpy"}
+#: Modules some builds lack: imported only inside ``try: … except ImportError`` (aud: Debian's
+#: Blender has Audaspace without it; soundfile: not in Blender at all).
+OPTIONAL = {"aud", "soundfile"}
+
+
+def shipped_files(root=ROOT) -> list:
+    """The Python files the extension zip holds (blender_manifest.toml leaves out research/,
+    and cli.py / __main__.py never run inside Blender)."""
+    files = [root / "__init__.py"] + sorted((root / "addon").rglob("*.py")) + sorted((root / "ddcccae_core").rglob("*.py"))
+    return [p for p in files if p.exists() and "research" not in p.relative_to(root).parts
+            and p.relative_to(root).as_posix() not in ("ddcccae_core/cli.py", "ddcccae_core/__main__.py")]
+
+
+def _guarded(tree) -> set:
+    """ids of the import nodes inside a ``try`` whose handlers catch ImportError."""
+    catches = {"ImportError", "ModuleNotFoundError", "Exception"}
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Try) and any(
+                h.type is None or any(isinstance(n, ast.Name) and n.id in catches for n in ast.walk(h.type))
+                for h in node.handlers):
+            out |= {id(n) for stmt in node.body for n in ast.walk(stmt) if isinstance(n, (ast.Import, ast.ImportFrom))}
+    return out
+
+
+def missing_module_risks(files, root=ROOT) -> list[str]:
+    """Every import in ``files`` that can fail with a traceback on some Blender: a module
+    outside the standard library and :data:`ALWAYS_THERE`, or one of :data:`OPTIONAL` not
+    guarded by ``except ImportError``."""
+    stdlib = set(sys.stdlib_module_names)
+    bad = []
+    for path in files:
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        guarded = _guarded(tree)
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                names = [a.name.split(".")[0] for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module.split(".")[0]]
+            else:
+                continue
+            for name in names:
+                if name in stdlib or name in ALWAYS_THERE or name == "__future__":
+                    continue
+                if name in OPTIONAL and id(node) in guarded:
+                    continue
+                why = "unguarded optional module" if name in OPTIONAL else "not in every Blender"
+                bad.append(f"{path.relative_to(root)}:{node.lineno} imports {name} ({why})")
+    return bad
+
+
+def test_no_import_in_the_extension_can_fail_with_a_traceback():
+    files = shipped_files()
+    assert {"__init__.py", "addon/strip_audio.py", "ddcccae_core/speech/audio.py"} <= {
+        p.relative_to(ROOT).as_posix() for p in files}
+    assert missing_module_risks(files) == []
+
+
+def test_the_import_sweep_finds_what_a_distribution_build_lacks(tmp_path):
+    (tmp_path / "a.py").write_text(
+        "import aud\n"                                   # Debian's Blender: no aud
+        "from bl_ui import space_view3d\n"               # Blender's UI internals
+        "import scipy.signal\n"                          # not in Blender
+        "try:\n    import soundfile\nexcept ImportError:\n    soundfile = None\n"
+        "def f():\n    try:\n        import aud\n    except ImportError:\n        return None\n"
+        "import numpy, bpy, os\n")
+    assert missing_module_risks([tmp_path / "a.py"], tmp_path) == [
+        "a.py:1 imports aud (unguarded optional module)",
+        "a.py:2 imports bl_ui (not in every Blender)",
+        "a.py:3 imports scipy (not in every Blender)",
+    ]
