@@ -118,8 +118,14 @@ NO_AUDIO_MESSAGE = ("this Blender build has no audio support (Audaspace): it can
                     "strips; give the speech as an audio file instead (batch.py generate --audio)")
 
 
-def _sound_path(sound) -> tuple[str, str | None]:
-    """(path to read, temporary file to delete afterwards or None)."""
+def _sound_path(sound, *, unpack: bool = True) -> tuple[str, str | None]:
+    """(path to read, temporary file to delete afterwards or None). ``unpack``: a packed
+    sound is written to a temporary file (aud reads files); else its stored name is given
+    (the mixdown plays packed sounds itself)."""
+    if sound.packed_file is not None and not unpack:
+        if not sound.packed_file.size:
+            raise AudioError(f"sound '{sound.name}' is packed but empty")
+        return sound.filepath or sound.name, None
     if sound.packed_file is not None:
         data = sound.packed_file.data
         if not data:
@@ -171,7 +177,7 @@ def read_strip(scene, strip, *, rate: int = READ_RATE, backend: str | None = Non
     if backend is None:
         raise AudioError(NO_AUDIO_MESSAGE)
     fps, t0, length = _audible_span(scene, strip)
-    path, tmp = _sound_path(strip.sound)
+    path, tmp = _sound_path(strip.sound, unpack=backend == "aud")
     try:
         if backend == "aud":
             samples = _read_with_aud(strip, path, t0, length, rate)

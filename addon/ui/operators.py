@@ -20,7 +20,8 @@ from ...ddcccae_core.common import files
 from ...ddcccae_core.common.errors import GestureError
 from ...ddcccae_core.model.runtime import GenerationCancelled
 from .. import compat, generate, poses, regenerate, render
-from . import preferences, properties
+from . import preferences, properties, readiness
+from .readiness import chosen_armature, chosen_strip  # noqa: F401  (the panels' and operators' target)
 
 #: Generated motion per armature (name -> (T, 45, 3) at 20 fps), for Export BVH. Kept in
 #: memory only: the keys in the Action are what is saved with the .blend.
@@ -34,31 +35,6 @@ def default_output_path(context, obj, suffix: str) -> str:
     becomes ``_``)."""
     name = bpy.path.clean_name(obj.name) or "armature"
     return os.path.join(preferences.output_directory(context), name + suffix)
-
-
-def chosen_strip(context):
-    """The sound strip to use: the active strip if it is a sound strip, else the one named
-    in the panel; None if neither."""
-    scene = context.scene
-    editor = scene.sequence_editor
-    if editor is None:
-        return None
-    active = editor.active_strip
-    if active is not None and active.type == 'SOUND':
-        return active
-    name = properties.settings(scene).sound_strip
-    if name:
-        return next((s for s in compat.sequencer_strips(scene, include_meta_children=True)
-                     if s.name == name), None)
-    return None
-
-
-def chosen_armature(context):
-    """The armature to key: the active object if it is an armature, else the panel's."""
-    obj = context.active_object
-    if obj is not None and obj.type == 'ARMATURE':
-        return obj
-    return properties.settings(context.scene).armature
 
 
 def options_from_scene(context) -> generate.GenerateOptions:
@@ -84,6 +60,7 @@ class ModalTimer:
     _timer = None
 
     def _modal_start(self, context) -> set:
+        readiness.RUNNING["job"] = self._job  # a second Generate is refused until _stop
         wm = context.window_manager
         wm.progress_begin(0, 100)
         self._timer = wm.event_timer_add(0.01, window=context.window)
@@ -91,6 +68,7 @@ class ModalTimer:
         return {'RUNNING_MODAL'}
 
     def _stop(self, context) -> None:
+        readiness.RUNNING["job"] = None
         wm = context.window_manager
         if self._timer is not None:
             wm.event_timer_remove(self._timer)
@@ -130,12 +108,20 @@ class ModalJobOperator(ModalTimer):
     def invoke(self, context, event):
         if bpy.app.background:
             return self.execute(context)
+        if readiness.RUNNING["job"] is not None:  # poll says so too; a queued second click
+            self.report({'ERROR'}, "Generate is already running: wait for it, or press Esc to cancel it")
+            return {'CANCELLED'}
         try:
             self._job = self._start(context)
         except GestureError as err:
             self.report({'ERROR'}, str(err))
             return {'CANCELLED'}
         return self._modal_start(context)
+
+    def cancel(self, context):
+        """Blender ends the run itself (a file is opened, the window closes, Blender quits):
+        nothing was written yet (keys are written at the end only), so nothing is lost."""
+        self._stop(context)
 
     def modal(self, context, event):
         if event.type == 'ESC':
@@ -157,6 +143,11 @@ class ModalJobOperator(ModalTimer):
             self._stop(context)
             self.report({'ERROR'}, str(err))
             return {'CANCELLED'}
+        except ReferenceError:  # the armature or strip was deleted while the run went on
+            self._stop(context)
+            self.report({'ERROR'}, f"{self._label} stopped: the armature or sound strip was deleted "
+                                   f"during the run; nothing was written")
+            return {'CANCELLED'}
         self._stop(context)
         self._done(job)
         return {'FINISHED'}
@@ -173,12 +164,9 @@ class DDCCCAE_OT_generate_gestures(ModalJobOperator, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if chosen_strip(context) is None:
-            cls.poll_message_set("No sound strip: add one in the Video Sequencer and make it active, "
-                                 "or choose it in the Gestures panel")
-            return False
-        if chosen_armature(context) is None:
-            cls.poll_message_set("No armature: select the character's armature, or choose it in the panel")
+        problem = readiness.generate_problem(context)
+        if problem:
+            cls.poll_message_set(problem)
             return False
         return True
 

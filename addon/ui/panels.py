@@ -13,39 +13,15 @@ import os
 
 import bpy
 
-from ...ddcccae_core.common.errors import GestureError
-from .. import armature
 from .. import compat
-from . import operators, preferences, properties
+from . import preferences, properties, readiness
 from .sidebar import sidebar_panels, wrapped_label  # the other panels use panels.sidebar_panels
-
-
-#: Bone-map lookups per armature state (the panels redraw often and detection reads the
-#: preset files); a scene shows several armatures at once, so several are kept.
-_MAP_CACHE: dict[tuple, tuple] = {}
-_MAP_CACHE_SIZE = 64
-
-
-def _bone_map(obj) -> tuple:
-    """``(resolution, None)`` or ``(None, error text)`` for the map Generate uses on ``obj``."""
-    pg = getattr(obj.data, "ddcccae_bonemap", None)
-    edited = tuple((r.joint, r.bone) for r in pg.rows if r.bone) if pg is not None else ()
-    key = (obj.name, obj.data.name, len(obj.data.bones), edited)
-    if key not in _MAP_CACHE:
-        try:
-            found = (armature.resolve_bone_map(obj), None)
-        except GestureError as err:
-            found = (None, str(err))
-        if len(_MAP_CACHE) >= _MAP_CACHE_SIZE:
-            _MAP_CACHE.clear()
-        _MAP_CACHE[key] = found
-    return _MAP_CACHE[key]
 
 
 def bone_map_summary(obj) -> str:
     """One line on the bone map Generate Gestures will use on ``obj``: the preset (or the
     edited map), its score out of 45 and the joints left unmapped."""
-    res, error = _bone_map(obj)
+    res, error = readiness.bone_map(obj)
     if res is None:
         return f"Bone map: {error}"
     unmapped = (", ".join(res.unmapped[:6]) + (" …" if len(res.unmapped) > 6 else "")
@@ -55,7 +31,7 @@ def bone_map_summary(obj) -> str:
 
 def bone_map_brief(obj) -> tuple[str, bool]:
     """``(text, ok)`` for a list row: "preset, 45/45", or "no bone map" when none maps."""
-    res, _error = _bone_map(obj)
+    res, _error = readiness.bone_map(obj)
     if res is None:
         return "no bone map", False
     return f"{res.preset}, {res.score}/45", True
@@ -65,14 +41,14 @@ def bone_map_status(obj) -> tuple[str, str]:
     """``(text, icon)`` of the main panel's one-line bone map state, short enough for the
     sidebar at its default width: "Map: 45/45 joints" or "No bone map" (the preset's name
     and the unmapped joints are in the Bone Map sub-panel)."""
-    res, _error = _bone_map(obj)
+    res, _error = readiness.bone_map(obj)
     if res is None:
         return "No bone map", 'ERROR'
     return f"Map: {res.score}/45 joints", 'GROUP_BONE'
 
 
 def _armature(context):
-    obj = operators.chosen_armature(context)
+    obj = readiness.chosen_armature(context)
     return obj if obj is not None and obj.type == 'ARMATURE' else None
 
 
@@ -103,6 +79,10 @@ def draw_gestures_panel(layout, context) -> None:
     split = col.split(factor=0.6, align=True)
     split.operator("ddcccae.regenerate_range")
     split.operator("ddcccae.key_pose")
+    # Why Generate is greyed, in the panel (the button's tooltip says the same).
+    problem = readiness.generate_problem(context)
+    if problem:
+        wrapped_label(layout, context, problem, icon='INFO')
 
 
 def draw_style(layout, context) -> None:
@@ -174,7 +154,7 @@ def draw_bone_map(layout, context) -> None:
     if obj is None:
         layout.label(text="No armature chosen", icon='INFO')
         return
-    res, error = _bone_map(obj)
+    res, error = readiness.bone_map(obj)
     if res is None:
         wrapped_label(layout, context, error, icon='ERROR')
         return

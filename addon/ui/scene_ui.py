@@ -26,7 +26,7 @@ import bpy
 
 from ...ddcccae_core.common.errors import GestureError
 from .. import compat, scene
-from . import operators, panels, properties
+from . import operators, panels, properties, readiness
 
 
 def sound_strips(context) -> list:
@@ -180,6 +180,9 @@ class DDCCCAE_OT_generate_scene(operators.ModalJobOperator, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
+        if readiness.RUNNING["job"] is not None:
+            cls.poll_message_set("Generate is running: wait for it, or press Esc to cancel it")
+            return False
         if not properties.settings(context.scene).scene_pairs:
             cls.poll_message_set("No pairs: press Fill, or add a row per character")
             return False

@@ -400,6 +400,8 @@ def _reduce_group(frames, arrays, mode, tolerance_deg, keep) -> list:
         starts, stops = keys[dirty] + 1, keys[dirty + 1]
         lengths = stops - starts
         rows = np.arange(lengths.sum()) + np.repeat(starts - np.cumsum(lengths) + lengths, lengths)
+        if len(rows) == 0:  # every frame next to a new key is a key: nothing left to check
+            break
         stretch = np.repeat(dirty, lengths)
         xk, yk = x[keys], stored[keys]
         close = _closeness(_evaluate_stretches(xk, yk, hd, stretch, x[rows]), dense_unit[rows], mode)

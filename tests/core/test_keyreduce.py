@@ -190,3 +190,17 @@ def test_bad_arrays_are_refused():
             keyreduce.reduce_keys(f, v, mode, 1.0, **kw)
     with pytest.raises(GestureError, match="bone outside"):
         keyreduce.reduce_bones(frames, [q], ["QUATERNION"], 1.0, keep_frames={3: [1.0]})
+
+
+@pytest.mark.parametrize("n_frames", [3, 4, 5])
+def test_a_motion_that_keys_every_frame_keeps_every_frame(n_frames):
+    # Random rotations a frame apart turn at every frame: every frame is a key, and no stretch
+    # between keys is left to check (once an IndexError on the empty check).
+    rng = np.random.default_rng(0)
+    values = []
+    for _ in range(2):
+        q = rng.normal(size=(n_frames, 4))
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        values.append(q * np.sign(q[:, :1]))
+    found = keyreduce.reduce_bones(np.arange(n_frames, dtype=float), values, ["QUATERNION"] * 2, 1.0)
+    assert [list(f) for f in found] == [list(range(n_frames))] * 2
