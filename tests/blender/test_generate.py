@@ -60,8 +60,11 @@ def test_operator_keys_the_upper_body_from_the_strip(extension, compat, rig):
     starts = np.array([fc.keyframe_points[0].co[0] for fc in fcurves])
     np.testing.assert_allclose(starts, 42.0)  # the first audible frame: 30 + 12
     audible_s = (strip.frame_final_end - strip.frame_final_start) / (24000 / 1001)
-    n_keys = len(fcurves[0].keyframe_points)
-    assert abs(n_keys - audible_s * 24000 / 1001) < 4
+    # The panel simplifies by default (docs/blender.md, "Simplify"): keys at both ends of the
+    # audible frames and far fewer than one per frame between.
+    ends = np.array([fc.keyframe_points[-1].co[0] for fc in fcurves])
+    assert np.abs(ends - (42.0 + audible_s * 24000 / 1001)).max() <= 5  # as the dense keys: 4 + the first
+    assert max(len(fc.keyframe_points) for fc in fcurves) < 0.6 * audible_s * 24000 / 1001
     # The previous action is kept in an NLA track, nothing else was touched.
     assert any(s.action == old for t in rig.animation_data.nla_tracks for s in t.strips)
     scene.frame_set(60)

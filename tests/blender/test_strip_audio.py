@@ -311,13 +311,16 @@ def test_without_aud_the_mixdown_is_chosen_and_generate_works(extension, compat,
     monkeypatch.setitem(sys.modules, "aud", None)
     assert sa.aud_module() is None
     assert sa.audio_backend() == "mixdown" and sa.has_audio_support()
-    scene = _scene(25)
+    scene = _scene(60)  # a 60 fps scene: the keys follow the scene's rate
     strip = compat.new_sound_strip(scene, "speech", str(SPEECH), frame_start=1)
     got = sa.read_strip(scene, strip)
     ref, _ = sf.read(SPEECH, dtype="float32")
     assert within_one_sample(got.samples, ref) <= paths_tolerance(sa, 16000)
     job = gen.generate_gestures(bpy.context, armature=genea2020_rig, strip=strip, report=lambda *_: None)
     assert job.action is not None and genea2020_rig.animation_data.action == job.action
+    first, last = job.action.frame_range
+    # 4 s of speech at 60 fps; the motion ends within two 20 fps model frames (0.1 s, 6 frames)
+    assert first == 1 and abs(last - (1 + 4.0 * 60)) <= 6
     # Reading a file without a strip: no aud, so soundfile (or the standard library's WAV reader).
     samples, rate = gen.read_audio_file(str(SPEECH))
     assert rate == 16000 and len(samples) == len(ref)
