@@ -297,11 +297,11 @@ def draw_library_panel(layout, context) -> None:
         row.operator(DDCCCAE_OT_library_remove.bl_idname, text="", icon='X').name = entry.name
     if props.library_file:
         col.label(text=f"Using the file {Path(props.library_file).name}", icon='FILE')
-    layout.label(text=f"Folder: {library_files.user_library_dir()}", icon='FILE_FOLDER')
-    box = layout.column(heading="New Library")
+    panels.wrapped_label(layout, context, f"Folder: {library_files.user_library_dir()}", icon='FILE_FOLDER')
+    box = layout.column(heading="New")
     box.prop(props, "library_new_name")
     box.prop(props, "library_mirror")
-    row = box.row(align=True)
+    row = box.column(align=True)  # one under the other: "From Actions…" needs the width
     op = row.operator(DDCCCAE_OT_library_from_files.bl_idname, text="From BVH…", icon='FILEBROWSER')
     op.name, op.mirror = props.library_new_name, props.library_mirror
     op = row.operator(DDCCCAE_OT_library_from_actions.bl_idname, text="From Actions…", icon='ACTION')

@@ -260,12 +260,13 @@ def draw_scene_panel(layout, context) -> None:
         box.use_property_split = True
         editor = context.scene.sequence_editor
         if editor is not None:
-            box.prop_search(pair, "sound_strip", editor, compat.sequencer_collection_names()[1], icon='SOUND')
+            box.prop_search(pair, "sound_strip", editor, compat.sequencer_collection_names()[1],
+                            text="Strip", icon='SOUND')
         else:
-            box.prop(pair, "sound_strip", icon='SOUND')
+            box.prop(pair, "sound_strip", text="Strip", icon='SOUND')
         box.prop(pair, "armature", icon='ARMATURE_DATA')
         if pair.armature is not None:
-            box.label(text=panels.bone_map_summary(pair.armature), icon='GROUP_BONE')
+            panels.wrapped_label(box, context, panels.bone_map_summary(pair.armature), icon='GROUP_BONE')
         style = pair.style if pair.use_style else props.style
         _own_or_scene(box, pair, props, "use_style", ("style",))
         lib = box.column()

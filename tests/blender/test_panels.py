@@ -77,18 +77,25 @@ def _texts(node, width, out, split_props=None):
     """(text, width it has, what) of every text ``node`` draws, placed as Blender's layout
     does: a row shares its width equally, a split by its factor, a column gives each child all."""
     split_props = node.use_property_split if split_props is None else split_props
-    n = len(node.items)
     if node.heading:
         out.append((node.heading, SPLIT * width - TEXT_MARGIN_PX, "heading"))
+        if split_props:  # the heading takes the label column; the items share the rest
+            width, split_props = (1 - SPLIT) * width, False
+    n = len(node.items)
+    # In a row, a checkbox or a button without text is one icon wide; the others share the rest.
+    small = [not isinstance(it, Layout) and it[3] == "" and it[0] in ("prop", "operator")
+             and (it[0] == "operator" or it[1].bl_rna.properties[it[2]].type == 'BOOLEAN')
+             for it in node.items]
+    icon_w = ICON_PX + 4
     for i, item in enumerate(node.items):
         if node.kind == "row":
-            w = width / n
+            w = icon_w if small[i] else (width - icon_w * sum(small)) / max(n - sum(small), 1)
         elif node.kind == "split":
             w = width * node.factor if i == 0 else width * (1 - node.factor) / max(n - 1, 1)
         else:
             w = width
         if isinstance(item, Layout):
-            _texts(item, w, out)
+            _texts(item, w, out, False if node.heading and node.use_property_split else None)
             continue
         kind, data, name, text, icon = item
         icon_px = ICON_PX if icon != 'NONE' else 0
@@ -248,7 +255,8 @@ def test_motion_library_panel_lists_libraries_and_builds(extension, which):
     assert ops == ["ddcccae.library_use", "ddcccae.library_use", "ddcccae.library_remove",
                    "ddcccae.library_from_files", "ddcccae.library_from_actions"]
     assert {"library_new_name", "library_mirror"} <= {x for k, x in log if k == "prop"}
-    assert any(t == f"Folder: {folder}" for k, t in log if k == "label")
+    shown = "".join(t for k, t in log if k == "label")
+    assert "".join(f"Folder: {folder}".split()) in "".join(shown.split())  # wrapped to the sidebar
 
 
 @pytest.mark.parametrize("which", ["DDCCCAE_PT_scene_view3d", "DDCCCAE_PT_scene_sequencer"])
@@ -273,8 +281,8 @@ def test_scene_panel_lists_pairs_with_their_bone_maps_and_generates_all(extensio
     assert {"sound_strip", "armature", "use_style", "style", "use_library", "library_choice",
             "library_file", "use_variety", "variety", "use_amplitude", "amplitude", "use_seed",
             "seed", "scene_look_at_speaker"} <= set(props_drawn)
-    labels = [x for k, x in log if k == "label"]
-    assert "Bone map: Trinity / GENEA 2020, 45/45 joints (unmapped: none)" in labels
+    labels = "".join(x for k, x in log if k == "label")
+    assert "".join("Bone map: Trinity / GENEA 2020, 45/45 joints (unmapped: none)".split()) in "".join(labels.split())
 
     # Each row of the list shows its strip, its armature and the armature's bone map.
     rows = []
@@ -286,3 +294,14 @@ def test_scene_panel_lists_pairs_with_their_bone_maps_and_generates_all(extensio
     assert [x for k, x in rows[0] if k == "prop"] == ["sound_strip", "armature"]
     assert ("label", "Trinity / GENEA 2020, 45/45") in rows[0]
     assert ("label", "no bone map") in rows[1]
+
+
+@pytest.mark.parametrize("module, panel", [("addon.ui.library_ui", "DDCCCAE_PT_library_view3d"),
+                                           ("addon.ui.scene_ui", "DDCCCAE_PT_scene_view3d")])
+def test_the_library_and_scene_panels_cut_no_text(extension, module, panel, genea2020_rig):
+    props = bpy.context.scene.ddcccae
+    row = props.scene_pairs.add()
+    row.sound_strip, row.armature = "anna.wav", genea2020_rig
+    cut = cut_texts(getattr(extension.module(module), panel))
+    print("\n".join(cut))
+    assert cut == []
