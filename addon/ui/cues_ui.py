@@ -16,7 +16,7 @@ import bpy
 
 from ...ddcccae_core.common.errors import GestureError
 from .. import cues
-from . import operators, panels
+from . import operators, sidebar
 
 _ITEMS: dict = {}  # Blender keeps no reference to dynamic enum items: they live here
 
@@ -107,7 +107,7 @@ def draw_cues_panel(layout, context) -> None:
     try:
         found, ignored = cues.markers(context.scene)
     except GestureError as err:
-        panels.wrapped_label(layout, context, str(err), icon='ERROR')
+        sidebar.wrapped_label(layout, context, str(err), icon='ERROR')
         return
     col = layout.column(align=True)
     if not found:
@@ -115,7 +115,7 @@ def draw_cues_panel(layout, context) -> None:
     for name, style, frame in found:
         col.label(text=f"{frame:g}: {name}{':' + style if style else ''}", icon='MARKER_HLT')
     if ignored:
-        panels.wrapped_label(layout, context, "Not cues: " + ", ".join(ignored), icon='INFO')
+        sidebar.wrapped_label(layout, context, "Not cues: " + ", ".join(ignored), icon='INFO')
     layout.operator(DDCCCAE_OT_add_cue.bl_idname, icon='ADD')
 
 
@@ -124,7 +124,7 @@ def draw_gesture_row(layout, context) -> None:
     layout.operator(DDCCCAE_OT_gesture_from_action.bl_idname, text="Action as Gesture…", icon='ACTION')
 
 
-DDCCCAE_PT_cues_view3d, DDCCCAE_PT_cues_sequencer = panels.sidebar_panels(
+DDCCCAE_PT_cues_view3d, DDCCCAE_PT_cues_sequencer = sidebar.sidebar_panels(
     "cues", "Cues", draw_cues_panel,
     ("Gesture cues: timeline markers named after a gesture (wave, bow, guide, wave:active)",) * 2,
     parent="gestures", closed=True)
