@@ -111,7 +111,7 @@ def draw_cues_panel(layout, context) -> None:
         return
     col = layout.column(align=True)
     if not found:
-        col.label(text="No cues: add a marker named after a gesture")
+        sidebar.wrapped_label(col, context, "No cues: add a marker named after a gesture (wave, bow, guide)")
     for name, style, frame in found:
         col.label(text=f"{frame:g}: {name}{':' + style if style else ''}", icon='MARKER_HLT')
     if ignored:

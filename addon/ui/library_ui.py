@@ -307,7 +307,7 @@ def draw_library_panel(layout, context) -> None:
     op = row.operator(DDCCCAE_OT_library_from_actions.bl_idname, text="From Actions…", icon='ACTION')
     op.name, op.mirror = props.library_new_name, props.library_mirror
     from . import cues_ui  # gestures: the action as a labelled clip of the user's vocabulary
-    cues_ui.draw_gesture_row(layout.column(heading="Gesture Vocabulary"), context)
+    cues_ui.draw_gesture_row(layout, context)
 
 
 DDCCCAE_PT_library_view3d, DDCCCAE_PT_library_sequencer = panels.sidebar_panels(
