@@ -26,7 +26,7 @@ import bpy
 
 from ...ddcccae_core.common.errors import GestureError
 from .. import compat, scene
-from . import operators, panels, properties
+from . import operators, panels, properties, readiness
 
 
 def sound_strips(context) -> list:
@@ -180,6 +180,9 @@ class DDCCCAE_OT_generate_scene(operators.ModalJobOperator, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
+        if readiness.RUNNING["job"] is not None:
+            cls.poll_message_set("Generate is running: wait for it, or press Esc to cancel it")
+            return False
         if not properties.settings(context.scene).scene_pairs:
             cls.poll_message_set("No pairs: press Fill, or add a row per character")
             return False
@@ -257,12 +260,13 @@ def draw_scene_panel(layout, context) -> None:
         box.use_property_split = True
         editor = context.scene.sequence_editor
         if editor is not None:
-            box.prop_search(pair, "sound_strip", editor, compat.sequencer_collection_names()[1], icon='SOUND')
+            box.prop_search(pair, "sound_strip", editor, compat.sequencer_collection_names()[1],
+                            text="Strip", icon='SOUND')
         else:
-            box.prop(pair, "sound_strip", icon='SOUND')
+            box.prop(pair, "sound_strip", text="Strip", icon='SOUND')
         box.prop(pair, "armature", icon='ARMATURE_DATA')
         if pair.armature is not None:
-            box.label(text=panels.bone_map_summary(pair.armature), icon='GROUP_BONE')
+            panels.wrapped_label(box, context, panels.bone_map_summary(pair.armature), icon='GROUP_BONE')
         style = pair.style if pair.use_style else props.style
         _own_or_scene(box, pair, props, "use_style", ("style",))
         lib = box.column()
