@@ -4,6 +4,8 @@
     positions MOTION.bvh -o OUT.npy               upper-body positions, (T, 45, 3) float32, 20 fps, Hips-relative
     analyse --data DIR [--out DIR] [--model DIR]  the paper's Table 1: local CCA of speech features vs motion
     train --config TOML --data DIR --out DIR      train a system (resumes OUT/checkpoint.pt); [--system mfcc|dcccae|d-dcccae]
+          [--threads N] [--nproc-per-node N [--nnodes M --rdzv-endpoint HOST:PORT --rdzv-id ID]]
+                                                  on several processes / nodes (torch.distributed; docs/model.md)
     export CKPT --out DIR [--metrics JSON] [--card TOML]
                                                   checkpoint -> model.json + weights.npz for the numpy runtime
     generate AUDIO [--model DIR] [--style matched|model] [--library LIB] [--variety 0..1] [--seed N]
@@ -94,10 +96,20 @@ def cmd_analyse(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from .research import train
+    from .research import distributed, train
 
-    ckpt = train.train(args.config, args.data, args.out, system=args.system, resume=not args.restart,
-                       progress=not args.quiet)
+    if args.nproc_per_node is not None:  # this process is the launcher: torchrun's agent starts the ranks
+        check_output_dir(args.out)
+        distributed.launch(args.rank_argv, nproc_per_node=args.nproc_per_node, nnodes=args.nnodes,
+                           endpoint=args.rdzv_endpoint, run_id=args.rdzv_id,
+                           timeout_s=args.timeout or distributed.DEFAULT_TIMEOUT_S)
+        ckpt = Path(args.out) / train.CHECKPOINT
+    else:
+        ckpt = train.train(args.config, args.data, args.out, system=args.system, resume=not args.restart,
+                           progress=not args.quiet, threads=args.threads, device=args.device,
+                           timeout_s=args.timeout)
+        if distributed.launched() and (not distributed.is_main_rank() or distributed.under_launcher()):
+            return 0  # one "wrote" line: rank 0's, or the launcher's
     print(f"wrote {ckpt}\nexport it with: python -m ddcccae_core export {ckpt} --out {Path(args.out) / 'model'}")
     return 0
 
@@ -252,6 +264,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override model.system (the paper's Table 2 baselines)")
     p.add_argument("--restart", action="store_true", help="ignore an existing checkpoint in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--threads", type=limits.option("--threads", 1, limits.MAX_THREADS, integer=True),
+                   help="torch threads per rank (default: the preset's [train] threads)")
+    p.add_argument("--device", choices=["cpu", "cuda"],
+                   help="cpu (default; gloo between ranks) or cuda (NCCL, one GPU per rank; untested here)")
+    p.add_argument("--timeout", type=limits.option("--timeout", limits.TIMEOUT_S_MIN, limits.TIMEOUT_S_MAX),
+                   help="seconds the ranks wait for each other (rendezvous, every collective) before the run "
+                        "stops with an error (default 600)")
+    p.add_argument("--nproc-per-node", type=limits.option("--nproc-per-node", 1, limits.MAX_RANKS_PER_NODE,
+                                                          integer=True),
+                   help="train on N ranks on this node (torchrun's agent; or run `torchrun … -m ddcccae_core "
+                        "train …` yourself)")
+    p.add_argument("--nnodes", type=limits.option("--nnodes", 1, limits.MAX_NODES, integer=True), default=1,
+                   help="nodes in the run, each started with the same command (needs --rdzv-endpoint)")
+    p.add_argument("--rdzv-endpoint", metavar="HOST:PORT", help="the c10d rendezvous: the first node's address")
+    p.add_argument("--rdzv-id", help="the run's id, the same on every node (e.g. the SLURM job id)")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("export", help="checkpoint -> model folder for the numpy runtime")
@@ -360,12 +387,40 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: train's options that start the ranks: the launcher keeps them, the ranks never see them.
+_LAUNCH_OPTIONS = {"--nproc-per-node": True, "--nnodes": True, "--rdzv-endpoint": True, "--rdzv-id": True}
+
+
+def _rank_argv(argv: list[str]) -> list[str]:
+    """train's arguments for each rank: ``argv`` after ``train`` without the launch options."""
+    rest = argv[argv.index("train") + 1:]
+    out, skip = [], False
+    for a in rest:
+        if skip:
+            skip = False
+            continue
+        name = a.split("=", 1)[0]
+        if name in _LAUNCH_OPTIONS:
+            skip = "=" not in a
+            continue
+        out.append(a)
+    return out
+
+
 def _write_errors_not_signals() -> None:
     # Over a file-size limit (ulimit -f) the kernel kills the writer with SIGXFSZ before the
     # temporary file can be removed; ignored, the write fails with EFBIG instead and the run
     # ends with one error line and nothing left behind.
     if hasattr(signal, "SIGXFSZ") and threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+
+
+def _rank() -> str:
+    """``rank R: `` in a process torchrun started (each rank prints its own line), else ``""``."""
+    import os
+
+    size, rank = os.environ.get("WORLD_SIZE", ""), os.environ.get("RANK", "")
+    return f"rank {rank}: " if size.isdigit() and int(size) > 1 and not size == "" else ""
 
 
 def _one_line(text: str) -> str:
@@ -377,12 +432,14 @@ def main(argv: list[str] | None = None) -> int:
     _write_errors_not_signals()
     try:
         args = build_parser().parse_args(argv)  # option types raise RangeError (a GestureError)
+        if args.command == "train":
+            args.rank_argv = _rank_argv(sys.argv[1:] if argv is None else list(argv))
         return args.func(args)
     except UsageError as err:  # argparse's mistakes: the sub-command, its message, where to look
         command = err.prog.removeprefix("python -m ddcccae_core").strip()
         print(f"error: {command + ': ' if command else ''}{err.message} (see --help)", file=sys.stderr)
     except GestureError as err:
-        print(f"error: {_one_line(err)}", file=sys.stderr)
+        print(f"error: {_rank()}{_one_line(err)}", file=sys.stderr)
     except OSError as err:  # a file the checks could not foresee (vanished, I/O error, disk full)
         where = f"{err.filename}: " if err.filename else ""
         print(f"error: {where}{_one_line(err.strerror or err)}", file=sys.stderr)

@@ -48,6 +48,12 @@ MAX_POSTFILTER_WINDOW = 1000  # frames
 MAX_EPOCHS = 100_000
 MAX_BATCH = 1_000_000
 MAX_THREADS = 256
+# Distributed training (train --nproc-per-node, [train] timeout_s): ranks per node as torchrun
+# takes them (1..1024), nodes (1..4096), and the seconds a collective or the rendezvous waits
+# for the other ranks before the run stops with an error (10 s .. 1 day).
+MAX_RANKS_PER_NODE = 1024
+MAX_NODES = 4096
+TIMEOUT_S_MIN, TIMEOUT_S_MAX = 10.0, 86400.0
 # FGD (evaluate): windows of 8 frames (0.4 s) to 30 s at 20 fps, even (stride N/2); encoder
 # seeds 1..20 (the spread needs at least 2; more than 20 costs minutes for nothing); epochs <= 2000.
 FGD_WINDOW_MIN, FGD_WINDOW_MAX = 8, 600

@@ -23,6 +23,11 @@ lr 2e-4 and batch 4096 (paper); epochs per stage from the config. Determinism: o
 for initialisation and the principal components, and the batch order of epoch e of stage s
 is drawn from ``(seed, s, e)``, so a resumed run equals an uninterrupted one.
 
+Several processes (torchrun, SLURM): :mod:`ddcccae_core.research.distributed`. Every rank
+draws the same global batches and trains on its share of each; the CCA term is computed on
+the global batch; only rank 0 writes. The same global batch and seed give the one-process
+model within rounding (docs/model.md, "Training on a cluster").
+
 Outputs in ``out``: ``checkpoint.pt`` (plain dict of tensors and plain types; written every
 ``checkpoint_every`` epochs and after each stage), ``loss_<stage>.png``, ``train_log.json``.
 With ``select_best`` each stage ends with the weights of its epoch of lowest validation loss
@@ -31,6 +36,7 @@ With ``select_best`` each stage ends with the weights of its epoch of lowest val
 
 from __future__ import annotations
 
+import copy
 import ctypes
 import ctypes.util
 import dataclasses
@@ -45,7 +51,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from . import dataset
+from . import dataset, distributed
 from ..speech import features
 from ..common import limits
 from ..common.errors import DatasetError, ModelFileError, RangeError
@@ -62,7 +68,7 @@ class TrainConfig:
     """How to train (the ``[train]`` table of a preset)."""
 
     seed: int = 0
-    threads: int = 2  # torch intra-op threads (set explicitly: the default may oversubscribe)
+    threads: int = 2  # torch intra-op threads per rank (set explicitly: the default may oversubscribe)
     lr: float = 2e-4  # Adam, paper §3.1
     batch_size: int = 4096  # paper §3.1
     epochs_dcccae: int = 500
@@ -74,6 +80,12 @@ class TrainConfig:
     checkpoint_every: int = 50  # epochs
     select_best: bool = False  # end each stage with its lowest-validation-loss epoch's weights
     max_pca_rows: int = 20000  # windows sampled to fit the CCA targets' principal components
+    device: str = "cpu"  # "cpu" (gloo between ranks) or "cuda" (NCCL; not tested on these machines)
+    timeout_s: float = distributed.DEFAULT_TIMEOUT_S  # a collective waiting longer ends the run
+
+    #: Settings of how one run executes, not of what it computes: a checkpoint resumes under
+    #: other values of these (threads per rank, device, timeout) without being refused.
+    RUN_SETTINGS = ("threads", "device", "timeout_s")
 
     def epochs(self, stage: str) -> int:
         return int(getattr(self, f"epochs_{stage}"))
@@ -87,10 +99,16 @@ class TrainConfig:
                 "epochs_dcccae": epochs, "epochs_regression": epochs, "epochs_postfilter": epochs,
                 "postfilter_stride": (1, limits.MAX_POSTFILTER_WINDOW), "validation_seconds": (0, 1e6),
                 "checkpoint_every": (1, limits.MAX_EPOCHS), "max_pca_rows": (1, 10_000_000),
-                "lr": (1e-9, 1.0)}, "[train]")
+                "lr": (1e-9, 1.0), "timeout_s": (limits.TIMEOUT_S_MIN, limits.TIMEOUT_S_MAX)}, "[train]")
         except RangeError as err:
             raise ModelFileError(str(err)) from None
+        if self.device not in ("cpu", "cuda"):
+            raise ModelFileError(f"[train]: device must be 'cpu' or 'cuda', got {self.device!r}")
         return self
+
+    def model_settings(self) -> dict:
+        """The settings a checkpoint must share to be resumed (all but RUN_SETTINGS)."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if k not in self.RUN_SETTINGS}
 
 
 def load_config(path: str | Path) -> tuple[ModelConfig, TrainConfig]:
@@ -255,12 +273,32 @@ def batches(n: int, batch_size: int, seed: int, stage: int, epoch: int) -> list[
     return [torch.from_numpy(p) for p in np.array_split(perm, k)]
 
 
+def smallest_batch(n: int, batch_size: int) -> int:
+    """Windows in the smallest batch :func:`batches` makes of ``n`` windows."""
+    return n // max(1, min(math.ceil(n / batch_size), n // 2))
+
+
+class _StageLoss(torch.nn.Module):
+    """A stage's trained networks and its loss, as one module for DistributedDataParallel
+    (which reduces the gradients of the parameters of the module it wraps, during the
+    backward of what its forward returned)."""
+
+    def __init__(self, parts: list[torch.nn.Module], loss):
+        super().__init__()
+        self.parts = torch.nn.ModuleList(parts)
+        self.loss = loss
+
+    def forward(self, rows: torch.Tensor) -> torch.Tensor:
+        return self.loss(rows)
+
+
 class Trainer:
     """Runs (or resumes) the three stages for one system and writes the outputs to ``out``."""
 
     def __init__(self, model_cfg: ModelConfig, train_cfg: TrainConfig, train_takes: list[dataset.Take],
                  valid_takes: list[dataset.Take], out: str | Path, *, data_info: dict | None = None,
-                 card: dict | None = None, progress: bool = True, log: Callable[[str], None] = print):
+                 card: dict | None = None, progress: bool = True, log: Callable[[str], None] = print,
+                 world: distributed.World | None = None):
         if not train_takes:
             raise DatasetError("no training takes")
         kinds = {t.kind for t in train_takes + valid_takes}
@@ -268,7 +306,8 @@ class Trainer:
             raise DatasetError(f"takes hold {sorted(kinds)} features but the model needs {model_cfg.speech_kind!r}")
         self.model_cfg, self.cfg = model_cfg.validate(), train_cfg
         self.out = Path(out)
-        self.progress, self.log = progress, log
+        self.world = world or distributed.World(device=train_cfg.device)
+        self.progress, self.log = progress and self.world.main, log
         self.data_info = data_info or {}
         self.card = card or {}
         torch.set_num_threads(max(1, int(train_cfg.threads)))
@@ -281,7 +320,7 @@ class Trainer:
         self.valid = make_streams(valid_takes, self.speech_norm, self.motion_norm, c) if valid_takes else None
         self.train_takes, self.valid_takes = train_takes, valid_takes
         torch.manual_seed(train_cfg.seed)
-        self.model = GestureModel(model_cfg)
+        self.model = GestureModel(model_cfg).to(self.world.device)
         self.stage_index = 0
         self.epoch = 0  # epochs finished in the current stage
         self.history: dict[str, list[list[float]]] = {s: [] for s in STAGES}
@@ -290,6 +329,7 @@ class Trainer:
         self.timing: dict[str, dict[str, float]] = {}
         self.best: dict[str, Any] = {}  # current stage: {"valid", "epoch", "state"} (select_best)
         self._resume_optimiser: dict | None = None  # Adam state of the stage being resumed
+        self.rank_timing: dict[str, list[dict[str, float]]] = {}  # stage -> one entry per rank
 
     # -- checkpoints ---------------------------------------------------------------
     def checkpoint(self) -> dict[str, Any]:
@@ -297,30 +337,40 @@ class Trainer:
         return {
             "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
             "config": {"model": self.model_cfg.to_dict(), "train": json_ready(dataclasses.asdict(self.cfg))},
-            "state": self.model.state_dict(),
+            "state": {k: v.cpu() for k, v in self.model.state_dict().items()},
             "optimiser": self.optimiser.state_dict() if self.optimiser is not None else {},
             "normalisation": {"speech": self.speech_norm.to_dict(), "motion": self.motion_norm.to_dict()},
             "progress": {"stage": stage, "epoch": self.epoch,
                          "epochs": {s: len(self.history[s]) for s in STAGES}},
             "history": self.history, "final_losses": self.final_losses, "timing": self.timing,
             "best": self.best, "data": json_ready(self.data_info), "card": json_ready(self.card),
+            "distributed": {"world_size": self.world.size, "rank_timing": self.rank_timing},
         }
 
     def save(self) -> Path:
+        if not self.world.main:  # one writer: rank 0 (every rank holds the same weights)
+            return self.out / CHECKPOINT
         self.out.mkdir(parents=True, exist_ok=True)
         with writing(self.out / CHECKPOINT) as tmp:  # never leave a half-written checkpoint
             torch.save(self.checkpoint(), tmp)
         return self.out / CHECKPOINT
 
     def resume(self, path: str | Path) -> None:
-        """Continue from a checkpoint written by the same config and data."""
+        """Continue from a checkpoint written by the same config and data, by any number of ranks
+        (the batch order is global, so the run goes on with the same batches)."""
         ckpt = load_checkpoint(path)
         mine = self.checkpoint()
-        if ckpt["config"] != mine["config"]:
+        run = TrainConfig.RUN_SETTINGS
+
+        def model_part(config):
+            return {"model": config.get("model"),
+                    "train": {k: v for k, v in (config.get("train") or {}).items() if k not in run}}
+
+        if model_part(ckpt["config"]) != model_part(mine["config"]):
             raise ModelFileError(f"{path}: written with another configuration; use a new --out folder")
         if ckpt["normalisation"] != mine["normalisation"]:
             raise ModelFileError(f"{path}: written for other training data (normalisation differs)")
-        self.model = model_from_checkpoint(ckpt, path)
+        self.model = model_from_checkpoint(ckpt, path).to(self.world.device)
         stage = ckpt["progress"]["stage"]
         self.stage_index = len(STAGES) if stage == "done" else STAGES.index(stage)
         self.epoch = int(ckpt["progress"]["epoch"])
@@ -328,12 +378,54 @@ class Trainer:
         self.final_losses, self.timing = ckpt.get("final_losses", {}), ckpt.get("timing", {})
         self.best = ckpt.get("best", {})
         self._resume_optimiser = ckpt.get("optimiser") or None
-        self.log(f"resuming {path}: stage {stage}, {self.epoch} epochs done")
+        self.rank_timing = ckpt.get("distributed", {}).get("rank_timing", {})
+        then = int(ckpt.get("distributed", {}).get("world_size", 1))
+        now = self.world.size
+        ranks = (f"written by {then} rank{'s' if then > 1 else ''}, resumed on {now}"
+                 + (" (the same global batches: the same model within rounding)" if then != now else ""))
+        if self.world.main:
+            self.log(f"resuming {path}: stage {stage}, {self.epoch} epochs done; {ranks}")
 
     # -- stages --------------------------------------------------------------------
     def run(self) -> Path:
-        """Train the remaining stages; returns the final checkpoint's path."""
-        self.out.mkdir(parents=True, exist_ok=True)
+        """Train the remaining stages; returns the final checkpoint's path.
+
+        With several ranks, a collective that fails (another rank died, the group timed out)
+        ends the run with one DistributedError line; the last checkpoint stays as it was."""
+        try:
+            return self._run()
+        except distributed.DistributedError:
+            raise
+        except (RuntimeError, ValueError) as err:
+            if self.world.distributed and _is_collective_failure(err):
+                raise distributed.failed(self.world, err, self.cfg.timeout_s) from None
+            raise
+
+    def check_world(self) -> None:
+        """Every rank needs at least one window of every batch: DistributedError naming the
+        stage and the largest usable number of ranks otherwise."""
+        if not self.world.distributed:
+            return
+        c = self.model_cfg
+        n = len(self.train.windows)
+        sizes = {"dcccae": n, "regression": n}
+        if c.postfilter.enabled:
+            sizes["postfilter"] = len(take_windows(self.train.takes, c.postfilter.window, 0,
+                                                   self.cfg.postfilter_stride))
+        for stage, m in sizes.items():
+            if not self._applies(stage) or STAGES.index(stage) < self.stage_index:
+                continue
+            least = smallest_batch(m, self.cfg.batch_size)
+            if self.world.size > least:
+                raise distributed.DistributedError(
+                    f"{self.world.size} ranks but stage {stage}'s smallest batch holds {least} windows "
+                    f"({m} windows in batches of up to {self.cfg.batch_size}): every rank needs a share of every "
+                    f"batch; use at most {least} ranks")
+
+    def _run(self) -> Path:
+        self.check_world()
+        if self.world.main:
+            self.out.mkdir(parents=True, exist_ok=True)
         while self.stage_index < len(STAGES):
             stage = STAGES[self.stage_index]
             if self._applies(stage):
@@ -343,7 +435,9 @@ class Trainer:
             self.optimiser = None
             self.best = {}
             self.save()
-        self._write_log()
+        if self.world.main:
+            self._write_log()
+        self.world.barrier()  # no rank leaves before rank 0 has written
         return self.out / CHECKPOINT
 
     def _applies(self, stage: str) -> bool:
@@ -357,7 +451,17 @@ class Trainer:
     def _run_stage(self, stage: str) -> None:
         setup = {"dcccae": self._setup_dcccae, "regression": self._setup_regression,
                  "postfilter": self._setup_postfilter}[stage]
-        params, n_train, loss_fn, valid_fn = setup()
+        parts, n_train, loss_fn, valid_fn = setup()
+        params = [p for part in parts for p in part.parameters()]
+        module = _StageLoss(parts, loss_fn)
+        step = module
+        if self.world.distributed:
+            from torch.nn.parallel import DistributedDataParallel
+
+            # gradients averaged over the ranks during the backward (see distributed's docstring)
+            step = DistributedDataParallel(module, device_ids=[self.world.local_rank] if self.world.device == "cuda"
+                                           else None)
+        world = self.world
         opt = torch.optim.Adam(params, lr=self.cfg.lr)
         if self._resume_optimiser:
             opt.load_state_dict(self._resume_optimiser)
@@ -365,21 +469,29 @@ class Trainer:
         self.optimiser = opt
         epochs = self.cfg.epochs(stage)
         bar = _bar(range(self.epoch, epochs), self.progress, f"{self.model_cfg.system} {stage}", epochs, self.epoch)
-        t0, seen = time.perf_counter(), 0
+        t0, seen, own, wait = time.perf_counter(), 0, 0, 0.0
         for epoch in bar:
             self.model.train()
             total, count = 0.0, 0
             for rows in batches(n_train, self.cfg.batch_size, self.cfg.seed, self.stage_index, epoch):
                 opt.zero_grad(set_to_none=True)
-                loss = loss_fn(rows)
-                loss.backward()
+                # (this rank's share's MSE weighted by b_r/B, the global batch's −λ·CCA); distributed's
+                # docstring: the backward of N·(both) here, averaged over the N ranks by DDP, is the
+                # gradient of the one-process loss of the whole batch
+                terms = step(rows)
+                (terms.sum() * world.size if world.distributed else terms.sum()).backward()
                 opt.step()
-                total += loss.item() * len(rows)
+                total += _contribution(terms, world.size) * len(rows)
                 count += len(rows)
+                own += len(world.share(rows))
             seen += count
             self.model.eval()
             with torch.no_grad():
-                valid = float(valid_fn()) if valid_fn is not None else float("nan")
+                valid = _contribution(valid_fn(), world.size) if valid_fn is not None else float("nan")
+            if world.distributed:
+                tw = time.perf_counter()  # the epoch's sums; waiting here is the ranks' imbalance
+                total, valid = (float(v) for v in world.all_sum([total, valid]))
+                wait += time.perf_counter() - tw
             self.history[stage].append([epoch + 1, total / count, valid])
             self.epoch = epoch + 1
             if self.cfg.select_best and math.isfinite(valid) and valid < self.best.get("valid", math.inf):
@@ -392,6 +504,11 @@ class Trainer:
         elapsed = time.perf_counter() - t0
         if seen:
             self.timing[stage] = {"seconds": elapsed, "windows_per_second": seen / max(elapsed, 1e-9)}
+            rows = world.all_rows([elapsed, own, wait])
+            self.rank_timing[stage] = [{"rank": r, "seconds": float(e), "windows": int(w),
+                                        "windows_per_second": float(w) / max(float(e), 1e-9),
+                                        "epoch_sum_wait_seconds": float(x)}
+                                       for r, (e, w, x) in enumerate(rows)]
         last = self.history[stage][-1] if self.history[stage] else [0, float("nan"), float("nan")]
         self.final_losses[stage] = {"train": last[1], "valid": last[2], "epoch": last[0]}
         if self.cfg.select_best and self.best:
@@ -400,7 +517,8 @@ class Trainer:
             row = self.history[stage][self.best["epoch"] - 1]
             self.final_losses[stage] = {"train": row[1], "valid": row[2], "epoch": row[0]}
         self.model.eval()
-        plot_losses(self.history[stage], stage, self.model_cfg.system, self.out / f"loss_{stage}.png")
+        if world.main:
+            plot_losses(self.history[stage], stage, self.model_cfg.system, self.out / f"loss_{stage}.png")
 
     # stage 1 ------------------------------------------------------------------------
     def _setup_dcccae(self):
@@ -412,30 +530,47 @@ class Trainer:
                                                 cfg.max_pca_rows)
         targets = {"speech": project_all(tr.motion_windows, n, sy_mean, sy_proj)}
         valid_targets = {"speech": project_all(va.motion_windows, len(va.windows), sy_mean, sy_proj)} if va else {}
-        params = list(m.speech_ae.parameters())
+        parts = [m.speech_ae]
         if c.system == "d-dcccae":
             sx_mean, sx_proj = whitening_projection(tr.speech_windows, n, c.motion_ae.cca_target_dim,
                                                     cfg.seed + 1, cfg.max_pca_rows)
             targets["motion"] = project_all(tr.speech_windows, n, sx_mean, sx_proj)
             if va:
                 valid_targets["motion"] = project_all(va.speech_windows, len(va.windows), sx_mean, sx_proj)
-            params += list(m.motion_ae.parameters())
+            parts.append(m.motion_ae)
+        world, dev = self.world, self.world.device
+        both = c.system == "d-dcccae"
 
         def loss_on(streams, tg, rows):
-            x = streams.speech_windows(rows)
-            h = m.speech_ae.encoder(x)
-            a = c.speech_ae
-            loss = m.speech_ae.decoder.mse(h, x) - a.cca_weight * cca_correlation(h, tg["speech"][rows], a.cca_ridge)
-            if c.system == "d-dcccae":
-                y = streams.motion_windows(rows)
-                g = m.motion_ae.encoder(y)
-                b = c.motion_ae
-                loss = loss + m.motion_ae.decoder.mse(g, y) - b.cca_weight * cca_correlation(g, tg["motion"][rows],
-                                                                                             b.cca_ridge)
-            return loss
+            """This rank's terms of the global batch ``rows``' loss (see :meth:`Trainer._run_stage`):
+            ``(2,)`` = (its share's MSE weighted by the share's size, −λ·CCA of the global batch's
+            codes, gathered with one all_gather for both autoencoders)."""
+            own, n = world.share(rows), len(rows)
+            x = streams.speech_windows(own).to(dev)
+            codes = [m.speech_ae.encoder(x)]
+            if both:
+                y = streams.motion_windows(own).to(dev)
+                codes.append(m.motion_ae.encoder(y))
+            a, b = c.speech_ae, c.motion_ae
+            if world.size == 1:
+                full = codes
+            else:
+                gathered = world.gather_rows(torch.cat(codes, dim=1), n)
+                full = [gathered[:, :a.embed], gathered[:, a.embed:]][:len(codes)]
+            w = 1 if world.size == 1 else len(own) / n  # 1 for one process: the same sums as ever
+
+            def mse(ae, h, v):
+                return w * ae.decoder.mse(h, v) if len(own) else x.new_zeros(())
+
+            recon = mse(m.speech_ae, codes[0], x)
+            corr = -a.cca_weight * cca_correlation(full[0], tg["speech"][rows].to(dev), a.cca_ridge)
+            if both:
+                recon = recon + mse(m.motion_ae, codes[1], y)
+                corr = corr - b.cca_weight * cca_correlation(full[1], tg["motion"][rows].to(dev), b.cca_ridge)
+            return torch.stack([recon, corr])
 
         valid_fn = (lambda: loss_on(va, valid_targets, torch.arange(len(va.windows)))) if va and len(va.windows) > 1 else None
-        return params, n, lambda rows: loss_on(tr, targets, rows), valid_fn
+        return parts, n, lambda rows: loss_on(tr, targets, rows), valid_fn
 
     # stage 2 ------------------------------------------------------------------------
     @torch.no_grad()
@@ -444,11 +579,12 @@ class Trainer:
         m, c = self.model, self.model_cfg
         n, chunk = len(streams.windows), 4096
         xs, gs = [], []
+        dev = self.world.device
         for a in range(0, n, chunk):
             rows = torch.arange(a, min(n, a + chunk))
-            xs.append(m.speech_code(streams.speech_windows(rows)))
+            xs.append(m.speech_code(streams.speech_windows(rows).to(dev)).cpu())
             if c.system == "d-dcccae":
-                gs.append(m.motion_ae.encoder(streams.motion_windows(rows)))
+                gs.append(m.motion_ae.encoder(streams.motion_windows(rows).to(dev)).cpu())
         return torch.cat(xs), (torch.cat(gs) if gs else None)
 
     def _setup_regression(self):
@@ -456,25 +592,32 @@ class Trainer:
         tr, va = self.train, self.valid
         code, g = self._codes(tr)
         vcode, vg = self._codes(va) if va else (None, None)
-        params = list(m.regression.parameters())
+        parts = [m.regression]
         if c.system == "d-dcccae":
-            params += list(m.motion_ae.decoder.parameters())  # fine-tuned (paper §3.1)
+            parts.append(m.motion_ae.decoder)  # fine-tuned (paper §3.1)
+        world, dev = self.world, self.world.device
 
         def loss_on(streams, code, g, rows):
-            y = streams.motion_windows(rows)
+            """This rank's share's MSE, weighted by the share's part of the global batch."""
+            own, n = world.share(rows), len(rows)
+            if not len(own):
+                return code.new_zeros(2)
+            y = streams.motion_windows(own).to(dev)
             if c.system != "d-dcccae":
-                return m.regression.mse(code[rows], y)
-            pred = m.regression(code[rows])
-            loss = m.motion_ae.decoder.mse(pred, y)
-            return loss + c.regression.embed_weight * F.mse_loss(pred, g[rows])
+                loss = m.regression.mse(code[own].to(dev), y)
+            else:
+                pred = m.regression(code[own].to(dev))
+                loss = m.motion_ae.decoder.mse(pred, y) + c.regression.embed_weight * F.mse_loss(pred, g[own].to(dev))
+            return torch.stack([loss if world.size == 1 else len(own) / n * loss, loss.new_zeros(())])
 
         valid_fn = (lambda: loss_on(va, vcode, vg, torch.arange(len(va.windows)))) if va else None
-        return params, len(tr.windows), lambda rows: loss_on(tr, code, g, rows), valid_fn
+        return parts, len(tr.windows), lambda rows: loss_on(tr, code, g, rows), valid_fn
 
     # stage 3 ------------------------------------------------------------------------
     def _predictions(self, streams: Streams) -> torch.Tensor:
         """Stage-2 output for every take of ``streams``, overlap-added: ``(F, 135)`` standardised."""
-        parts = [predict_sequence(self.model, streams.speech[first:first + n].numpy(), postfilter=False)
+        model = self.model if self.world.device == "cpu" else copy.deepcopy(self.model).cpu()
+        parts = [predict_sequence(model, streams.speech[first:first + n].numpy(), postfilter=False)
                  for _, first, n in streams.takes]
         return torch.from_numpy(np.concatenate(parts))
 
@@ -487,21 +630,45 @@ class Trainer:
             vpred = self._predictions(va)
             vidx = torch.from_numpy(take_windows(va.takes, p.window, 0, p.hop))
 
+        world, dev = self.world, self.world.device
+
         def loss_on(pred, motion, idx, rows):
-            x = pred[idx[rows]].reshape(len(rows), -1)
-            y = motion[idx[rows]].reshape(len(rows), -1)
+            own, n = world.share(rows), len(rows)
+            if not len(own):
+                return pred.new_zeros(2)
+            x = pred[idx[own]].reshape(len(own), -1).to(dev)
+            y = motion[idx[own]].reshape(len(own), -1).to(dev)
             pf = m.postfilter  # MSE(filter_windows(x), y); residual: filter_windows(x) = x + AE(x)
-            return pf.decoder.mse(pf.encoder(x), y - x if self.model_cfg.postfilter.residual else y)
+            loss = pf.decoder.mse(pf.encoder(x), y - x if self.model_cfg.postfilter.residual else y)
+            return torch.stack([loss if world.size == 1 else len(own) / n * loss, loss.new_zeros(())])
 
         valid_fn = (lambda: loss_on(vpred, va.motion, vidx, torch.arange(len(vidx)))) if va else None
-        return list(m.postfilter.parameters()), len(idx), lambda rows: loss_on(pred, tr.motion, idx, rows), valid_fn
+        return [m.postfilter], len(idx), lambda rows: loss_on(pred, tr.motion, idx, rows), valid_fn
 
     def _write_log(self) -> None:
         log = {"system": self.model_cfg.system, "final_losses": self.final_losses, "timing": self.timing,
                "epochs": {s: len(self.history[s]) for s in STAGES}, "data": self.data_info,
                "train_frames": int(len(self.train.motion)),
-               "valid_frames": int(len(self.valid.motion)) if self.valid else 0}
+               "valid_frames": int(len(self.valid.motion)) if self.valid else 0,
+               # several ranks (research/distributed.py): how many, and each rank's share and pace
+               "world_size": self.world.size, "rank_timing": self.rank_timing}
         write_text(self.out / "train_log.json", json.dumps(json_ready(log), indent=1) + "\n")
+
+
+def _contribution(terms: torch.Tensor, size: int) -> float:
+    """A rank's part of the global loss from its ``(2,)`` terms: the batch statistic counted
+    once over the ``size`` ranks (for one process, the loss itself)."""
+    return float(terms[0] + terms[1]) if size == 1 else float(terms[0] + terms[1] / size)
+
+
+def _is_collective_failure(err: BaseException) -> bool:
+    """A torch.distributed collective that failed because a peer went away or timed out
+    (gloo: "Connection closed by peer", "Timed out waiting …"; NCCL: "Watchdog caught …")."""
+    if isinstance(err, getattr(torch.distributed, "DistError", ())):
+        return True
+    text = str(err).lower()
+    return any(k in text for k in ("gloo", "connection closed", "connection reset", "timed out", "timeout",
+                                   "nccl", "broken pipe", "process group"))
 
 
 def _bar(it, enabled: bool, desc: str, total: int, initial: int):
@@ -554,15 +721,21 @@ def _trained_on(take, validation_seconds: float) -> dict:
 
 def train(config: str | Path | tuple[ModelConfig, TrainConfig], data: str | Path, out: str | Path, *,
           system: str | None = None, resume: bool = True, progress: bool = True,
-          log: Callable[[str], None] = print) -> Path:
+          log: Callable[[str], None] = print, threads: int | None = None, device: str | None = None,
+          timeout_s: float | None = None) -> Path:
     """Train one system on a corpus folder (GENEA 2020 layout or WAV+BVH pairs).
 
     config: a TOML preset path (or the two configs); system overrides ``model.system``
     (for "mfcc" also ``speech_kind``). resume: continue ``out/checkpoint.pt`` if present.
+    threads, device, timeout_s override the preset's ``[train]`` values (per rank).
+    Started by torchrun (``WORLD_SIZE`` > 1), this process is one rank of a distributed run
+    (:mod:`distributed`); otherwise it trains alone.
     Returns the checkpoint path; export it with :func:`ddcccae_core.research.export.export_model`.
     """
     check_output_dir(out)  # before the corpus is read and the stages run
     model_cfg, train_cfg = load_config(config) if isinstance(config, (str, Path)) else config
+    overrides = {k: v for k, v in (("threads", threads), ("device", device), ("timeout_s", timeout_s)) if v is not None}
+    train_cfg = dataclasses.replace(train_cfg, **overrides).validate()
     card = load_card(config) if isinstance(config, (str, Path)) else {}
     if system is not None:
         model_cfg = dataclasses.replace(model_cfg, system=system,
@@ -577,9 +750,13 @@ def train(config: str | Path | tuple[ModelConfig, TrainConfig], data: str | Path
             # The training manifest (runtime.training_manifest): which seconds of which take
             # the model saw, so a study on the same takes can say so (docs/stimuli.md, "Leakage").
             "trained_on": [_trained_on(t, train_cfg.validation_seconds) for t in takes]}
-    trainer = Trainer(model_cfg, train_cfg, train_takes, valid_takes, out, data_info=info, card=card,
-                      progress=progress, log=log)
-    ckpt = Path(out) / CHECKPOINT
-    if resume and ckpt.exists():
-        trainer.resume(ckpt)
-    return trainer.run()
+    world = distributed.start(device=train_cfg.device, timeout_s=train_cfg.timeout_s)
+    try:
+        trainer = Trainer(model_cfg, train_cfg, train_takes, valid_takes, out, data_info=info, card=card,
+                          progress=progress, log=log, world=world)
+        ckpt = Path(out) / CHECKPOINT
+        if resume and ckpt.exists():
+            trainer.resume(ckpt)
+        return trainer.run()
+    finally:
+        distributed.stop(world)
