@@ -169,6 +169,7 @@ def start(*, device: str = "cpu", timeout_s: float = DEFAULT_TIMEOUT_S) -> World
             raise DistributedError("device 'cuda': torch sees no GPU (the pinned torch is the CPU build)")
         return World(device=device)
     rank, size = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
+    _stop_with_parent()
     local = int(os.environ.get("LOCAL_RANK", "0"))
     backend = "gloo"
     if device == "cuda":
@@ -185,6 +186,22 @@ def start(*, device: str = "cpu", timeout_s: float = DEFAULT_TIMEOUT_S) -> World
                   device="cuda" if device == "cuda" else "cpu")
     check_versions(world)
     return world
+
+
+def _stop_with_parent() -> None:
+    """Linux: this rank gets SIGTERM when its launcher (torchrun's agent) dies, even by SIGKILL;
+    otherwise the ranks of a killed launcher would train on, orphaned, and keep writing."""
+    import ctypes
+    import signal
+
+    parent = os.getppid()
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # the launcher died before the call
+        os.kill(os.getpid(), signal.SIGTERM)
 
 
 def check_versions(world: World, line: str | None = None) -> None:

@@ -330,6 +330,10 @@ class Trainer:
         self.best: dict[str, Any] = {}  # current stage: {"valid", "epoch", "state"} (select_best)
         self._resume_optimiser: dict | None = None  # Adam state of the stage being resumed
         self.rank_timing: dict[str, list[dict[str, float]]] = {}  # stage -> one entry per rank
+        # Called after each backward, before the optimiser step, with (stage, the global batch's
+        # rows, the stage's module): to inspect or change the gradients (clipping, a test's
+        # injected rounding error).
+        self.on_gradients: Callable[[str, torch.Tensor, torch.nn.Module], None] | None = None
 
     # -- checkpoints ---------------------------------------------------------------
     def checkpoint(self) -> dict[str, Any]:
@@ -480,6 +484,8 @@ class Trainer:
                 # gradient of the one-process loss of the whole batch
                 terms = step(rows)
                 (terms.sum() * world.size if world.distributed else terms.sum()).backward()
+                if self.on_gradients is not None:
+                    self.on_gradients(stage, rows, module)
                 opt.step()
                 total += _contribution(terms, world.size) * len(rows)
                 count += len(rows)
@@ -658,6 +664,7 @@ class Trainer:
 def _contribution(terms: torch.Tensor, size: int) -> float:
     """A rank's part of the global loss from its ``(2,)`` terms: the batch statistic counted
     once over the ``size`` ranks (for one process, the loss itself)."""
+    terms = terms.detach()
     return float(terms[0] + terms[1]) if size == 1 else float(terms[0] + terms[1] / size)
 
 
