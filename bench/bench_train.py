@@ -12,9 +12,17 @@ images repeated until an epoch holds several 4096-window batches. Baselines in t
 - the CCA term against the *raw* other-modality window (a 945- or 3500-dimensional
   covariance per batch, what eq. 1 says literally) versus the whitened principal
   components train.py uses.
+
+``--distributed`` (docs/model.md, "Training on a cluster"): windows/s per stage of one
+process × 1 thread (the baseline), one process × 2 threads and 2 ranks × 1 thread (gloo,
+torchrun's agent, each rank its share of every 4096-window batch), interleaved round by
+round in one run; the all-reduce of each stage's gradients timed alone on the 2 ranks, as
+a share of the stage's step; and the projection to 8 nodes × 16 cores on 60 h of speech,
+and to one GPU, with the assumptions printed beside it.
 """
 
 import dataclasses
+import math
 import sys
 import tempfile
 import time
@@ -95,6 +103,145 @@ def cca_step(h: torch.Tensor, target: torch.Tensor, repeats: int = 3) -> float:
     return best
 
 
+def paper_data():
+    model_cfg, train_cfg = train.load_config(ROOT / "presets" / "train" / "paper.toml")
+    takes = dataset.load_corpus(ROOT / "tests" / "fixtures" / "beat_scott", kind=model_cfg.speech_kind)
+    parts, _ = dataset.split_validation(takes, train_cfg.validation_seconds, mirror=True)
+    return model_cfg, train_cfg, parts * TILES
+
+
+def stage_parameters(model) -> dict[str, int]:
+    """Parameters each stage trains (and so all-reduces every step)."""
+    count = lambda *mods: sum(p.numel() for m in mods for p in m.parameters())  # noqa: E731
+    return {"dcccae": count(model.speech_ae, model.motion_ae),
+            "regression": count(model.regression, model.motion_ae.decoder),
+            "postfilter": count(model.postfilter)}
+
+
+def rank_worker(out: str) -> int:
+    """One rank of the 2-rank measurement (started by torchrun): train EPOCHS epochs per stage
+    on the tiled data, then time the all-reduce of each stage's gradient alone; rank 0 writes
+    a JSON of the timing."""
+    import json
+
+    from ddcccae_core.research import distributed
+
+    model_cfg, train_cfg, tiled = paper_data()
+    cfg = dataclasses.replace(train_cfg, threads=1, epochs_dcccae=EPOCHS, epochs_regression=EPOCHS,
+                              epochs_postfilter=EPOCHS, checkpoint_every=10_000)
+    world = distributed.start()
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            trainer = train.Trainer(model_cfg, cfg, tiled, [], tmp, progress=False, log=lambda m: None, world=world)
+            trainer.run()
+        reduce_s = {}
+        for stage, n in stage_parameters(trainer.model).items():
+            flat = torch.zeros(n)  # DDP's buckets: the same bytes, summed by gloo
+            times = []
+            for _ in range(12):
+                world.barrier()
+                t0 = time.perf_counter()
+                torch.distributed.all_reduce(flat)
+                times.append(time.perf_counter() - t0)
+            reduce_s[stage] = float(np.median(times[2:]))
+        if world.main:
+            Path(out).write_text(json.dumps({"timing": trainer.timing, "rank_timing": trainer.rank_timing,
+                                             "allreduce_s": reduce_s,
+                                             "parameters": stage_parameters(trainer.model)}))
+    finally:
+        distributed.stop(world)
+    return 0
+
+
+def two_ranks() -> dict:
+    import json
+    import os
+    import subprocess
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "ranks.json"
+        env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+        subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+                        str(Path(__file__).resolve()), "--rank-worker", str(out)], check=True, env=env, cwd=ROOT)
+        return json.loads(out.read_text())
+
+
+#: Projection assumptions (printed with the numbers).
+HOURS_60 = 60
+NODES, CORES = 8, 16
+NET_GBPS = 10.0  # Ethernet between the nodes, Gbit/s (25-100 on newer clusters)
+NET_LATENCY_S = 50e-6  # per message of the ring
+GPU_FLOPS = 10e12  # one GPU's achieved float32 rate on these MLP GEMMs (an A100's peak is 19.5e12)
+
+
+def distributed_main(rounds: int = 2) -> int:
+    import subprocess
+
+    model_cfg, train_cfg, tiled = paper_data()
+    n = sum(t.n_frames for t in tiled)
+    load = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    print(f"paper preset, batch {train_cfg.batch_size}; {n} training windows per epoch ({len(tiled)} BEAT parts), "
+          f"{EPOCHS} epochs per stage, {rounds} interleaved rounds; load: {load}")
+    runs: dict[str, list[dict]] = {"1 process x 1 thread": [], "1 process x 2 threads": [], "2 ranks x 1 thread": []}
+    extra = {}
+    for _ in range(rounds):
+        runs["1 process x 1 thread"].append(measure(1, tiled, model_cfg, train_cfg))
+        runs["1 process x 2 threads"].append(measure(2, tiled, model_cfg, train_cfg))
+        two = two_ranks()
+        runs["2 ranks x 1 thread"].append(two["timing"])
+        extra = two
+    best = {k: {s: max(r[s]["windows_per_second"] for r in v) for s in train.STAGES} for k, v in runs.items()}
+    base = best["1 process x 1 thread"]
+    print(f"windows/s per stage (best of {rounds}; ratio to 1 process x 1 thread):")
+    for k, wps in best.items():
+        print(f"  {k:22s} " + "  ".join(f"{s} {wps[s]:7.0f} ({wps[s] / base[s]:.2f}x)" for s in train.STAGES))
+    windows = {"dcccae": n, "regression": n, "postfilter": n / train_cfg.postfilter_stride}
+    steps = {s: math.ceil(windows[s] / train_cfg.batch_size) for s in train.STAGES}
+    two_wps = best["2 ranks x 1 thread"]
+    print("all-reduce of the stage's gradients on 2 ranks (gloo, same machine), alone, as a share of the stage's step:")
+    for s in train.STAGES:
+        step_s = windows[s] / two_wps[s] / steps[s]
+        print(f"  {s}: {extra['parameters'][s]} parameters ({4 * extra['parameters'][s] / 1e6:.2f} MB), "
+              f"all-reduce {1e3 * extra['allreduce_s'][s]:.2f} ms of a {1e3 * step_s:.0f} ms step "
+              f"({100 * extra['allreduce_s'][s] / step_s:.1f}%)")
+    ranks = extra["rank_timing"]
+    print("per-rank windows/s in the last 2-rank run: " + "; ".join(
+        f"{s} " + " / ".join(f"{r['windows_per_second']:.0f}" for r in ranks[s]) for s in train.STAGES))
+
+    # Projection: 8 nodes x 16 cores, one rank per core, 1 thread each; the same global batch (4096).
+    frames = HOURS_60 * 3600 * 20
+    R = NODES * CORES
+    one = best["1 process x 1 thread"]
+    total_h = 0.0
+    print(f"projection, {HOURS_60} h = {frames} windows per epoch, {PAPER_EPOCHS} epochs per stage, batch "
+          f"{train_cfg.batch_size}, {NODES} nodes x {CORES} cores = {R} ranks x 1 thread:")
+    for s in train.STAGES:
+        w = frames / (train_cfg.postfilter_stride if s == "postfilter" else 1)
+        st = math.ceil(w / train_cfg.batch_size)
+        compute = w / (R * one[s])  # per epoch, perfect division of each batch over the ranks
+        nbytes = 4 * extra["parameters"][s]
+        ring = st * (2 * (R - 1) / R * nbytes / (NET_GBPS / 8 * 1e9) + 2 * (R - 1) * NET_LATENCY_S)
+        h = PAPER_EPOCHS * (compute + ring) / 3600
+        total_h += h
+        print(f"  {s}: compute {compute:.1f} s + ring all-reduce {ring:.1f} s per epoch ({st} steps) -> {h:.2f} h")
+    one_machine_h = sum(frames / (train_cfg.postfilter_stride if s == "postfilter" else 1) * PAPER_EPOCHS
+                        / best["1 process x 2 threads"][s] / 3600 for s in train.STAGES)
+    print(f"  total {total_h:.1f} h (this 2-core machine, 1 process x 2 threads: {one_machine_h:.0f} h). Assumptions: "
+          f"a core of a node as fast as one here; each rank's 32-window share runs at the 4096-window rate "
+          f"(optimistic: small GEMMs are less efficient); ring all-reduce at {NET_GBPS:g} Gbit/s and "
+          f"{1e6 * NET_LATENCY_S:g} us per message; the corpus's features cached on a shared disk "
+          f"(not counted); every stage split, stage-2/3 set-up (once per run) not counted")
+    flops = {s: 6 * extra["parameters"][s] for s in train.STAGES}  # forward + backward, per window
+    gpu_h = sum(frames / (train_cfg.postfilter_stride if s == "postfilter" else 1) * PAPER_EPOCHS * flops[s]
+                / GPU_FLOPS / 3600 for s in train.STAGES)
+    cpu_rate = {s: flops[s] * one[s] / 1e9 for s in train.STAGES}
+    print(f"projection, one GPU: {gpu_h:.1f} h at {GPU_FLOPS / 1e12:g} TFLOP/s achieved on 6 x parameters FLOPs "
+          f"per window (forward + backward of the dense layers; this CPU core achieves "
+          + ", ".join(f"{s} {cpu_rate[s]:.1f}" for s in train.STAGES)
+          + " GFLOP/s); the CCA's float64 Cholesky and SVD (64 x 32) and the batch gather on the host not counted")
+    return 0
+
+
 def main() -> int:
     model_cfg, train_cfg = train.load_config(ROOT / "presets" / "train" / "paper.toml")
     takes = dataset.load_corpus(ROOT / "tests" / "fixtures" / "beat_scott", kind=model_cfg.speech_kind)
@@ -154,4 +301,6 @@ def _norms(takes):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    if "--rank-worker" in sys.argv:
+        sys.exit(rank_worker(sys.argv[sys.argv.index("--rank-worker") + 1]))
+    sys.exit(distributed_main() if "--distributed" in sys.argv else main())

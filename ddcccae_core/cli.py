@@ -107,7 +107,7 @@ def cmd_train(args) -> int:
     else:
         ckpt = train.train(args.config, args.data, args.out, system=args.system, resume=not args.restart,
                            progress=not args.quiet, threads=args.threads, device=args.device,
-                           timeout_s=args.timeout)
+                           timeout_s=args.timeout, cache=args.cache, jobs=args.jobs)
         if distributed.launched() and (not distributed.is_main_rank() or distributed.under_launcher()):
             return 0  # one "wrote" line: rank 0's, or the launcher's
     print(f"wrote {ckpt}\nexport it with: python -m ddcccae_core export {ckpt} --out {Path(args.out) / 'model'}")
@@ -271,6 +271,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=limits.option("--timeout", limits.TIMEOUT_S_MIN, limits.TIMEOUT_S_MAX),
                    help="seconds the ranks wait for each other (rendezvous, every collective) before the run "
                         "stops with an error (default 600)")
+    p.add_argument("--cache", metavar="DIR", help="folder for the corpus's features, computed once and "
+                                                  "keyed by content (shared by every rank, run and system)")
+    p.add_argument("--jobs", type=limits.option("--jobs", 1, limits.MAX_FEATURE_JOBS, integer=True), default=1,
+                   help="processes computing the features of a --cache (default 1)")
     p.add_argument("--nproc-per-node", type=limits.option("--nproc-per-node", 1, limits.MAX_RANKS_PER_NODE,
                                                           integer=True),
                    help="train on N ranks on this node (torchrun's agent; or run `torchrun … -m ddcccae_core "

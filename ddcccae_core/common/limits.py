@@ -54,6 +54,7 @@ MAX_THREADS = 256
 MAX_RANKS_PER_NODE = 1024
 MAX_NODES = 4096
 TIMEOUT_S_MIN, TIMEOUT_S_MAX = 10.0, 86400.0
+MAX_FEATURE_JOBS = 256  # train --jobs: processes computing a corpus's features
 # FGD (evaluate): windows of 8 frames (0.4 s) to 30 s at 20 fps, even (stride N/2); encoder
 # seeds 1..20 (the spread needs at least 2; more than 20 costs minutes for nothing); epochs <= 2000.
 FGD_WINDOW_MIN, FGD_WINDOW_MAX = 8, 600

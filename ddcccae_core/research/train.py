@@ -510,11 +510,11 @@ class Trainer:
         elapsed = time.perf_counter() - t0
         if seen:
             self.timing[stage] = {"seconds": elapsed, "windows_per_second": seen / max(elapsed, 1e-9)}
-            rows = world.all_rows([elapsed, own, wait])
+            rows = world.all_rows([elapsed, own, wait, _peak_rss_mb()])
             self.rank_timing[stage] = [{"rank": r, "seconds": float(e), "windows": int(w),
                                         "windows_per_second": float(w) / max(float(e), 1e-9),
-                                        "epoch_sum_wait_seconds": float(x)}
-                                       for r, (e, w, x) in enumerate(rows)]
+                                        "epoch_sum_wait_seconds": float(x), "peak_rss_mb": float(mb)}
+                                       for r, (e, w, x, mb) in enumerate(rows)]
         last = self.history[stage][-1] if self.history[stage] else [0, float("nan"), float("nan")]
         self.final_losses[stage] = {"train": last[1], "valid": last[2], "epoch": last[0]}
         if self.cfg.select_best and self.best:
@@ -661,6 +661,13 @@ class Trainer:
         write_text(self.out / "train_log.json", json.dumps(json_ready(log), indent=1) + "\n")
 
 
+def _peak_rss_mb() -> float:
+    """This process's peak resident memory so far (MB; shared mapped pages it touched included)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: kB
+
+
 def _contribution(terms: torch.Tensor, size: int) -> float:
     """A rank's part of the global loss from its ``(2,)`` terms: the batch statistic counted
     once over the ``size`` ranks (for one process, the loss itself)."""
@@ -729,12 +736,14 @@ def _trained_on(take, validation_seconds: float) -> dict:
 def train(config: str | Path | tuple[ModelConfig, TrainConfig], data: str | Path, out: str | Path, *,
           system: str | None = None, resume: bool = True, progress: bool = True,
           log: Callable[[str], None] = print, threads: int | None = None, device: str | None = None,
-          timeout_s: float | None = None) -> Path:
+          timeout_s: float | None = None, cache: str | Path | None = None, jobs: int = 1) -> Path:
     """Train one system on a corpus folder (GENEA 2020 layout or WAV+BVH pairs).
 
     config: a TOML preset path (or the two configs); system overrides ``model.system``
     (for "mfcc" also ``speech_kind``). resume: continue ``out/checkpoint.pt`` if present.
     threads, device, timeout_s override the preset's ``[train]`` values (per rank).
+    cache: a folder for the corpus's features (:mod:`feature_cache`: computed once by ``jobs``
+    processes, keyed by content, read memory-mapped; with several ranks rank 0 fills it first).
     Started by torchrun (``WORLD_SIZE`` > 1), this process is one rank of a distributed run
     (:mod:`distributed`); otherwise it trains alone.
     Returns the checkpoint path; export it with :func:`ddcccae_core.research.export.export_model`.
@@ -748,7 +757,29 @@ def train(config: str | Path | tuple[ModelConfig, TrainConfig], data: str | Path
         model_cfg = dataclasses.replace(model_cfg, system=system,
                                         speech_kind="mfcc" if system == "mfcc" else model_cfg.speech_kind)
     model_cfg = model_cfg.validate()
-    takes = dataset.load_corpus(data, kind=model_cfg.speech_kind, progress=progress)
+    world = distributed.start(device=train_cfg.device, timeout_s=train_cfg.timeout_s)
+    try:
+        return _train(model_cfg, train_cfg, card, data, out, resume, progress, log, world, cache, jobs)
+    except (RuntimeError, ValueError) as err:  # a barrier before the trainer's own loop
+        if world.distributed and _is_collective_failure(err):
+            raise distributed.failed(world, err, train_cfg.timeout_s) from None
+        raise
+    finally:
+        distributed.stop(world)
+
+
+def _train(model_cfg, train_cfg, card, data, out, resume, progress, log, world, cache, jobs) -> Path:
+    if cache is None:
+        takes = dataset.load_corpus(data, kind=model_cfg.speech_kind, progress=progress and world.main)
+    else:
+        from . import feature_cache
+
+        if not world.main:
+            world.barrier()  # rank 0 fills the cache; the others then only read it
+        takes = feature_cache.load_corpus(data, kind=model_cfg.speech_kind, cache=cache, jobs=jobs,
+                                          progress=progress and world.main)
+        if world.main:
+            world.barrier()
     train_takes, valid_takes = dataset.split_validation(takes, train_cfg.validation_seconds, mirror=train_cfg.mirror)
     info = {"corpus": str(Path(data)), "takes": [t.name for t in takes],
             "train_frames": int(sum(t.n_frames for t in train_takes)),
@@ -757,13 +788,9 @@ def train(config: str | Path | tuple[ModelConfig, TrainConfig], data: str | Path
             # The training manifest (runtime.training_manifest): which seconds of which take
             # the model saw, so a study on the same takes can say so (docs/stimuli.md, "Leakage").
             "trained_on": [_trained_on(t, train_cfg.validation_seconds) for t in takes]}
-    world = distributed.start(device=train_cfg.device, timeout_s=train_cfg.timeout_s)
-    try:
-        trainer = Trainer(model_cfg, train_cfg, train_takes, valid_takes, out, data_info=info, card=card,
-                          progress=progress, log=log, world=world)
-        ckpt = Path(out) / CHECKPOINT
-        if resume and ckpt.exists():
-            trainer.resume(ckpt)
-        return trainer.run()
-    finally:
-        distributed.stop(world)
+    trainer = Trainer(model_cfg, train_cfg, train_takes, valid_takes, out, data_info=info, card=card,
+                      progress=progress, log=log, world=world)
+    ckpt = Path(out) / CHECKPOINT
+    if resume and ckpt.exists():
+        trainer.resume(ckpt)
+    return trainer.run()

@@ -31,6 +31,7 @@ the speech autoencoder, and linear_mse's sums over the output width).
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
@@ -220,8 +221,11 @@ def test_two_ranks_train_the_one_process_model_within_the_propagated_rounding_bo
         ranks = log["rank_timing"][stage]
         assert [r["rank"] for r in ranks] == [0, 1]
         assert all(r["seconds"] > 0 and r["windows_per_second"] > 0 for r in ranks)
-        # each rank saw its share of every batch: together every window of every epoch
-        assert sum(r["windows"] for r in ranks) == sum(1 for _ in range(1)) * ranks[0]["windows"] + ranks[1]["windows"]
+        # each rank saw its share of every batch (within one window per batch of an even split);
+        # together, every window of every epoch
+        if stage != "postfilter":
+            assert sum(r["windows"] for r in ranks) == 3 * log["train_frames"]
+        assert abs(ranks[0]["windows"] - ranks[1]["windows"]) <= 3 * math.ceil(log["train_frames"] / 256)
 
 
 # --------------------------------------------------------------------------------------

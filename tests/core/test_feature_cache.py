@@ -1,0 +1,75 @@
+"""The corpus's features once: a cache keyed by content, filled in parallel, read memory-mapped."""
+
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from ddcccae_core.research import dataset, feature_cache, train
+from ddcccae_core.common.errors import DatasetError
+from tests.support import FIXTURES, ROOT
+
+DATA = FIXTURES / "beat_scott"
+TINY = ROOT / "presets" / "train" / "tiny.toml"
+
+
+def _corpus(folder, names):
+    folder.mkdir()
+    for name in names:
+        for ext in (".wav", ".bvh"):
+            shutil.copy(DATA / f"2_scott_0_1_1{ext}", folder / f"{name}{ext}")
+    return folder
+
+
+def test_the_cache_holds_what_load_corpus_computes_and_is_read_back_mapped(tmp_path, monkeypatch):
+    corpus = _corpus(tmp_path / "c", ["a", "b"])
+    direct = dataset.load_corpus(corpus, kind="wave")
+    cached = feature_cache.load_corpus(corpus, kind="wave", cache=tmp_path / "cache", jobs=2)
+    assert [t.name for t in cached] == [t.name for t in direct] == ["a", "b"]
+    for a, b in zip(direct, cached):
+        for field in ("speech", "motion", "voice", "energy"):
+            assert np.array_equal(getattr(a, field), getattr(b, field)), field
+            assert getattr(a, field).dtype == getattr(b, field).dtype
+        assert isinstance(b.speech, np.memmap) and not b.speech.flags.writeable
+    # the same bytes under two names: one entry
+    entries = [p for p in (tmp_path / "cache").iterdir()]
+    assert len(entries) == 1 and not any(p.name.startswith(".tmp") for p in entries)
+
+    # a second run reads, never computes
+    def no_compute(*a, **k):
+        raise AssertionError("computed again")
+
+    monkeypatch.setattr(dataset, "load_take", no_compute)
+    again = feature_cache.load_corpus(corpus, kind="wave", cache=tmp_path / "cache")
+    assert np.array_equal(again[0].speech, direct[0].speech)
+
+
+def test_the_key_follows_the_content_not_the_name(tmp_path):
+    corpus = _corpus(tmp_path / "c", ["a"])
+    pair = dataset.find_pairs(corpus)[0]
+    k = feature_cache.key(pair, "wave")
+    moved = _corpus(tmp_path / "elsewhere", ["renamed"])
+    assert feature_cache.key(dataset.find_pairs(moved)[0], "wave") == k
+    assert feature_cache.key(pair, "mfcc") != k
+    bvh = corpus / "a.bvh"
+    text = bvh.read_text().splitlines()
+    text[-1] = " ".join(f"{float(v) + 0.5:.6f}" for v in text[-1].split())  # one frame's values
+    bvh.write_text("\n".join(text) + "\n")
+    assert feature_cache.key(dataset.find_pairs(corpus)[0], "wave") != k
+
+
+def test_training_through_the_cache_trains_the_same_model(tmp_path):
+    plain = torch.load(train.train(TINY, DATA, tmp_path / "plain", progress=False, log=lambda m: None),
+                       weights_only=True)
+    cached = torch.load(train.train(TINY, DATA, tmp_path / "cached", progress=False, log=lambda m: None,
+                                    cache=tmp_path / "cache"), weights_only=True)
+    for k in plain["state"]:
+        assert torch.equal(plain["state"][k], cached["state"][k]), k
+
+
+def test_a_cache_that_cannot_be_written_is_one_error(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(DatasetError, match="--cache .*cannot create the folder"):
+        feature_cache.load_corpus(DATA, kind="wave", cache=blocker / "cache")
