@@ -103,11 +103,11 @@ def cca_step(h: torch.Tensor, target: torch.Tensor, repeats: int = 3) -> float:
     return best
 
 
-def paper_data():
+def paper_data(tiles: int = TILES):
     model_cfg, train_cfg = train.load_config(ROOT / "presets" / "train" / "paper.toml")
     takes = dataset.load_corpus(ROOT / "tests" / "fixtures" / "beat_scott", kind=model_cfg.speech_kind)
     parts, _ = dataset.split_validation(takes, train_cfg.validation_seconds, mirror=True)
-    return model_cfg, train_cfg, parts * TILES
+    return model_cfg, train_cfg, parts * tiles
 
 
 def stage_parameters(model) -> dict[str, int]:
@@ -118,17 +118,17 @@ def stage_parameters(model) -> dict[str, int]:
             "postfilter": count(model.postfilter)}
 
 
-def rank_worker(out: str) -> int:
-    """One rank of the 2-rank measurement (started by torchrun): train EPOCHS epochs per stage
-    on the tiled data, then time the all-reduce of each stage's gradient alone; rank 0 writes
-    a JSON of the timing."""
+def rank_worker(out: str, tiles: int = TILES, epochs: int = EPOCHS) -> int:
+    """One rank of the 2-rank measurement (started by torchrun; alone without it): train
+    ``epochs`` per stage on the data tiled ``tiles`` times, then time the all-reduce of each
+    stage's gradient alone; rank 0 writes a JSON of the timing."""
     import json
 
     from ddcccae_core.research import distributed
 
-    model_cfg, train_cfg, tiled = paper_data()
-    cfg = dataclasses.replace(train_cfg, threads=1, epochs_dcccae=EPOCHS, epochs_regression=EPOCHS,
-                              epochs_postfilter=EPOCHS, checkpoint_every=10_000)
+    model_cfg, train_cfg, tiled = paper_data(tiles)
+    cfg = dataclasses.replace(train_cfg, threads=1, epochs_dcccae=epochs, epochs_regression=epochs,
+                              epochs_postfilter=epochs, checkpoint_every=10_000)
     world = distributed.start()
     try:
         with tempfile.TemporaryDirectory() as tmp:
@@ -138,12 +138,12 @@ def rank_worker(out: str) -> int:
         for stage, n in stage_parameters(trainer.model).items():
             flat = torch.zeros(n)  # DDP's buckets: the same bytes, summed by gloo
             times = []
-            for _ in range(12):
+            for _ in range(12 if world.distributed else 0):
                 world.barrier()
                 t0 = time.perf_counter()
                 torch.distributed.all_reduce(flat)
                 times.append(time.perf_counter() - t0)
-            reduce_s[stage] = float(np.median(times[2:]))
+            reduce_s[stage] = float(np.median(times[2:])) if times else 0.0
         if world.main:
             Path(out).write_text(json.dumps({"timing": trainer.timing, "rank_timing": trainer.rank_timing,
                                              "allreduce_s": reduce_s,
@@ -153,7 +153,7 @@ def rank_worker(out: str) -> int:
     return 0
 
 
-def two_ranks() -> dict:
+def two_ranks(tiles: int = TILES, epochs: int = EPOCHS, ranks: int = 2) -> dict:
     import json
     import os
     import subprocess
@@ -161,9 +161,31 @@ def two_ranks() -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "ranks.json"
         env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
-        subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-                        str(Path(__file__).resolve()), "--rank-worker", str(out)], check=True, env=env, cwd=ROOT)
+        worker = [str(Path(__file__).resolve()), "--rank-worker", str(out), str(tiles), str(epochs)]
+        launch = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", str(ranks)] \
+            if ranks > 1 else [sys.executable]
+        subprocess.run([*launch, *worker], check=True, env=env, cwd=ROOT)
         return json.loads(out.read_text())
+
+
+def memory_main() -> int:
+    """Peak RSS per rank for an hour of speech (the bundled take's training parts and their
+    mirror images tiled to 1 h), 1 epoch per stage: one process, then 2 ranks."""
+    import subprocess
+
+    model_cfg, train_cfg, parts = paper_data(1)
+    per = sum(t.n_frames for t in parts)
+    tiles = math.ceil(3600 * 20 / per)
+    load = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    print(f"paper preset, {tiles} tiles x {per} frames = {tiles * per / 20 / 3600:.2f} h of training windows, "
+          f"1 epoch per stage; load: {load}")
+    for ranks in (1, 2):
+        got = two_ranks(tiles, 1, ranks)
+        rows = got["rank_timing"]["postfilter"]  # the last stage: the run's peak so far
+        print(f"  {ranks} rank(s): peak RSS per rank " + ", ".join(f"rank {r['rank']} {r['peak_rss_mb']:.0f} MB"
+                                                             for r in rows)
+              + "; windows/s " + ", ".join(f"{s} {got['timing'][s]['windows_per_second']:.0f}" for s in train.STAGES))
+    return 0
 
 
 #: Projection assumptions (printed with the numbers).
@@ -224,9 +246,10 @@ def distributed_main(rounds: int = 2) -> int:
         h = PAPER_EPOCHS * (compute + ring) / 3600
         total_h += h
         print(f"  {s}: compute {compute:.1f} s + ring all-reduce {ring:.1f} s per epoch ({st} steps) -> {h:.2f} h")
+    alone = {s: max(best[k][s] for k in best) for s in train.STAGES}  # the fastest way on this machine
     one_machine_h = sum(frames / (train_cfg.postfilter_stride if s == "postfilter" else 1) * PAPER_EPOCHS
-                        / best["1 process x 2 threads"][s] / 3600 for s in train.STAGES)
-    print(f"  total {total_h:.1f} h (this 2-core machine, 1 process x 2 threads: {one_machine_h:.0f} h). Assumptions: "
+                        / alone[s] / 3600 for s in train.STAGES)
+    print(f"  total {total_h:.1f} h (this 2-core machine, its fastest of the three: {one_machine_h:.0f} h). Assumptions: "
           f"a core of a node as fast as one here; each rank's 32-window share runs at the 4096-window rate "
           f"(optimistic: small GEMMs are less efficient); ring all-reduce at {NET_GBPS:g} Gbit/s and "
           f"{1e6 * NET_LATENCY_S:g} us per message; the corpus's features cached on a shared disk "
@@ -302,5 +325,8 @@ def _norms(takes):
 
 if __name__ == "__main__":
     if "--rank-worker" in sys.argv:
-        sys.exit(rank_worker(sys.argv[sys.argv.index("--rank-worker") + 1]))
+        i = sys.argv.index("--rank-worker")
+        sys.exit(rank_worker(sys.argv[i + 1], *map(int, sys.argv[i + 2:i + 4])))
+    if "--memory" in sys.argv:
+        sys.exit(memory_main())
     sys.exit(distributed_main() if "--distributed" in sys.argv else main())

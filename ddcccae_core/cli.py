@@ -98,6 +98,8 @@ def cmd_analyse(args) -> int:
 def cmd_train(args) -> int:
     from .research import distributed, train
 
+    if args.nproc_per_node is None and (args.nnodes != 1 or args.rdzv_endpoint or args.rdzv_id):
+        raise GestureError("--nnodes, --rdzv-endpoint and --rdzv-id start ranks: give --nproc-per-node too")
     if args.nproc_per_node is not None:  # this process is the launcher: torchrun's agent starts the ranks
         check_output_dir(args.out)
         distributed.launch(args.rank_argv, nproc_per_node=args.nproc_per_node, nnodes=args.nnodes,
@@ -424,7 +426,7 @@ def _rank() -> str:
     import os
 
     size, rank = os.environ.get("WORLD_SIZE", ""), os.environ.get("RANK", "")
-    return f"rank {rank}: " if size.isdigit() and int(size) > 1 and not size == "" else ""
+    return f"rank {rank}: " if size.isdigit() and int(size) > 1 else ""
 
 
 def _one_line(text: str) -> str:

@@ -206,7 +206,9 @@ def _stop_with_parent() -> None:
 
 def check_versions(world: World, line: str | None = None) -> None:
     """Every rank's :func:`version_line` (or ``line``) must be the same: DistributedError listing
-    the ranks that differ from rank 0. The text travels as bytes in a tensor (no pickles)."""
+    the ranks that differ from rank 0. The text travels as bytes in a tensor (no pickles).
+    ``DDCCCAE_VERSION_LINE`` in a rank's environment stands for its versions (how the tests
+    play a node with another torch on one machine)."""
     text = (line if line is not None else os.environ.get("DDCCCAE_VERSION_LINE") or version_line()).encode()
     raw = np.zeros(_VERSION_BYTES, np.uint8)
     raw[: min(len(text), _VERSION_BYTES)] = np.frombuffer(text[:_VERSION_BYTES], np.uint8)

@@ -106,9 +106,6 @@ class TrainConfig:
             raise ModelFileError(f"[train]: device must be 'cpu' or 'cuda', got {self.device!r}")
         return self
 
-    def model_settings(self) -> dict:
-        """The settings a checkpoint must share to be resumed (all but RUN_SETTINGS)."""
-        return {k: v for k, v in dataclasses.asdict(self).items() if k not in self.RUN_SETTINGS}
 
 
 def load_config(path: str | Path) -> tuple[ModelConfig, TrainConfig]:
