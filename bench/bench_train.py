@@ -118,7 +118,7 @@ def stage_parameters(model) -> dict[str, int]:
             "postfilter": count(model.postfilter)}
 
 
-def rank_worker(out: str, tiles: int = TILES, epochs: int = EPOCHS) -> int:
+def rank_worker(out: str, tiles: int = TILES, epochs: int = EPOCHS, shared: int = 0) -> int:
     """One rank of the 2-rank measurement (started by torchrun; alone without it): train
     ``epochs`` per stage on the data tiled ``tiles`` times, then time the all-reduce of each
     stage's gradient alone; rank 0 writes a JSON of the timing."""
@@ -132,7 +132,9 @@ def rank_worker(out: str, tiles: int = TILES, epochs: int = EPOCHS) -> int:
     world = distributed.start()
     try:
         with tempfile.TemporaryDirectory() as tmp:
-            trainer = train.Trainer(model_cfg, cfg, tiled, [], tmp, progress=False, log=lambda m: None, world=world)
+            streams = Path(tempfile.gettempdir()) / "ddcccae-bench-streams" if shared else None
+            trainer = train.Trainer(model_cfg, cfg, tiled, [], tmp, progress=False, log=lambda m: None, world=world,
+                                    streams_dir=streams)
             trainer.run()
         reduce_s = {}
         for stage, n in stage_parameters(trainer.model).items():
@@ -153,7 +155,7 @@ def rank_worker(out: str, tiles: int = TILES, epochs: int = EPOCHS) -> int:
     return 0
 
 
-def two_ranks(tiles: int = TILES, epochs: int = EPOCHS, ranks: int = 2) -> dict:
+def two_ranks(tiles: int = TILES, epochs: int = EPOCHS, ranks: int = 2, shared: int = 0) -> dict:
     import json
     import os
     import subprocess
@@ -161,7 +163,7 @@ def two_ranks(tiles: int = TILES, epochs: int = EPOCHS, ranks: int = 2) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "ranks.json"
         env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
-        worker = [str(Path(__file__).resolve()), "--rank-worker", str(out), str(tiles), str(epochs)]
+        worker = [str(Path(__file__).resolve()), "--rank-worker", str(out), str(tiles), str(epochs), str(shared)]
         launch = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", str(ranks)] \
             if ranks > 1 else [sys.executable]
         subprocess.run([*launch, *worker], check=True, env=env, cwd=ROOT)
@@ -179,11 +181,15 @@ def memory_main() -> int:
     load = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
     print(f"paper preset, {tiles} tiles x {per} frames = {tiles * per / 20 / 3600:.2f} h of training windows, "
           f"1 epoch per stage; load: {load}")
-    for ranks in (1, 2):
-        got = two_ranks(tiles, 1, ranks)
+    import shutil
+
+    for ranks, shared in ((1, 0), (2, 0), (2, 1)):
+        shutil.rmtree(Path(tempfile.gettempdir()) / "ddcccae-bench-streams", ignore_errors=True)
+        got = two_ranks(tiles, 1, ranks, shared)
         rows = got["rank_timing"]["postfilter"]  # the last stage: the run's peak so far
-        print(f"  {ranks} rank(s): peak RSS per rank " + ", ".join(f"rank {r['rank']} {r['peak_rss_mb']:.0f} MB"
-                                                             for r in rows)
+        print(f"  {ranks} rank(s){', streams memory-mapped' if shared else ''}: peak RSS per rank "
+              + ", ".join(f"rank {r['rank']} {r['peak_rss_mb']:.0f} MB (private at the end {r['private_mb']:.0f} MB)"
+                          for r in rows)
               + "; windows/s " + ", ".join(f"{s} {got['timing'][s]['windows_per_second']:.0f}" for s in train.STAGES))
     return 0
 
@@ -326,7 +332,7 @@ def _norms(takes):
 if __name__ == "__main__":
     if "--rank-worker" in sys.argv:
         i = sys.argv.index("--rank-worker")
-        sys.exit(rank_worker(sys.argv[i + 1], *map(int, sys.argv[i + 2:i + 4])))
+        sys.exit(rank_worker(sys.argv[i + 1], *map(int, sys.argv[i + 2:i + 5])))
     if "--memory" in sys.argv:
         sys.exit(memory_main())
     sys.exit(distributed_main() if "--distributed" in sys.argv else main())

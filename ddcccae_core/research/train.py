@@ -42,6 +42,8 @@ import ctypes.util
 import dataclasses
 import json
 import math
+import os
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -295,7 +297,10 @@ class Trainer:
     def __init__(self, model_cfg: ModelConfig, train_cfg: TrainConfig, train_takes: list[dataset.Take],
                  valid_takes: list[dataset.Take], out: str | Path, *, data_info: dict | None = None,
                  card: dict | None = None, progress: bool = True, log: Callable[[str], None] = print,
-                 world: distributed.World | None = None):
+                 world: distributed.World | None = None, streams_dir: str | Path | None = None):
+        """streams_dir: a folder (the feature cache's) where the standardised training streams are
+        written once, by rank 0, and memory-mapped by every rank: the ranks of a node share one
+        copy in the page cache instead of each holding the whole corpus."""
         if not train_takes:
             raise DatasetError("no training takes")
         kinds = {t.kind for t in train_takes + valid_takes}
@@ -309,11 +314,10 @@ class Trainer:
         self.card = card or {}
         torch.set_num_threads(max(1, int(train_cfg.threads)))
         keep_freed_memory()
-        self.speech_norm = features.Standardiser.fit(np.concatenate([t.speech for t in train_takes]))
-        self.motion_norm = features.Standardiser.fit(
-            np.concatenate([t.motion.reshape(t.n_frames, MOTION_DIM) for t in train_takes]))
+        self.speech_norm, self.motion_norm = self._fit_standardisers(train_takes)
         c = model_cfg.context
-        self.train = make_streams(train_takes, self.speech_norm, self.motion_norm, c)
+        self.train = (make_streams(train_takes, self.speech_norm, self.motion_norm, c) if streams_dir is None
+                      else self._shared_streams(train_takes, Path(streams_dir), c))
         self.valid = make_streams(valid_takes, self.speech_norm, self.motion_norm, c) if valid_takes else None
         self.train_takes, self.valid_takes = train_takes, valid_takes
         torch.manual_seed(train_cfg.seed)
@@ -331,6 +335,67 @@ class Trainer:
         # rows, the stage's module): to inspect or change the gradients (clipping, a test's
         # injected rounding error).
         self.on_gradients: Callable[[str, torch.Tensor, torch.nn.Module], None] | None = None
+
+    def _fit_standardisers(self, takes) -> tuple[features.Standardiser, features.Standardiser]:
+        """The training set's statistics, fitted by rank 0 alone (the fit copies every feature in
+        float64) and sent to the others: the same float32 values everywhere."""
+        w = self.world
+        if w.main:
+            norms = (features.Standardiser.fit(np.concatenate([t.speech for t in takes])),
+                     features.Standardiser.fit(np.concatenate([t.motion.reshape(t.n_frames, MOTION_DIM)
+                                                               for t in takes])))
+            if not w.distributed:
+                return norms
+            flat = np.concatenate([v for n in norms for v in (n.mean, n.std)])
+        else:
+            flat = np.zeros(2 * (takes[0].speech.shape[1] + MOTION_DIM))
+        flat = w.all_rows(flat)[0].astype(np.float32)  # float32 -> float64 -> float32: exact
+        d = takes[0].speech.shape[1]
+        return (features.Standardiser(flat[:d], flat[d:2 * d]),
+                features.Standardiser(flat[2 * d:2 * d + MOTION_DIM], flat[2 * d + MOTION_DIM:]))
+
+    def _shared_streams(self, takes, folder: Path, context: int) -> Streams:
+        """:func:`make_streams` through one file per stream: rank 0 writes the standardised
+        frames take by take (never the whole corpus in memory), the others wait, every rank
+        maps them copy-on-write. Named by the statistics and the takes, so another corpus or
+        split gets its own files."""
+        import hashlib
+
+        h = hashlib.sha256(b"ddcccae-standardised-streams 1\0")
+        for n in (self.speech_norm, self.motion_norm):
+            h.update(n.mean.tobytes() + n.std.tobytes())
+        names, first = [], 0
+        for t in takes:
+            names.append((t.name, first, t.n_frames))
+            h.update(f"{t.name}\0{t.n_frames}\0{t.speech.shape[1]}\0".encode())
+            first += t.n_frames
+        entry = folder / f"streams-{h.hexdigest()[:32]}"
+        if self.world.main and not (entry / "done").is_file():
+            tmp = folder / f".tmp-{entry.name}-{os.getpid()}"
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir(parents=True)
+            try:
+                for what, width, part in (("speech", takes[0].speech.shape[1], lambda t: self.speech_norm.apply(t.speech)),
+                                          ("motion", MOTION_DIM, lambda t: self.motion_norm.apply(
+                                              t.motion.reshape(t.n_frames, MOTION_DIM)))):
+                    out = np.lib.format.open_memmap(tmp / f"{what}.npy", mode="w+", dtype=np.float32,
+                                                    shape=(first, width))
+                    for (_, a, n), t in zip(names, takes):
+                        out[a:a + n] = part(t)
+                    out.flush()
+                    del out
+                (tmp / "done").write_text("")
+                try:
+                    os.rename(tmp, entry)
+                except OSError:
+                    if not (entry / "done").is_file():
+                        raise
+            finally:
+                shutil.rmtree(tmp, ignore_errors=True)
+        self.world.barrier()
+        speech, motion = (torch.from_numpy(np.load(entry / f"{w}.npy", mmap_mode="c", allow_pickle=False))
+                          for w in ("speech", "motion"))
+        return Streams(speech, motion, torch.from_numpy(take_windows(names, 2 * context + 1, context)), names)
 
     # -- checkpoints ---------------------------------------------------------------
     def checkpoint(self) -> dict[str, Any]:
@@ -507,11 +572,12 @@ class Trainer:
         elapsed = time.perf_counter() - t0
         if seen:
             self.timing[stage] = {"seconds": elapsed, "windows_per_second": seen / max(elapsed, 1e-9)}
-            rows = world.all_rows([elapsed, own, wait, _peak_rss_mb()])
+            rows = world.all_rows([elapsed, own, wait, _peak_rss_mb(), _private_mb()])
             self.rank_timing[stage] = [{"rank": r, "seconds": float(e), "windows": int(w),
                                         "windows_per_second": float(w) / max(float(e), 1e-9),
-                                        "epoch_sum_wait_seconds": float(x), "peak_rss_mb": float(mb)}
-                                       for r, (e, w, x, mb) in enumerate(rows)]
+                                        "epoch_sum_wait_seconds": float(x), "peak_rss_mb": float(mb),
+                                        "private_mb": float(pm)}
+                                       for r, (e, w, x, mb, pm) in enumerate(rows)]
         last = self.history[stage][-1] if self.history[stage] else [0, float("nan"), float("nan")]
         self.final_losses[stage] = {"train": last[1], "valid": last[2], "epoch": last[0]}
         if self.cfg.select_best and self.best:
@@ -665,6 +731,18 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: kB
 
 
+def _private_mb() -> float:
+    """This process's memory that no other process shares, now (MB; Linux smaps_rollup's
+    Private_Clean + Private_Dirty; NaN where there is no such file). Pages of a memory-mapped
+    stream that other ranks read too are shared, not private."""
+    try:
+        text = Path("/proc/self/smaps_rollup").read_text()
+    except OSError:
+        return float("nan")
+    kb = sum(int(line.split()[1]) for line in text.splitlines() if line.startswith(("Private_Clean:", "Private_Dirty:")))
+    return kb / 1024
+
+
 def _contribution(terms: torch.Tensor, size: int) -> float:
     """A rank's part of the global loss from its ``(2,)`` terms: the batch statistic counted
     once over the ``size`` ranks (for one process, the loss itself)."""
@@ -786,7 +864,7 @@ def _train(model_cfg, train_cfg, card, data, out, resume, progress, log, world, 
             # the model saw, so a study on the same takes can say so (docs/stimuli.md, "Leakage").
             "trained_on": [_trained_on(t, train_cfg.validation_seconds) for t in takes]}
     trainer = Trainer(model_cfg, train_cfg, train_takes, valid_takes, out, data_info=info, card=card,
-                      progress=progress, log=log, world=world)
+                      progress=progress, log=log, world=world, streams_dir=cache)
     ckpt = Path(out) / CHECKPOINT
     if resume and ckpt.exists():
         trainer.resume(ckpt)

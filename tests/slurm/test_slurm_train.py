@@ -1,8 +1,9 @@
 """Training as a SLURM job on the real one-node cluster (``cluster``, conftest.py).
 
 ``presets/slurm/train.sbatch`` runs ``srun torchrun … -m ddcccae_core train`` with the
-rendezvous from ``SLURM_*``: a 2-rank job on the tiny preset runs to the end and trains the
-model that two ranks train outside the scheduler; a job whose rank is killed mid-epoch
+rendezvous from ``SLURM_*``: a 2-rank job on the tiny preset (through the feature cache and
+the shared, memory-mapped streams) runs to the end and trains the model, bit for bit, that
+two ranks train outside the scheduler without the cache; a job whose rank is killed mid-epoch
 fails with a clear line, its last checkpoint whole, and the same job submitted again
 resumes from it and finishes. Every wait has a timeout.
 """
@@ -36,11 +37,11 @@ def _env(cluster) -> dict:
     return env
 
 
-def _submit(cluster, out: Path, config: Path = TINY) -> str:
+def _submit(cluster, out: Path, config: Path = TINY, *extra) -> str:
     log = out.parent / f"{out.name}-%j.log"
     done = subprocess.run(["sbatch", "--parsable", "--nodes=1", "--cpus-per-task=2", f"--output={log}",
                            "--time=00:10:00", str(SCRIPT), "--config", str(config), "--data", str(DATA),
-                           "--out", str(out), "--quiet"], capture_output=True, text=True, env=_env(cluster),
+                           "--out", str(out), "--quiet", *map(str, extra)], capture_output=True, text=True, env=_env(cluster),
                           timeout=60, cwd=out.parent)
     assert done.returncode == 0, done.stderr
     return done.stdout.strip().split(";")[0]
@@ -57,7 +58,8 @@ def _log(out: Path, job_id: str) -> str:
 def test_a_two_rank_training_job_runs_to_the_end(cluster, tmp_path, capsys):
     out = tmp_path / "run"
     t0 = time.time()
-    job_id = _submit(cluster, out)
+    # through the feature cache: rank 0 fills it and writes the standardised streams, both map them
+    job_id = _submit(cluster, out, TINY, "--cache", tmp_path / "cache")
     states = cluster.wait(job_id, JOB_TIMEOUT_S)
     took = time.time() - t0
     log = _log(out, job_id)
@@ -67,7 +69,8 @@ def test_a_two_rank_training_job_runs_to_the_end(cluster, tmp_path, capsys):
     assert ckpt["progress"]["stage"] == "done" and ckpt["distributed"]["world_size"] == 2
     train_log = json.loads((out / "train_log.json").read_text())
     assert train_log["world_size"] == 2 and len(train_log["rank_timing"]["dcccae"]) == 2
-    # the same two ranks outside the scheduler (train --nproc-per-node 2): the same model
+    assert any(p.name.startswith("streams-") for p in (tmp_path / "cache").iterdir())
+    # the same two ranks outside the scheduler (train --nproc-per-node 2, no cache): the same model
     local = tmp_path / "local"
     env = {k: v for k, v in os.environ.items() if not k.startswith("SLURM_")}
     done = subprocess.run([sys.executable, "-m", "ddcccae_core", "train", "--config", str(TINY), "--data", str(DATA),
