@@ -17,7 +17,8 @@ Test tiers:
     bpy-4.5     tests/blender on .venv-bpy45 (bpy 4.5 LTS: action slots, the last with
                 sequence_editor.sequences, and unlike the 4.2 wheel it has audio support)
     slurm       tests/slurm on .venv: a one-node SLURM cluster on localhost (slurmctld + slurmd,
-                Debian's slurm-wlm) renders a study as an array job, a task is cancelled and resumed
+                Debian's slurm-wlm) renders a study as an array job, a task is cancelled and resumed;
+                trains on 2 ranks (presets/slurm/train.sbatch), a rank is killed and the job resumed
     hemvip      tests/hemvip on .venv: HEMVIP's recorded runs (tests/fixtures/hemvip) against the
                 configs and `ratings`; with HEMVIP_DIR set, HEMVIP's own code runs live as well
 
