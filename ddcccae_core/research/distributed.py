@@ -269,6 +269,11 @@ def launch(train_args: list[str], *, nproc_per_node: int, nnodes: int = 1, endpo
         rdzv_endpoint=endpoint, rdzv_backend="c10d", max_restarts=0, monitor_interval=0.1,
         rdzv_configs={"join_timeout": int(timeout_s), "read_timeout": int(timeout_s),
                       **({"is_host": True} if nnodes == 1 else {})})
+    import logging
+
+    # the agent's own log lines (a failed worker, each rendezvous step) would repeat what the
+    # ranks and the one line below say; its errors still reach this function as exceptions
+    logging.getLogger("torch.distributed.elastic").setLevel(logging.CRITICAL)
     os.environ[_LAUNCHER_ENV] = "1"  # the ranks inherit this process's environment
     try:
         elastic_launch(config, sys.executable)("-m", "ddcccae_core", "train", *train_args)
@@ -277,7 +282,8 @@ def launch(train_args: list[str], *, nproc_per_node: int, nnodes: int = 1, endpo
         code = failure.exitcode
         how = f"was killed by signal {-code}" if code < 0 else f"exited with status {code}"
         raise DistributedError(f"rank {rank} {how} (its own error, if any, is printed above); the other ranks "
-                               f"were stopped; the last checkpoint is intact: run the same command to resume") from None
+                               f"were stopped; the last checkpoint, if any, is whole (the same command resumes "
+                               f"from it)") from None
     except RendezvousError as err:
         raise DistributedError(f"the rendezvous at {endpoint} did not form within {timeout_s:.0f} s "
                                f"({_first_line(err)}; is the first node's run started, with the same "
