@@ -145,6 +145,19 @@ def _sound_path(sound, *, unpack: bool = True) -> tuple[str, str | None]:
     return path, None
 
 
+def mute_reason(scene, strip) -> str | None:
+    """Why ``strip`` plays no sound in ``scene`` (the strip or its channel muted), or None."""
+    if strip.mute:
+        return (f"sound strip '{strip.name}' is muted: unmute it (the speaker icon in the "
+                f"Sequencer) or choose another strip")
+    channels = getattr(scene.sequence_editor, "channels", None)  # top-level strips' channels
+    if channels is not None and 0 <= strip.channel < len(channels) and channels[strip.channel].mute \
+            and any(s.name == strip.name for s in compat.sequencer_strips(scene)):
+        return (f"channel {strip.channel} of sound strip '{strip.name}' is muted: unmute the "
+                f"channel in the Sequencer or choose another strip")
+    return None
+
+
 def _audible_span(scene, strip) -> tuple[float, float, float]:
     """``(fps, t0, length)``: the scene rate, the sound time (s) at the first audible frame
     (negative: the strip starts before its file does) and the audible length (s)."""
@@ -168,14 +181,14 @@ def read_strip(scene, strip, *, rate: int = READ_RATE, backend: str | None = Non
     """
     if getattr(strip, "type", None) != "SOUND":
         raise AudioError(f"strip '{strip.name}' is a {strip.type.lower()} strip, not a sound strip")
-    if strip.mute:
-        raise AudioError(f"sound strip '{strip.name}' is muted: unmute it (the speaker icon in the "
-                         f"Sequencer) or choose another strip")
-    if strip.sound is None:
-        raise AudioError(f"sound strip '{strip.name}' has no sound")
     backend = backend or audio_backend()
     if backend is None:
         raise AudioError(NO_AUDIO_MESSAGE)
+    muted = mute_reason(scene, strip)
+    if muted:
+        raise AudioError(muted)
+    if strip.sound is None:
+        raise AudioError(f"sound strip '{strip.name}' has no sound")
     fps, t0, length = _audible_span(scene, strip)
     path, tmp = _sound_path(strip.sound, unpack=backend == "aud")
     try:

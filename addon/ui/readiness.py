@@ -15,7 +15,7 @@ import os
 import bpy
 
 from ...ddcccae_core.common.errors import GestureError
-from .. import armature, compat
+from .. import armature, compat, strip_audio
 from . import properties
 
 #: The job a modal Generate Gestures or Generate All is running (None: none). One at a time:
@@ -85,6 +85,8 @@ def strip_problem(context) -> str | None:
         return "No sound strip: add one in the Video Sequencer (Add > Sound), or choose it in Strip"
     if strip.mute:
         return f"Sound strip '{strip.name}' is muted: unmute it in the Sequencer"
+    if strip_audio.mute_reason(scene, strip):
+        return f"Channel {strip.channel} of sound strip '{strip.name}' is muted: unmute it"
     sound = strip.sound
     if sound is None:
         return f"Sound strip '{strip.name}' has no sound"

@@ -100,6 +100,9 @@ def test_muted_missing_two_and_named_strips(ui, compat, genea2020_rig, tmp_path)
     strip.mute = True
     refused(ui, "Sound strip 'speech' is muted: unmute it")
     strip.mute = False
+    scene.sequence_editor.channels[strip.channel].mute = True  # a muted channel plays nothing either
+    refused(ui, "Channel 1 of sound strip 'speech' is muted")
+    scene.sequence_editor.channels[strip.channel].mute = False
 
     compat.new_sound_strip(scene, "other", str(SPEECH), channel=2, frame_start=1)
     scene.sequence_editor.active_strip = None

@@ -102,6 +102,9 @@ def test_relative_non_ascii_and_packed_paths(sa, compat, tmp_path):
     strip.sound.pack()
     wav.unlink()  # only the packed copy is left
     assert _corr(sa.read_strip(scene, strip).samples, ref) > 0.999
+    # Blender's mixdown plays the packed sound itself (no temporary copy of it is written)
+    mixed = sa.read_strip(scene, strip, backend="mixdown").samples
+    assert within_one_sample(mixed, ref) <= paths_tolerance(sa, 16000)
 
 
 @needs_audio
@@ -113,6 +116,10 @@ def test_bad_strips_get_clear_errors(sa, compat, tmp_path):
     with pytest.raises(from_core, match="muted"):
         sa.read_strip(scene, strip)
     strip.mute = False
+    scene.sequence_editor.channels[strip.channel].mute = True
+    with pytest.raises(from_core, match="channel 1 of sound strip 'speech' is muted"):
+        sa.read_strip(scene, strip)
+    scene.sequence_editor.channels[strip.channel].mute = False
 
     gone = tmp_path / "gone.wav"
     shutil.copy(SPEECH, gone)
