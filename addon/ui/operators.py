@@ -37,6 +37,22 @@ def default_output_path(context, obj, suffix: str) -> str:
     return os.path.join(preferences.output_directory(context), name + suffix)
 
 
+def open_file_browser(operator, context, suffix: str) -> set:
+    """Ask where to write, as Blender's exporters do: the file browser opens on
+    ``<output folder>/<object name><suffix>`` (:func:`default_output_path`; the folder is
+    made first so the browser can show it). In background mode, no browser: write there."""
+    if not operator.filepath:
+        operator.filepath = default_output_path(context, chosen_armature(context), suffix)
+    if bpy.app.background:
+        return operator.execute(context)
+    try:
+        os.makedirs(os.path.dirname(operator.filepath), exist_ok=True)
+    except OSError:
+        pass  # the browser shows where the folder would be; execute reports a real failure
+    context.window_manager.fileselect_add(operator)
+    return {'RUNNING_MODAL'}
+
+
 def options_from_scene(context) -> generate.GenerateOptions:
     props = properties.settings(context.scene)
     model_file = preferences.preferences(context).model_file
@@ -255,6 +271,8 @@ class DDCCCAE_OT_export_bvh(bpy.types.Operator):
     bl_label = "Export BVH"
 
     filepath: bpy.props.StringProperty(subtype='FILE_PATH', options={'SKIP_SAVE'})
+    filter_glob: bpy.props.StringProperty(default="*.bvh", options={'HIDDEN'})
+    check_existing: bpy.props.BoolProperty(default=True, options={'HIDDEN'})
 
     @classmethod
     def poll(cls, context):
@@ -263,6 +281,9 @@ class DDCCCAE_OT_export_bvh(bpy.types.Operator):
             cls.poll_message_set("Generate gestures for this armature first")
             return False
         return True
+
+    def invoke(self, context, _event):
+        return open_file_browser(self, context, ".bvh")
 
     def execute(self, context):
         arm = chosen_armature(context)
@@ -284,6 +305,8 @@ class DDCCCAE_OT_render_preview(bpy.types.Operator):
     bl_label = "Render Preview"
 
     filepath: bpy.props.StringProperty(subtype='FILE_PATH', options={'SKIP_SAVE'})
+    filter_glob: bpy.props.StringProperty(default="*.mp4", options={'HIDDEN'})
+    check_existing: bpy.props.BoolProperty(default=True, options={'HIDDEN'})
     resolution_x: bpy.props.IntProperty(name="Width", default=640, min=16, max=7680)
     resolution_y: bpy.props.IntProperty(name="Height", default=360, min=16, max=4320)
     fps: bpy.props.FloatProperty(name="Frame Rate", default=0.0, min=0.0, max=240.0,
@@ -299,6 +322,9 @@ class DDCCCAE_OT_render_preview(bpy.types.Operator):
             cls.poll_message_set("No armature to frame: select the character's armature")
             return False
         return True
+
+    def invoke(self, context, _event):
+        return open_file_browser(self, context, "_preview.mp4")
 
     def execute(self, context):
         arm = chosen_armature(context)

@@ -62,6 +62,11 @@ def test_export_bvh_default_name_stays_in_the_output_folder(extension, generated
             operators.LAST_MOTION[arm.name] = generated
             assert bpy.ops.ddcccae.export_bvh() == {'FINISHED'}
             assert bvh.read_bvh(out_dir / expected).n_frames == len(generated)
+            # As the panel calls it (invoke: the file browser opens on this path in a window;
+            # in background mode it writes there): the same file.
+            (out_dir / expected).unlink()
+            assert bpy.ops.ddcccae.export_bvh('INVOKE_DEFAULT') == {'FINISHED'}
+            assert bvh.read_bvh(out_dir / expected).n_frames == len(generated)
     finally:
         prefs.output_dir = ""
         for name in names:
