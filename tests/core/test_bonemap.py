@@ -50,7 +50,7 @@ def presets():
 
 def test_bundled_presets_load_with_unique_names(presets):
     names = [p.name for p in presets]
-    assert len(names) == len(set(names)) == 8
+    assert len(names) == len(set(names)) == 9  # bandai_namco.json: the gesture vocabulary's capture
     for p in presets:
         assert p.source.parent == bonemap.BUNDLED_DIR and not p.user and p.description
         assert list(p.joints) == [j for j in JOINTS if j in p.joints]  # skeleton order
