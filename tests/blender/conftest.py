@@ -41,6 +41,7 @@ from tests.support import ROOT
 
 # The folder is kept in the environment so that a second import of this file (test modules
 # import helpers from ``tests.blender.conftest``) reuses it.
+_OWN_USER_DIR = not os.environ.get("DDCCCAE_TEST_BLENDER_USER")  # made here, so removed at the end
 _USER_DIR = Path(os.environ.get("DDCCCAE_TEST_BLENDER_USER") or tempfile.mkdtemp(prefix="ddcccae_blender_"))
 if "bpy" in sys.modules and os.environ.get("BLENDER_USER_RESOURCES") != str(_USER_DIR):
     # Blender reads the variable once, when bpy is imported.
@@ -197,4 +198,5 @@ def genea2020_rig():
 
 
 def pytest_sessionfinish(session, exitstatus):
-    shutil.rmtree(_USER_DIR, ignore_errors=True)
+    if _OWN_USER_DIR:  # a folder inherited from the environment belongs to whoever made it
+        shutil.rmtree(_USER_DIR, ignore_errors=True)

@@ -424,10 +424,15 @@ def test_a_test_session_of_an_old_wheel_leaves_no_blender_folder(tmp_path):
     skipped Blender's removal of its blender_XXXXXX folder: one was left per run."""
     own = tmp_path / "tmp"
     own.mkdir()
+    # The nested session makes its own Blender user folder: the one named in the environment is
+    # this session's, with the extension installed in it.
+    nested_env = {k: v for k, v in os.environ.items()
+                  if k not in ("DDCCCAE_TEST_BLENDER_USER", "BLENDER_USER_RESOURCES")}
+    nested_env["TMPDIR"] = str(own)
     done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--tier=bpy",
                            "tests/blender/test_bad_input_batch.py", "-k", "digits"],
                           cwd=Path(__file__).resolve().parents[2], capture_output=True, text=True,
-                          env=dict(os.environ, TMPDIR=str(own)), timeout=300)
+                          env=nested_env, timeout=300)
     assert done.returncode == 0, done.stdout[-2000:]
     assert [p.name for p in own.iterdir() if p.name.startswith("blender_")] == []
 
