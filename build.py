@@ -55,6 +55,21 @@ APT_PACKAGES = [
     # the slurm tier's one-node cluster (slurmctld, slurmd, sbatch; munge is its default
     # authentication and slurm-wlm's dependency even where the tests use auth/none)
     "slurm-wlm", "munge",
+    "debootstrap",  # makes the gui tier's Debian 13 root (GUI_ROOT)
+]
+
+# The gui tier's real Blender window: Debian 12 has Blender 3.4 only (extensions need 4.2),
+# so a Debian 13 root made by debootstrap holds Blender 4.3, an X server without a screen
+# (Xvfb), the clicker (xdotool), the screenshot tool (ImageMagick's `import`), OCR
+# (tesseract) and Mesa's software OpenGL (llvmpipe). It is cached like the venvs.
+GUI_ROOT = ROOT / ".gui-root"
+GUI_SUITE, GUI_MIRROR = "trixie", "http://deb.debian.org/debian"
+GUI_ROOT_PACKAGES = [
+    "blender", "xvfb", "xdotool", "x11-utils", "imagemagick",
+    "tesseract-ocr", "tesseract-ocr-eng",
+    "libgl1-mesa-dri", "libglx-mesa0", "libegl-mesa0", "mesa-utils",
+    "python3-numpy",  # Debian's blender does not depend on it; the extension needs it
+    "sox",  # tiles the speech fixture into the long strip
 ]
 
 TIERS = {
@@ -64,6 +79,7 @@ TIERS = {
     "bpy-4.5": (".venv-bpy45", ["tests/blender"]),
     "slurm": (".venv", ["tests/slurm"]),
     "hemvip": (".venv", ["tests/hemvip"]),
+    "gui": (".venv", ["tests/gui"]),
 }
 
 
@@ -124,12 +140,57 @@ def setup_venv(name: str, requirements: Path, python: str) -> None:
     stamp.write_text(digest)
 
 
+def mounts_under(path: Path) -> list[str]:
+    """Mount points at or below ``path``, deepest first (/proc/self/mounts escapes spaces as \\040)."""
+    prefix = str(path)
+    points = []
+    for line in Path("/proc/self/mounts").read_text().splitlines():
+        point = line.split()[1].replace("\\040", " ")
+        if point == prefix or point.startswith(prefix + "/"):
+            points.append(point)
+    return sorted(points, key=len, reverse=True)
+
+
+def setup_gui_root() -> None:
+    """Make GUI_ROOT once: debootstrap into a temporary folder, install the packages, rename, stamp.
+
+    A root left half-made by an interrupted setup has no stamp, so it is made again.
+    """
+    stamp = GUI_ROOT / ".packages.sha256"
+    digest = hashlib.sha256(" ".join([GUI_SUITE, GUI_MIRROR, *GUI_ROOT_PACKAGES]).encode()).hexdigest()
+    if stamp.exists() and stamp.read_text() == digest:
+        return
+    if os.geteuid() != 0:
+        sys.exit("build.py: making the gui tier's root (debootstrap, chroot) needs root")
+    t0 = time.monotonic()
+    tmp = GUI_ROOT.with_name(GUI_ROOT.name + ".tmp")
+    for folder in (tmp, GUI_ROOT):  # never delete through a mount left by an interrupted run
+        for point in mounts_under(folder):
+            run(["umount", "-l", point])
+        if folder.exists():
+            shutil.rmtree(folder)
+    run(["debootstrap", "--variant=minbase", GUI_SUITE, tmp, GUI_MIRROR])
+    env = dict(os.environ, DEBIAN_FRONTEND="noninteractive", LC_ALL="C")
+    proc = tmp / "proc"
+    run(["mount", "-t", "proc", "proc", proc])
+    try:
+        run(["chroot", tmp, "apt-get", "install", "-y", "-q", "--no-install-recommends",
+             *GUI_ROOT_PACKAGES], env=env)
+        run(["chroot", tmp, "apt-get", "clean"], env=env)
+    finally:
+        run(["umount", "-l", proc])
+    tmp.rename(GUI_ROOT)
+    stamp.write_text(digest)
+    log(f"gui root {GUI_ROOT} made in {time.monotonic() - t0:.1f} s")
+
+
 def cmd_setup(_args=None) -> None:
     t0 = time.monotonic()
     setup_system()
     python = find_python()
     for name, req in VENVS.items():
         setup_venv(name, req, python)
+    setup_gui_root()
     log(f"setup done in {time.monotonic() - t0:.1f} s")
 
 
