@@ -11,7 +11,7 @@ LABELS = {
     "": ["Generate Gestures", "Regenerate Range", "Key Pose"],
     "Style": [],
     "Timing": [],
-    "Keys": ["Simplify"],
+    "Keys": ["Simplify", "Tolerance", "Keyed Poses"],
     "Output": ["Export BVH", "Render Preview"],
     "Bone Map": [],
     "Motion Library": ["Bundled (BEAT)", "From BVH", "From Actions"],
@@ -88,7 +88,7 @@ def test_a_very_narrow_sidebar(open_window):
     win = open_window("genea")
     box = win.open_tab()
     left, top, width, height = box
-    y = top + height - 30
+    y = top + 60  # beside the Strip row: the overlapping region takes events only where it draws
     edge = 10  # the panels' left edge: the region overlaps the view, its resize handle is there
     win.drag((left + edge, y), (left + width - 50, y))
     narrow = win.region("VIEW_3D", "UI")

@@ -222,14 +222,15 @@ class Window:
     def ocr(self, shot: Path, box: tuple[int, int, int, int] | None = None, *, scale: int = 3,
             rotate: int = 0) -> list[Word]:
         """Words tesseract reads in ``shot`` (inside ``box``: left, top, width, height), in
-        screen pixels. Blender draws light text on dark grey, so the crop is greyed, inverted
-        and enlarged first (tesseract reads dark text of ~30 px best)."""
+        screen pixels. Blender's dark theme draws light text (greyed text too, at about 60 %)
+        on backgrounds below 35 %, so the crop is enlarged, cut at 40 % and inverted: black
+        text on white, as tesseract reads best (the view's grid behind the sidebar drops out)."""
         left, top, width, height = box or (0, 0, *SCREEN)
         prep = shot.with_suffix(".ocr.png")
         ops = ["-crop", f"{width}x{height}+{left}+{top}", "+repage"]
         if rotate:
             ops += ["-rotate", str(rotate)]
-        ops += ["-colorspace", "Gray", "-negate", "-resize", f"{scale * 100}%", "-normalize"]
+        ops += ["-colorspace", "Gray", "-resize", f"{scale * 100}%", "-threshold", "40%", "-negate"]
         run_in_root(["convert", inside(shot), *ops, inside(prep)], timeout=30)
         out = run_in_root(["tesseract", inside(prep), "-", "--psm", "11", "tsv"], timeout=60,
                           OMP_THREAD_LIMIT="1").stdout
@@ -252,9 +253,16 @@ class Window:
         """The box of ``text`` (one or more words, punctuation ignored) read on one line; the
         first one ``where(word)`` accepts, when given."""
         want = [_norm(t) for t in text.split() if _norm(t)]
+
+        def same(i, read, wanted):
+            # An icon or checkbox just left of the text is read as a letter or two glued on
+            # to the first word ("xGenerate"); the word itself must still be there whole.
+            read = _norm(read)
+            return read == wanted or (i == 0 and read.endswith(wanted) and len(read) - len(wanted) <= 2)
+
         for i, w in enumerate(words):
             run = words[i:i + len(want)]
-            if len(run) == len(want) and all(_norm(r.text) == t for r, t in zip(run, want)) \
+            if len(run) == len(want) and all(same(j, r.text, t) for j, (r, t) in enumerate(zip(run, want))) \
                     and len({r.line for r in run}) == 1:
                 right = max(r.left + r.width for r in run)
                 bottom = max(r.top + r.height for r in run)
@@ -329,12 +337,28 @@ class Window:
         self.find(tab, panel, name=f"tab {tab} open", where=lambda w: w.left < left + 70)
         return left, top, width, height
 
+    STATUS_BAR = (0, SCREEN[1] - 27, SCREEN[0], 27)
+
+    def status_bar(self, name: str = "status bar") -> str:
+        """The text of the status bar (the window's bottom row: reports, progress, hints)."""
+        return self.text((0, SCREEN[1] - 27, SCREEN[0], 27), name)
+
+    def save(self, timeout: float = 60) -> dict:
+        """Ctrl+S over the window (the file has its path: it saves at once); the state once saved."""
+        self.key("ctrl+s")
+        return self._wait(lambda: (lambda st: st if not st["is_dirty"] else None)(self.state()),
+                          timeout, "the file to be saved", interval=0.3)
+
+    @staticmethod
+    def running(state: dict) -> list[str]:
+        """The add-on's modal operators running in ``state`` (``ddcccae.generate_gestures``)."""
+        return [op for w in state["windows"] for op in w["modal_operators"] if op.lower().startswith("ddcccae")]
+
     def wait_idle(self, timeout: float) -> dict:
         """Wait until no modal operator of the add-on runs; the state then."""
         def idle():
             st = self.state()
-            running = [op for w in st["windows"] for op in w["modal_operators"] if op.startswith("DDCCCAE")]
-            return st if not running else None
+            return st if not self.running(st) else None
         return self._wait(idle, timeout, "the Gestures run to end", interval=0.3)
 
 
