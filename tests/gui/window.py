@@ -220,17 +220,20 @@ class Window:
         return target
 
     def ocr(self, shot: Path, box: tuple[int, int, int, int] | None = None, *, scale: int = 3,
-            rotate: int = 0) -> list[Word]:
+            rotate: int = 0, cut: bool = True) -> list[Word]:
         """Words tesseract reads in ``shot`` (inside ``box``: left, top, width, height), in
         screen pixels. Blender's dark theme draws light text (greyed text too, at about 60 %)
         on backgrounds below 35 %, so the crop is enlarged, cut at 40 % and inverted: black
-        text on white, as tesseract reads best (the view's grid behind the sidebar drops out)."""
+        text on white, as tesseract reads best (the view's grid behind the sidebar drops out).
+        White text on a blue (default, highlighted) button is lost in that cut: ``cut=False``
+        only inverts and stretches the greys instead."""
         left, top, width, height = box or (0, 0, *SCREEN)
         prep = shot.with_suffix(".ocr.png")
         ops = ["-crop", f"{width}x{height}+{left}+{top}", "+repage"]
         if rotate:
             ops += ["-rotate", str(rotate)]
-        ops += ["-colorspace", "Gray", "-resize", f"{scale * 100}%", "-threshold", "40%", "-negate"]
+        ops += ["-colorspace", "Gray", "-resize", f"{scale * 100}%"]
+        ops += ["-threshold", "40%", "-negate"] if cut else ["-negate", "-normalize"]
         run_in_root(["convert", inside(shot), *ops, inside(prep)], timeout=30)
         out = run_in_root(["tesseract", inside(prep), "-", "--psm", "11", "tsv"], timeout=60,
                           OMP_THREAD_LIMIT="1").stdout
@@ -275,10 +278,11 @@ class Window:
     def find(self, text: str, box=None, *, timeout: float | None = None, rotate: int = 0,
              name: str = "", where=None) -> Word:
         """Wait until ``text`` can be read on the screen (in ``box``); its box."""
-        found = {}
+        found = {"n": 0}
 
         def look():
-            words = self.ocr(self.shot(name or f"find {text}"), box, rotate=rotate)
+            found["n"] += 1  # every other look reads the greys without the cut (blue buttons)
+            words = self.ocr(self.shot(name or f"find {text}"), box, rotate=rotate, cut=found["n"] % 2 == 1)
             found["words"] = words
             return self.phrase(words, text, where)
 
