@@ -13,8 +13,7 @@ def registered(st) -> bool:
 
 def move_window(win, title: str, x: int, y: int) -> None:
     """Place a new Blender window on the screen (there is no window manager to do it)."""
-    win.xdo("search", "--sync", "--name", title, "windowmove", str(x), str(y))
-    time.sleep(1.0)
+    win.place_window(title, x, y)
 
 
 def type_into(win, field, text: str) -> None:
@@ -64,6 +63,6 @@ def test_install_from_disk_through_preferences(open_window, gui_data, tmp_path):
     assert (home / ".config").exists()
 
     # The Gestures tab is there in the main window's 3D View sidebar.
-    win.key("Escape")
-    time.sleep(0.5)
+    left, top, width, height = win.region("VIEW_3D", "UI")
+    win.find("Gestures", (left + width - 28, top, 28, height), rotate=-90, name="tab")
     assert "Traceback" not in win.console, win.console[-3000:]

@@ -165,3 +165,24 @@ def test_a_bad_state_says_why_and_changes_nothing(kind, reason, open_window, ins
     assert not win.running(st)
     assert st["actions"] == before_dump["actions"] and not st["is_dirty"], st
     assert "Traceback" not in win.console, win.console[-3000:]
+
+
+def test_export_bvh_from_the_output_sub_panel(open_window, installed_home):
+    """Generate, then Output > Export BVH: the BVH is written to the output folder (the
+    button opens no file browser), a BVH with the strip's frames at the model's 20 fps."""
+    win = open_window("genea")
+    before = win.state()["actions"]
+    box = panel_box(win)
+    click_generate(win, box)
+    run_to_end(win, before)
+    win.click(win.find("Output", box, where=lambda w: w.left < box[0] + 70, name="Output header"))
+    win.click(win.find("Export BVH", box, name="Output open"))
+    wrote = win._wait(lambda: re.search(r"Wrote (/\S+\.bvh)", win.console), 30, "the BVH to be written")
+    bvh = gw.GUI_ROOT / wrote.group(1).lstrip("/")
+    text = bvh.read_text()
+    assert text.startswith("HIERARCHY") and "\nMOTION\n" in text
+    frames = int(re.search(r"Frames:\s*(\d+)", text).group(1))
+    with wave.open(str(SPEECH)) as w:
+        seconds = w.getnframes() / w.getframerate()
+    assert abs(frames - seconds * 20) <= 2, (frames, seconds)  # the model's 20 fps
+    assert "Traceback" not in win.console, win.console[-3000:]

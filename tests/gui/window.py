@@ -325,6 +325,18 @@ class Window:
         self.xdo("mouseup", "1")
         time.sleep(0.3)
 
+    def place_window(self, title: str, x: int, y: int, timeout: float = 20) -> None:
+        """Move the newest Blender window (titled ``title``) to (x, y) of the screen, as a
+        window manager would place it: without one, Blender may open it partly off-screen."""
+        def placed():
+            run_in_root(["xdotool", "search", "--name", title, "windowmove", "--sync", "%@", str(x), str(y)],
+                        timeout=10, check=False)
+            time.sleep(0.5)
+            windows = self.state()["windows"]
+            return len(windows) > 1 and windows[-1]["x"] >= 0
+        self._wait(placed, timeout, f"the window '{title}' to be placed", interval=0.5)
+        time.sleep(0.5)
+
     def key(self, *keys: str) -> None:
         """Press keys as xdotool names them: ``Escape``, ``ctrl+z``, ``Return``."""
         self.xdo("key", "--delay", "60", *keys)
