@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """The project's one entry point (standard library only).
 
-    python3 build.py setup      create/refresh the pinned virtual environments and system packages
+    python3 build.py setup      create/refresh the pinned virtual environments, the system packages
+                                and the gui tier's Debian 13 root (.gui-root, debootstrap; root only)
     python3 build.py test       set up if needed, then run every test tier
     python3 build.py bench      run the benchmarks in bench/ (ratios against a baseline in the same run)
     python3 build.py demo       the main job on the embedded default -> demo/demo.blend, demo.mp4,
@@ -20,6 +21,9 @@ Test tiers:
                 Debian's slurm-wlm) renders a study as an array job, a task is cancelled and resumed
     hemvip      tests/hemvip on .venv: HEMVIP's recorded runs (tests/fixtures/hemvip) against the
                 configs and `ratings`; with HEMVIP_DIR set, HEMVIP's own code runs live as well
+    gui         tests/gui on .venv: a real Blender 4.3 window (Xvfb in the Debian 13 root .gui-root)
+                driven by real clicks and keys (xdotool), read by OCR (tesseract); screenshots of
+                every case in out/gui/<case>/ (GUI_SHOTS=DIR: elsewhere)
 
 ``test`` takes ``--tier NAME`` (repeatable) and passes anything after ``--`` to pytest.
 """

@@ -38,6 +38,7 @@ def pytest_collection_modifyitems(config, items):
 def gui_data() -> dict:
     """The zip and the fixtures, copied into the root; the long speech tiled with sox there."""
     shutil.rmtree(gw.GUI_ROOT / "gui", ignore_errors=True)
+    shutil.rmtree(gw.SHOTS, ignore_errors=True)  # this run's screenshots only
     DATA.mkdir(parents=True)
     scripts = gw.GUI_ROOT / "gui" / "scripts"
     scripts.mkdir()
