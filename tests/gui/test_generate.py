@@ -167,22 +167,41 @@ def test_a_bad_state_says_why_and_changes_nothing(kind, reason, open_window, ins
     assert "Traceback" not in win.console, win.console[-3000:]
 
 
-def test_export_bvh_from_the_output_sub_panel(open_window, installed_home):
-    """Generate, then Output > Export BVH: the BVH is written to the output folder (the
-    button opens no file browser), a BVH with the strip's frames at the model's 20 fps."""
+@pytest.mark.parametrize("button, name", [("Export BVH", "gestures.bvh"), ("Render Preview", "preview.mp4")])
+def test_output_through_its_file_browser(button, name, open_window, installed_home):
+    """Generate, then Output > Export BVH / Render Preview: the file browser opens, the path is
+    typed into its folder and file name fields, its confirm button writes the file there."""
     win = open_window("genea")
     before = win.state()["actions"]
     box = panel_box(win)
     click_generate(win, box)
     run_to_end(win, before)
     win.click(win.find("Output", box, where=lambda w: w.left < box[0] + 70, name="Output header"))
-    win.click(win.find("Export BVH", box, name="Output open"))
-    wrote = win._wait(lambda: re.search(r"Wrote (/\S+\.bvh)", win.console), 30, "the BVH to be written")
-    bvh = gw.GUI_ROOT / wrote.group(1).lstrip("/")
-    text = bvh.read_text()
-    assert text.startswith("HIERARCHY") and "\nMOTION\n" in text
-    frames = int(re.search(r"Frames:\s*(\d+)", text).group(1))
+    win.click(win.find(button, box, name="Output open"))
+    win.place_window("File View", 60, 40)
+    directory = win.find("/", (460, 40, 350, 45), name="file browser")
+    for field, text in (((directory.left + 100, directory.center[1]), f"/gui/cases/{win.case}/"),
+                        ((600, 643), name)):
+        win.click(field)
+        time.sleep(0.3)
+        win.key("ctrl+a", "BackSpace")
+        win.type(text)
+        win.key("Return")
+        time.sleep(0.5)
+    cancel = win.find("Cancel", (880, 620, 300, 45), name="confirm button")
+    win.click((cancel.center[0] + 136, cancel.center[1]))  # the blue default button right of Cancel
+    out = win.work / name
+    win._wait(lambda: out.exists() and out.stat().st_size > 0 and not win.running(win.state()),
+              300, f"{name} to be written")
+    time.sleep(1.0)
     with wave.open(str(SPEECH)) as w:
         seconds = w.getnframes() / w.getframerate()
-    assert abs(frames - seconds * 20) <= 2, (frames, seconds)  # the model's 20 fps
+    if name.endswith(".bvh"):
+        text = out.read_text()
+        assert text.startswith("HIERARCHY") and "\nMOTION\n" in text
+        frames = int(re.search(r"Frames:\s*(\d+)", text).group(1))
+        assert abs(frames - seconds * 20) <= 2, (frames, seconds)  # the model's 20 fps
+    else:
+        head = out.read_bytes()[:64]
+        assert b"ftyp" in head, head  # an MP4 container
     assert "Traceback" not in win.console, win.console[-3000:]

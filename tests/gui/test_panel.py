@@ -33,12 +33,14 @@ def header_of(box):
     return lambda w: w.left < box[0] + 70
 
 
-def check_labels(win, box, labels, name, timeout: float = 6.0) -> list[str]:
+def check_labels(win, box, labels, name, timeout: float = 8.0) -> list[str]:
     """What is wrong with ``labels`` in ``box``: not read whole, or cut. Read again until all
     are right or ``timeout`` s have passed (the window redraws after a click in its own time)."""
     deadline = time.monotonic() + timeout
-    while True:
-        words = win.ocr(win.shot(name), box)
+    cut = True
+    while True:  # each read alternates the cut with the plain greys (window.Window.ocr)
+        words = win.ocr(win.shot(name), box, cut=cut)
+        cut = not cut
         problems = [f"{name}: '{label}' not read whole" for label in labels if win.phrase(words, label) is None]
         problems += [f"{name}: cut text {t!r}" for t in cut_words(words)]
         if not problems or time.monotonic() > deadline:
