@@ -102,6 +102,9 @@ def test_relative_non_ascii_and_packed_paths(sa, compat, tmp_path):
     strip.sound.pack()
     wav.unlink()  # only the packed copy is left
     assert _corr(sa.read_strip(scene, strip).samples, ref) > 0.999
+    # Blender's mixdown plays the packed sound itself (no temporary copy of it is written)
+    mixed = sa.read_strip(scene, strip, backend="mixdown").samples
+    assert within_one_sample(mixed, ref) <= paths_tolerance(sa, 16000)
 
 
 @needs_audio
@@ -113,6 +116,10 @@ def test_bad_strips_get_clear_errors(sa, compat, tmp_path):
     with pytest.raises(from_core, match="muted"):
         sa.read_strip(scene, strip)
     strip.mute = False
+    scene.sequence_editor.channels[strip.channel].mute = True
+    with pytest.raises(from_core, match="channel 1 of sound strip 'speech' is muted"):
+        sa.read_strip(scene, strip)
+    scene.sequence_editor.channels[strip.channel].mute = False
 
     gone = tmp_path / "gone.wav"
     shutil.copy(SPEECH, gone)
@@ -311,13 +318,16 @@ def test_without_aud_the_mixdown_is_chosen_and_generate_works(extension, compat,
     monkeypatch.setitem(sys.modules, "aud", None)
     assert sa.aud_module() is None
     assert sa.audio_backend() == "mixdown" and sa.has_audio_support()
-    scene = _scene(25)
+    scene = _scene(60)  # a 60 fps scene: the keys follow the scene's rate
     strip = compat.new_sound_strip(scene, "speech", str(SPEECH), frame_start=1)
     got = sa.read_strip(scene, strip)
     ref, _ = sf.read(SPEECH, dtype="float32")
     assert within_one_sample(got.samples, ref) <= paths_tolerance(sa, 16000)
     job = gen.generate_gestures(bpy.context, armature=genea2020_rig, strip=strip, report=lambda *_: None)
     assert job.action is not None and genea2020_rig.animation_data.action == job.action
+    first, last = job.action.frame_range
+    # 4 s of speech at 60 fps; the motion ends within two 20 fps model frames (0.1 s, 6 frames)
+    assert first == 1 and abs(last - (1 + 4.0 * 60)) <= 6
     # Reading a file without a strip: no aud, so soundfile (or the standard library's WAV reader).
     samples, rate = gen.read_audio_file(str(SPEECH))
     assert rate == 16000 and len(samples) == len(ref)
