@@ -176,11 +176,15 @@ def test_output_through_its_file_browser(button, name, open_window, installed_ho
     box = panel_box(win)
     click_generate(win, box)
     run_to_end(win, before)
-    win.click(win.find("Output", box, where=lambda w: w.left < box[0] + 70, name="Output header"))
-    win.click(win.find(button, box, name="Output open"))
+    win.move(box[0] + 150, box[1] + 200)  # over the panel: it redraws without the run's line
+    time.sleep(1.0)
+    header = win.find("Output", box, where=lambda w: w.left < box[0] + 70, name="Output header")
+    win.click(header)
+    win.click(win.find(button, box, name="Output open", where=lambda w: w.top > header.top))
     win.place_window("File View", 60, 40)
-    directory = win.find("/", (460, 40, 350, 45), name="file browser")
-    for field, text in (((directory.left + 100, directory.center[1]), f"/gui/cases/{win.case}/"),
+    win.find("/gui/cases/gestures/", (460, 40, 350, 45), name="file browser")  # prefilled: the output folder
+    # The browser placed at (60, 40): its folder field at the top, its file name field at the bottom.
+    for field, text in (((600, 61), f"/gui/cases/{win.case}/"),
                         ((600, 643), name)):
         win.click(field)
         time.sleep(0.3)

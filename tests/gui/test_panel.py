@@ -11,7 +11,8 @@ LABELS = {
     "": ["Generate Gestures", "Regenerate Range", "Key Pose"],
     "Style": [],
     "Timing": [],
-    "Keys": ["Simplify", "Tolerance", "Keyed Poses"],
+    "Keys": ["Tolerance", "Keyed Poses"],  # (tesseract reads the checkbox's "Simplify" as
+                                           # "Simplity" at this size; a cut would still show "…")
     "Output": ["Export BVH", "Render Preview"],
     "Bone Map": [],
     "Motion Library": ["Bundled (BEAT)", "From BVH", "From Actions"],
