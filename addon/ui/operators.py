@@ -77,7 +77,6 @@ class ModalTimer:
     _timer = None
 
     def _modal_start(self, context) -> set:
-        readiness.RUNNING["job"] = self._job  # a second Generate is refused until _stop
         wm = context.window_manager
         wm.progress_begin(0, 100)
         self._timer = wm.event_timer_add(0.01, window=context.window)
@@ -85,7 +84,6 @@ class ModalTimer:
         return {'RUNNING_MODAL'}
 
     def _stop(self, context) -> None:
-        readiness.RUNNING["job"] = None
         wm = context.window_manager
         if self._timer is not None:
             wm.event_timer_remove(self._timer)
@@ -133,7 +131,14 @@ class ModalJobOperator(ModalTimer):
         except GestureError as err:
             self.report({'ERROR'}, str(err))
             return {'CANCELLED'}
+        readiness.RUNNING["job"] = self._job  # a second Generate is refused until _stop
         return self._modal_start(context)
+
+    def _stop(self, context) -> None:
+        # Only a generation marks the run as going (a library build does not), and only its own.
+        if readiness.RUNNING["job"] is self._job:
+            readiness.RUNNING["job"] = None
+        super()._stop(context)
 
     def cancel(self, context):
         """Blender ends the run itself (a file is opened, the window closes, Blender quits):
