@@ -3,7 +3,8 @@
     blender -b FILE.blend --python blender_dump.py -- OUT.json
 
 Per armature: its action, the action's F-curves with every key (frame, value, interpolation,
-keyframe type) and the pose (rotation of every pose bone); the scene's actions and frame range.
+keyframe type) and the pose (rotation of every pose bone); the selected bones; the scene's actions, frame range, current frame and
+preview range (None when not used).
 Floats are written as Python writes them (exact), so "exactly as before" compares equal.
 """
 
@@ -39,12 +40,15 @@ def pose(obj):
 
 scene = bpy.context.scene
 state = {"actions": sorted(a.name for a in bpy.data.actions), "frame_start": scene.frame_start,
-         "frame_end": scene.frame_end, "armatures": {}}
+         "frame_end": scene.frame_end, "frame_current": scene.frame_current,
+         "preview_range": ([scene.frame_preview_start, scene.frame_preview_end] if scene.use_preview_range
+                           else None), "armatures": {}}
 for obj in bpy.data.objects:
     if obj.type != 'ARMATURE':
         continue
     action = obj.animation_data.action if obj.animation_data else None
     state["armatures"][obj.name] = {"action": action.name if action else None,
-                                    "fcurves": fcurves(action), "pose": pose(obj)}
+                                    "fcurves": fcurves(action), "pose": pose(obj),
+                                    "selected_bones": sorted(b.name for b in obj.data.bones if b.select)}
 with open(OUT, "w", encoding="utf-8") as f:
     json.dump(state, f)

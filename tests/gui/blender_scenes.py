@@ -2,7 +2,7 @@
 
     blender -b --factory-startup --python blender_scenes.py -- KIND OUT.blend [AUDIO]
 
-KIND is one of :data:`KINDS`. Every file has the factory Layout workspace with the 3D View's
+KIND is one of the kinds below. Every file has the factory Layout workspace with the 3D View's
 sidebar shown (its tab is left for the test to click); the character is imported with
 Blender's own importers and its armature is active; a sound strip (AUDIO) starts at frame 1
 and is the active strip unless the kind says otherwise.
@@ -16,6 +16,7 @@ ARGS = sys.argv[sys.argv.index("--") + 1:]
 KIND, OUT = ARGS[0], ARGS[1]
 AUDIO = ARGS[2] if len(ARGS) > 2 else ""
 GENEA = "/gui/data/genea2020_gesturer.fbx"
+POSE_BONE, POSE_FRAME = "RightArm", 20  # kind "pose": this bone selected in Pose Mode at this frame
 ROBOT = "/gui/data/RobotExpressive.glb"
 
 
@@ -79,7 +80,7 @@ def show_sidebars(editor_type='VIEW_3D'):
 
 scene = bpy.context.scene
 clear()
-if KIND in ("genea", "long", "muted", "two_strips", "sequencer", "library"):
+if KIND in ("genea", "long", "muted", "two_strips", "sequencer", "library", "pose"):
     import_rig(GENEA)
     add_sound(scene, AUDIO, active=KIND != "two_strips")
     if KIND == "muted":
@@ -103,6 +104,13 @@ else:
     sys.exit(f"blender_scenes.py: unknown kind {KIND!r}")
 scene.frame_start = 1
 scene.frame_current = 1
+if KIND == "pose":
+    arm = bpy.context.view_layer.objects.active
+    bpy.ops.object.mode_set(mode='POSE')
+    for bone in arm.data.bones:
+        bone.select = bone.name == POSE_BONE
+    arm.data.bones.active = arm.data.bones[POSE_BONE]
+    scene.frame_current = POSE_FRAME
 show_sidebars('SEQUENCE_EDITOR' if KIND == "sequencer" else 'VIEW_3D')
 bpy.ops.wm.save_as_mainfile(filepath=OUT)
 print(f"made {KIND} -> {OUT}")

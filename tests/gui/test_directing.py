@@ -1,0 +1,52 @@
+"""Directing a generated motion in the real window: a pose keyed in Pose Mode and kept by
+Generate."""
+
+import time
+
+from tests.gui import window as gw
+from tests.gui.test_generate import click_generate, generated_actions, keyed, run_to_end
+
+VIEW = (500, 400)  # a point over the 3D View: keys typed there go to it
+
+
+def rotation_keys(arm, bone, frame) -> dict:
+    """``{(path, index): [value, keyframe type]}`` of ``bone``'s rotation keys at ``frame``."""
+    path = f'pose.bones["{bone}"].rotation'
+    return {(fc["path"], fc["index"]): [k[1], k[3]]
+            for fc in arm["fcurves"] if fc["path"].startswith(path)
+            for k in fc["keys"] if k[0] == frame}
+
+
+def test_key_pose_is_kept_by_generate(open_window, installed_home):
+    """In Pose Mode, R X 30 Enter rotates the selected bone, Key Pose keys it; Generate (Keep
+    Keyed Poses on by default) makes a motion that still has that key, the same, at its frame."""
+    win = open_window("pose")
+    start = gw.dump_blend(win.blend, installed_home)
+    (bone,), frame = keyed(start)["selected_bones"], start["frame_current"]
+    assert win.state()["mode"] == "POSE"
+    box = win.open_tab()
+    win.move(*VIEW)
+    time.sleep(0.3)
+    win.key("r", "x", "3", "0", "Return")
+    time.sleep(0.5)
+    win.shot("rotated")
+    win.click(win.find("Key Pose", box, name="Key Pose button"))
+    win.find("keyed a pose", win.STATUS_BAR, timeout=20, name="pose keyed")
+    win.save()
+    posed = gw.dump_blend(win.blend, installed_home)
+    pose_keys = rotation_keys(keyed(posed), bone, frame)
+    assert pose_keys, keyed(posed)["fcurves"]
+    # R X 30: a 30° turn, so the quaternion's w is cos(15°) ≈ 0.966, not the rest pose's 1.
+    w = [v for (path, i), (v, _) in pose_keys.items() if path.endswith("quaternion") and i == 0]
+    assert w and abs(w[0] - 0.9659) < 0.01, pose_keys
+    assert all(t == "KEYFRAME" for _, t in pose_keys.values()), pose_keys
+    before = win.state()["actions"]
+    click_generate(win, box)
+    st = run_to_end(win, before)
+    win.shot("generated")
+    win.save()
+    after = keyed(gw.dump_blend(win.blend, installed_home))
+    assert after["action"] in generated_actions(st, before), (after["action"], st["actions"])
+    assert rotation_keys(after, bone, frame) == pose_keys
+    assert "Traceback" not in win.console, win.console[-3000:]
+
