@@ -17,6 +17,7 @@ KIND, OUT = ARGS[0], ARGS[1]
 AUDIO = ARGS[2] if len(ARGS) > 2 else ""
 GENEA = "/gui/data/genea2020_gesturer.fbx"
 POSE_BONE, POSE_FRAME = "RightArm", 20  # kind "pose": this bone selected in Pose Mode at this frame
+PREVIEW_RANGE = (30, 50)  # kind "preview": the scene's preview range
 ROBOT = "/gui/data/RobotExpressive.glb"
 
 
@@ -80,7 +81,7 @@ def show_sidebars(editor_type='VIEW_3D'):
 
 scene = bpy.context.scene
 clear()
-if KIND in ("genea", "long", "muted", "two_strips", "sequencer", "library", "pose"):
+if KIND in ("genea", "long", "muted", "two_strips", "sequencer", "library", "pose", "preview"):
     import_rig(GENEA)
     add_sound(scene, AUDIO, active=KIND != "two_strips")
     if KIND == "muted":
@@ -88,6 +89,9 @@ if KIND in ("genea", "long", "muted", "two_strips", "sequencer", "library", "pos
     if KIND == "two_strips":
         add_sound(scene, AUDIO, name="speech 2", channel=2, active=False)
         scene.sequence_editor.active_strip = None
+    if KIND == "preview":  # Regenerate Range's default: the preview range
+        scene.use_preview_range = True
+        scene.frame_preview_start, scene.frame_preview_end = PREVIEW_RANGE
 elif KIND == "robot":
     import_rig(ROBOT)
     add_sound(scene, AUDIO)

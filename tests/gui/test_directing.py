@@ -1,5 +1,5 @@
 """Directing a generated motion in the real window: a pose keyed in Pose Mode and kept by
-Generate."""
+Generate, a range regenerated over the preview range."""
 
 import time
 
@@ -50,3 +50,39 @@ def test_key_pose_is_kept_by_generate(open_window, installed_home):
     assert rotation_keys(after, bone, frame) == pose_keys
     assert "Traceback" not in win.console, win.console[-3000:]
 
+
+def test_regenerate_range_keeps_every_key_outside_the_preview_range(open_window, installed_home):
+    """Generate, then Regenerate Range (the scene's preview range, set in the file): keys inside
+    it change, every key outside it is exactly as before."""
+    win = open_window("preview")
+    box = win.open_tab()
+    before = win.state()["actions"]
+    click_generate(win, box)
+    run_to_end(win, before)
+    win.save()
+    first_dump = gw.dump_blend(win.blend, installed_home)
+    first = keyed(first_dump)
+    win.move(box[0] + 150, box[1] + 200)
+    time.sleep(1.0)
+    win.click(win.find("Regenerate Range", box, name="Regenerate button"))
+    win.find("regenerated", win.STATUS_BAR, timeout=120, name="regenerated")
+    win.wait_idle(60)
+    win.save()
+    second = keyed(gw.dump_blend(win.blend, installed_home))
+    a, b = first_dump["preview_range"]
+
+    def split(arm):
+        out, inside = {}, {}
+        for fc in arm["fcurves"]:
+            key = (fc["path"], fc["index"])
+            out[key] = [k for k in fc["keys"] if k[0] < a or k[0] > b]
+            inside[key] = [k for k in fc["keys"] if a <= k[0] <= b]
+        return out, inside
+
+    out1, in1 = split(first)
+    out2, in2 = split(second)
+    frames = {k[0] for keys in out1.values() for k in keys}
+    assert min(frames) < a and max(frames) > b, (a, b, sorted(frames))  # keys on both sides
+    assert out2 == out1  # exact: the keys outside are not rewritten
+    assert in2 != in1, "Regenerate Range changed nothing inside the range"
+    assert "Traceback" not in win.console, win.console[-3000:]
