@@ -92,6 +92,14 @@ if KIND in ("genea", "long", "muted", "two_strips", "sequencer", "library", "pos
     if KIND == "preview":  # Regenerate Range's default: the preview range
         scene.use_preview_range = True
         scene.frame_preview_start, scene.frame_preview_end = PREVIEW_RANGE
+elif KIND == "dialogue":  # two characters, each with a strip of its name (Scene > Fill pairs them)
+    for name, x in (("Alice", -1.0), ("Bob", 1.0)):
+        known = set(bpy.data.objects)
+        bpy.ops.import_scene.fbx(filepath=GENEA)
+        arm = next(o for o in bpy.data.objects if o not in known and o.type == 'ARMATURE')
+        arm.name, arm.location.x = name, x
+        add_sound(scene, AUDIO, name=name, channel=1 if name == "Alice" else 2)
+    bpy.context.view_layer.objects.active = arm
 elif KIND == "robot":
     import_rig(ROBOT)
     add_sound(scene, AUDIO)

@@ -86,3 +86,34 @@ def test_regenerate_range_keeps_every_key_outside_the_preview_range(open_window,
     assert out2 == out1  # exact: the keys outside are not rewritten
     assert in2 != in1, "Regenerate Range changed nothing inside the range"
     assert "Traceback" not in win.console, win.console[-3000:]
+
+
+def test_scene_generate_all_keys_both_characters(open_window, installed_home):
+    """Scene sub-panel on two characters (Alice, Bob, each with a strip of the same name): Fill
+    pairs them (the status bar says so), Generate All gives each armature a new action with keys."""
+    win = open_window("dialogue")
+    start = gw.dump_blend(win.blend, installed_home)
+    assert sorted(start["armatures"]) == ["Alice", "Bob"]
+    box = win.open_tab()
+    before = win.state()["actions"]
+    header = win.find("Scene", box, where=lambda w: w.left < box[0] + 70, name="Scene header")
+    win.click(header)
+    win.click(win.find("Fill", box, name="Scene open", where=lambda w: w.top > header.top))
+    win.find("2 pairs", win.STATUS_BAR, timeout=20, name="filled")
+    win.scroll((box[0] + 150, box[1] + box[3] // 2), 15)  # Generate All is below the rows' options
+    win.click(win.find("Generate All", box, name="Generate All"))
+
+    def done():
+        st = win.state()
+        return st if len(generated_actions(st, before)) == 2 and not win.running(st) else None
+    st = win._wait(done, 240, "Generate All to finish", interval=0.5)
+    win.shot("generated")
+    win.save()
+    dump = gw.dump_blend(win.blend, installed_home)
+    made = generated_actions(st, before)
+    actions = {name: arm["action"] for name, arm in dump["armatures"].items()}
+    assert sorted(actions.values()) == made, (actions, made)
+    for name, arm in dump["armatures"].items():
+        rotation_curves = [fc for fc in arm["fcurves"] if "rotation" in fc["path"] and fc["keys"]]
+        assert len(rotation_curves) >= 3 * 10, (name, len(rotation_curves))
+    assert "Traceback" not in win.console, win.console[-3000:]

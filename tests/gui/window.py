@@ -325,6 +325,13 @@ class Window:
         self.xdo("mouseup", "1")
         time.sleep(0.3)
 
+    def scroll(self, at: tuple[int, int], clicks: int) -> None:
+        """Turn the mouse wheel over ``at``: ``clicks`` notches down (negative: up)."""
+        self.move(*at)
+        time.sleep(0.15)
+        self.xdo("click", "--repeat", str(abs(clicks)), "--delay", "50", "5" if clicks > 0 else "4")
+        time.sleep(0.3)
+
     def place_window(self, title: str, x: int, y: int, timeout: float = 20) -> None:
         """Move the newest Blender window (titled ``title``) to (x, y) of the screen, as a
         window manager would place it: without one, Blender may open it partly off-screen."""
