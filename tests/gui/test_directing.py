@@ -3,6 +3,8 @@ Generate, a range regenerated over the preview range."""
 
 import time
 
+import pytest
+
 from tests.gui import window as gw
 from tests.gui.test_generate import click_generate, generated_actions, keyed, run_to_end
 
@@ -116,4 +118,38 @@ def test_scene_generate_all_keys_both_characters(open_window, installed_home):
     for name, arm in dump["armatures"].items():
         rotation_curves = [fc for fc in arm["fcurves"] if "rotation" in fc["path"] and fc["keys"]]
         assert len(rotation_curves) >= 3 * 10, (name, len(rotation_curves))
+    assert "Traceback" not in win.console, win.console[-3000:]
+
+
+@pytest.mark.parametrize("simplify", [True, False])
+def test_simplify_on_and_off(simplify, open_window, installed_home):
+    """Keys > Simplify (on by default): on, fewer keys than one per frame on every rotation
+    curve; clicked off, a LINEAR key on every frame of the motion."""
+    win = open_window("genea")
+    box = win.open_tab()
+    before = win.state()["actions"]
+    header = win.find("Keys", box, where=lambda w: w.left < box[0] + 70, name="Keys header")
+    win.click(header)
+    tolerance = win.find("Tolerance", box, name="Keys open", where=lambda w: w.top > header.top)
+    if not simplify:
+        # The Simplify checkbox, one row above Tolerance, at the start of the value column
+        # (its label is read "Simplity" at this size, so the row below is the landmark).
+        win.click((tolerance.left + tolerance.width + 20, tolerance.center[1] - 22))
+        time.sleep(0.5)
+        win.shot("simplify off")
+    click_generate(win, box)
+    st = run_to_end(win, before)
+    win.save()
+    arm = keyed(gw.dump_blend(win.blend, installed_home))
+    assert arm["action"] in generated_actions(st, before)
+    curves = [fc for fc in arm["fcurves"] if "rotation" in fc["path"]]
+    assert len(curves) >= 3 * 10, len(curves)
+    frames = sorted({k[0] for fc in curves for k in fc["keys"]})
+    span = frames[-1] - frames[0] + 1
+    for fc in curves:
+        if simplify:
+            assert len(fc["keys"]) < span, (fc["path"], len(fc["keys"]), span)
+        else:
+            assert [k[0] for k in fc["keys"]] == frames and len(frames) == span, (fc["path"], len(fc["keys"]))
+            assert {k[2] for k in fc["keys"]} == {"LINEAR"}, fc["path"]
     assert "Traceback" not in win.console, win.console[-3000:]
