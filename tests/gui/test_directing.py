@@ -1,5 +1,6 @@
 """Directing a generated motion in the real window: a pose keyed in Pose Mode and kept by
-Generate, a range regenerated over the preview range."""
+Generate, a range regenerated over the preview range, the Scene sub-panel's Generate All on
+two characters, Simplify on and off."""
 
 import time
 
