@@ -154,3 +154,38 @@ def test_simplify_on_and_off(simplify, open_window, installed_home):
             assert [k[0] for k in fc["keys"]] == frames and len(frames) == span, (fc["path"], len(fc["keys"]))
             assert {k[2] for k in fc["keys"]} == {"LINEAR"}, fc["path"]
     assert "Traceback" not in win.console, win.console[-3000:]
+
+
+def test_motion_library_from_the_rigs_actions(open_window, installed_home):
+    """Generate, then Motion Library > From Actions…: the dialog lists the rig's action, OK
+    builds the library in the user folder (a .npz numpy reads without pickles) and the
+    sub-panel lists it by name."""
+    import numpy as np
+
+    win = open_window("genea")
+    box = win.open_tab()
+    before = win.state()["actions"]
+    click_generate(win, box)
+    st = run_to_end(win, before)
+    (action,) = generated_actions(st, before)
+    win.move(box[0] + 150, box[1] + 200)  # over the panel: it redraws without the run's line
+    time.sleep(1.0)
+    header = win.find("Motion Library", box, where=lambda w: w.left < box[0] + 70, name="Library header")
+    win.click(header)
+    win.click(win.find("From Actions", box, name="Library open", where=lambda w: w.top > header.top))
+    title = win.find("Library from Actions", name="dialog")
+    win.find(action, name="dialog actions", where=lambda w: w.top > title.top)  # the rig's action, listed
+    win.find("Cancel", name="dialog buttons", where=lambda w: w.top > title.top)
+    win.move(title.center[0], title.center[1] + 40)  # over the dialog: Enter confirms it (its OK)
+    win.key("Return")
+    home = win.work / "home"
+
+    def built():
+        found = list(home.rglob("My motion.npz"))
+        return found if found and not win.running(win.state()) else None
+    (library,) = win._wait(built, 180, "the library to be written", interval=0.5)
+    with np.load(library, allow_pickle=False) as data:
+        assert data.files and all(data[k].size for k in data.files), data.files
+    win.move(box[0] + 150, box[1] + 300)
+    win.find("My motion", box, name="listed")
+    assert "Traceback" not in win.console, win.console[-3000:]
