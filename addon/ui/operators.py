@@ -138,7 +138,7 @@ class ModalJobOperator(ModalTimer):
         # Only a generation marks the run as going (a library build does not), and only its own.
         if readiness.RUNNING["job"] is self._job:
             readiness.RUNNING["job"] = None
-        super()._stop(context)
+        ModalTimer._stop(self, context)
 
     def cancel(self, context):
         """Blender ends the run itself (a file is opened, the window closes, Blender quits):

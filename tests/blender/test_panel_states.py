@@ -76,9 +76,17 @@ def test_a_second_generate_while_one_runs_is_refused(ui, genea2020_rig):
     # The modal run frees the slot however it ends: Esc, an error, the end, or Blender
     # ending it (cancel: a file opened, the window closed, Blender quitting).
     fake = type("Run", (ui.operators.ModalJobOperator,), {})()
-    ui.readiness.RUNNING["job"] = object()
+    fake._job = ui.readiness.RUNNING["job"] = object()
     fake.cancel(bpy.context)
     assert ui.readiness.RUNNING["job"] is None
+    # Only the run that marked the slot frees it (a library build's end leaves a Generate marked).
+    other = object()
+    ui.readiness.RUNNING["job"] = other
+    try:
+        fake.cancel(bpy.context)
+        assert ui.readiness.RUNNING["job"] is other
+    finally:
+        ui.readiness.RUNNING["job"] = None
 
 
 def _with_strip_if_possible():
