@@ -37,7 +37,7 @@ def best(fn, n=REPEATS) -> float:
 
 
 def main() -> int:
-    from bench_poses import load_extension
+    from bench_poses import import_rig, load_extension
 
     addon, _core = load_extension()
     gen = addon.generate
@@ -46,12 +46,8 @@ def main() -> int:
     from ddcccae_gestures.ddcccae_core.matching.library import vocabulary
     from ddcccae_gestures.ddcccae_core.model import runtime
 
-    bpy.ops.wm.read_homefile(use_empty=True)
-    bpy.ops.import_scene.fbx(filepath=str(RIG))
-    rig = next(o for o in bpy.data.objects if o.type == 'ARMATURE')
-    bpy.context.view_layer.objects.active = rig
+    rig = import_rig(RIG)  # an empty scene, the rig active, the scene at bench_poses.FPS (30)
     scene = bpy.context.scene
-    scene.render.fps, scene.render.fps_base = FPS, 1.0
 
     def take(with_cues):
         opts = gen.GenerateOptions(seed=1, cues=CUES if with_cues else ())

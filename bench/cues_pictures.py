@@ -34,20 +34,17 @@ GESTURES = ("wave-right", "wave-left", "wave-both", "raise-right", "raise-left",
 
 def main() -> int:
     from animators_pictures import load_extension, render_sheet, stack
+    from bench_poses import import_rig
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default=str(ROOT / "docs"))
     ap.add_argument("--only", nargs="*", default=None)
-    out = Path(ap.parse_args(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]).out)
-    only = ap.parse_args(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]).only
+    args = ap.parse_args(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:])
+    out, only = Path(args.out), args.only
     addon, core = load_extension()
     gen = addon.generate
-    bpy.ops.wm.read_homefile(use_empty=True)
-    bpy.ops.import_scene.fbx(filepath=str(RIG))
-    rig = next(o for o in bpy.data.objects if o.type == 'ARMATURE')
-    bpy.context.view_layer.objects.active = rig
+    rig = import_rig(RIG)  # an empty scene, the rig active, the scene at bench_poses.FPS (30)
     scene = bpy.context.scene
-    scene.render.fps, scene.render.fps_base = FPS, 1.0
     written = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
