@@ -437,6 +437,46 @@ class Standardiser:
         floor = max(STD_FLOOR_REL * float(std.max()), STD_FLOOR_ABS)
         return cls(mean=mean, std=np.maximum(std, floor))
 
+    @classmethod
+    def fit_parts(cls, parts) -> "Standardiser":
+        """:meth:`fit` of the parts' concatenation, one part at a time: for a corpus too large
+        to concatenate (float64 copies of one part at a time, never of all).
+
+        parts: an iterable of ``(N_i, D)`` (or ``(..., D)``) arrays of one D; empty parts are
+        skipped. Each part's count, mean and sum of squared deviations (M2) in float64, merged
+        with Chan, Golub & LeVeque's pairwise update (``δ = μ_b − μ_a``, ``μ = μ_a + δ·n_b/n``,
+        ``M2 = M2_a + M2_b + δ²·n_a·n_b/n``); population std and floors as :meth:`fit`, and the
+        same FeatureError for a NaN or infinite row (numbered in the concatenation).
+        """
+        n, mean, m2, dim = 0, None, None, None
+        for part in parts:
+            a = np.asarray(part)
+            if a.ndim < 2 or a.shape[-1] == 0 or (dim is not None and a.shape[-1] != dim):
+                raise FeatureError(f"Standardiser.fit_parts: expected parts of shape (N, {dim or 'D'}), got {a.shape}")
+            dim = a.shape[-1]
+            a = a.reshape(-1, dim)
+            if not len(a):
+                continue
+            a = a.astype(np.float64)
+            if not np.isfinite(a).all():
+                row = n + int(np.argmin(np.isfinite(a).all(axis=1)))
+                raise FeatureError(f"Standardiser.fit: row {row} has NaN or infinite values")
+            k, mu = len(a), a.mean(axis=0)
+            q = ((a - mu) ** 2).sum(axis=0)
+            if mean is None:
+                n, mean, m2 = k, mu, q
+                continue
+            total = n + k
+            delta = mu - mean
+            mean = mean + delta * (k / total)
+            m2 = m2 + q + delta * delta * (n * k / total)
+            n = total
+        if mean is None:
+            raise FeatureError("Standardiser.fit_parts: expected data of shape (N, D), got no rows")
+        std = np.sqrt(m2 / n)
+        floor = max(STD_FLOOR_REL * float(std.max()), STD_FLOOR_ABS)
+        return cls(mean=mean, std=np.maximum(std, floor))
+
     def _check(self, x, what: str) -> np.ndarray:
         a = np.asarray(x)
         if a.ndim < 1 or a.shape[-1] != self.dim:

@@ -213,6 +213,49 @@ def test_standardiser_floors_constant_dimensions(beat_mfcc):
     assert (constant.std == np.float32(features.STD_FLOOR_ABS)).all()
 
 
+def _gamma64(n: int) -> float:
+    u = 2.0 ** -53  # unit roundoff of float64
+    return n * u / (1 - n * u)
+
+
+def test_standardiser_fit_parts_is_fit_of_the_concatenation(beat_mfcc):
+    x = (beat_mfcc + 40.0).astype(np.float32)  # an offset: the merge's mean correction matters
+    x[:, 7] = 2.5  # a constant dimension: floored alike
+    cuts = [0, 1, 250, 251, 900, len(x)]
+    parts = [x[:0]] + [x[a:b] for a, b in zip(cuts, cuts[1:])]
+    whole, streamed = features.Standardiser.fit(x), features.Standardiser.fit_parts(iter(parts))
+    # Tolerance. Both accumulate in float64 (u = 2^-53), in different orders: fit sums all N
+    # rows at once, fit_parts P part sums merged by Chan's update (at most 4 roundings per merge
+    # on the chain of each value). A float64 sum of non-negative terms after n roundings each is
+    # within γ_n of exact in any order (tests/rounding.py), so the two means differ by at most
+    # 2·γ_(N+4P)·mean|x| and the two variances (sums of squares, 3 more roundings per term: the
+    # subtraction, the square, the division by N) by 2·γ_(N+4P+3)·var; the deviations' first-
+    # order dependence on the mean's error cancels (Σ(x − μ) = 0), leaving its square e²; the
+    # square root halves a relative error and adds one rounding. Then each result is rounded to
+    # float32 (half an ulp each): one float32 ulp between them.
+    n, p = len(x), len(parts)
+    e_mean = 2 * _gamma64(n + 4 * p) * np.abs(x.astype(np.float64)).mean(axis=0)
+    std64 = x.astype(np.float64).std(axis=0)
+    e_std = _gamma64(n + 4 * p + 4) * std64 + e_mean ** 2 / np.maximum(std64, whole.std)
+    assert (np.abs(streamed.mean.astype(np.float64) - whole.mean) <= np.spacing(np.abs(whole.mean)) + e_mean).all()
+    assert (np.abs(streamed.std.astype(np.float64) - whole.std) <= np.spacing(whole.std) + e_std).all()
+    assert streamed.std[7] == whole.std[7] == np.float32(features.STD_FLOOR_REL * float(whole.std.max()))
+    print(f"\nfit_parts vs fit, {n} rows in {p} parts: max |Δmean| {np.abs(streamed.mean - whole.mean).max():.3g}, "
+          f"max |Δstd| {np.abs(streamed.std - whole.std).max():.3g}")
+    # a NaN in a later part: fit's error, the row numbered in the concatenation
+    bad = x.copy()
+    bad[300, 4] = np.nan
+    with pytest.raises(FeatureError, match="row 300 has NaN") as streamed_err:
+        features.Standardiser.fit_parts([bad[:251], bad[251:]])
+    with pytest.raises(FeatureError) as whole_err:
+        features.Standardiser.fit(bad)
+    assert str(streamed_err.value) == str(whole_err.value)
+    with pytest.raises(FeatureError, match="got no rows"):
+        features.Standardiser.fit_parts([x[:0]])
+    with pytest.raises(FeatureError, match=r"shape \(N, 39\)"):
+        features.Standardiser.fit_parts([x, x[:, :5]])
+
+
 def test_standardiser_is_frozen(beat_mfcc):
     st = features.Standardiser.fit(beat_mfcc)
     with pytest.raises(dataclasses.FrozenInstanceError):
