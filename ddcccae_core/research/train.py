@@ -36,10 +36,12 @@ With ``select_best`` each stage ends with the weights of its epoch of lowest val
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import ctypes
 import ctypes.util
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -226,14 +228,54 @@ def whitening_projection(data: Callable[[torch.Tensor], torch.Tensor], n: int, d
     return mean.float(), proj.float()
 
 
-def project_all(data: Callable[[torch.Tensor], torch.Tensor], n: int, mean: torch.Tensor,
-                proj: torch.Tensor, chunk: int = 8192) -> torch.Tensor:
-    """``(n, m)`` float32: every window minus ``mean`` times ``proj``, computed in chunks."""
-    out = torch.empty(n, proj.shape[1])
-    for a in range(0, n, chunk):
-        rows = torch.arange(a, min(n, a + chunk))
-        out[a: a + len(rows)] = (data(rows) - mean) @ proj
+def chunks(n: int, size: int) -> list[tuple[int, int]]:
+    """Row ranges ``[a, b)`` of ``size`` rows (the last shorter) covering ``range(n)``."""
+    return [(a, min(n, a + size)) for a in range(0, n, size)]
+
+
+#: Rows per chunk of the per-window arrays derived at a stage's start (the CCA targets, the
+#: stage-2 codes): each chunk is computed by one call, in one process or on one rank alike.
+TARGET_CHUNK, CODE_CHUNK = 8192, 4096
+
+
+# --------------------------------------------------------------------------------------
+# files under the cache folder
+
+
+def new_npy(path: Path, shape: tuple[int, int]) -> np.memmap:
+    """A new float32 ``.npy`` of ``shape``, its space reserved on disk (posix_fallocate), mapped
+    for writing. Reserving first turns a full disk into an OSError here: a write through the
+    map into a sparse file on a full disk would be a SIGBUS, no error line."""
+    out = np.lib.format.open_memmap(path, mode="w+", dtype=np.float32, shape=shape)
+    if hasattr(os, "posix_fallocate") and path.stat().st_size:
+        fd = os.open(path, os.O_RDWR)
+        try:
+            os.posix_fallocate(fd, 0, path.stat().st_size)
+        finally:
+            os.close(fd)
     return out
+
+
+def map_npy(path: Path) -> torch.Tensor:
+    """A float32 ``.npy`` memory-mapped read-only (``allow_pickle=False``), as a tensor: the
+    ranks of a node that map one file share its pages in the page cache."""
+    import warnings
+
+    a = np.load(path, mmap_mode="r", allow_pickle=False)
+    with warnings.catch_warnings():  # torch warns that the array is not writable: it is never written
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.from_numpy(a)
+
+
+@contextlib.contextmanager
+def _writing_in(folder: Path):
+    """Turns an OSError while writing under ``folder`` (not writable, disk full, quota) into one
+    DatasetError line naming the folder."""
+    try:
+        yield
+    except OSError as err:
+        raise DatasetError(f"cache folder {folder}: cannot write the training arrays "
+                           f"({err.strerror or err}); free space there or use another --cache") from None
 
 
 # --------------------------------------------------------------------------------------
@@ -316,9 +358,20 @@ class Trainer:
         keep_freed_memory()
         self.speech_norm, self.motion_norm = self._fit_standardisers(train_takes)
         c = model_cfg.context
-        self.train = (make_streams(train_takes, self.speech_norm, self.motion_norm, c) if streams_dir is None
-                      else self._shared_streams(train_takes, Path(streams_dir), c))
-        self.valid = make_streams(valid_takes, self.speech_norm, self.motion_norm, c) if valid_takes else None
+        # run scratch (see _per_window): depends on the weights, so one folder per run, named by
+        # ``out``; a killed run's leftovers are removed here, when the same run starts again
+        self.scratch = None if streams_dir is None else \
+            Path(streams_dir) / f"run-{hashlib.sha256(str(self.out.resolve()).encode()).hexdigest()[:16]}"
+        if self.scratch is not None and self.world.main:
+            with _writing_in(Path(streams_dir)):
+                shutil.rmtree(self.scratch, ignore_errors=True)
+                self.scratch.mkdir(parents=True)
+        if streams_dir is None:
+            self.train = make_streams(train_takes, self.speech_norm, self.motion_norm, c)
+            self.valid = make_streams(valid_takes, self.speech_norm, self.motion_norm, c) if valid_takes else None
+        else:
+            self.train = self._shared_streams(train_takes, Path(streams_dir), c)
+            self.valid = self._shared_streams(valid_takes, Path(streams_dir), c) if valid_takes else None
         self.train_takes, self.valid_takes = train_takes, valid_takes
         torch.manual_seed(train_cfg.seed)
         self.model = GestureModel(model_cfg).to(self.world.device)
@@ -337,13 +390,13 @@ class Trainer:
         self.on_gradients: Callable[[str, torch.Tensor, torch.nn.Module], None] | None = None
 
     def _fit_standardisers(self, takes) -> tuple[features.Standardiser, features.Standardiser]:
-        """The training set's statistics, fitted by rank 0 alone (the fit copies every feature in
-        float64) and sent to the others: the same float32 values everywhere."""
+        """The training set's statistics, fitted by rank 0 alone, take by take
+        (features.Standardiser.fit_parts: a float64 copy of one take at a time), and sent to
+        the others: the same float32 values everywhere."""
         w = self.world
         if w.main:
-            norms = (features.Standardiser.fit(np.concatenate([t.speech for t in takes])),
-                     features.Standardiser.fit(np.concatenate([t.motion.reshape(t.n_frames, MOTION_DIM)
-                                                               for t in takes])))
+            norms = (features.Standardiser.fit_parts(t.speech for t in takes),
+                     features.Standardiser.fit_parts(t.motion.reshape(t.n_frames, MOTION_DIM) for t in takes))
             if not w.distributed:
                 return norms
             flat = np.concatenate([v for n in norms for v in (n.mean, n.std)])
@@ -359,8 +412,6 @@ class Trainer:
         frames take by take (never the whole corpus in memory), the others wait, every rank
         maps them copy-on-write. Named by the statistics and the takes, so another corpus or
         split gets its own files."""
-        import hashlib
-
         h = hashlib.sha256(b"ddcccae-standardised-streams 1\0")
         for n in (self.speech_norm, self.motion_norm):
             h.update(n.mean.tobytes() + n.std.tobytes())
@@ -373,29 +424,82 @@ class Trainer:
         if self.world.main and not (entry / "done").is_file():
             tmp = folder / f".tmp-{entry.name}-{os.getpid()}"
             shutil.rmtree(tmp, ignore_errors=True)
-            tmp.mkdir(parents=True)
             try:
-                for what, width, part in (("speech", takes[0].speech.shape[1], lambda t: self.speech_norm.apply(t.speech)),
-                                          ("motion", MOTION_DIM, lambda t: self.motion_norm.apply(
-                                              t.motion.reshape(t.n_frames, MOTION_DIM)))):
-                    out = np.lib.format.open_memmap(tmp / f"{what}.npy", mode="w+", dtype=np.float32,
-                                                    shape=(first, width))
-                    for (_, a, n), t in zip(names, takes):
-                        out[a:a + n] = part(t)
-                    out.flush()
-                    del out
-                (tmp / "done").write_text("")
-                try:
-                    os.rename(tmp, entry)
-                except OSError:
-                    if not (entry / "done").is_file():
-                        raise
+                with _writing_in(folder):
+                    tmp.mkdir(parents=True)
+                    for what, width, part in (("speech", takes[0].speech.shape[1],
+                                               lambda t: self.speech_norm.apply(t.speech)),
+                                              ("motion", MOTION_DIM, lambda t: self.motion_norm.apply(
+                                                  t.motion.reshape(t.n_frames, MOTION_DIM)))):
+                        out = new_npy(tmp / f"{what}.npy", (first, width))
+                        for (_, a, n), t in zip(names, takes):
+                            out[a:a + n] = part(t)
+                        out.flush()
+                        del out
+                    (tmp / "done").write_text("")
+                    try:
+                        os.rename(tmp, entry)
+                    except OSError:
+                        if not (entry / "done").is_file():
+                            raise
             finally:
                 shutil.rmtree(tmp, ignore_errors=True)
         self.world.barrier()
         speech, motion = (torch.from_numpy(np.load(entry / f"{w}.npy", mmap_mode="c", allow_pickle=False))
                           for w in ("speech", "motion"))
         return Streams(speech, motion, torch.from_numpy(take_windows(names, 2 * context + 1, context)), names)
+
+    def _per_window(self, name: str, units: list[tuple[int, int]], width: int,
+                    compute: Callable[[int, int], torch.Tensor | np.ndarray]) -> torch.Tensor:
+        """``(n, width)`` float32 rows derived at a stage's start (CCA targets, codes, predictions):
+        rows ``[a, b)`` of each unit are ``compute(a, b)``; the units cover ``range(n)`` in order.
+
+        Without a cache folder: computed here, in memory. With one (``self.scratch``): rank 0
+        creates ``.tmp-<name>.npy`` (space reserved), each rank computes only the units whose
+        middle row falls in its ``1/N`` of the rows and writes them into it, rank 0 renames it
+        ``<name>.npy`` once all have, and every rank maps it read-only. The units are the ones
+        one process computes, so every row is the one-process row."""
+        n = units[-1][1] if units else 0
+        if self.scratch is None or not n:
+            out = torch.empty(n, width)
+            for a, b in units:
+                out[a:b] = torch.as_tensor(compute(a, b))
+            return out
+        w, tmp, final = self.world, self.scratch / f".tmp-{name}.npy", self.scratch / f"{name}.npy"
+        mine = [(a, b) for a, b in units if min(w.size - 1, (a + b) // 2 * w.size // n) == w.rank]
+        with _writing_in(self.scratch):
+            try:
+                if w.main:
+                    new_npy(tmp, (n, width))  # the header, and the space reserved for every rank's rows
+                w.barrier()
+                if mine:
+                    out = np.load(tmp, mmap_mode="r+", allow_pickle=False)
+                    for a, b in mine:
+                        out[a:b] = np.asarray(compute(a, b), dtype=np.float32)
+                    out.flush()  # msync: on disk before the others map it
+                    del out
+                w.barrier()
+                if w.main:
+                    os.replace(tmp, final)  # the name of a whole array: every rank has written its part
+            except BaseException:
+                if w.main:
+                    tmp.unlink(missing_ok=True)
+                raise
+        w.barrier()
+        return map_npy(final)
+
+    def _clear_scratch(self, *, remove: bool = False) -> None:
+        """After a stage (the ranks past its last use of the scratch arrays): rank 0 deletes them;
+        ``remove``: the run's scratch folder too (the run has ended)."""
+        if self.scratch is None:
+            return
+        self.world.barrier()
+        if self.world.main:
+            if remove:
+                shutil.rmtree(self.scratch, ignore_errors=True)
+            else:
+                for f in self.scratch.glob("*.npy"):
+                    f.unlink(missing_ok=True)
 
     # -- checkpoints ---------------------------------------------------------------
     def checkpoint(self) -> dict[str, Any]:
@@ -496,11 +600,13 @@ class Trainer:
             stage = STAGES[self.stage_index]
             if self._applies(stage):
                 self._run_stage(stage)
+                self._clear_scratch()
             self.stage_index += 1
             self.epoch = 0
             self.optimiser = None
             self.best = {}
             self.save()
+        self._clear_scratch(remove=True)
         if self.world.main:
             self._write_log()
         self.world.barrier()  # no rank leaves before rank 0 has written
@@ -590,23 +696,38 @@ class Trainer:
             plot_losses(self.history[stage], stage, self.model_cfg.system, self.out / f"loss_{stage}.png")
 
     # stage 1 ------------------------------------------------------------------------
-    def _setup_dcccae(self):
-        m, c, cfg = self.model, self.model_cfg, self.cfg
+    def _targets(self) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """Stage 1's CCA partners of every training and validation window: ``{"speech": (n, m),
+        "motion": (n, m')}`` (motion for d-dcccae), the other modality's window whitened on its
+        leading components (fitted on the training windows)."""
+        c, cfg = self.model_cfg, self.cfg
         tr, va = self.train, self.valid
         n = len(tr.windows)
-        # CCA partners: the other modality's window, whitened on its leading components.
+
+        def project(name, streams, data, mean, proj):
+            """``(n, m)``: every window of ``streams`` minus ``mean`` times ``proj``."""
+            return self._per_window(name, chunks(len(streams.windows), TARGET_CHUNK), proj.shape[1],
+                                    lambda a, b: (data(torch.arange(a, b)) - mean) @ proj)
+
         sy_mean, sy_proj = whitening_projection(tr.motion_windows, n, c.speech_ae.cca_target_dim, cfg.seed,
                                                 cfg.max_pca_rows)
-        targets = {"speech": project_all(tr.motion_windows, n, sy_mean, sy_proj)}
-        valid_targets = {"speech": project_all(va.motion_windows, len(va.windows), sy_mean, sy_proj)} if va else {}
-        parts = [m.speech_ae]
+        targets = {"speech": project("targets-speech", tr, tr.motion_windows, sy_mean, sy_proj)}
+        valid_targets = {"speech": project("targets-speech-valid", va, va.motion_windows, sy_mean, sy_proj)} \
+            if va else {}
         if c.system == "d-dcccae":
             sx_mean, sx_proj = whitening_projection(tr.speech_windows, n, c.motion_ae.cca_target_dim,
                                                     cfg.seed + 1, cfg.max_pca_rows)
-            targets["motion"] = project_all(tr.speech_windows, n, sx_mean, sx_proj)
+            targets["motion"] = project("targets-motion", tr, tr.speech_windows, sx_mean, sx_proj)
             if va:
-                valid_targets["motion"] = project_all(va.speech_windows, len(va.windows), sx_mean, sx_proj)
-            parts.append(m.motion_ae)
+                valid_targets["motion"] = project("targets-motion-valid", va, va.speech_windows, sx_mean, sx_proj)
+        return targets, valid_targets
+
+    def _setup_dcccae(self):
+        m, c = self.model, self.model_cfg
+        tr, va = self.train, self.valid
+        n = len(tr.windows)
+        targets, valid_targets = self._targets()
+        parts = [m.speech_ae] + ([m.motion_ae] if c.system == "d-dcccae" else [])
         world, dev = self.world, self.world.device
         both = c.system == "d-dcccae"
 
@@ -643,24 +764,25 @@ class Trainer:
 
     # stage 2 ------------------------------------------------------------------------
     @torch.no_grad()
-    def _codes(self, streams: Streams) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Frozen inputs and embedding targets of the regression for every window."""
+    def _codes(self, streams: Streams, name: str) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Frozen inputs ``(n, r_in)`` and embedding targets ``(n, embed)`` (d-dcccae; else None)
+        of the regression for every window, in chunks of CODE_CHUNK windows."""
         m, c = self.model, self.model_cfg
-        n, chunk = len(streams.windows), 4096
-        xs, gs = [], []
-        dev = self.world.device
-        for a in range(0, n, chunk):
-            rows = torch.arange(a, min(n, a + chunk))
-            xs.append(m.speech_code(streams.speech_windows(rows).to(dev)).cpu())
-            if c.system == "d-dcccae":
-                gs.append(m.motion_ae.encoder(streams.motion_windows(rows).to(dev)).cpu())
-        return torch.cat(xs), (torch.cat(gs) if gs else None)
+        units, dev = chunks(len(streams.windows), CODE_CHUNK), self.world.device
+        width = streams.windows.shape[1] * streams.speech.shape[1] if c.system == "mfcc" else c.speech_ae.embed
+        x = self._per_window(f"codes-{name}", units, width,
+                             lambda a, b: m.speech_code(streams.speech_windows(torch.arange(a, b)).to(dev)).cpu())
+        if c.system != "d-dcccae":
+            return x, None
+        return x, self._per_window(f"motion-codes-{name}", units, c.motion_ae.embed,
+                                   lambda a, b: m.motion_ae.encoder(streams.motion_windows(torch.arange(a, b))
+                                                                    .to(dev)).cpu())
 
     def _setup_regression(self):
         m, c = self.model, self.model_cfg
         tr, va = self.train, self.valid
-        code, g = self._codes(tr)
-        vcode, vg = self._codes(va) if va else (None, None)
+        code, g = self._codes(tr, "train")
+        vcode, vg = self._codes(va, "valid") if va else (None, None)
         parts = [m.regression]
         if c.system == "d-dcccae":
             parts.append(m.motion_ae.decoder)  # fine-tuned (paper §3.1)
@@ -683,20 +805,21 @@ class Trainer:
         return parts, len(tr.windows), lambda rows: loss_on(tr, code, g, rows), valid_fn
 
     # stage 3 ------------------------------------------------------------------------
-    def _predictions(self, streams: Streams) -> torch.Tensor:
-        """Stage-2 output for every take of ``streams``, overlap-added: ``(F, 135)`` standardised."""
+    def _predictions(self, streams: Streams, name: str) -> torch.Tensor:
+        """Stage-2 output for every take of ``streams``, overlap-added: ``(F, 135)`` standardised
+        (one take per call, on one rank)."""
         model = self.model if self.world.device == "cpu" else copy.deepcopy(self.model).cpu()
-        parts = [predict_sequence(model, streams.speech[first:first + n].numpy(), postfilter=False)
-                 for _, first, n in streams.takes]
-        return torch.from_numpy(np.concatenate(parts))
+        return self._per_window(f"predictions-{name}", [(first, first + n) for _, first, n in streams.takes],
+                                MOTION_DIM, lambda a, b: predict_sequence(model, streams.speech[a:b].numpy(),
+                                                                          postfilter=False))
 
     def _setup_postfilter(self):
         m, p = self.model, self.model_cfg.postfilter
         tr, va = self.train, self.valid
-        pred = self._predictions(tr)
+        pred = self._predictions(tr, "train")
         idx = torch.from_numpy(take_windows(tr.takes, p.window, 0, self.cfg.postfilter_stride))
         if va:
-            vpred = self._predictions(va)
+            vpred = self._predictions(va, "valid")
             vidx = torch.from_numpy(take_windows(va.takes, p.window, 0, p.hop))
 
         world, dev = self.world, self.world.device

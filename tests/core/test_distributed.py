@@ -112,6 +112,34 @@ def test_one_step_on_two_ranks_is_the_one_process_step(tmp_path):
 
 
 # --------------------------------------------------------------------------------------
+# the per-window arrays, sharded through the cache folder
+
+
+def test_sharded_per_window_arrays_are_the_one_process_arrays_bit_for_bit(tmp_path):
+    out = tmp_path / "arrays.npz"
+    done = subprocess.run([PYTHON, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+                           str(ROOT / "tests" / "core" / "shard_arrays.py"), str(out), str(tmp_path / "cache"),
+                           str(tmp_path / "run")], cwd=ROOT, env=_env(), capture_output=True, text=True,
+                          timeout=RUN_TIMEOUT_S)
+    assert done.returncode == 0, done.stderr[-3000:]
+    d = np.load(out, allow_pickle=False)
+    names = sorted(k[len("sharded_"):] for k in d.files if k.startswith("sharded_"))
+    # the CCA targets of both autoencoders, the regression's inputs and embedding targets, the
+    # predictions: each for the training and the validation windows
+    assert len(names) == 10, names
+    calls = d["calls_per_rank"]
+    assert (calls > 0).all() and calls.sum() == d["calls_one_process"], calls  # every chunk once, on one rank
+    for name in names:
+        sharded, memory = d[f"sharded_{name}"], d[f"memory_{name}"]
+        # the same chunk (or take) through the same float32 operations at one thread each: the
+        # same bits, whichever rank computed it
+        assert sharded.shape == memory.shape and sharded.dtype == memory.dtype == np.float32, name
+        assert np.array_equal(sharded, memory), (name, float(np.abs(sharded - memory).max()))
+    print(f"\nsharded arrays: chunks or takes per rank {calls.tolist()}, all 10 arrays equal bit for bit")
+    assert list(d["scratch_left"]) == ["False"]  # the run's scratch folder is gone
+
+
+# --------------------------------------------------------------------------------------
 # a few epochs
 
 
