@@ -131,11 +131,11 @@ def rank_worker(out: str, tiles: int = TILES, epochs: int = EPOCHS, shared: int 
                               epochs_postfilter=epochs, checkpoint_every=10_000)
     world = distributed.start()
     try:
-        with tempfile.TemporaryDirectory() as tmp:
-            streams = Path(tempfile.gettempdir()) / "ddcccae-bench-streams" if shared else None
-            trainer = train.Trainer(model_cfg, cfg, tiled, [], tmp, progress=False, log=lambda m: None, world=world,
-                                    streams_dir=streams)
-            trainer.run()
+        # one output folder for all ranks (as a real run's --out): the cache folder's run scratch is named by it
+        streams = Path(tempfile.gettempdir()) / "ddcccae-bench-streams" if shared else None
+        trainer = train.Trainer(model_cfg, cfg, tiled, [], Path(out).parent / "run", progress=False,
+                                log=lambda m: None, world=world, streams_dir=streams)
+        trainer.run()
         reduce_s = {}
         for stage, n in stage_parameters(trainer.model).items():
             flat = torch.zeros(n)  # DDP's buckets: the same bytes, summed by gloo
@@ -170,27 +170,43 @@ def two_ranks(tiles: int = TILES, epochs: int = EPOCHS, ranks: int = 2, shared: 
         return json.loads(out.read_text())
 
 
-def memory_main() -> int:
-    """Peak RSS per rank for an hour of speech (the bundled take's training parts and their
-    mirror images tiled to 1 h), 1 epoch per stage: one process, then 2 ranks."""
+def memory_main(hours: tuple[float, ...] = (0.5, 1.0)) -> int:
+    """Peak RSS and private memory per rank for ``hours`` of speech (the bundled take's training
+    parts and their mirror images tiled), 1 epoch per stage: one process, 2 ranks, 2 ranks with
+    a cache folder (the standardised streams and, since the derived arrays are sharded, the
+    stage-1 CCA targets, stage-2 codes and predictions written there and mapped by all); then
+    the slope per hour between the smallest and the largest size, per set-up and rank."""
+    import shutil
     import subprocess
 
     model_cfg, train_cfg, parts = paper_data(1)
     per = sum(t.n_frames for t in parts)
-    tiles = math.ceil(3600 * 20 / per)
     load = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
-    print(f"paper preset, {tiles} tiles x {per} frames = {tiles * per / 20 / 3600:.2f} h of training windows, "
-          f"1 epoch per stage; load: {load}")
-    import shutil
-
-    for ranks, shared in ((1, 0), (2, 0), (2, 1)):
-        shutil.rmtree(Path(tempfile.gettempdir()) / "ddcccae-bench-streams", ignore_errors=True)
-        got = two_ranks(tiles, 1, ranks, shared)
-        rows = got["rank_timing"]["postfilter"]  # the last stage: the run's peak so far
-        print(f"  {ranks} rank(s){', streams memory-mapped' if shared else ''}: peak RSS per rank "
-              + ", ".join(f"rank {r['rank']} {r['peak_rss_mb']:.0f} MB (private at the end {r['private_mb']:.0f} MB)"
-                          for r in rows)
-              + "; windows/s " + ", ".join(f"{s} {got['timing'][s]['windows_per_second']:.0f}" for s in train.STAGES))
+    print(f"paper preset, 1 epoch per stage, {per} frames per tile; load: {load}")
+    setups = (("1 process", 1, 0), ("2 ranks", 2, 0), ("2 ranks, cache folder", 2, 1))
+    got: dict[tuple[str, float], list[dict]] = {}
+    for h in hours:
+        tiles = math.ceil(3600 * 20 * h / per)
+        print(f"{tiles} tiles = {tiles * per / 20 / 3600:.2f} h of training windows:")
+        for name, ranks, shared in setups:
+            shutil.rmtree(Path(tempfile.gettempdir()) / "ddcccae-bench-streams", ignore_errors=True)
+            run = two_ranks(tiles, 1, ranks, shared)
+            rows = got[name, h] = run["rank_timing"]["postfilter"]  # the last stage: the run's peak so far
+            print(f"  {name}: peak RSS per rank "
+                  + ", ".join(f"rank {r['rank']} {r['peak_rss_mb']:.0f} MB (private at the end {r['private_mb']:.0f} MB)"
+                              for r in rows)
+                  + "; windows/s " + ", ".join(f"{s} {run['timing'][s]['windows_per_second']:.0f}"
+                                               for s in train.STAGES), flush=True)
+    lo, hi = min(hours), max(hours)
+    if hi > lo:
+        print(f"growth per hour of speech ({lo:g} h -> {hi:g} h), per rank:")
+        for name, _, _ in setups:
+            a, b = got[name, lo], got[name, hi]
+            print(f"  {name}: peak RSS " + " / ".join(f"{(y['peak_rss_mb'] - x['peak_rss_mb']) / (hi - lo):.0f}"
+                                                    for x, y in zip(a, b))
+                  + " MB/h, private " + " / ".join(f"{(y['private_mb'] - x['private_mb']) / (hi - lo):.0f}"
+                                                  for x, y in zip(a, b)) + " MB/h")
+    shutil.rmtree(Path(tempfile.gettempdir()) / "ddcccae-bench-streams", ignore_errors=True)
     return 0
 
 
@@ -334,5 +350,7 @@ if __name__ == "__main__":
         i = sys.argv.index("--rank-worker")
         sys.exit(rank_worker(sys.argv[i + 1], *map(int, sys.argv[i + 2:i + 5])))
     if "--memory" in sys.argv:
-        sys.exit(memory_main())
+        at = sys.argv.index("--memory")
+        given = sys.argv[at + 1] if len(sys.argv) > at + 1 and not sys.argv[at + 1].startswith("-") else ""
+        sys.exit(memory_main(tuple(float(h) for h in given.split(",")) if given else (0.5, 1.0)))
     sys.exit(distributed_main() if "--distributed" in sys.argv else main())

@@ -288,6 +288,26 @@ def test_a_run_stopped_on_two_ranks_resumes_on_one_and_says_so(tmp_path):
     assert len(final["history"]["dcccae"]) == 400
 
 
+def test_the_run_scratch_is_removed_at_the_end_and_a_killed_runs_leftovers_at_its_resume(tmp_path):
+    cfg = tmp_path / "long.toml"
+    cfg.write_text(TINY.read_text().replace("epochs_dcccae = 3", "epochs_dcccae = 60"))
+    out, cache = tmp_path / "run", tmp_path / "cache"
+    args = ["--config", str(cfg), "--data", str(DATA), "--out", str(out), "--quiet", "--nproc-per-node", "2",
+            "--cache", str(cache)]
+    proc = subprocess.Popen([PYTHON, "-m", "ddcccae_core", "train", *args], cwd=ROOT, env=_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    _kill_when_checkpoint(proc, out / train.CHECKPOINT)  # mid stage 1
+    left = list(cache.glob("run-*"))
+    assert len(left) == 1 and {p.name for p in left[0].iterdir()} >= {"targets-speech.npy", "targets-motion.npy"}
+    (left[0] / ".tmp-codes-train.npy").write_bytes(b"half")  # as a rank killed mid-write leaves it
+    done = _train(*args)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "resuming" in done.stdout + done.stderr
+    assert not list(cache.glob("run-*")), list(cache.rglob("run-*/*"))  # removed at the start and at the end
+    final = _load(out / train.CHECKPOINT)
+    assert final["progress"]["stage"] == "done" and len(final["history"]["dcccae"]) == 60
+
+
 # --------------------------------------------------------------------------------------
 # bad input: one clear line, nothing lost
 

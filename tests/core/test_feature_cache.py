@@ -73,3 +73,62 @@ def test_a_cache_that_cannot_be_written_is_one_error(tmp_path):
     blocker.write_text("x")
     with pytest.raises(DatasetError, match="--cache .*cannot create the folder"):
         feature_cache.load_corpus(DATA, kind="wave", cache=blocker / "cache")
+
+
+def _scratch(cache):
+    return sorted(p.name for p in cache.glob("run-*"))
+
+
+@pytest.mark.parametrize("fails", ["speech.npy", ".tmp-targets-speech.npy", ".tmp-predictions-train.npy"])
+def test_a_full_disk_under_the_cache_is_one_error_and_leaves_nothing_half_written(tmp_path, monkeypatch, fails):
+    """The standardised streams (written by rank 0 before training) or a stage's derived arrays
+    (run scratch, at stage 1's or stage 3's start) meet a full disk: one DatasetError line, no
+    partly written file under a name a later run reads, and the same command again trains the
+    model of a run that never failed."""
+    import errno
+    import os
+
+    cache = tmp_path / "cache"
+    plain = torch.load(train.train(TINY, DATA, tmp_path / "plain", progress=False, log=lambda m: None),
+                       weights_only=True)
+    reserve = os.posix_fallocate
+
+    def full(fd, offset, length):
+        if os.readlink(f"/proc/self/fd/{fd}").endswith(fails):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return reserve(fd, offset, length)
+
+    monkeypatch.setattr(os, "posix_fallocate", full)
+    out = tmp_path / "run"
+    with pytest.raises(DatasetError) as err:
+        train.train(TINY, DATA, out, progress=False, log=lambda m: None, cache=cache)
+    message = str(err.value)
+    assert "\n" not in message and f"cache folder {cache}" in message and "No space left on device" in message
+    assert "--cache" in message
+    # nothing partly written remains under a name that is read: no streams entry without its
+    # "done" mark, no temporary streams folder, no scratch array
+    assert not list(cache.glob(".tmp-*"))
+    for entry in cache.glob("streams-*"):
+        assert (entry / "done").is_file()
+    assert not [p for p in cache.glob("run-*/*")]
+    if fails.startswith(".tmp-predictions"):  # stage 3: the checkpoint after stage 2 is whole
+        assert torch.load(out / train.CHECKPOINT, weights_only=True)["progress"]["stage"] == "postfilter"
+    monkeypatch.setattr(os, "posix_fallocate", reserve)
+    again = torch.load(train.train(TINY, DATA, out, progress=False, log=lambda m: None, cache=cache),
+                       weights_only=True)
+    for k in plain["state"]:
+        assert torch.equal(plain["state"][k], again["state"][k]), k
+    assert _scratch(cache) == []  # the run's scratch is removed when it ends
+
+
+def test_a_cache_folder_that_cannot_hold_the_training_arrays_is_one_error(tmp_path):
+    from ddcccae_core.research import dataset
+
+    model_cfg, train_cfg = train.load_config(TINY)
+    parts, valid = dataset.split_validation(dataset.load_corpus(DATA, kind="wave"), train_cfg.validation_seconds)
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(DatasetError, match=f"cache folder {blocker}/cache: cannot write the training arrays "
+                                           r"\(Not a directory\)"):
+        train.Trainer(model_cfg, train_cfg, parts, valid, tmp_path / "o", progress=False, log=lambda m: None,
+                      streams_dir=blocker / "cache")
