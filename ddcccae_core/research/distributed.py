@@ -28,7 +28,9 @@ How a step is shared (docs/model.md, "Training on a cluster"):
 
 Failure handling: the process group has a timeout (``timeout_s``), so a rank that died
 leaves the others with an error within that time instead of a hang; :func:`failed` turns
-torch's error into one :class:`DistributedError` line. Only rank 0 writes files.
+torch's error into one :class:`DistributedError` line. Only rank 0 writes the run's outputs
+(checkpoints, logs, plots); with a cache folder every rank also writes its rows of the
+per-window arrays into the run's scratch files there (train.Trainer._per_window).
 """
 
 from __future__ import annotations
@@ -46,8 +48,9 @@ from ..common.errors import GestureError
 #: Seconds a collective waits for the other ranks before the process group gives up: a rank
 #: that died (or a node that vanished) stops the others within this time, never a hang. It
 #: must exceed the longest stretch one rank works alone: rank 0 writing a checkpoint and the
-#: loss curves (seconds), the stage-2/3 set-up that every rank does over the whole corpus
-#: (minutes on 60 h); 600 s, torch's own default for gloo's collectives is 30 minutes.
+#: loss curves (seconds), a stage's set-up (its share of the windows with a cache folder,
+#: every window without: minutes on 60 h); 600 s, torch's own default for gloo's collectives
+#: is 30 minutes.
 DEFAULT_TIMEOUT_S = 600.0
 #: Set by :func:`launch` for its ranks (so that the launcher, not rank 0, reports the result).
 _LAUNCHER_ENV = "DDCCCAE_TRAIN_LAUNCHER"

@@ -25,7 +25,10 @@ is drawn from ``(seed, s, e)``, so a resumed run equals an uninterrupted one.
 
 Several processes (torchrun, SLURM): :mod:`ddcccae_core.research.distributed`. Every rank
 draws the same global batches and trains on its share of each; the CCA term is computed on
-the global batch; only rank 0 writes. The same global batch and seed give the one-process
+the global batch; only rank 0 writes. With a cache folder (``train --cache``) the streams are
+files mapped by every rank and the arrays each stage derives over every window (CCA
+targets, codes, predictions) are computed by each rank for its part of the windows into one
+file of a run scratch folder (``CACHE/run-<hash of out>/``, removed when the run ends). The same global batch and seed give the one-process
 model within rounding (docs/model.md, "Training on a cluster").
 
 Outputs in ``out``: ``checkpoint.pt`` (plain dict of tensors and plain types; written every
@@ -340,9 +343,11 @@ class Trainer:
                  valid_takes: list[dataset.Take], out: str | Path, *, data_info: dict | None = None,
                  card: dict | None = None, progress: bool = True, log: Callable[[str], None] = print,
                  world: distributed.World | None = None, streams_dir: str | Path | None = None):
-        """streams_dir: a folder (the feature cache's) where the standardised training streams are
-        written once, by rank 0, and memory-mapped by every rank: the ranks of a node share one
-        copy in the page cache instead of each holding the whole corpus."""
+        """streams_dir: a folder (the feature cache's) where the standardised training and
+        validation streams are written once, by rank 0, and memory-mapped by every rank (the
+        ranks of a node share one copy in the page cache instead of each holding the whole
+        corpus), and where the per-window arrays each stage derives from the weights are
+        computed sharded over the ranks, in a scratch folder of this run (:meth:`_per_window`)."""
         if not train_takes:
             raise DatasetError("no training takes")
         kinds = {t.kind for t in train_takes + valid_takes}
