@@ -103,10 +103,14 @@ def cca_step(h: torch.Tensor, target: torch.Tensor, repeats: int = 3) -> float:
     return best
 
 
-def paper_data(tiles: int = TILES):
+def paper_data(tiles: int = TILES, with_valid: bool = False):
+    """(model config, train config, the BEAT training parts and their mirror images ``tiles``
+    times[, its 25 s validation part ``tiles`` times])."""
     model_cfg, train_cfg = train.load_config(ROOT / "presets" / "train" / "paper.toml")
     takes = dataset.load_corpus(ROOT / "tests" / "fixtures" / "beat_scott", kind=model_cfg.speech_kind)
-    parts, _ = dataset.split_validation(takes, train_cfg.validation_seconds, mirror=True)
+    parts, valid = dataset.split_validation(takes, train_cfg.validation_seconds, mirror=True)
+    if with_valid:
+        return model_cfg, train_cfg, parts * tiles, valid * tiles
     return model_cfg, train_cfg, parts * tiles
 
 
@@ -118,7 +122,7 @@ def stage_parameters(model) -> dict[str, int]:
             "postfilter": count(model.postfilter)}
 
 
-def rank_worker(out: str, tiles: int = TILES, epochs: int = EPOCHS, shared: int = 0) -> int:
+def rank_worker(out: str, tiles: int = TILES, epochs: int = EPOCHS, shared: int = 0, valid: int = 0) -> int:
     """One rank of the 2-rank measurement (started by torchrun; alone without it): train
     ``epochs`` per stage on the data tiled ``tiles`` times, then time the all-reduce of each
     stage's gradient alone; rank 0 writes a JSON of the timing."""
@@ -126,14 +130,14 @@ def rank_worker(out: str, tiles: int = TILES, epochs: int = EPOCHS, shared: int 
 
     from ddcccae_core.research import distributed
 
-    model_cfg, train_cfg, tiled = paper_data(tiles)
+    model_cfg, train_cfg, tiled, held_out = paper_data(tiles, with_valid=True)
     cfg = dataclasses.replace(train_cfg, threads=1, epochs_dcccae=epochs, epochs_regression=epochs,
                               epochs_postfilter=epochs, checkpoint_every=10_000)
     world = distributed.start()
     try:
         # one output folder for all ranks (as a real run's --out): the cache folder's run scratch is named by it
         streams = Path(tempfile.gettempdir()) / "ddcccae-bench-streams" if shared else None
-        trainer = train.Trainer(model_cfg, cfg, tiled, [], Path(out).parent / "run", progress=False,
+        trainer = train.Trainer(model_cfg, cfg, tiled, held_out if valid else [], Path(out).parent / "run", progress=False,
                                 log=lambda m: None, world=world, streams_dir=streams)
         trainer.run()
         reduce_s = {}
@@ -155,7 +159,7 @@ def rank_worker(out: str, tiles: int = TILES, epochs: int = EPOCHS, shared: int 
     return 0
 
 
-def two_ranks(tiles: int = TILES, epochs: int = EPOCHS, ranks: int = 2, shared: int = 0) -> dict:
+def two_ranks(tiles: int = TILES, epochs: int = EPOCHS, ranks: int = 2, shared: int = 0, valid: int = 0) -> dict:
     import json
     import os
     import subprocess
@@ -163,7 +167,8 @@ def two_ranks(tiles: int = TILES, epochs: int = EPOCHS, ranks: int = 2, shared: 
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "ranks.json"
         env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
-        worker = [str(Path(__file__).resolve()), "--rank-worker", str(out), str(tiles), str(epochs), str(shared)]
+        worker = [str(Path(__file__).resolve()), "--rank-worker", str(out), str(tiles), str(epochs), str(shared),
+                  str(valid)]
         launch = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", str(ranks)] \
             if ranks > 1 else [sys.executable]
         subprocess.run([*launch, *worker], check=True, env=env, cwd=ROOT)
@@ -179,18 +184,21 @@ def memory_main(hours: tuple[float, ...] = (0.5, 1.0)) -> int:
     import shutil
     import subprocess
 
-    model_cfg, train_cfg, parts = paper_data(1)
+    model_cfg, train_cfg, parts, valid = paper_data(1, with_valid=True)
     per = sum(t.n_frames for t in parts)
     load = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
-    print(f"paper preset, 1 epoch per stage, {per} frames per tile; load: {load}")
+    print(f"paper preset, 1 epoch per stage, {per} training and {sum(t.n_frames for t in valid)} validation "
+          f"frames per tile; load: {load}")
     setups = (("1 process", 1, 0), ("2 ranks", 2, 0), ("2 ranks, cache folder", 2, 1))
     got: dict[tuple[str, float], list[dict]] = {}
+    real: dict[float, float] = {}  # hours asked -> hours of training windows tiled
     for h in hours:
         tiles = math.ceil(3600 * 20 * h / per)
-        print(f"{tiles} tiles = {tiles * per / 20 / 3600:.2f} h of training windows:")
+        real[h] = tiles * per / 20 / 3600
+        print(f"{tiles} tiles = {real[h]:.2f} h of training windows (and {tiles} validation parts):")
         for name, ranks, shared in setups:
             shutil.rmtree(Path(tempfile.gettempdir()) / "ddcccae-bench-streams", ignore_errors=True)
-            run = two_ranks(tiles, 1, ranks, shared)
+            run = two_ranks(tiles, 1, ranks, shared, valid=1)
             rows = got[name, h] = run["rank_timing"]["postfilter"]  # the last stage: the run's peak so far
             print(f"  {name}: peak RSS per rank "
                   + ", ".join(f"rank {r['rank']} {r['peak_rss_mb']:.0f} MB (private at the end {r['private_mb']:.0f} MB)"
@@ -199,12 +207,13 @@ def memory_main(hours: tuple[float, ...] = (0.5, 1.0)) -> int:
                                                for s in train.STAGES), flush=True)
     lo, hi = min(hours), max(hours)
     if hi > lo:
-        print(f"growth per hour of speech ({lo:g} h -> {hi:g} h), per rank:")
+        span = real[hi] - real[lo]
+        print(f"growth per hour of training speech ({real[lo]:.2f} h -> {real[hi]:.2f} h), per rank:")
         for name, _, _ in setups:
             a, b = got[name, lo], got[name, hi]
-            print(f"  {name}: peak RSS " + " / ".join(f"{(y['peak_rss_mb'] - x['peak_rss_mb']) / (hi - lo):.0f}"
+            print(f"  {name}: peak RSS " + " / ".join(f"{(y['peak_rss_mb'] - x['peak_rss_mb']) / span:.0f}"
                                                     for x, y in zip(a, b))
-                  + " MB/h, private " + " / ".join(f"{(y['private_mb'] - x['private_mb']) / (hi - lo):.0f}"
+                  + " MB/h, private " + " / ".join(f"{(y['private_mb'] - x['private_mb']) / span:.0f}"
                                                   for x, y in zip(a, b)) + " MB/h")
     shutil.rmtree(Path(tempfile.gettempdir()) / "ddcccae-bench-streams", ignore_errors=True)
     return 0
@@ -348,7 +357,7 @@ def _norms(takes):
 if __name__ == "__main__":
     if "--rank-worker" in sys.argv:
         i = sys.argv.index("--rank-worker")
-        sys.exit(rank_worker(sys.argv[i + 1], *map(int, sys.argv[i + 2:i + 5])))
+        sys.exit(rank_worker(sys.argv[i + 1], *map(int, sys.argv[i + 2:i + 6])))
     if "--memory" in sys.argv:
         at = sys.argv.index("--memory")
         given = sys.argv[at + 1] if len(sys.argv) > at + 1 and not sys.argv[at + 1].startswith("-") else ""

@@ -159,13 +159,13 @@ class Streams:
     """Concatenated standardised frames of several takes and the window indices into them.
 
     speech: ``(F, Dx)`` float32, motion: ``(F, 135)`` float32 (all takes end to end);
-    windows: ``(N, 7)`` int64 frame indices of each frame's t±3 window, clamped inside its
-    own take; takes: (name, first frame, n_frames) of each take.
+    windows: the frame indices ``(N, 7)`` of each frame's t±3 window, clamped inside its own
+    take (a WindowIndex); takes: (name, first frame, n_frames) of each take.
     """
 
     speech: torch.Tensor
     motion: torch.Tensor
-    windows: torch.Tensor
+    windows: WindowIndex
     takes: list[tuple[str, int, int]]
 
     def speech_windows(self, rows: torch.Tensor) -> torch.Tensor:
@@ -177,19 +177,35 @@ class Streams:
         return self.motion[self.windows[rows]].reshape(len(rows), -1)
 
 
-def take_windows(takes: list[tuple[str, int, int]], size: int, offset: int, stride: int = 1) -> np.ndarray:
-    """Frame indices ``(N, size)`` of windows inside each take, clamped to the take's frames.
+class WindowIndex:
+    """Frame indices of the windows inside each take, clamped to the take's frames, computed for
+    the rows asked for (``index[rows]`` -> ``(B, size)`` int64 tensor): no ``(N, size)`` array
+    is held (56 bytes per window for 7-frame windows: 242 MB per rank at 60 h).
 
     Window k of a take starting at frame ``s`` covers ``s - offset .. s - offset + size - 1``
     with ``s`` every ``stride`` frames (for ``offset = context`` this is features.stack_context's
-    edge padding, for ``offset = 0`` the post-filter's stretches, padded at the end).
+    edge padding, for ``offset = 0`` the post-filter's stretches, at least one per take,
+    padded at the end). Rows count the windows of all takes in order. takes: (name, first
+    frame, n_frames) of each take, end to end.
     """
-    rows = []
-    for _, first, n in takes:
-        starts = np.arange(0, n if offset else max(1, n - size + stride), stride)
-        idx = np.clip(starts[:, None] - offset + np.arange(size)[None, :], 0, n - 1) + first
-        rows.append(idx)
-    return np.concatenate(rows).astype(np.int64)
+
+    def __init__(self, takes: list[tuple[str, int, int]], size: int, offset: int, stride: int = 1):
+        counts = [len(range(0, n if offset else max(1, n - size + stride), stride)) for _, _, n in takes]
+        self._row0 = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)  # first row of each take
+        self._first = np.array([first for _, first, _ in takes], np.int64)
+        self._last = np.array([n - 1 for _, _, n in takes], np.int64)
+        self.size, self.offset, self.stride = int(size), int(offset), int(stride)
+        self.shape = (int(self._row0[-1]), self.size)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, rows) -> torch.Tensor:
+        r = np.asarray(rows, dtype=np.int64).reshape(-1)
+        take = np.searchsorted(self._row0, r, side="right") - 1
+        start = (r - self._row0[take]) * self.stride - self.offset
+        idx = np.clip(start[:, None] + np.arange(self.size)[None, :], 0, self._last[take][:, None])
+        return torch.from_numpy(idx + self._first[take][:, None])
 
 
 def make_streams(takes: list[dataset.Take], speech_norm: features.Standardiser,
@@ -201,7 +217,7 @@ def make_streams(takes: list[dataset.Take], speech_norm: features.Standardiser,
     speech = np.concatenate([speech_norm.apply(t.speech) for t in takes])
     motion = np.concatenate([motion_norm.apply(t.motion.reshape(t.n_frames, MOTION_DIM)) for t in takes])
     return Streams(torch.from_numpy(speech), torch.from_numpy(motion),
-                   torch.from_numpy(take_windows(names, 2 * context + 1, context)), names)
+                   WindowIndex(names, 2 * context + 1, context), names)
 
 
 def whitening_projection(data: Callable[[torch.Tensor], torch.Tensor], n: int, dim: int, seed: int,
@@ -452,7 +468,7 @@ class Trainer:
         self.world.barrier()
         speech, motion = (torch.from_numpy(np.load(entry / f"{w}.npy", mmap_mode="c", allow_pickle=False))
                           for w in ("speech", "motion"))
-        return Streams(speech, motion, torch.from_numpy(take_windows(names, 2 * context + 1, context)), names)
+        return Streams(speech, motion, WindowIndex(names, 2 * context + 1, context), names)
 
     def _per_window(self, name: str, units: list[tuple[int, int]], width: int,
                     compute: Callable[[int, int], torch.Tensor | np.ndarray]) -> torch.Tensor:
@@ -585,7 +601,7 @@ class Trainer:
         n = len(self.train.windows)
         sizes = {"dcccae": n, "regression": n}
         if c.postfilter.enabled:
-            sizes["postfilter"] = len(take_windows(self.train.takes, c.postfilter.window, 0,
+            sizes["postfilter"] = len(WindowIndex(self.train.takes, c.postfilter.window, 0,
                                                    self.cfg.postfilter_stride))
         for stage, m in sizes.items():
             if not self._applies(stage) or STAGES.index(stage) < self.stage_index:
@@ -822,10 +838,10 @@ class Trainer:
         m, p = self.model, self.model_cfg.postfilter
         tr, va = self.train, self.valid
         pred = self._predictions(tr, "train")
-        idx = torch.from_numpy(take_windows(tr.takes, p.window, 0, self.cfg.postfilter_stride))
+        idx = WindowIndex(tr.takes, p.window, 0, self.cfg.postfilter_stride)
         if va:
             vpred = self._predictions(va, "valid")
-            vidx = torch.from_numpy(take_windows(va.takes, p.window, 0, p.hop))
+            vidx = WindowIndex(va.takes, p.window, 0, p.hop)
 
         world, dev = self.world, self.world.device
 

@@ -248,3 +248,28 @@ def test_the_training_manifest_of_a_model_exported_before_it_existed_is_derived_
     # several takes without ranges: each counts as trained on whole
     old["training"]["data"]["takes"] = ["a", "b"]
     assert runtime.trained_seconds(runtime.training_manifest(old), "b", 3.0, 5.0) == 2.0
+
+
+@pytest.mark.parametrize("size, offset, stride", [(7, 3, 1), (30, 0, 1), (30, 0, 5), (30, 0, 10)])
+def test_window_index_gives_the_windows_of_each_take_for_any_rows(size, offset, stride):
+    """WindowIndex computes the rows asked for; the reference holds them all: for the speech
+    windows features.stack_context's edge padding, for the post-filter's stretches every
+    ``stride`` frames (at least one per take, padded at the end) the rows written out."""
+    takes, first = [], 0
+    for i, n in enumerate([1, 12, 29, 30, 31, 200]):  # takes shorter and longer than a stretch
+        takes.append((f"t{i}", first, n))
+        first += n
+    index = train.WindowIndex(takes, size, offset, stride)
+    reference = []
+    for _, a, n in takes:
+        if offset:
+            reference.append(features.stack_context(np.arange(n)[:, None], offset)[:, :, 0] + a)
+        else:
+            starts = np.arange(0, max(1, n - size + stride), stride)
+            reference.append(np.minimum(starts[:, None] + np.arange(size), n - 1) + a)
+    reference = np.concatenate(reference)
+    assert len(index) == len(reference) and index.shape == reference.shape
+    assert np.array_equal(index[torch.arange(len(index))].numpy(), reference)
+    rows = torch.from_numpy(np.random.default_rng(0).permutation(len(index))[:50])
+    got = index[rows]
+    assert got.dtype == torch.int64 and np.array_equal(got.numpy(), reference[rows.numpy()])
