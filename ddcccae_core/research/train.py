@@ -477,7 +477,7 @@ class Trainer:
 
         Without a cache folder: computed here, in memory. With one (``self.scratch``): rank 0
         creates ``.tmp-<name>.npy`` (space reserved), each rank computes only the units whose
-        middle row falls in its ``1/N`` of the rows and writes them into it, rank 0 renames it
+        middle row falls in its ``1/N`` of the rows and writes them into it (fsync), rank 0 renames it
         ``<name>.npy`` once all have, and every rank maps it read-only. The units are the ones
         one process computes, so every row is the one-process row."""
         n = units[-1][1] if units else 0
@@ -494,11 +494,19 @@ class Trainer:
                     new_npy(tmp, (n, width))  # the header, and the space reserved for every rank's rows
                 w.barrier()
                 if mine:
-                    out = np.load(tmp, mmap_mode="r+", allow_pickle=False)
-                    for a, b in mine:
-                        out[a:b] = np.asarray(compute(a, b), dtype=np.float32)
-                    out.flush()  # msync: on disk before the others map it
-                    del out
+                    # plain writes at each unit's byte offset, not through a map: a network file system
+                    # then writes back the bytes written, not whole pages that straddle another
+                    # rank's rows
+                    with open(tmp, "r+b") as fh:
+                        header = os.fstat(fh.fileno()).st_size - n * width * 4
+                        for a, b in mine:
+                            block = np.ascontiguousarray(np.asarray(compute(a, b), dtype=np.float32))
+                            if block.shape != (b - a, width):
+                                raise ValueError(f"{name}: rows {a}:{b} computed as {block.shape}")
+                            fh.seek(header + a * width * 4)
+                            fh.write(memoryview(block).cast("B"))
+                        fh.flush()
+                        os.fsync(fh.fileno())  # on disk before the others map it
                 w.barrier()
                 if w.main:
                     os.replace(tmp, final)  # the name of a whole array: every rank has written its part
