@@ -122,6 +122,27 @@ def stage_parameters(model) -> dict[str, int]:
             "postfilter": count(model.postfilter)}
 
 
+class PeakPrivate:
+    """The highest private memory of this process (train._private_mb: what no other process
+    shares) seen by a thread sampling every ``every`` seconds, in MB."""
+
+    def __init__(self, every: float = 0.1):
+        import threading
+
+        self.peak, self._stop = 0.0, threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(every,), daemon=True)
+        self._thread.start()
+
+    def _run(self, every: float) -> None:
+        while not self._stop.wait(every):
+            self.peak = max(self.peak, train._private_mb())
+
+    def stop(self) -> float:
+        self._stop.set()
+        self._thread.join()
+        return max(self.peak, train._private_mb())
+
+
 def rank_worker(out: str, tiles: int = TILES, epochs: int = EPOCHS, shared: int = 0, valid: int = 0) -> int:
     """One rank of the 2-rank measurement (started by torchrun; alone without it): train
     ``epochs`` per stage on the data tiled ``tiles`` times, then time the all-reduce of each
@@ -130,6 +151,7 @@ def rank_worker(out: str, tiles: int = TILES, epochs: int = EPOCHS, shared: int 
 
     from ddcccae_core.research import distributed
 
+    sampler = PeakPrivate()
     model_cfg, train_cfg, tiled, held_out = paper_data(tiles, with_valid=True)
     cfg = dataclasses.replace(train_cfg, threads=1, epochs_dcccae=epochs, epochs_regression=epochs,
                               epochs_postfilter=epochs, checkpoint_every=10_000)
@@ -140,6 +162,7 @@ def rank_worker(out: str, tiles: int = TILES, epochs: int = EPOCHS, shared: int 
         trainer = train.Trainer(model_cfg, cfg, tiled, held_out if valid else [], Path(out).parent / "run", progress=False,
                                 log=lambda m: None, world=world, streams_dir=streams)
         trainer.run()
+        peak_private = world.all_rows([sampler.stop()])[:, 0].tolist()
         reduce_s = {}
         for stage, n in stage_parameters(trainer.model).items():
             flat = torch.zeros(n)  # DDP's buckets: the same bytes, summed by gloo
@@ -152,7 +175,7 @@ def rank_worker(out: str, tiles: int = TILES, epochs: int = EPOCHS, shared: int 
             reduce_s[stage] = float(np.median(times[2:])) if times else 0.0
         if world.main:
             Path(out).write_text(json.dumps({"timing": trainer.timing, "rank_timing": trainer.rank_timing,
-                                             "allreduce_s": reduce_s,
+                                             "allreduce_s": reduce_s, "peak_private_mb": peak_private,
                                              "parameters": stage_parameters(trainer.model)}))
     finally:
         distributed.stop(world)
@@ -200,9 +223,11 @@ def memory_main(hours: tuple[float, ...] = (0.5, 1.0)) -> int:
             shutil.rmtree(Path(tempfile.gettempdir()) / "ddcccae-bench-streams", ignore_errors=True)
             run = two_ranks(tiles, 1, ranks, shared, valid=1)
             rows = got[name, h] = run["rank_timing"]["postfilter"]  # the last stage: the run's peak so far
-            print(f"  {name}: peak RSS per rank "
-                  + ", ".join(f"rank {r['rank']} {r['peak_rss_mb']:.0f} MB (private at the end {r['private_mb']:.0f} MB)"
-                              for r in rows)
+            for r, p in zip(rows, run["peak_private_mb"]):
+                r["peak_private_mb"] = p
+            print(f"  {name}: per rank " + ", ".join(
+                f"rank {r['rank']} peak RSS {r['peak_rss_mb']:.0f} MB, peak private {r['peak_private_mb']:.0f} MB "
+                f"(private at the end {r['private_mb']:.0f} MB)" for r in rows)
                   + "; windows/s " + ", ".join(f"{s} {run['timing'][s]['windows_per_second']:.0f}"
                                                for s in train.STAGES), flush=True)
     lo, hi = min(hours), max(hours)
@@ -213,8 +238,10 @@ def memory_main(hours: tuple[float, ...] = (0.5, 1.0)) -> int:
             a, b = got[name, lo], got[name, hi]
             print(f"  {name}: peak RSS " + " / ".join(f"{(y['peak_rss_mb'] - x['peak_rss_mb']) / span:.0f}"
                                                     for x, y in zip(a, b))
-                  + " MB/h, private " + " / ".join(f"{(y['private_mb'] - x['private_mb']) / span:.0f}"
-                                                  for x, y in zip(a, b)) + " MB/h")
+                  + " MB/h, peak private " + " / ".join(f"{(y['peak_private_mb'] - x['peak_private_mb']) / span:.0f}"
+                                                       for x, y in zip(a, b))
+                  + " MB/h, private at the end " + " / ".join(f"{(y['private_mb'] - x['private_mb']) / span:.0f}"
+                                                             for x, y in zip(a, b)) + " MB/h")
     shutil.rmtree(Path(tempfile.gettempdir()) / "ddcccae-bench-streams", ignore_errors=True)
     return 0
 
