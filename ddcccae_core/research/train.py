@@ -25,11 +25,12 @@ is drawn from ``(seed, s, e)``, so a resumed run equals an uninterrupted one.
 
 Several processes (torchrun, SLURM): :mod:`ddcccae_core.research.distributed`. Every rank
 draws the same global batches and trains on its share of each; the CCA term is computed on
-the global batch; only rank 0 writes. With a cache folder (``train --cache``) the streams are
-files mapped by every rank and the arrays each stage derives over every window (CCA
-targets, codes, predictions) are computed by each rank for its part of the windows into one
-file of a run scratch folder (``CACHE/run-<hash of out>/``, removed when the run ends). The same global batch and seed give the one-process
-model within rounding (docs/model.md, "Training on a cluster").
+the global batch; only rank 0 writes the outputs. The same global batch and seed give the
+one-process model within rounding (docs/model.md, "Training on a cluster"). With a cache
+folder (``train --cache``) the streams are files mapped by every rank, and the arrays each
+stage derives over every window (CCA targets, codes, predictions) are computed by each rank
+for its part of the windows into one file of the run's scratch folder
+(``CACHE/run-<hash of out>/``, removed when the run ends; docs/model.md, "Memory").
 
 Outputs in ``out``: ``checkpoint.pt`` (plain dict of tensors and plain types; written every
 ``checkpoint_every`` epochs and after each stage), ``loss_<stage>.png``, ``train_log.json``.
@@ -477,9 +478,9 @@ class Trainer:
 
         Without a cache folder: computed here, in memory. With one (``self.scratch``): rank 0
         creates ``.tmp-<name>.npy`` (space reserved), each rank computes only the units whose
-        middle row falls in its ``1/N`` of the rows and writes them into it (fsync), rank 0 renames it
-        ``<name>.npy`` once all have, and every rank maps it read-only. The units are the ones
-        one process computes, so every row is the one-process row."""
+        middle row falls in its ``1/N`` of the rows and writes them into it (fsync), rank 0
+        renames it ``<name>.npy`` once all have, and every rank maps it read-only. The units
+        are the ones one process computes, so every row is the one-process row."""
         n = units[-1][1] if units else 0
         if self.scratch is None or not n:
             out = torch.empty(n, width)
