@@ -159,8 +159,8 @@ def rank_worker(out: str, tiles: int = TILES, epochs: int = EPOCHS, shared: int 
     try:
         # one output folder for all ranks (as a real run's --out): the cache folder's run scratch is named by it
         streams = Path(tempfile.gettempdir()) / "ddcccae-bench-streams" if shared else None
-        trainer = train.Trainer(model_cfg, cfg, tiled, held_out if valid else [], Path(out).parent / "run", progress=False,
-                                log=lambda m: None, world=world, streams_dir=streams)
+        trainer = train.Trainer(model_cfg, cfg, tiled, held_out if valid else [], Path(out).parent / "run",
+                                progress=False, log=lambda m: None, world=world, streams_dir=streams)
         trainer.run()
         peak_private = world.all_rows([sampler.stop()])[:, 0].tolist()
         reduce_s = {}

@@ -452,7 +452,8 @@ class Standardiser:
         for part in parts:
             a = np.asarray(part)
             if a.ndim < 2 or a.shape[-1] == 0 or (dim is not None and a.shape[-1] != dim):
-                raise FeatureError(f"Standardiser.fit_parts: expected parts of shape (N, {dim or 'D'}), got {a.shape}")
+                raise FeatureError(f"Standardiser.fit_parts: expected parts of shape (N, {dim or 'D'}), "
+                                   f"got {a.shape}")
             dim = a.shape[-1]
             a = a.reshape(-1, dim)
             if not len(a):

@@ -84,7 +84,8 @@ def main(out: str, cache: str, run: str) -> int:
             left = sorted(p.name for p in shared.rglob("*")) if shared.exists() else []
             np.savez(out, **{f"sharded_{k}": v for k, v in sharded.items()},
                      **{f"memory_{k}": v for k, v in memory.items()},
-                     scratch_left=np.array(left + [str(shared.exists())]), calls_per_rank=calls, calls_one_process=np.array(total[0]))
+                     scratch_left=np.array(left + [str(shared.exists())]), calls_per_rank=calls,
+                     calls_one_process=np.array(total[0]))
     finally:
         distributed.stop(world)
     return 0
