@@ -60,6 +60,8 @@ class Take:
     voice: ``(T,)`` bool, somebody speaks (:func:`vad.voice_activity` of the take's audio),
         or None when not known (treated as speech throughout).
     energy: ``(T,)`` float64 log RMS energy per 50 ms frame (:func:`metrics.log_energy`), or None.
+    mirrored: ``(T, 45, 3)`` float32, ``skeleton.mirror_positions(motion)`` when already at hand
+        (the feature cache maps it from disk), or None (:func:`mirror_take` computes it).
     """
 
     name: str
@@ -70,6 +72,7 @@ class Take:
     start: int = 0
     voice: np.ndarray | None = None
     energy: np.ndarray | None = None
+    mirrored: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
@@ -84,7 +87,8 @@ class Take:
         return replace(self, name=f"{self.name}/{suffix}", speech=self.speech[begin:end],
                        motion=self.motion[begin:end], start=self.start + begin,
                        voice=None if self.voice is None else self.voice[begin:end],
-                       energy=None if self.energy is None else self.energy[begin:end])
+                       energy=None if self.energy is None else self.energy[begin:end],
+                       mirrored=None if self.mirrored is None else self.mirrored[begin:end])
 
 
 def _warn(message: str) -> None:
@@ -241,8 +245,13 @@ def split_take(take: Take, seconds: float = VALID_SECONDS) -> tuple[list[Take], 
 
 
 def mirror_take(take: Take) -> Take:
-    """Left/right mirror image of a take (skeleton.mirror_positions); speech unchanged. Named ``<name>~mirror``."""
-    return replace(take, name=f"{take.name}~mirror", motion=skeleton.mirror_positions(take.motion).astype(np.float32))
+    """Left/right mirror image of a take (skeleton.mirror_positions); speech unchanged. Named ``<name>~mirror``.
+
+    A take that carries its mirror image (``take.mirrored``, memory-mapped from the feature
+    cache) gives it as is, so the ranks of a node share those pages instead of each computing
+    a copy; the image of the image is the take's own motion."""
+    mirrored = take.mirrored if take.mirrored is not None else skeleton.mirror_positions(take.motion).astype(np.float32)
+    return replace(take, name=f"{take.name}~mirror", motion=mirrored, mirrored=take.motion)
 
 
 def split_validation(takes: Iterable[Take], seconds: float = VALID_SECONDS, *,

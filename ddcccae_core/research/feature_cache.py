@@ -1,7 +1,8 @@
 """A corpus's features computed once: a cache keyed by content, filled by parallel processes.
 
 Each take's streams (speech features, Hips-relative positions, voice activity, log energy:
-what :func:`dataset.load_take` returns) are stored as plain ``.npy`` files in
+what :func:`dataset.load_take` returns; and the positions' left/right mirror image, which
+training with ``mirror = true`` learns from) are stored as plain ``.npy`` files in
 ``CACHE/<key>/`` and read back memory-mapped (``mmap_mode="r"``, ``allow_pickle=False``):
 the ranks of a node that read the same take share its pages in the page cache instead of
 each holding a copy, and a second run (another system, a resumed job, another number of
@@ -17,6 +18,7 @@ filling the same entry at once leave one whole entry, and an interrupted fill le
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -27,10 +29,11 @@ import numpy as np
 
 from . import dataset
 from ..common.errors import DatasetError
+from ..motion import skeleton
 
 #: Bumped when the layout of an entry changes.
-LAYOUT = 1
-_ARRAYS = ("speech", "motion", "voice", "energy")
+LAYOUT = 2  # 2: with the mirror image
+_ARRAYS = ("speech", "motion", "voice", "energy", "mirrored")
 #: The modules whose code decides the streams (their source is part of every key).
 _SOURCES = ("speech/features.py", "speech/audio.py", "speech/vad.py", "motion/bvh.py", "motion/skeleton.py",
             "research/metrics.py", "research/dataset.py")
@@ -64,7 +67,7 @@ def key(pair: dataset.Pair, kind: str, code: str | None = None) -> str:
 def _read(folder: Path, name: str, kind: str) -> dataset.Take:
     arrays = {a: np.load(folder / f"{a}.npy", mmap_mode="r", allow_pickle=False) for a in _ARRAYS}
     return dataset.Take(name, arrays["speech"], arrays["motion"], kind=kind, voice=arrays["voice"],
-                        energy=arrays["energy"])
+                        energy=arrays["energy"], mirrored=arrays["mirrored"])
 
 
 def _fill(pair: dataset.Pair, kind: str, cache: Path, code: str) -> str:
@@ -74,6 +77,7 @@ def _fill(pair: dataset.Pair, kind: str, cache: Path, code: str) -> str:
     if (final / "take.json").is_file():
         return k
     take = dataset.load_take(pair, kind=kind)
+    take = dataclasses.replace(take, mirrored=skeleton.mirror_positions(take.motion).astype(np.float32))
     tmp = cache / f".tmp-{k}-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)

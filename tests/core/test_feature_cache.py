@@ -45,6 +45,25 @@ def test_the_cache_holds_what_load_corpus_computes_and_is_read_back_mapped(tmp_p
     assert np.array_equal(again[0].speech, direct[0].speech)
 
 
+def test_mirror_images_come_mapped_from_the_cache_and_equal_the_computed_ones(tmp_path):
+    """Training with ``mirror = true`` on a cached corpus reads the mirror images from the cache
+    (pages shared by the ranks of a node), bit for bit what mirror_positions computes."""
+    corpus = _corpus(tmp_path / "c", ["a"])
+    direct = dataset.split_validation(dataset.load_corpus(corpus, kind="wave"), mirror=True)
+    cached = dataset.split_validation(feature_cache.load_corpus(corpus, kind="wave", cache=tmp_path / "cache"),
+                                      mirror=True)
+    names = [t.name for t in cached[0]]
+    assert names == [t.name for t in direct[0]] and sum(n.endswith("~mirror") for n in names) == 2
+    for a, b in zip(direct[0], cached[0]):
+        assert np.array_equal(a.motion, b.motion) and a.motion.dtype == b.motion.dtype == np.float32, a.name
+        assert np.array_equal(a.speech, b.speech), a.name
+    for t in cached[0]:
+        assert isinstance(t.motion.base if t.motion.base is not None else t.motion, np.memmap), t.name
+    # the image of the image is the take itself
+    image = dataset.mirror_take(cached[0][0])
+    assert np.array_equal(dataset.mirror_take(image).motion, cached[0][0].motion)
+
+
 def test_the_key_follows_the_content_not_the_name(tmp_path):
     corpus = _corpus(tmp_path / "c", ["a"])
     pair = dataset.find_pairs(corpus)[0]
