@@ -1,14 +1,45 @@
 """The built zip installed as a new user installs it: Edit > Preferences > Get Extensions >
 Install from Disk, the path typed into Blender's file browser; it is enabled and registered.
-(Disable, enable again and uninstall are tests/blender/test_extension.py's, on the wheel.)"""
+Then, in the same Preferences window, its checkbox in Add-ons clicked off (nothing of it stays
+registered, the Gestures tab is gone), on again (registered, the tab is back), and Uninstall
+from its row's menu in Get Extensions (nothing registered, its folder gone from the user's
+extensions directory)."""
 
 import time
 
 PACKAGE = "bl_ext.user_default.ddcccae_gestures"
+NAME = "D-DCCCAE Gestures"  # the manifest's name, as the Preferences lists it
+#: Where Blender 4.3 installs a user extension, under the user's HOME.
+INSTALLED = ".config/blender/4.3/extensions/user_default/ddcccae_gestures"
 
 
 def registered(st) -> bool:
     return bool(st["ddcccae_types"]) or st["scene_has_settings"] or PACKAGE in st["addons"]
+
+
+def wait_registered(win, want: bool, what: str) -> dict:
+    """The reporter's state once the extension is (``want``) or is not registered at all."""
+    def check():
+        st = win.state()
+        if want:
+            whole = bool(st["ddcccae_types"]) and st["scene_has_settings"] and PACKAGE in st["addons"]
+            return st if whole else None
+        return st if not registered(st) else None
+    return win._wait(check, 30, what, interval=0.3)
+
+
+def tab_strip(win):
+    """The main window's 3D View sidebar tab strip (its right 28 px), screen pixels."""
+    left, top, width, height = win.region("VIEW_3D", "UI")
+    return left + width - 28, top, 28, height
+
+
+def open_section(win, nav, prefs, section: str, mark: str) -> None:
+    """Click a Preferences section and wait until its own ``mark`` is drawn: until then the
+    screen still shows the section before, whose rows (the extension's name among them) sit
+    elsewhere, and a click aimed at them lands on something else."""
+    win.click(win.find(section, nav, name=f"{section} section"))
+    win.find(mark, prefs, name=f"{section} shown")
 
 
 def move_window(win, title: str, x: int, y: int) -> None:
@@ -26,7 +57,7 @@ def type_into(win, field, text: str) -> None:
     time.sleep(0.5)
 
 
-def test_install_from_disk_through_preferences(open_window, gui_data, tmp_path):
+def test_install_disable_enable_uninstall_through_preferences(open_window, gui_data, tmp_path):
     empty = tmp_path / "home"  # a user who never installed it: no preferences at all
     empty.mkdir()
     win = open_window("no_strip", home=empty)
@@ -63,6 +94,34 @@ def test_install_from_disk_through_preferences(open_window, gui_data, tmp_path):
     assert (home / ".config").exists()
 
     # The Gestures tab is there in the main window's 3D View sidebar.
-    left, top, width, height = win.region("VIEW_3D", "UI")
-    win.find("Gestures", (left + width - 28, top, 28, height), rotate=-90, name="tab")
+    win.find("Gestures", tab_strip(win), rotate=-90, name="tab")
+    assert "Traceback" not in win.console, win.console[-3000:]
+
+    # Add-ons: the extension's checkbox, left of its name, clicked off.
+    prefs = win.region("PREFERENCES", "WINDOW", window=-1)
+    nav = win.region("PREFERENCES", "NAVIGATION_BAR", window=-1)
+    open_section(win, nav, prefs, "Add-ons", "Enabled Only")
+    row = win.find(NAME, prefs, name="Add-ons list", where=lambda w: w.left < prefs[0] + 120)
+    checkbox = (row.left - 16, row.center[1])
+    win.click(checkbox)
+    st = wait_registered(win, False, "the extension to be disabled")
+    assert st["ddcccae_types"] == [] and not st["scene_has_settings"] and PACKAGE not in st["addons"], st
+    win.gone("Gestures", tab_strip(win), rotate=-90, name="tab gone")
+    assert (home / INSTALLED).is_dir()  # disabled, still installed
+
+    # Clicked on again: registered again, the tab is back.
+    win.click(checkbox)
+    wait_registered(win, True, "the extension to be enabled again")
+    win.find("Gestures", tab_strip(win), rotate=-90, name="tab back")
+
+    # Get Extensions: Uninstall from the installed row's menu (the arrow at its right end).
+    open_section(win, nav, prefs, "Get Extensions", "Installed")
+    row = win.find(NAME, prefs, name="installed list", where=lambda w: w.left < prefs[0] + 120)
+    win.click((prefs[0] + prefs[2] - 27, row.center[1]))
+    win.click(win.find("Uninstall", prefs, name="extension menu"))
+    st = wait_registered(win, False, "the extension to be uninstalled")
+    assert st["ddcccae_types"] == [] and not st["scene_has_settings"] and PACKAGE not in st["addons"], st
+    win._wait(lambda: not (home / INSTALLED).exists(), 30, "its folder to be removed")
+    win.gone("Gestures", tab_strip(win), rotate=-90, name="tab gone again")
+    win.gone(NAME, prefs, name="not listed")  # Get Extensions lists it no more
     assert "Traceback" not in win.console, win.console[-3000:]

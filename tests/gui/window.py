@@ -292,6 +292,20 @@ class Window:
             read = " ".join(w.text for w in found.get("words", []))
             raise GuiTimeout(f"{err}\nread instead: {read[:1500]}") from None
 
+    def gone(self, text: str, box=None, *, timeout: float | None = None, rotate: int = 0,
+             name: str = "") -> None:
+        """Wait until ``text`` cannot be read in ``box``: not in two reads in a row, one with
+        the cut and one without (so one read that misses a word does not count as gone)."""
+        misses = {"n": 0, "look": 0}
+
+        def absent():
+            misses["look"] += 1
+            words = self.ocr(self.shot(name or f"gone {text}"), box, rotate=rotate, cut=misses["look"] % 2 == 1)
+            misses["n"] = 0 if self.phrase(words, text) is not None else misses["n"] + 1
+            return misses["n"] >= 2
+
+        self._wait(absent, timeout or self.timeout, f"'{text}' to go from the screen", interval=0.5)
+
     def text(self, box=None, name: str = "read") -> str:
         """All words read in ``box`` of a fresh screenshot, one string."""
         return " ".join(w.text for w in self.ocr(self.shot(name), box))
@@ -303,19 +317,33 @@ class Window:
     def move(self, x: int, y: int) -> None:
         self.xdo("mousemove", "--sync", str(x), str(y))
 
+    def arrive(self, x: int, y: int) -> None:
+        """Bring the pointer to (x, y) with a motion event there, and let Blender take it.
+
+        Blender makes the button under the pointer active on a mouse *motion* event only; a
+        press with no motion before it, over a button drawn anew since the pointer last moved
+        (the list redrawn after the click before, at the same place), is not taken by the
+        button: measured, it took effect some 15 s later, or not within a short wait at all.
+        So the pointer always comes from a pixel beside the target, even if it is there."""
+        beside = x + 3 if x + 3 < SCREEN[0] else x - 3
+        self.xdo("mousemove", "--sync", str(beside), str(y), "sleep", "0.05", "mousemove", "--sync", str(x), str(y))
+        time.sleep(0.2)  # Blender highlights the button under the pointer before the press
+
     def click(self, target, button: int = 1, *, double: bool = False) -> None:
-        """Click at ``target``: a :class:`Word` (its centre), an (x, y), or a text to find first."""
+        """Click at ``target``: a :class:`Word` (its centre), an (x, y), or a text to find first.
+        The button is held 50 ms, as a hand holds it; ``double``: two clicks 80 ms apart."""
         if isinstance(target, str):
             target = self.find(target)
         x, y = target.center if isinstance(target, Word) else target
-        self.move(x, y)
-        time.sleep(0.15)  # Blender highlights the button under the pointer before the press
-        self.xdo("click", *(["--repeat", "2", "--delay", "80"] if double else []), str(button))
+        self.arrive(x, y)
+        if double:
+            self.xdo("click", "--repeat", "2", "--delay", "80", str(button))
+        else:
+            self.xdo("mousedown", str(button), "sleep", "0.05", "mouseup", str(button))
 
     def drag(self, start: tuple[int, int], end: tuple[int, int], steps: int = 12) -> None:
         """Press the left button at ``start``, move in ``steps`` to ``end``, release."""
-        self.move(*start)
-        time.sleep(0.2)
+        self.arrive(*start)
         self.xdo("mousedown", "1")
         for i in range(1, steps + 1):
             x = start[0] + (end[0] - start[0]) * i // steps
@@ -327,8 +355,7 @@ class Window:
 
     def scroll(self, at: tuple[int, int], clicks: int) -> None:
         """Turn the mouse wheel over ``at``: ``clicks`` notches down (negative: up)."""
-        self.move(*at)
-        time.sleep(0.15)
+        self.arrive(*at)
         self.xdo("click", "--repeat", str(abs(clicks)), "--delay", "50", "5" if clicks > 0 else "4")
         time.sleep(0.3)
 
