@@ -15,11 +15,12 @@ LABELS = {
                                            # "Simplity" at this size; a cut would still show "…")
     "Output": ["Export BVH", "Render Preview"],
     "Bone Map": [],
-    "Motion Library": ["Bundled (BEAT)", "From BVH", "From Actions"],
+    "Motion Library": ["Bundled (BEAT)", "From BVH", "From Actions", "Action as Gesture"],
     "Scene": ["Fill", "Generate All"],
+    "Cues": ["No cues", "Add Cue"],  # (the scene has no markers: the line saying how to add one)
 }
 #: Texts that end with an ellipsis by design (a button that opens a file browser or dialog).
-ELLIPSIS_BY_DESIGN = {"BVH…", "Actions…", "BVH...", "Actions..."}
+ELLIPSIS_BY_DESIGN = {"BVH…", "Actions…", "Gesture…", "BVH...", "Actions...", "Gesture..."}
 
 
 def cut_words(words: list[Word]) -> list[str]:
