@@ -170,7 +170,8 @@ def test_motion_library_from_the_rigs_actions(open_window, installed_home):
     (action,) = generated_actions(st, before)
     win.move(box[0] + 150, box[1] + 200)  # over the panel: it redraws without the run's line
     time.sleep(1.0)
-    header = win.find("Motion Library", box, where=lambda w: w.left < box[0] + 70, name="Library header")
+    header = win.find("Motion Library", box, where=lambda w: w.left < box[0] + 70, name="Library header",
+                      steady=True)
     win.click(header)
     win.click(win.find("From Actions", box, name="Library open", where=lambda w: w.top > header.top))
     title = win.find("Library from Actions", name="dialog")

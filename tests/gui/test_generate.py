@@ -178,7 +178,8 @@ def test_output_through_its_file_browser(button, name, open_window, installed_ho
     run_to_end(win, before)
     win.move(box[0] + 150, box[1] + 200)  # over the panel: it redraws without the run's line
     time.sleep(1.0)
-    header = win.find("Output", box, where=lambda w: w.left < box[0] + 70, name="Output header")
+    header = win.find("Output", box, where=lambda w: w.left < box[0] + 70, name="Output header",
+                      steady=True)
     win.click(header)
     win.click(win.find(button, box, name="Output open", where=lambda w: w.top > header.top))
     win.place_window("File View", 60, 40)

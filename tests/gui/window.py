@@ -276,15 +276,23 @@ class Window:
         return None
 
     def find(self, text: str, box=None, *, timeout: float | None = None, rotate: int = 0,
-             name: str = "", where=None) -> Word:
-        """Wait until ``text`` can be read on the screen (in ``box``); its box."""
-        found = {"n": 0}
+             name: str = "", where=None, steady: bool = False) -> Word:
+        """Wait until ``text`` can be read on the screen (in ``box``); its box. ``steady``: read
+        at the same place (within 2 px) twice in a row, for a layout that moves when Blender
+        redraws it in its own time (the panel's rows after a run, the run's line gone): a
+        click aimed at the place read on the frame before would land on the row below."""
+        found = {"n": 0, "last": None}
 
         def look():
             found["n"] += 1  # every other look reads the greys without the cut (blue buttons)
             words = self.ocr(self.shot(name or f"find {text}"), box, rotate=rotate, cut=found["n"] % 2 == 1)
             found["words"] = words
-            return self.phrase(words, text, where)
+            hit = self.phrase(words, text, where)
+            if not steady or hit is None:
+                return hit
+            last, found["last"] = found["last"], hit
+            same = last is not None and abs(last.left - hit.left) <= 2 and abs(last.top - hit.top) <= 2
+            return hit if same else None
 
         try:
             return self._wait(look, timeout or self.timeout, f"'{text}' on the screen", interval=0.5)
@@ -367,7 +375,10 @@ class Window:
                         timeout=10, check=False)
             time.sleep(0.5)
             windows = self.state()["windows"]
-            return len(windows) > 1 and windows[-1]["x"] >= 0
+            if len(windows) < 2:
+                return False
+            new = windows[-1]  # Blender's origin is the screen's bottom left
+            return abs(new["x"] - x) <= 2 and abs(SCREEN[1] - new["y"] - new["height"] - y) <= 2
         self._wait(placed, timeout, f"the window '{title}' to be placed", interval=0.5)
         time.sleep(0.5)
 
