@@ -42,21 +42,6 @@ def open_section(win, nav, prefs, section: str, mark: str) -> None:
     win.find(mark, prefs, name=f"{section} shown")
 
 
-def move_window(win, title: str, x: int, y: int) -> None:
-    """Place a new Blender window on the screen (there is no window manager to do it)."""
-    win.place_window(title, x, y)
-
-
-def type_into(win, field, text: str) -> None:
-    """Click a text field, replace what it holds with ``text``, confirm with Return."""
-    win.click(field)
-    time.sleep(0.3)
-    win.key("ctrl+a", "BackSpace")
-    win.type(text)
-    win.key("Return")
-    time.sleep(0.5)
-
-
 def test_install_disable_enable_uninstall_through_preferences(open_window, gui_data, tmp_path):
     empty = tmp_path / "home"  # a user who never installed it: no preferences at all
     empty.mkdir()
@@ -71,19 +56,19 @@ def test_install_disable_enable_uninstall_through_preferences(open_window, gui_d
     win.click(win.find("Edit", (0, 0, 300, 27)))
     win.click(win.find("Preferences", name="Edit menu"))
     time.sleep(1.5)
-    move_window(win, "Preferences", 100, 60)
+    win.place_window("Preferences", 100, 60)
     win.click(win.find("Get Extensions"))
     win.click(win.find("Continue Offline"))
     repos = win.find("Repositories")
     win.click((repos.left + repos.width + 38, repos.center[1]))  # the menu button at its right
     win.click(win.find("Install from Disk", name="extensions menu"))
     time.sleep(1.5)
-    move_window(win, "File View", 60, 40)
+    win.place_window("File View", 60, 40)
     directory = win.find("/gui/cases/", (300, 40, 520, 45), name="file browser")
-    type_into(win, directory, "/gui/data/")
+    win.fill(directory, "/gui/data/")
     field = (600, 643)  # the file name field, the browser's bottom row
     win.find(gui_data["zip"].name.rsplit("-", 1)[-1], (300, 40, 900, 600), name="the zip listed")
-    type_into(win, field, gui_data["zip"].name)
+    win.fill(field, gui_data["zip"].name)
     # The blue default button's white text is lost to OCR: it is the button right of Cancel.
     cancel = win.find("Cancel", (880, 620, 300, 45), name="install button")
     win.click((cancel.center[0] + 136, cancel.center[1]))

@@ -187,12 +187,7 @@ def test_output_through_its_file_browser(button, name, open_window, installed_ho
     # The browser placed at (60, 40): its folder field at the top, its file name field at the bottom.
     for field, text in (((600, 61), f"/gui/cases/{win.case}/"),
                         ((600, 643), name)):
-        win.click(field)
-        time.sleep(0.3)
-        win.key("ctrl+a", "BackSpace")
-        win.type(text)
-        win.key("Return")
-        time.sleep(0.5)
+        win.fill(field, text)
     cancel = win.find("Cancel", (880, 620, 300, 45), name="confirm button")
     win.click((cancel.center[0] + 136, cancel.center[1]))  # the blue default button right of Cancel
     out = win.work / name

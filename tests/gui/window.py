@@ -349,6 +349,15 @@ class Window:
         else:
             self.xdo("mousedown", str(button), "sleep", "0.05", "mouseup", str(button))
 
+    def fill(self, field, text: str) -> None:
+        """Click a text field at ``field``, replace what it holds with ``text``, confirm with Return."""
+        self.click(field)
+        time.sleep(0.3)
+        self.key("ctrl+a", "BackSpace")
+        self.type(text)
+        self.key("Return")
+        time.sleep(0.5)
+
     def drag(self, start: tuple[int, int], end: tuple[int, int], steps: int = 12) -> None:
         """Press the left button at ``start``, move in ``steps`` to ``end``, release."""
         self.arrive(*start)
